@@ -1,0 +1,1 @@
+"""Imports every module that registers corruptions; add a line per new module."""

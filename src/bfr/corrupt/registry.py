@@ -1,0 +1,99 @@
+"""The corruption registry: one entry per corruption, its modality and severity table in one place.
+
+A corruption is a pure function ``fn(frame, severity, rng) -> Frame`` that never mutates its input.
+It is registered with :func:`register`, which records the suites it belongs to, its modality
+(``"lidar"``, ``"camera"``, ``"both"`` or ``"calibration"``), the table of parameters per severity
+and the reference it re-implements. :func:`apply` derives the random generator from one seed so
+that the same (seed, frame id, name, severity) gives the same realization in any process and in any
+order of frames.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+MODALITIES = ("lidar", "camera", "both", "calibration")
+
+
+@dataclasses.dataclass(frozen=True)
+class CorruptionInfo:
+    """What a corruption is: its name, modality, severity parameters and the source it follows."""
+
+    name: str
+    fn: Callable[..., Any]
+    modality: str
+    suites: tuple[str, ...]
+    severities: Mapping[int, Any]
+    reference: str
+    doc: str = ""
+
+
+_REGISTRY: dict[str, CorruptionInfo] = {}
+
+
+def register(
+    name: str,
+    *,
+    modality: str,
+    suites: tuple[str, ...],
+    severities: Mapping[int, Any],
+    reference: str,
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Decorator: add ``fn(frame, severity, rng) -> Frame`` to the registry under ``name``."""
+    if modality not in MODALITIES:
+        raise ValueError(f"corruption {name!r}: modality {modality!r} is not one of {MODALITIES}")
+
+    def deco(fn: Callable[..., Any]) -> Callable[..., Any]:
+        if name in _REGISTRY:
+            raise ValueError(f"corruption {name!r} is registered twice")
+        _REGISTRY[name] = CorruptionInfo(
+            name, fn, modality, tuple(suites), dict(severities), reference, (fn.__doc__ or "").strip()
+        )
+        return fn
+
+    return deco
+
+
+def _load_all() -> None:
+    """Import every module that registers corruptions (idempotent)."""
+    from bfr.corrupt import _modules  # noqa: F401  (imports register the entries)
+
+
+def names(suite: str | None = None) -> list[str]:
+    """The corruption names of ``suite`` (all when ``None``), in registration order."""
+    _load_all()
+    out = [n for n, i in _REGISTRY.items() if suite is None or suite in i.suites]
+    if suite is not None and not out:
+        known = sorted({s for i in _REGISTRY.values() for s in i.suites})
+        raise KeyError(f"unknown suite {suite!r}; known suites: {', '.join(known)}")
+    return out
+
+
+def info(name: str) -> CorruptionInfo:
+    """The registry entry of ``name``; an unknown name lists the known ones."""
+    _load_all()
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"unknown corruption {name!r}; known: {', '.join(_REGISTRY)}") from None
+
+
+def rng_for(seed: int, frame_id: str, name: str, severity: int, modality: str = "") -> np.random.Generator:
+    """One generator per (seed, frame id, corruption, severity, modality), stable across processes."""
+    key = f"{seed}|{frame_id}|{name}|{severity}|{modality}".encode()
+    digest = hashlib.sha256(key).digest()
+    return np.random.default_rng(np.frombuffer(digest[:16], dtype=np.uint64).tolist())
+
+
+def apply(frame: Any, name: str, severity: int, seed: int = 0) -> Any:
+    """Return ``frame`` corrupted by ``name`` at ``severity`` (the input is not modified)."""
+    entry = info(name)
+    if severity not in entry.severities:
+        raise ValueError(
+            f"corruption {name!r} has severities {sorted(entry.severities)}, not {severity}"
+        )
+    rng = rng_for(seed, str(frame.frame_id), name, severity, entry.modality)
+    return entry.fn(frame, severity, rng)

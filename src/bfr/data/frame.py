@@ -1,0 +1,40 @@
+"""``Frame``: the one currency between loaders, corruptions, hosts and evaluators.
+
+A frame is immutable by convention: corruptions and transforms return a new frame built with
+:meth:`Frame.replace` and never write into the arrays of their input.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class Frame:
+    """One synchronized camera-LiDAR sample.
+
+    Attributes:
+        frame_id: the dataset's id (KITTI ``"000008"``, a nuScenes sample token).
+        points: (N, C) float32. KITTI: C=4 (x, y, z, intensity in [0, 1]) in the Velodyne frame,
+            x forward. nuScenes: C=5 (x, y, z, intensity 0-255, ring index), y forward.
+        images: camera name -> (H, W, 3) uint8 RGB (KITTI: ``"image_2"``; nuScenes ``"CAM_FRONT"``...).
+        calib: the calibration object of the dataset (``bfr.data.calib``), or None.
+        boxes: ground-truth ``Boxes3D`` in the LiDAR frame (geometric-centre z), or None.
+        labels: per-object annotation (class names, KITTI truncation / occlusion / 2D box ...)
+            aligned with ``boxes``, or None.
+        meta: anything else (dataset name, forward axis, timestamps, what corrupted it ...).
+    """
+
+    frame_id: str
+    points: np.ndarray
+    images: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    calib: Any = None
+    boxes: Any = None
+    labels: Any = None
+    meta: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def replace(self, **changes: Any) -> "Frame":
+        """A new frame with ``changes`` applied; unchanged fields are shared, not copied."""
+        return dataclasses.replace(self, **changes)
