@@ -1,4 +1,15 @@
 """Data layer: frames, calibration, boxes, KITTI / KITTI-C / nuScenes readers and writers."""
+from bfr.data.boxes import Boxes3D, points_in_boxes
+from bfr.data.calib import KittiCalib, NuScenesCalib, NuScenesCameraCalib
+from bfr.data.errors import DataFormatError
 from bfr.data.frame import Frame
 
-__all__ = ["Frame"]
+__all__ = [
+    "Boxes3D",
+    "DataFormatError",
+    "Frame",
+    "KittiCalib",
+    "NuScenesCalib",
+    "NuScenesCameraCalib",
+    "points_in_boxes",
+]
