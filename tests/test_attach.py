@@ -1,0 +1,272 @@
+"""The attach API (issue 2): selectors, freezing, exact identity, detach, save / load."""
+from __future__ import annotations
+
+import copy
+import json
+
+import pytest
+import torch
+
+import bfr
+from bfr.host.selectors import Selector, SelectorError
+from bfr.host.toy import ToyFusionHost, toy_batch
+from bfr.repair.losses import camera_residual_loss
+from bfr.sparse import SparseTensor
+
+FPN = [16, 16, 8]
+
+
+def make_host(seed: int = 0) -> ToyFusionHost:
+    torch.manual_seed(seed)
+    host = ToyFusionHost(width=8, fpn_channels=FPN)
+    # Give BatchNorm non-trivial running statistics, as a trained host has.
+    host.train()
+    with torch.no_grad():
+        for s in range(3):
+            host(toy_batch(host, seed=100 + s))
+    return host.eval()
+
+
+def camera(boundary: str, channels: list[int]) -> bfr.RepairConfig:
+    return bfr.RepairConfig(camera=bfr.CameraRepairConfig(boundary, channels, bottleneck=16, groups=4))
+
+
+SELECTORS = {
+    "tuple, every level": ("img_neck", FPN),
+    "tuple, chosen levels": ("img_neck[0,2]", [FPN[0], FPN[2]]),
+    "dict entry": ("backbone_3d.semseg['layer1_feat2d']", [8]),
+    "positional input (pre-hook)": ("pts_bbox_head.transformer:input[1]", [FPN[0]]),
+}
+
+
+def snapshot(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def assert_same_state(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]), k
+
+
+def perturb(repaired: bfr.RepairedHost) -> None:
+    """Make the repair non-trivial (as training would)."""
+    torch.manual_seed(1)
+    with torch.no_grad():
+        for p in repaired.trainable_parameters():
+            p.add_(0.1 * torch.randn_like(p))
+
+
+@pytest.mark.parametrize("kind", list(SELECTORS))
+def test_identity_at_init_for_every_selector_kind(kind):
+    host = make_host()
+    batch = toy_batch(host)
+    with torch.no_grad():
+        ref = host(batch)
+    boundary, channels = SELECTORS[kind]
+    repaired = bfr.attach(host, camera(boundary, channels), check_identity=batch)
+    report = repaired.verify_identity(batch)
+    assert report.ok and report.tensors == 2
+    with torch.no_grad():
+        out = repaired(batch)
+    assert all(torch.equal(ref[k], out[k]) for k in ref)
+    # The boundary really is live: a non-zero repair changes the output.
+    perturb(repaired)
+    with torch.no_grad():
+        changed = repaired(batch)
+    assert not torch.equal(changed["heatmap"], ref["heatmap"])
+    with pytest.raises(bfr.IdentityError):
+        repaired.verify_identity(batch)
+
+
+def test_selector_reads_sparse_and_tuple_first_element_without_touching_indices():
+    sel = Selector.parse("backbone_3d.conv3[0]")
+    feats = torch.randn(5, 3)
+    idx = torch.randint(0, 9, (5, 3), dtype=torch.int32)
+    value = (SparseTensor(feats, idx, (9, 9), 1), {"extra": 1})
+    (leaf,) = sel.leaves(value)
+    assert leaf.features is feats
+    new = sel.replace(value, [leaf.replace_feature(feats * 2)])
+    assert new[1] == {"extra": 1} and new[0].indices is idx
+    assert torch.equal(new[0].features, feats * 2)
+    assert value[0].features is feats  # the input container is not mutated
+
+
+def test_selector_parsing_and_errors():
+    s = Selector.parse("pts_bbox_head.transformer:input[0,1]")
+    assert (s.path, s.on_input, s.keys) == ("pts_bbox_head.transformer", True, ((0, 1),))
+    assert Selector.parse("a.b['k']").keys == ("k",)
+    assert Selector.parse(":input[0]['points']").keys == (0, "points")
+    for bad in ("img_neck:output", "img_neck[a]", "img_neck[0]x", "m[0,1][2]"):
+        with pytest.raises(SelectorError):
+            Selector.parse(bad)
+    host = make_host()
+    with pytest.raises(SelectorError, match="img_neck"):
+        bfr.attach(host, camera("img_nek", FPN))
+    # Attaching failed: the host is left as it was.
+    assert all(p.requires_grad for p in host.parameters())
+    batch = toy_batch(host)
+    with pytest.raises(SelectorError, match=r"valid indices are 0\.\.2"):
+        bfr.attach(host, camera("img_neck[0,5]", [16, 8]), check_identity=batch)
+    host = make_host()
+    with pytest.raises(SelectorError, match="'layer1_feat2d'"):
+        bfr.attach(host, camera("backbone_3d.semseg['layer2']", [8]), check_identity=batch)
+    host = make_host()
+    with pytest.raises(ValueError, match=r"configured for 2 level"):
+        bfr.attach(host, camera("img_neck", [16, 16]), check_identity=batch)
+
+
+def test_training_changes_only_the_repair():
+    host = make_host()
+    before = snapshot(host)
+    batch = toy_batch(host)
+    with torch.no_grad():
+        ref = host(batch)
+    prefix: list[torch.Tensor] = []
+    host.img_backbone.register_forward_hook(lambda m, a, out: prefix.extend(out))
+    repaired = bfr.attach(host, camera("img_neck", FPN))
+    repaired.train()
+    assert all(not m.training for m in host.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    assert repaired.repairs.training
+    repair_before = {k: v.clone() for k, v in repaired.repairs.state_dict().items()}
+    opt = torch.optim.AdamW(repaired.trainable_parameters(), lr=1e-2)
+    for step in range(4):
+        prefix.clear()
+        loss = repaired.loss(toy_batch(host, seed=step))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert prefix and all(t.grad_fn is None for t in prefix)  # the frozen prefix built no graph
+    assert all(p.grad is None for p in host.parameters())
+    assert all(not p.requires_grad for p in host.parameters())
+    assert_same_state(before, snapshot(host))  # parameters and BatchNorm statistics, byte for byte
+    after = repaired.repairs.state_dict()
+    assert any(not torch.equal(repair_before[k], after[k]) for k in after)
+    repaired.eval()
+    with torch.no_grad():
+        out = repaired(batch)
+    assert not torch.equal(out["heatmap"], ref["heatmap"])
+
+
+def test_disabled_and_detach_restore_the_bare_host():
+    host = make_host()
+    host.img_backbone.stem[0].weight.requires_grad_(True)
+    flags = {n: p.requires_grad for n, p in host.named_parameters()}
+    before = snapshot(host)
+    batch = toy_batch(host)
+    with torch.no_grad():
+        ref = host(batch)
+    repaired = bfr.attach(host, camera("img_neck", FPN))
+    perturb(repaired)
+    with torch.no_grad(), repaired.disabled():
+        bare = repaired(batch)
+    assert torch.equal(bare["heatmap"], ref["heatmap"])
+    back = repaired.detach()
+    assert back is host
+    assert_same_state(before, snapshot(back))
+    assert {n: p.requires_grad for n, p in back.named_parameters()} == flags
+    with torch.no_grad():
+        out = back(batch)
+    assert all(torch.equal(ref[k], out[k]) for k in ref)
+
+
+def test_print_trainable_parameters(capsys):
+    host = make_host()
+    repaired = bfr.attach(host, camera("img_neck", FPN))
+    line = repaired.print_trainable_parameters()
+    t = sum(p.numel() for p in repaired.repairs.parameters())
+    n = t + sum(p.numel() for p in host.parameters())
+    assert line == f"trainable params: {t:,d} || all params: {n:,d} || trainable%: {100 * t / n:.4f}"
+    assert capsys.readouterr().out.strip() == line
+
+
+@pytest.mark.parametrize("channels, bottleneck, expected_m, tol", [
+    ([16], 64, 0.039, 0.0005),        # Focals Conv-F compact 16 -> 64 instance (paper Table 5)
+    ([256, 256], 64, 0.14, 0.005),    # MoME, two 256-channel levels
+    ([256] * 5, 64, 0.35, 0.005),     # MVX-Net, five FPN levels
+])
+def test_parameter_increments_match_paper_table5(channels, bottleneck, expected_m, tol):
+    n = sum(p.numel() for p in bfr.CameraRepair(channels, bottleneck).parameters())
+    # Hand count per level: 1x1 (c*b + b) + GN (2b) + 3x3 (9 b^2 + b) + GN (2b) + 1x1 (b*c + c) + gamma (c).
+    by_hand = sum(c * bottleneck + bottleneck + 2 * bottleneck + 9 * bottleneck**2 + bottleneck
+                  + 2 * bottleneck + bottleneck * c + c + c for c in channels)
+    assert n == by_hand
+    assert abs(n / 1e6 - expected_m) <= tol
+
+
+def test_camera_residual_loss_matches_eq8():
+    deltas = [torch.full((4, 2, 3, 3), 2.0), torch.full((4, 1, 2, 2), 1.0)]  # 2 samples x 2 views
+    deltas[0][2:] = 3.0  # sample 1
+    clean = torch.tensor([True, False])
+    loss = camera_residual_loss(deltas, clean, weight=0.5)
+    # Sample 0 is clean: mean(2^2) + mean(1^2) = 5; sample 1 is masked out; batch mean = 2.5; x 0.5.
+    assert loss.item() == pytest.approx(1.25)
+    assert camera_residual_loss(deltas, torch.tensor([True, True]), 1.0).item() == \
+        pytest.approx((5 + 10) / 2)
+
+
+def test_repair_exposes_deltas_after_forward():
+    host = make_host()
+    repaired = bfr.attach(host, camera("img_neck", FPN))
+    with torch.no_grad():
+        repaired(toy_batch(host))
+    deltas = repaired.repairs["camera"].deltas
+    assert [d.shape[1] for d in deltas] == FPN and all(torch.count_nonzero(d) == 0 for d in deltas)
+
+
+def test_config_json_round_trip():
+    cfg = bfr.RepairConfig(camera=bfr.CameraRepairConfig("img_neck", [256] * 5, bottleneck=64),
+                           lidar=bfr.LidarRepairConfig("pts_backbone", 64, kind="dense"))
+    again = bfr.RepairConfig.from_json(cfg.to_json())
+    assert again == cfg and again.variant == "cl"
+    with pytest.raises(ValueError):
+        bfr.RepairConfig()
+
+
+def test_save_load_reproduces_outputs_and_refuses_bad_checkpoints(tmp_path):
+    host = make_host()
+    batch = toy_batch(host)
+    repaired = bfr.attach(host, camera("img_neck", FPN))
+    perturb(repaired)
+    with torch.no_grad():
+        ref = repaired(batch)
+    out_dir = repaired.save_repair(tmp_path / "rep")
+    meta = json.loads((out_dir / "repair.json").read_text())
+    assert meta["boundaries"] == {"camera": "img_neck"} and meta["variant"] == "c"
+    n_repair = sum(p.numel() for p in repaired.repairs.parameters())
+    assert (out_dir / "repair.safetensors").stat().st_size < 4 * n_repair + 4096  # the repair only
+
+    same_host = make_host()
+    loaded = bfr.load_repair(same_host, out_dir)
+    with torch.no_grad():
+        again = loaded(batch)
+    assert all(torch.equal(ref[k], again[k]) for k in ref)
+
+    other = make_host(seed=5)  # same architecture, other weights
+    with pytest.raises(bfr.RepairCheckpointError, match="different weight values"):
+        bfr.load_repair(other, out_dir)
+    with pytest.warns(UserWarning, match="another host"):
+        bfr.load_repair(make_host(seed=5), out_dir, strict=False)
+    wider = ToyFusionHost(width=8, fpn_channels=[16, 16, 16])
+    with pytest.raises(bfr.RepairCheckpointError, match="other shapes"):
+        bfr.load_repair(wider, out_dir)
+
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "repair.json").write_text((out_dir / "repair.json").read_text())
+    data = (out_dir / "repair.safetensors").read_bytes()
+    (broken / "repair.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(bfr.RepairCheckpointError, match="truncated"):
+        bfr.load_repair(make_host(), broken)
+    (broken / "repair.safetensors").unlink()
+    with pytest.raises(bfr.RepairCheckpointError, match="repair.safetensors: missing"):
+        bfr.load_repair(make_host(), broken)
+    with pytest.raises(bfr.RepairCheckpointError, match="repair.json: missing"):
+        bfr.load_repair(make_host(), tmp_path / "nowhere")
+
+    bad_boundary = copy.deepcopy(meta)
+    bad_boundary["config"]["camera"]["boundary"] = "img_head"
+    (broken / "repair.json").write_text(json.dumps(bad_boundary))
+    (broken / "repair.safetensors").write_bytes(data)
+    with pytest.raises(SelectorError, match="no module 'img_head'"):
+        bfr.load_repair(make_host(), broken)
