@@ -1,0 +1,532 @@
+"""Camera corruptions: KITTI-C image noise and motion blur, nuScenes-R view drop and lens occlusion,
+and the imagecorruptions families of the training image mix.
+
+Every image function here takes an ``(H, W, 3)`` uint8 RGB image and returns a new ``(H, W, 3)``
+uint8 image; the input is never written. Randomness comes only from the ``numpy.random.Generator``
+passed in. Registry entries (``fn(frame, severity, rng) -> Frame``) apply the image function to
+every camera of the frame in sorted camera-name order, drawing from one generator, and leave the
+points, calibration and boxes untouched (shared, not copied).
+
+Sources (re-implemented from the descriptions in ``specs/corruptions.md``; no code copied):
+
+* imagecorruptions (Michaelis et al., "Benchmarking Robustness in Object Detection", 2019, after
+  Hendrycks & Dietterich, ICLR 2019), spec §5: formulas and severity tables of gaussian / shot /
+  impulse noise, defocus / glass / motion / zoom blur, brightness, contrast, pixelate, JPEG.
+  Like the reference ``corrupt()``, the float result in [0, 255] is cast to uint8 by truncation.
+* KITTI-C ``Camera_corruptions.py`` (Dong et al., CVPR 2023), spec §2.11-2.15.
+* nuScenes-R (Yu et al., 2023) and MetaBEV (Ge et al., 2023), spec §3.5-3.6.
+"""
+from __future__ import annotations
+
+import functools
+import io
+from typing import Callable, Mapping
+
+import numpy as np
+import scipy.fft
+import scipy.ndimage as ndi
+import torch
+import torch.nn.functional as F
+from PIL import Image
+
+from bfr.corrupt.registry import register
+from bfr.data import Frame
+
+ImageFn = Callable[[np.ndarray, np.random.Generator], np.ndarray]
+
+KITTI_C = ("kitti-c", "nuscenes-c")
+#: Suite of the imagecorruptions families that only the training image mix uses.
+IMAGE_MIX = "image-mix"
+IMAGECORRUPTIONS = "imagecorruptions (Michaelis et al. 2019), spec §5"
+
+#: nuScenes camera order of view drop: front first, then front sides, back sides, back (spec §3.5
+#: leaves the choice open and recommends a deterministic list starting at the front).
+VIEW_DROP_ORDER = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT",
+                   "CAM_BACK_RIGHT", "CAM_BACK")
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+
+
+def _check_image(image: np.ndarray) -> None:
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"camera corruption expects an (H, W, 3) uint8 image, got "
+                         f"{image.dtype} array of shape {image.shape}")
+
+
+def _unit(image: np.ndarray) -> np.ndarray:
+    """uint8 (H, W, 3) -> float32 in [0, 1]."""
+    _check_image(image)
+    return image.astype(np.float32) / np.float32(255.0)
+
+
+def _to_uint8(x: np.ndarray) -> np.ndarray:
+    """float in [0, 1] (any range: clipped) -> uint8 by truncation of x*255, as imagecorruptions."""
+    return (np.clip(x, 0.0, 1.0) * np.float32(255.0)).astype(np.uint8)
+
+
+def map_images(frame: Frame, image_fn: ImageFn, rng: np.random.Generator,
+               cameras: list[str] | None = None) -> Frame:
+    """Apply ``image_fn(image, rng)`` to each camera (sorted names, or ``cameras``) of ``frame``."""
+    images = dict(frame.images)
+    for cam in sorted(images) if cameras is None else cameras:
+        images[cam] = image_fn(images[cam], rng)
+    return frame.replace(images=images)
+
+
+def _register_image(name: str, severities: Mapping[int, object], reference: str,
+                    suites: tuple[str, ...] = (IMAGE_MIX,)):
+    """Register ``image_fn(image, param, rng)`` as a camera entry applying ``severities[s]``."""
+
+    def deco(image_fn: Callable[..., np.ndarray]) -> Callable[..., np.ndarray]:
+        def corrupt(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+            param = severities[severity]
+            return map_images(frame, lambda img, g: image_fn(img, param, g), rng)
+
+        corrupt.__name__ = corrupt.__qualname__ = name
+        corrupt.__doc__ = image_fn.__doc__
+        register(name, modality="camera", suites=suites, severities=severities,
+                 reference=reference)(corrupt)
+        return image_fn
+
+    return deco
+
+
+def _filter2d(x: np.ndarray, kernel: np.ndarray, pad_mode: str) -> np.ndarray:
+    """Correlate each channel of float32 ``x`` (H, W, 3) with ``kernel`` (kh, kw), odd sizes, by FFT.
+
+    ``pad_mode`` is a ``numpy.pad`` mode for the border ("reflect" = OpenCV BORDER_REFLECT_101,
+    "edge" = replicate).
+    """
+    kh, kw = kernel.shape
+    padded = np.pad(x, ((kh // 2, kh // 2), (kw // 2, kw // 2), (0, 0)), mode=pad_mode)
+    flipped = kernel[::-1, ::-1].astype(np.float32)[:, :, None]
+    out = scipy.fft.irfftn(
+        scipy.fft.rfftn(padded, s=padded.shape[:2], axes=(0, 1))
+        * scipy.fft.rfftn(flipped, s=padded.shape[:2], axes=(0, 1)),
+        s=padded.shape[:2], axes=(0, 1))
+    return out[kh - 1:kh - 1 + x.shape[0], kw - 1:kw - 1 + x.shape[1]].astype(np.float32)
+
+
+def _gaussian(x: np.ndarray, sigma: float) -> np.ndarray:
+    """scikit-image ``filters.gaussian`` per channel: nearest border, truncate 4 sigma."""
+    return ndi.gaussian_filter(x, sigma=(sigma, sigma, 0), mode="nearest", truncate=4.0)
+
+
+# --------------------------------------------------------------------------------------------
+# noise
+
+
+def gaussian_noise(image: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """x/255 + N(0, sigma^2), clipped (imagecorruptions ``gaussian_noise``; KITTI-C Gaussian (C))."""
+    x = _unit(image)
+    return _to_uint8(x + rng.standard_normal(x.shape, dtype=np.float32) * np.float32(sigma))
+
+
+def uniform_noise(image: np.ndarray, half_width: float, rng: np.random.Generator) -> np.ndarray:
+    """x/255 + U(-c, c), clipped (KITTI-C ``ImageAddUniformNoise``, spec §2.12)."""
+    x = _unit(image)
+    noise = rng.random(x.shape, dtype=np.float32) * np.float32(2 * half_width) - np.float32(half_width)
+    return _to_uint8(x + noise)
+
+
+def impulse_noise(image: np.ndarray, amount: float, rng: np.random.Generator) -> np.ndarray:
+    """Salt and pepper on each channel value independently: a fraction ``amount`` of the values
+    becomes 0 or 1 with equal odds (scikit-image ``random_noise(mode='s&p')`` as used by
+    imagecorruptions ``impulse_noise``)."""
+    x = _unit(image)
+    flip = rng.random(x.shape, dtype=np.float32) < amount
+    salt = rng.random(x.shape, dtype=np.float32) < 0.5
+    x[flip] = salt[flip].astype(np.float32)
+    return _to_uint8(x)
+
+
+def shot_noise(image: np.ndarray, scale: float, rng: np.random.Generator) -> np.ndarray:
+    """Poisson(x*scale)/scale (imagecorruptions ``shot_noise``)."""
+    x = _unit(image)
+    return _to_uint8(rng.poisson(x * np.float32(scale)).astype(np.float32) / np.float32(scale))
+
+
+# --------------------------------------------------------------------------------------------
+# blur
+
+
+def defocus_blur(image: np.ndarray, params: tuple[float, float], rng=None) -> np.ndarray:
+    """Aliased disc kernel of ``radius``, itself smoothed by a 3x3 (radius <= 8) or 5x5 Gaussian of
+    sigma ``alias_blur``, correlated with each channel, reflect-101 border (imagecorruptions)."""
+    radius, alias_blur = params
+    half = max(8, int(radius))
+    ax = np.arange(-half, half + 1, dtype=np.float64)
+    disk = ((ax[:, None] ** 2 + ax[None, :] ** 2) <= radius ** 2).astype(np.float64)
+    disk /= disk.sum()
+    ksize = 3 if radius <= 8 else 5
+    g = np.exp(-((np.arange(ksize) - (ksize - 1) / 2) ** 2) / (2 * alias_blur ** 2))
+    g /= g.sum()
+    kernel = ndi.convolve1d(ndi.convolve1d(disk, g, axis=0, mode="mirror"), g, axis=1, mode="mirror")
+    return _to_uint8(_filter2d(_unit(image), kernel, "reflect"))
+
+
+def _disjoint_swap_classes(height: int, width: int, max_delta: int):
+    """Pixel index classes on a lattice of step 2*max_delta+1: swaps inside one class never collide."""
+    step = 2 * max_delta + 1
+    rows = np.arange(max_delta + 1, height - max_delta + 1)  # the reference's scan range
+    cols = np.arange(max_delta + 1, width - max_delta + 1)
+    for r0 in range(step):
+        for c0 in range(step):
+            yield rows[r0::step], cols[c0::step]
+
+
+def glass_blur(image: np.ndarray, params: tuple[float, int, int], rng: np.random.Generator) -> np.ndarray:
+    """Gaussian blur, local pixel shuffle, Gaussian blur (imagecorruptions ``glass_blur``).
+
+    ``params = (sigma, max_delta, iterations)``. Each pixel (h, w) of the scan range swaps with
+    (h+dy, w+dx), dx, dy uniform integers in [-max_delta, max_delta). Deviation: the reference walks
+    the pixels one by one in reverse raster order (a serial loop); here the pixels are split into
+    (2*max_delta+1)^2 lattice classes whose swaps cannot touch each other, and each class swaps at
+    once. The result is still a permutation of local pixels with the same displacement law; only
+    the visiting order (hence the realization) differs.
+    """
+    sigma, max_delta, iterations = params
+    x = (_gaussian(_unit(image), sigma) * np.float32(255.0)).astype(np.uint8)
+    h, w = x.shape[:2]
+    for _ in range(iterations):
+        for rows, cols in _disjoint_swap_classes(h, w, max_delta):
+            if rows.size == 0 or cols.size == 0:
+                continue
+            hh, ww = np.meshgrid(rows, cols, indexing="ij")
+            d = rng.integers(-max_delta, max_delta, size=(2,) + hh.shape)
+            h2, w2 = hh + d[0], ww + d[1]
+            a, b = x[hh, ww].copy(), x[h2, w2].copy()
+            x[hh, ww], x[h2, w2] = b, a
+    return _to_uint8(_gaussian(x.astype(np.float32) / np.float32(255.0), sigma))
+
+
+def _line_kernel(radius: int, sigma: float, angle_deg: float) -> np.ndarray:
+    """One-sided motion kernel: 2*radius+1 taps with Gaussian weights exp(-i^2 / 2 sigma^2),
+    tap i at offset round(i*(cos a, sin a)) behind the pixel (ImageMagick-style motion blur used
+    by imagecorruptions master). Returns a square (2k+1, 2k+1) correlation kernel."""
+    width = 2 * int(radius) + 1
+    taps = np.arange(width, dtype=np.float64)
+    weights = np.exp(-taps ** 2 / (2 * sigma ** 2))
+    weights /= weights.sum()
+    a = np.deg2rad(angle_deg)
+    dy = -np.ceil(taps * np.sin(a) - 0.5).astype(int)
+    dx = -np.ceil(taps * np.cos(a) - 0.5).astype(int)
+    k = int(max(np.abs(dx).max(), np.abs(dy).max()))
+    kernel = np.zeros((2 * k + 1, 2 * k + 1))
+    # the output at p sums weights[i] * x[p - (dy_i, dx_i)], i.e. a correlation tap at -(dy, dx)
+    np.add.at(kernel, (k - dy, k - dx), weights)
+    return kernel
+
+
+def linear_motion_blur(image: np.ndarray, params: tuple[int, float], rng: np.random.Generator) -> np.ndarray:
+    """Linear motion blur of ``params = (radius, sigma)`` at an angle ~ U(-45, 45) degrees,
+    replicated border (imagecorruptions ``motion_blur``)."""
+    radius, sigma = params
+    angle = rng.uniform(-45.0, 45.0)
+    return _to_uint8(_filter2d(_unit(image), _line_kernel(radius, sigma, angle), "edge"))
+
+
+def _zoom_layers(x: torch.Tensor, factors: np.ndarray) -> torch.Tensor:
+    """Sum of centre zooms of ``x`` (1, 3, H, W): per factor z, the centre crop ceil(H/z) x ceil(W/z)
+    upsampled by z with bilinear corner-aligned interpolation (= ``scipy.ndimage.zoom(order=1)``)
+    and trimmed to H x W about the centre."""
+    _, _, h, w = x.shape
+    acc = torch.zeros_like(x)
+    for z in factors:
+        ch, cw = int(np.ceil(h / z)), int(np.ceil(w / z))
+        top, left = (h - ch) // 2, (w - cw) // 2
+        oh, ow = int(round(ch * z)), int(round(cw * z))
+        up = F.interpolate(x[:, :, top:top + ch, left:left + cw], size=(oh, ow), mode="bilinear",
+                           align_corners=True)
+        th, tw = (oh - h) // 2, (ow - w) // 2
+        acc += up[:, :, th:th + h, tw:tw + w]
+    return acc
+
+
+def zoom_blur(image: np.ndarray, factors, rng=None) -> np.ndarray:
+    """(x + sum of centre zooms by ``factors``) / (len(factors) + 1), zoom about the image centre
+    (imagecorruptions ``zoom_blur``; KITTI-C ``ImageMotionBlurFrontBack``)."""
+    x = torch.from_numpy(_unit(image)).permute(2, 0, 1)[None]
+    with torch.no_grad():
+        out = (x + _zoom_layers(x, np.asarray(factors, dtype=np.float64))) / (len(factors) + 1)
+    return _to_uint8(out[0].permute(1, 2, 0).numpy())
+
+
+def horizontal_motion_blur(image: np.ndarray, length: int, rng=None) -> np.ndarray:
+    """Mean over a centred horizontal line of ``length`` pixels, reflect-101 border (imgaug
+    ``MotionBlur(k=length, angle=90)``, KITTI-C ``ImageMotionBlurLeftRight``)."""
+    x = ndi.uniform_filter1d(_unit(image), size=max(int(length), 1), axis=1, mode="mirror")
+    return _to_uint8(x)
+
+
+def kittic_zoom_factors(extent: float, layers: int | None = None) -> np.ndarray:
+    """KITTI-C zoom factors for extent c: arange(1, 1+c, 0.005), or linspace(1, 1+c, layers)."""
+    if layers is not None:
+        return np.linspace(1.0, 1.0 + extent, layers)
+    return np.arange(1.0, 1.0 + extent, 0.005)
+
+
+# --------------------------------------------------------------------------------------------
+# photometric / digital
+
+
+def brightness(image: np.ndarray, delta: float, rng=None) -> np.ndarray:
+    """HSV value channel + delta, clipped (imagecorruptions ``brightness``).
+
+    Hue and saturation are unchanged, and RGB is proportional to V at fixed (H, S), so the RGB
+    triple is scaled by V'/V; black pixels (V = 0, S = 0 in scikit-image) become gray V'."""
+    x = _unit(image)
+    v = x.max(axis=2, keepdims=True)
+    v_new = np.clip(v + np.float32(delta), 0.0, 1.0)
+    scale = np.divide(v_new, v, out=np.zeros_like(v), where=v > 0)
+    out = np.where(v > 0, x * scale, v_new)
+    return _to_uint8(out)
+
+
+def contrast(image: np.ndarray, factor: float, rng=None) -> np.ndarray:
+    """(x - channel mean) * factor + channel mean (imagecorruptions ``contrast``)."""
+    x = _unit(image)
+    mean = x.mean(axis=(0, 1), keepdims=True, dtype=np.float64).astype(np.float32)
+    return _to_uint8((x - mean) * np.float32(factor) + mean)
+
+
+def pixelate(image: np.ndarray, factor: float, rng=None) -> np.ndarray:
+    """Box-downsample by ``factor`` and box-upsample back with Pillow (imagecorruptions)."""
+    _check_image(image)
+    h, w = image.shape[:2]
+    small = Image.fromarray(image).resize((max(int(w * factor), 1), max(int(h * factor), 1)), Image.Resampling.BOX)
+    return np.asarray(small.resize((w, h), Image.Resampling.BOX), dtype=np.uint8).copy()
+
+
+def jpeg_compression(image: np.ndarray, quality: int, rng=None) -> np.ndarray:
+    """Round trip through a JPEG of ``quality`` with Pillow (imagecorruptions)."""
+    _check_image(image)
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="JPEG", quality=int(quality))
+    buf.seek(0)
+    return np.asarray(Image.open(buf).convert("RGB"), dtype=np.uint8).copy()
+
+
+# --------------------------------------------------------------------------------------------
+# sensor failures (nuScenes-R / MetaBEV)
+
+
+#: Number of procedural occlusion masks (the official set has 16, spec §3.6).
+N_OCCLUSION_MASKS = 16
+_MASK_SHAPE = (450, 800)  # canonical mask resolution (half a nuScenes image), resized per camera
+
+
+@functools.lru_cache(maxsize=N_OCCLUSION_MASKS)
+def _canonical_mask(mask_id: int) -> np.ndarray:
+    """Procedural lens-dirt mask ``mask_id`` in 1..16 at the canonical size, (h, w, 3) uint8.
+
+    White (255) where the lens is clean; dark, coloured blobs where dirt covers it. Odd ids are
+    mud / dirt splashes (metaballs: a sum of Gaussian bumps around a few splash centres,
+    thresholded with a soft edge, brown to gray), even ids are leaves (pointed ellipses: the lens
+    of two circles, rotated, dark green to brown). The layout is fixed per id (generator seeded
+    with the id), so the same id always gives the same mask.
+    """
+    g = np.random.default_rng(10_000 + mask_id)
+    h, w = _MASK_SHAPE
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    yy /= h
+    xx /= w
+    if mask_id % 2:  # mud / dirt splashes
+        n_splash = g.integers(1, 4)
+        field = np.zeros((h, w), np.float32)
+        for _ in range(n_splash):
+            cy, cx = g.uniform(0.15, 0.85), g.uniform(0.1, 0.9)
+            for _ in range(g.integers(6, 14)):
+                by, bx = cy + g.normal(0, 0.08), cx + g.normal(0, 0.06)
+                s = g.uniform(0.015, 0.05)
+                field += np.exp(-((yy - by) ** 2 * (h / w) ** 2 + (xx - bx) ** 2) / (2 * s * s))
+        cover = np.clip((field - 0.5) / 0.4, 0.0, 1.0)
+        colour = np.array([g.uniform(50, 110), g.uniform(35, 80), g.uniform(20, 50)])
+    else:  # leaves
+        cover = np.zeros((h, w), np.float32)
+        for _ in range(g.integers(1, 4)):
+            cy, cx = g.uniform(0.1, 0.9), g.uniform(0.1, 0.9)
+            length, angle = g.uniform(0.12, 0.3), g.uniform(0, np.pi)
+            u = ((xx - cx) * np.cos(angle) + (yy - cy) * (h / w) * np.sin(angle)) / length
+            v = (-(xx - cx) * np.sin(angle) + (yy - cy) * (h / w) * np.cos(angle)) / length
+            # lens of two unit circles centred at (0, +-0.6): pointed tips at u = +-0.8
+            inside = np.minimum(1 - np.hypot(u, v - 0.6), 1 - np.hypot(u, v + 0.6))
+            cover = np.maximum(cover, np.clip(inside / 0.05, 0.0, 1.0))
+        colour = np.array([g.uniform(30, 90), g.uniform(50, 100), g.uniform(15, 40)])
+    mask = 255.0 - cover[:, :, None] * (255.0 - colour[None, None, :])
+    return np.clip(mask, 0, 255).astype(np.uint8)
+
+
+def occlusion_mask(mask_id: int, shape: tuple[int, int]) -> np.ndarray:
+    """Mask ``mask_id`` (1..16) resized to ``shape = (H, W)``, (H, W, 3) uint8."""
+    if not 1 <= mask_id <= N_OCCLUSION_MASKS:
+        raise ValueError(f"occlusion mask id must be in 1..{N_OCCLUSION_MASKS}, got {mask_id}")
+    h, w = shape
+    return np.asarray(Image.fromarray(_canonical_mask(mask_id)).resize((w, h), Image.Resampling.BILINEAR))
+
+
+def occlude(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """alpha = (mask/255)^3 per pixel and channel; alpha*image + (1-alpha)*mask (spec §3.6)."""
+    _check_image(image)
+    m = mask.astype(np.float32)
+    alpha = (m / np.float32(255.0)) ** 3
+    return (alpha * image + (1 - alpha) * m).astype(np.uint8)
+
+
+def view_drop_order(cameras) -> list[str]:
+    """Cameras in view-drop order: :data:`VIEW_DROP_ORDER` first, then the rest sorted by name."""
+    known = [c for c in VIEW_DROP_ORDER if c in cameras]
+    return known + sorted(c for c in cameras if c not in VIEW_DROP_ORDER)
+
+
+# --------------------------------------------------------------------------------------------
+# moving object: the camera part, for ``bfr.corrupt.objects``
+
+
+def convex_hull_mask(corners_uv: np.ndarray, valid: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Union of the filled convex hulls of each box's valid projected corners, (H, W) bool.
+
+    ``corners_uv``: (M, K, 2) pixel coordinates (u, v); ``valid``: (M, K) bool (e.g. depth > 0).
+    Boxes with fewer than 3 valid corners add nothing. Used by Moving Object (C), spec §2.14.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    h, w = shape
+    mask = np.zeros((h, w), dtype=bool)
+    for uv, ok in zip(np.asarray(corners_uv, np.float64), np.asarray(valid, bool)):
+        pts = uv[ok]
+        if len(pts) < 3:
+            continue
+        try:
+            hull = ConvexHull(pts)
+        except QhullError:  # degenerate (collinear) corners: no area
+            continue
+        u0, v0 = np.floor(pts.min(0)).astype(int)
+        u1, v1 = np.ceil(pts.max(0)).astype(int)
+        u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, w - 1), min(v1, h - 1)
+        if u0 > u1 or v0 > v1:
+            continue
+        vv, uu = np.mgrid[v0:v1 + 1, u0:u1 + 1]
+        # inside iff every facet inequality n.x + c <= 0 holds (pixel centres at integer coords)
+        eq = hull.equations
+        inside = (uu[..., None] * eq[:, 0] + vv[..., None] * eq[:, 1] + eq[:, 2] <= 1e-9).all(-1)
+        mask[v0:v1 + 1, u0:u1 + 1] |= inside
+    return mask
+
+
+def moving_object_image(image: np.ndarray, mask: np.ndarray, extent: float) -> np.ndarray:
+    """Zoom-blur the whole image with extent c, keep the blurred pixels inside ``mask`` (H, W) bool.
+
+    Factors: linspace(1, 1+c, 4) if c > 0.02 else arange(1, 1+c, 0.005) (KITTI-C
+    ``ImageBBoxMotionBlurFrontBack``, spec §2.14); the zoom is about the image centre.
+    """
+    _check_image(image)
+    if not mask.any():
+        return image.copy()
+    factors = kittic_zoom_factors(extent, 4 if extent > 0.02 else None)
+    return np.where(mask[:, :, None], zoom_blur(image, factors), image)
+
+
+# --------------------------------------------------------------------------------------------
+# registry entries: KITTI-C / nuScenes-C
+
+
+_KITTIC_NOISE = {1: 0.08, 2: 0.12, 3: 0.18, 4: 0.26, 5: 0.38}
+
+_register_image("gaussian_c", _KITTIC_NOISE, "KITTI-C ImageAddGaussianNoise = imagecorruptions "
+                "gaussian_noise, spec §2.11", KITTI_C + (IMAGE_MIX,))(gaussian_noise)
+_register_image("uniform_c", _KITTIC_NOISE, "KITTI-C ImageAddUniformNoise, spec §2.12. Deviation: "
+                "draws from the frame's generator (the reference used global numpy and crashed "
+                "when given a seed)", KITTI_C + (IMAGE_MIX,))(uniform_noise)
+_register_image("impulse_c", {1: 0.03, 2: 0.06, 3: 0.09, 4: 0.17, 5: 0.27},
+                "KITTI-C ImageAddImpulseNoise = imagecorruptions impulse_noise, spec §2.13. "
+                "Deviation: a fresh realization per frame (the reference OpenPCDet path reused "
+                "seed 2023 for every image)", KITTI_C + (IMAGE_MIX,))(impulse_noise)
+
+_MOTION_EXTENT = {1: 0.02, 2: 0.04, 3: 0.06, 4: 0.08, 5: 0.10}
+
+
+def _side_camera(name: str) -> bool:
+    return "LEFT" in name.upper() or "RIGHT" in name.upper()
+
+
+@register("motion_blur", modality="camera", suites=KITTI_C, severities=_MOTION_EXTENT,
+          reference="KITTI-C ImageMotionBlurFrontBack / ImageMotionBlurLeftRight, spec §2.15")
+def motion_blur(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Ego-motion blur with extent c = 0.02 * severity.
+
+    Front / back cameras (KITTI image_2, nuScenes CAM_FRONT / CAM_BACK): zoom blur about the image
+    centre, factors arange(1, 1+c, 0.005) (5/9/13/17/21 layers with the original). Side cameras
+    (names with LEFT / RIGHT): horizontal line blur of k = int(c * W / 2) pixels.
+    [AMBIG] resolved as the spec recommends: the MMDet3D path swapped the two classes' names and
+    gave KITTI a linear blur; here KITTI's front camera gets the zoom blur, as in OpenPCDet.
+    """
+    c = _MOTION_EXTENT[severity]
+
+    def blur(img: np.ndarray, cam: str) -> np.ndarray:
+        if _side_camera(cam):
+            return horizontal_motion_blur(img, int(c * img.shape[1] / 2))
+        return zoom_blur(img, kittic_zoom_factors(c))
+
+    return frame.replace(images={cam: blur(img, cam) for cam, img in frame.images.items()})
+
+
+# --------------------------------------------------------------------------------------------
+# registry entries: nuScenes-R
+
+
+@register("camera_view_drop", modality="camera", suites=("nuscenes-r",),
+          severities={k: {"views": k} for k in range(1, 7)},
+          reference="nuScenes-R LoadMultiViewImageFromFiles(drop_camera) / MetaBEV View Drop, spec §3.5")
+def camera_view_drop(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Replace the first k = severity views of :func:`view_drop_order` by black images.
+
+    Which k views MetaBEV drops is unverified (spec §3.5); this project drops a fixed list, front
+    camera first, so every frame loses the same views. A frame with fewer cameras loses them all.
+    The generator is unused (the corruption is deterministic). Calibration is unchanged.
+    """
+    images = dict(frame.images)
+    for cam in view_drop_order(images)[:severity]:
+        images[cam] = np.zeros_like(images[cam])
+    return frame.replace(images=images)
+
+
+@register("occlusion", modality="camera", suites=("nuscenes-r",), severities={1: {"masks": N_OCCLUSION_MASKS}},
+          reference="nuScenes-R LoadMaskMultiViewImageFromFiles, spec §3.6 (procedural masks)")
+def occlusion(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Lens occlusion: each camera gets mask id ~ U{1..16}, blended as alpha = (mask/255)^3.
+
+    Deviation: the official 16 mask photographs (``Occlusion_mask.zip``) are unavailable, so the
+    16 masks are procedural lens dirt (:func:`_canonical_mask`: mud splashes and leaves), resized
+    to each image (the reference also rotated its photographs by 90 degrees before resizing; ours
+    are generated upright). Mask ids are drawn from the frame's generator instead of a seed-0 list.
+    """
+    def occlude_one(img: np.ndarray, g: np.random.Generator) -> np.ndarray:
+        mask_id = int(g.integers(1, N_OCCLUSION_MASKS + 1))
+        return occlude(img, occlusion_mask(mask_id, img.shape[:2]))
+
+    return map_images(frame, occlude_one, rng)
+
+
+# --------------------------------------------------------------------------------------------
+# registry entries: imagecorruptions families of the training mix (suite "image-mix")
+
+
+_register_image("shot_noise", {1: 60, 2: 25, 3: 12, 4: 5, 5: 3}, IMAGECORRUPTIONS)(shot_noise)
+_register_image("defocus_blur", {1: (3, 0.1), 2: (4, 0.5), 3: (6, 0.5), 4: (8, 0.5), 5: (10, 0.5)},
+                IMAGECORRUPTIONS)(defocus_blur)
+_register_image("glass_blur", {1: (0.7, 1, 2), 2: (0.9, 2, 1), 3: (1.0, 2, 3), 4: (1.1, 3, 2),
+                               5: (1.5, 4, 2)},
+                "imagecorruptions glass_blur (Hendrycks & Dietterich 2019 table)")(glass_blur)
+_register_image("linear_motion_blur", {1: (10, 3), 2: (15, 5), 3: (15, 8), 4: (15, 12), 5: (20, 15)},
+                IMAGECORRUPTIONS + " motion_blur")(linear_motion_blur)
+_register_image("zoom_blur", {s: tuple(np.arange(1.0, stop, step)) for s, (stop, step) in
+                              enumerate([(1.11, .01), (1.16, .01), (1.21, .02), (1.26, .02),
+                                         (1.31, .03)], start=1)},
+                IMAGECORRUPTIONS)(zoom_blur)
+_register_image("brightness", {1: 0.1, 2: 0.2, 3: 0.3, 4: 0.4, 5: 0.5}, IMAGECORRUPTIONS)(brightness)
+_register_image("contrast", {1: 0.4, 2: 0.3, 3: 0.2, 4: 0.1, 5: 0.05}, IMAGECORRUPTIONS)(contrast)
+_register_image("pixelate", {1: 0.6, 2: 0.5, 3: 0.4, 4: 0.3, 5: 0.25}, IMAGECORRUPTIONS)(pixelate)
+_register_image("jpeg_compression", {1: 25, 2: 18, 3: 15, 4: 10, 5: 7}, IMAGECORRUPTIONS)(jpeg_compression)
