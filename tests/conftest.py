@@ -1,0 +1,35 @@
+"""Shared pytest fixtures: paths of the reference material in ``../shared`` (read-only)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+#: ``/work/shared`` seen from the repository: ``tests/conftest.py`` -> parents[2].
+SHARED_DIR = Path(__file__).resolve().parents[2] / "shared"
+
+
+@pytest.fixture(scope="session")
+def shared_dir() -> Path:
+    """The shared reference folder (specs, fixtures, testvectors)."""
+    if not SHARED_DIR.is_dir():
+        pytest.fail(f"shared reference folder not found at {SHARED_DIR}")
+    return SHARED_DIR
+
+
+@pytest.fixture(scope="session")
+def kitti_fixture_root(shared_dir: Path) -> Path:
+    """Real KITTI frames 000000 and 000008 in the official layout (ImageSets/val.txt lists both)."""
+    return shared_dir / "fixtures" / "kitti"
+
+
+@pytest.fixture(scope="session")
+def nuscenes_fixture_root(shared_dir: Path) -> Path:
+    """One real nuScenes v1.0-mini keyframe: ``sample_info.json`` and ``samples/<sensor>/``."""
+    return shared_dir / "fixtures" / "nuscenes"
+
+
+@pytest.fixture(scope="session")
+def kitti_eval_vectors(shared_dir: Path) -> Path:
+    """KITTI evaluator test vectors (``set_a``, ``set_b`` label / result files, expected AP)."""
+    return shared_dir / "testvectors" / "kitti_eval"
