@@ -133,40 +133,45 @@ def _fmt(value: float, decimals: int, sentinel: bool) -> str:
     return f"{value:.{decimals}f}"
 
 
-def format_label(annos: Mapping[str, np.ndarray], *, result: bool = False) -> str:
-    """The text of a label file (15 columns, 2 decimals as KITTI's ground truth) or, with
-    ``result=True``, of a result file (16 columns with score, 4 decimals as OpenPCDet writes them,
-    truncated and occluded written as -1). DontCare rows keep KITTI's integer sentinels."""
-    decimals = RESULT_DECIMALS if result else LABEL_DECIMALS
+def format_label(annos: Mapping[str, np.ndarray], *, result: bool = False, decimals: int | None = None) -> str:
+    """The text of a label file (15 columns) or, with ``result=True``, of a result file (16 columns,
+    the score last with 4 decimals). Numbers get ``decimals`` decimals: default 2 for labels (KITTI's
+    ground truth) and 4 for results (OpenPCDet's result files). ``occluded`` is an integer and
+    DontCare rows keep KITTI's integer sentinels (-1, -10, -1000). ``truncated`` / ``occluded``
+    missing from ``annos`` are written as -1 (as detections carry them)."""
+    if decimals is None:
+        decimals = RESULT_DECIMALS if result else LABEL_DECIMALS
     names = np.asarray(annos["name"])
+    n = len(names)
+    truncated = np.asarray(annos.get("truncated", np.full(n, -1.0)), dtype=np.float64)
+    occluded = np.asarray(annos.get("occluded", np.full(n, -1)))
     dims_hwl = np.asarray(annos["dimensions"], dtype=np.float64).reshape(-1, 3)[:, [1, 2, 0]]
     lines = []
     for i, name in enumerate(names):
         dc = name == "DontCare"
-        if result:
-            head = ["-1", "-1"]
-        else:
-            head = [_fmt(annos["truncated"][i], decimals, dc), str(int(annos["occluded"][i]))]
-        fields = [_fmt(annos["alpha"][i], decimals, dc)]
+        fields = [str(name), _fmt(truncated[i], decimals, dc), str(int(occluded[i])),
+                  _fmt(annos["alpha"][i], decimals, dc)]
         fields += [f"{v:.{decimals}f}" for v in np.asarray(annos["bbox"][i], dtype=np.float64)]
         fields += [_fmt(v, decimals, dc) for v in dims_hwl[i]]
         fields += [_fmt(v, decimals, dc) for v in np.asarray(annos["location"][i], dtype=np.float64)]
         fields.append(_fmt(annos["rotation_y"][i], decimals, dc))
         if result:
-            fields.append(f"{float(annos['score'][i]):.{decimals}f}")
-        lines.append(" ".join([str(name), *head, *fields]) + "\n")
+            fields.append(f"{float(annos['score'][i]):.{RESULT_DECIMALS}f}")
+        lines.append(" ".join(fields) + "\n")
     return "".join(lines)
 
 
-def write_label(path: str | os.PathLike, annos: Mapping[str, np.ndarray], *, result: bool = False) -> Path:
-    """Write ``annos`` as a KITTI label file (or a result file with ``result=True``), atomically.
-    Reading a label file and writing it back reproduces it byte for byte."""
-    return atomic_write_text(path, format_label(annos, result=result))
+def write_label(
+    path: str | os.PathLike, annos: Mapping[str, np.ndarray], *, result: bool = False, decimals: int | None = None
+) -> Path:
+    """Write ``annos`` as a KITTI label file (or a result file with ``result=True``; see
+    ``format_label``), atomically. Reading a label file and writing it back reproduces it byte for byte."""
+    return atomic_write_text(path, format_label(annos, result=result, decimals=decimals))
 
 
-def write_result(path: str | os.PathLike, annos: Mapping[str, np.ndarray]) -> Path:
+def write_result(path: str | os.PathLike, annos: Mapping[str, np.ndarray], decimals: int | None = None) -> Path:
     """Write detections as a 16-column KITTI result file (``write_label(..., result=True)``)."""
-    return write_label(path, annos, result=True)
+    return write_label(path, annos, result=True, decimals=decimals)
 
 
 def select_annos(annos: Mapping[str, np.ndarray], rows: Any) -> dict[str, np.ndarray]:
