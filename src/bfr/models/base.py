@@ -1,0 +1,191 @@
+"""What both reference hosts share: configuration, ``preprocess`` (frames -> batch), ``loss``,
+``predict`` (KITTI-format detections) and the BEV-backbone-plus-centre-head suffix.
+
+The batch is a plain dict (the host interface ``bfr.attach`` and the repair trainer rely on):
+
+* ``"points"``: list of B (N_i, 4) float32 tensors (x, y, z, intensity), LiDAR frame;
+* ``"images"``: (B, 3, H, W) float, resized to the host's ``image_size`` and normalized;
+* ``"lidar2img"``: (B, 3, 4) projection from the (possibly augmented) LiDAR frame to the resized
+  image, i.e. ``S @ P2 @ R0_rect @ Tr_velo_to_cam @ A^-1`` with ``S`` the resize and ``A`` the
+  global augmentation recorded in ``frame.meta["lidar_aug"]``;
+* ``"image_shape"``: (B, 2) long original (H, W), for clipping predicted 2D boxes;
+* ``"gt"``: present when every frame has boxes: ``{"boxes": [(M_i, 7)], "classes": [(M_i,) long]}``;
+* ``"calibs"``, ``"frame_ids"``: per-frame calibration objects and ids (not tensors).
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+from bfr.data.boxes import Boxes3D
+from bfr.data.kitti import boxes_to_annos, select_annos
+from bfr.models.heads import CenterHead, build_targets, decode, head_loss
+from bfr.models.layers import BEVBackbone
+from bfr.models.pillars import BevGrid
+
+log = logging.getLogger(__name__)
+
+#: ImageNet channel statistics (the usual normalization of torchvision / mmdet image backbones).
+IMAGE_MEAN = (0.485, 0.456, 0.406)
+IMAGE_STD = (0.229, 0.224, 0.225)
+
+
+@dataclasses.dataclass
+class HostConfig:
+    """Hyperparameters of a reference host (saved with its checkpoint).
+
+    Attributes:
+        model: ``"pointfusion"`` or ``"bevfusion"``.
+        classes: detected classes, in heatmap order.
+        grid: LiDAR BEV grid (``BevGrid.to_dict()``).
+        image_size: (H, W) the camera image is resized to.
+        use_camera: False builds the LiDAR-only twin (no image branch at all).
+        camera: camera name in ``Frame.images``.
+        image_channels: per-stage widths of the image backbone; fpn_channels: FPN output width.
+        pillar_channels: pillar feature width; bev_channels: widths of the two BEV blocks.
+        lift_heights: LiDAR-frame z samples of the camera-to-BEV lifting (BEVFusionHost).
+        camera_bev_channels: width of the lifted camera BEV map (BEVFusionHost).
+    """
+
+    model: str = "pointfusion"
+    classes: tuple[str, ...] = ("Car",)
+    grid: dict[str, Any] = dataclasses.field(default_factory=lambda: BevGrid().to_dict())
+    image_size: tuple[int, int] = (96, 320)
+    use_camera: bool = True
+    camera: str = "image_2"
+    image_channels: tuple[int, ...] = (16, 32, 64, 96)
+    fpn_channels: int = 32
+    pillar_channels: int = 64
+    bev_channels: tuple[int, int] = (64, 128)
+    lift_heights: tuple[float, ...] = (-1.5, -1.0, -0.5, 0.0)
+    camera_bev_channels: int = 32
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "HostConfig":
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - fields
+        if unknown:
+            raise ValueError(f"HostConfig: unknown field(s) {sorted(unknown)}; valid: {sorted(fields)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def frame_class_names(frame: Any) -> np.ndarray:
+    """(M,) class names aligned with ``frame.boxes`` (``KittiDataset`` frames: ``labels["name"]``)."""
+    names = np.asarray((frame.labels or {}).get("name", []), dtype=str)
+    n_boxes = len(frame.boxes)
+    if len(names) != n_boxes:
+        raise ValueError(f"frame {frame.frame_id}: {n_boxes} boxes but {len(names)} class names in labels")
+    return names
+
+
+class FusionHost(nn.Module):
+    """Base of the reference hosts. Subclasses build the encoders and ``bev_features(batch)``; this
+    class owns the BEV backbone + centre head suffix, preprocessing, loss and prediction."""
+
+    def __init__(self, config: HostConfig, bev_in_channels: int):
+        super().__init__()
+        self.config = config
+        self.grid = BevGrid.from_dict(config.grid)
+        if self.grid.nx % 4 or self.grid.ny % 4:
+            raise ValueError(f"BEV grid {self.grid.ny}x{self.grid.nx} must be divisible by 4")
+        self.bev_backbone = BEVBackbone(bev_in_channels, tuple(config.bev_channels))
+        self.head = CenterHead(self.bev_backbone.out_channels, len(config.classes))
+        self.register_buffer("image_mean", torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("image_std", torch.tensor(IMAGE_STD).view(1, 3, 1, 1), persistent=False)
+
+    # ----- subclasses -------------------------------------------------------------------------
+    def bev_features(self, batch: dict[str, Any]) -> torch.Tensor:
+        """(B, bev_in_channels, ny, nx) fused BEV map."""
+        raise NotImplementedError
+
+    def forward(self, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+        """Head outputs ``{"heatmap": (B, K, ny/2, nx/2) logits, "reg": (B, 8, ny/2, nx/2)}``."""
+        return self.head(self.bev_backbone(self.bev_features(batch)))
+
+    # ----- interface --------------------------------------------------------------------------
+    def preprocess(self, frames: list[Any]) -> dict[str, Any]:
+        """Frames -> batch dict (see the module docstring)."""
+        h, w = self.config.image_size
+        images, lidar2img, shapes = [], [], []
+        for f in frames:
+            if self.config.camera not in f.images:
+                raise ValueError(f"frame {f.frame_id}: no camera image {self.config.camera!r} "
+                                 f"(has {sorted(f.images)})")
+            img = f.images[self.config.camera]
+            if img.ndim != 3 or img.shape[2] != 3:
+                raise ValueError(f"frame {f.frame_id}: image {self.config.camera!r} has shape {img.shape}, "
+                                 "expected (H, W, 3)")
+            shapes.append(img.shape[:2])
+            t = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().unsqueeze(0) / 255.0
+            images.append(F.interpolate(t, size=(h, w), mode="bilinear", align_corners=False, antialias=True))
+            lidar2img.append(self.projection(f, img.shape[:2]))
+        imgs = (torch.cat(images) - self.image_mean) / self.image_std
+        batch: dict[str, Any] = {
+            "points": [torch.from_numpy(np.ascontiguousarray(f.points[:, :4], dtype=np.float32)) for f in frames],
+            "images": imgs,
+            "lidar2img": torch.stack(lidar2img),
+            "image_shape": torch.tensor(shapes, dtype=torch.long),
+            "calibs": [f.calib for f in frames],
+            "frame_ids": [f.frame_id for f in frames],
+        }
+        if all(f.boxes is not None for f in frames):
+            boxes, classes = [], []
+            for f in frames:
+                names = frame_class_names(f)
+                cls = np.array([self.config.classes.index(n) if n in self.config.classes else -1 for n in names],
+                               dtype=np.int64)
+                keep = cls >= 0
+                boxes.append(torch.from_numpy(np.asarray(f.boxes, dtype=np.float32)[keep]))
+                classes.append(torch.from_numpy(cls[keep]))
+            batch["gt"] = {"boxes": boxes, "classes": classes}
+        return batch
+
+    def projection(self, frame: Any, image_hw: tuple[int, int]) -> torch.Tensor:
+        """(3, 4) float32 LiDAR (augmented frame) -> resized-image projection for a KITTI calib.
+
+        Resizing maps pixel u to ``(u + 0.5) s - 0.5`` (pixel centres at integers)."""
+        calib = frame.calib
+        h, w = self.config.image_size
+        sy, sx = h / image_hw[0], w / image_hw[1]
+        resize = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+        aug = np.asarray(frame.meta.get("lidar_aug", np.eye(4)), dtype=np.float64)
+        mat = resize @ calib.P2 @ calib.lidar_to_rect_matrix @ np.linalg.inv(aug)
+        return torch.from_numpy(mat.astype(np.float32))
+
+    def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """CenterPoint detection loss: ``(total, {"heatmap": focal, "reg": 0.25 L1})``; calls
+        ``self(batch)`` so hooks installed by ``bfr.attach`` are active."""
+        if "gt" not in batch:
+            raise ValueError("loss needs a batch with ground truth ('gt'): frames without boxes")
+        out = self(batch)
+        targets = build_targets(batch["gt"]["boxes"], batch["gt"]["classes"], len(self.config.classes),
+                                self.grid, tuple(out["heatmap"].shape[-2:]))
+        terms = head_loss(out, targets)
+        return sum(terms.values()), terms
+
+    @torch.no_grad()
+    def predict(self, batch: dict[str, Any], score_threshold: float = 0.1) -> list[dict[str, np.ndarray]]:
+        """KITTI-format detections per frame (the dict ``bfr.data.kitti.read_label`` returns, plus
+        ``boxes_lidar`` (M, 7)); boxes whose centre is behind the camera or whose 2D box is empty
+        after clipping to the image are dropped (they cannot be scored by the KITTI protocol)."""
+        dets = decode(self(batch), self.grid, score_threshold=score_threshold)
+        return [self._to_annos(d, calib, tuple(shape.tolist()))
+                for d, calib, shape in zip(dets, batch["calibs"], batch["image_shape"])]
+
+    def _to_annos(self, det: dict[str, torch.Tensor], calib: Any, image_shape: tuple[int, int]) -> dict[str, np.ndarray]:
+        boxes = Boxes3D(det["boxes"].numpy())
+        names = np.array(self.config.classes, dtype=str)[det["labels"].numpy()]
+        annos = boxes_to_annos(boxes, names, calib, image_shape=image_shape,
+                               scores=det["scores"].numpy().astype(np.float64))
+        bbox = annos["bbox"]
+        keep = (annos["location"][:, 2] > 0) & (bbox[:, 2] > bbox[:, 0]) & (bbox[:, 3] > bbox[:, 1])
+        return {**select_annos(annos, keep), "boxes_lidar": boxes.tensor[keep]}

@@ -1,0 +1,88 @@
+"""``BEVFusionHost``: the BEVFusion / MoME analogue (Liu et al., ICRA 2023): camera features lifted
+into the BEV grid by calibrated projection, a LiDAR BEV map from pillars, and a dense fusion
+consumer before the shared BEV backbone and centre head.
+
+image -> ``img_backbone`` -> ``img_neck`` (FPN, 2 levels: the BFR-C boundary) -> ``camera_bev``
+(every BEV cell centre, at a few heights, projected into the image and sampled from both levels:
+an orthographic feature transform, Roddick et al., BMVC 2019);
+points -> ``lidar_bev`` (pillars scattered to a dense (B, C, ny, nx) map: BFR-L's dense boundary);
+``fuser`` (concat -> conv) -> ``bev_backbone`` -> ``head``.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from bfr.models.base import FusionHost, HostConfig
+from bfr.models.layers import FPN, ImageBackbone, conv_bn_relu
+from bfr.models.pillars import BevGrid, PillarStage
+from bfr.models.projection import MIN_DEPTH, project, sample_at
+
+
+class LidarBEV(nn.Module):
+    """``forward(points: list of (N_i, 4)) -> (B, C, ny, nx)``: LiDAR-only pillars, scattered dense."""
+
+    def __init__(self, grid: BevGrid, channels: int):
+        super().__init__()
+        self.pillar_stage = PillarStage(grid, channels)
+
+    def forward(self, points: list[torch.Tensor]) -> torch.Tensor:
+        return self.pillar_stage(points).dense()
+
+
+class CameraToBEV(nn.Module):
+    """Lift camera levels to the BEV grid: sample each level at the projection of every cell centre
+    at ``heights`` (LiDAR z), average over the heights that project in front of the camera, then a
+    1x1 conv-BN-ReLU. ``forward(levels, lidar2img (B, 3, 4), image_size) -> (B, out, ny, nx)``."""
+
+    def __init__(self, grid: BevGrid, heights: tuple[float, ...], in_channels: int, out_channels: int):
+        super().__init__()
+        centres = grid.cell_centres()  # (ny, nx, 2)
+        ny, nx = centres.shape[:2]
+        pts = torch.cat([
+            centres[None].expand(len(heights), -1, -1, -1),
+            torch.tensor(heights, dtype=torch.float32).view(-1, 1, 1, 1).expand(-1, ny, nx, 1),
+        ], dim=-1)
+        self.register_buffer("points", pts.reshape(-1, 3), persistent=False)  # (Z*ny*nx, 3)
+        self.shape = (len(heights), ny, nx)
+        self.reduce = conv_bn_relu(in_channels, out_channels, kernel=1)
+
+    def forward(self, levels: tuple[torch.Tensor, ...], lidar2img: torch.Tensor,
+                image_size: tuple[int, int]) -> torch.Tensor:
+        z, ny, nx = self.shape
+        maps = []
+        for b in range(lidar2img.shape[0]):
+            uv, depth = project(self.points, lidar2img[b])
+            valid = (depth > MIN_DEPTH).to(uv.dtype).view(z, 1, ny, nx)
+            feats = torch.cat([sample_at(f[b], uv, image_size) for f in levels], dim=1)  # (Z*ny*nx, C)
+            feats = feats.T.reshape(-1, z, ny, nx).transpose(0, 1) * valid  # (Z, C, ny, nx)
+            maps.append(feats.sum(0) / valid.sum(0).clamp(min=1))
+        return self.reduce(torch.stack(maps))
+
+
+class BEVFusionHost(FusionHost):
+    """BEV-level camera-LiDAR fusion with a CenterPoint head (see module docstring)."""
+
+    def __init__(self, config: HostConfig | None = None):
+        config = config or HostConfig(model="bevfusion")
+        fused = config.pillar_channels
+        super().__init__(config, fused)
+        self.lidar_bev = LidarBEV(self.grid, config.pillar_channels)
+        in_fuser = config.pillar_channels
+        if config.use_camera:
+            self.img_backbone = ImageBackbone(tuple(config.image_channels), out_stages=(2, 3))
+            self.img_neck = FPN(self.img_backbone.out_channels, config.fpn_channels)
+            self.camera_bev = CameraToBEV(self.grid, tuple(config.lift_heights), 2 * config.fpn_channels,
+                                          config.camera_bev_channels)
+            in_fuser += config.camera_bev_channels
+        self.fuser = conv_bn_relu(in_fuser, fused)
+
+    def bev_features(self, batch: dict[str, Any]) -> torch.Tensor:
+        lidar = self.lidar_bev(batch["points"])
+        if not self.config.use_camera:
+            return self.fuser(lidar)
+        levels = self.img_neck(self.img_backbone(batch["images"]))
+        camera = self.camera_bev(levels, batch["lidar2img"], tuple(batch["images"].shape[-2:]))
+        return self.fuser(torch.cat([lidar, camera], dim=1))

@@ -1,0 +1,77 @@
+"""Host checkpoints: ``host.safetensors`` (every parameter and persistent buffer, BatchNorm
+statistics included) plus ``host.json`` (the ``HostConfig`` and provenance: seed, command, epoch,
+metrics). No pickle anywhere."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors.torch import load as load_safetensors, save as save_safetensors
+from torch import nn
+
+from bfr.data._io import atomic_write_bytes, atomic_write_text
+from bfr.models.base import FusionHost, HostConfig
+from bfr.models.bevfusion import BEVFusionHost
+from bfr.models.pointfusion import PointFusionHost
+
+#: Model name (``HostConfig.model``) -> host class.
+HOSTS: dict[str, type[FusionHost]] = {"pointfusion": PointFusionHost, "bevfusion": BEVFusionHost}
+
+WEIGHTS = "host.safetensors"
+CONFIG = "host.json"
+
+
+def build_host(config: HostConfig) -> FusionHost:
+    """The host class named by ``config.model``, freshly initialized."""
+    if config.model not in HOSTS:
+        raise ValueError(f"unknown host model {config.model!r}; valid: {', '.join(HOSTS)}")
+    return HOSTS[config.model](config)
+
+
+def tensors_bytes(module: nn.Module) -> bytes:
+    """safetensors bytes of ``module.state_dict()`` (contiguous CPU copies)."""
+    return save_safetensors({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()})
+
+
+def save_host(host: FusionHost, directory: str | os.PathLike, **provenance: Any) -> Path:
+    """Write ``host.safetensors`` and ``host.json`` (config + ``provenance``) atomically."""
+    directory = Path(directory)
+    atomic_write_bytes(directory / WEIGHTS, tensors_bytes(host))
+    meta = {"config": host.config.to_dict(), **provenance}
+    atomic_write_text(directory / CONFIG, json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    return directory
+
+
+def read_host_meta(directory: str | os.PathLike) -> dict[str, Any]:
+    """The parsed ``host.json`` of a checkpoint folder (clear errors for missing / broken files)."""
+    path = Path(directory) / CONFIG
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no host config (is {directory} a host checkpoint folder?)")
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: invalid JSON at line {e.lineno}: {e.msg}") from None
+    if "config" not in meta:
+        raise ValueError(f"{path}: missing field 'config'")
+    return meta
+
+
+def load_host(directory: str | os.PathLike) -> FusionHost:
+    """Rebuild a host from ``host.json`` and load ``host.safetensors`` strictly; returned in eval mode."""
+    meta = read_host_meta(directory)
+    host = build_host(HostConfig.from_dict(meta["config"]))
+    path = Path(directory) / WEIGHTS
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing host weights")
+    try:
+        state = load_safetensors(path.read_bytes())
+    except Exception as e:  # safetensors raises its own error types for truncated headers / data
+        raise ValueError(f"{path}: not a readable safetensors file ({e})") from None
+    missing, unexpected = host.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise ValueError(f"{path}: weights do not match the config in {CONFIG}: "
+                         f"missing {missing[:5]}, unexpected {unexpected[:5]}")
+    return host.eval()

@@ -1,0 +1,57 @@
+"""``bfr train-host``: train a reference fusion host on a KITTI-layout dataset (see ``bfr.models.train``)."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shlex
+import sys
+
+from bfr.models.train import TrainConfig, train_host
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    d = TrainConfig(data="")
+    p = sub.add_parser(
+        "train-host", help="train a reference camera-LiDAR fusion host (PointFusionHost / BEVFusionHost)",
+        description="Train PointFusionHost (MVX-Net analogue) or BEVFusionHost (BEVFusion/MoME analogue) with "
+        "AdamW + cosine schedule and flip/rotation/scaling augmentation; writes an atomic checkpoint "
+        "(safetensors + JSON) after every epoch and resumes from the newest one with --resume.")
+    p.add_argument("--data", required=True, help="KITTI-layout dataset root (training/, ImageSets/)")
+    p.add_argument("--model", choices=("pointfusion", "bevfusion"), default=d.model, help="which host to train")
+    p.add_argument("--epochs", type=int, default=d.epochs, help=f"total epochs of the schedule (default {d.epochs})")
+    p.add_argument("--out", default=d.out, help=f"checkpoint folder (default {d.out})")
+    p.add_argument("--seed", type=int, default=d.seed, help="seed of init, frame order and augmentation")
+    p.add_argument("--lidar-only", action="store_true", help="build the LiDAR-only twin (no image branch)")
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help=f"frames per step (default {d.batch_size})")
+    p.add_argument("--lr", type=float, default=d.lr, help=f"peak AdamW learning rate (default {d.lr})")
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay, help="AdamW weight decay")
+    p.add_argument("--warmup-steps", type=int, default=d.warmup_steps, help="linear warm-up steps")
+    p.add_argument("--max-train-frames", type=int, default=0, help="use only the first N train frames (0: all)")
+    p.add_argument("--val-frames", type=int, default=d.val_frames,
+                   help=f"evaluate on the first N val frames after each epoch (0: never; default {d.val_frames})")
+    p.add_argument("--train-split", default=d.train_split, help="ImageSets split to train on")
+    p.add_argument("--val-split", default=d.val_split, help="ImageSets split to validate on")
+    p.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads (default 2)")
+    p.add_argument("--no-augment", action="store_true", help="disable flip / rotation / scaling augmentation")
+    p.add_argument("--host-config", default="{}",
+                   help='JSON object of HostConfig overrides, e.g. \'{"image_size": [96, 320]}\'')
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        overrides = json.loads(args.host_config)
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--host-config: invalid JSON ({e.msg} at column {e.colno})")
+    cfg = TrainConfig(
+        data=args.data, model=args.model, epochs=args.epochs, out=args.out, seed=args.seed,
+        lidar_only=args.lidar_only, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+        warmup_steps=args.warmup_steps, max_train_frames=args.max_train_frames, val_frames=args.val_frames,
+        train_split=args.train_split, val_split=args.val_split, threads=args.threads,
+        augment=not args.no_augment, host=overrides)
+    train_host(cfg, resume=args.resume, command="bfr " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    return 0

@@ -1,0 +1,174 @@
+"""Centre-based detection head (CenterPoint, Yin, Zhou & Krähenbühl, CVPR 2021; built on
+CenterNet, Zhou et al., "Objects as Points", 2019): a class heatmap plus, at each object's centre
+cell, the sub-cell offset, z, log size and yaw (sin, cos). Targets, the penalty-reduced focal loss
+(CornerNet, Law & Deng, ECCV 2018, eq. 1), decoding and circle NMS are pure torch.
+
+Box convention: (M, 7) x, y, z, l, w, h, yaw in the LiDAR frame, z at the geometric centre
+(``bfr.data.boxes.Boxes3D``).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+from bfr.models.layers import conv_bn_relu
+from bfr.models.pillars import BevGrid
+
+#: Regression channels: dx, dy (sub-cell offset), z, log l, log w, log h, sin yaw, cos yaw.
+REG_CHANNELS = 8
+#: CenterNet / CenterPoint heatmap bias init: sigmoid(-2.19) = 0.1 prior.
+HEATMAP_PRIOR_BIAS = -2.19
+#: CenterPoint: Gaussian radius with min_overlap 0.1 and at least 2 cells; regression weight 0.25.
+MIN_OVERLAP = 0.1
+MIN_RADIUS = 2
+REG_WEIGHT = 0.25
+
+
+class CenterHead(nn.Module):
+    """``forward(x (B, C, H, W)) -> {"heatmap": (B, K, H, W) logits, "reg": (B, 8, H, W)}``."""
+
+    def __init__(self, in_channels: int, num_classes: int, hidden: int = 64, branch: int = 32):
+        super().__init__()
+        self.shared = conv_bn_relu(in_channels, hidden)
+        self.heatmap = nn.Sequential(conv_bn_relu(hidden, branch), nn.Conv2d(branch, num_classes, 1))
+        self.reg = nn.Sequential(conv_bn_relu(hidden, branch), nn.Conv2d(branch, REG_CHANNELS, 1))
+        nn.init.constant_(self.heatmap[-1].bias, HEATMAP_PRIOR_BIAS)
+
+    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        x = self.shared(x)
+        return {"heatmap": self.heatmap(x), "reg": self.reg(x)}
+
+
+def gaussian_radius(height: torch.Tensor, width: torch.Tensor, min_overlap: float = MIN_OVERLAP) -> torch.Tensor:
+    """Largest radius (cells) at which a corner-shifted box keeps IoU >= min_overlap with the true
+    one: the minimum of the three quadratic cases of CornerNet §3.1, as CenterNet computes them."""
+    a1, b1 = 1.0, height + width
+    c1 = width * height * (1 - min_overlap) / (1 + min_overlap)
+    r1 = (b1 + torch.sqrt(b1 ** 2 - 4 * a1 * c1)) / 2
+    a2, b2 = 4.0, 2 * (height + width)
+    c2 = (1 - min_overlap) * width * height
+    r2 = (b2 + torch.sqrt(b2 ** 2 - 4 * a2 * c2)) / 2
+    a3, b3 = 4 * min_overlap, -2 * min_overlap * (height + width)
+    c3 = (min_overlap - 1) * width * height
+    r3 = (b3 + torch.sqrt(b3 ** 2 - 4 * a3 * c3)) / 2
+    return torch.minimum(torch.minimum(r1, r2), r3)
+
+
+def build_targets(boxes: list[torch.Tensor], classes: list[torch.Tensor], num_classes: int,
+                  grid: BevGrid, shape: tuple[int, int], max_objects: int = 64) -> dict[str, torch.Tensor]:
+    """CenterPoint training targets on a (H, W) output map covering ``grid``.
+
+    Args:
+        boxes: per sample (M_i, 7) LiDAR boxes. classes: per sample (M_i,) long class ids.
+    Returns:
+        heatmap (B, K, H, W) in [0, 1] (1 at each centre cell, Gaussian splats, max over objects),
+        index (B, max_objects) long flat cell index, mask (B, max_objects) bool,
+        reg (B, max_objects, 8) regression targets.
+    """
+    h, w = shape
+    bsz = len(boxes)
+    sx = (grid.x_range[1] - grid.x_range[0]) / w
+    sy = (grid.y_range[1] - grid.y_range[0]) / h
+    heatmap = torch.zeros(bsz, num_classes, h, w)
+    index = torch.zeros(bsz, max_objects, dtype=torch.long)
+    mask = torch.zeros(bsz, max_objects, dtype=torch.bool)
+    reg = torch.zeros(bsz, max_objects, REG_CHANNELS)
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
+                            indexing="ij")
+    for b, (bx, cls) in enumerate(zip(boxes, classes)):
+        bx = bx.float()
+        cx = (bx[:, 0] - grid.x_range[0]) / sx
+        cy = (bx[:, 1] - grid.y_range[0]) / sy
+        inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h) & (bx[:, 3] > 0) & (bx[:, 4] > 0)
+        bx, cls, cx, cy = bx[inside][:max_objects], cls[inside][:max_objects], cx[inside][:max_objects], cy[inside][:max_objects]
+        m = bx.shape[0]
+        if m == 0:
+            continue
+        ix, iy = cx.floor(), cy.floor()
+        radius = gaussian_radius(bx[:, 4] / sy, bx[:, 3] / sx).floor().clamp(min=MIN_RADIUS)
+        sigma = (2 * radius + 1) / 6
+        dx2 = (xs[None] - ix[:, None, None]) ** 2
+        dy2 = (ys[None] - iy[:, None, None]) ** 2
+        window = (dx2 <= radius[:, None, None] ** 2) & (dy2 <= radius[:, None, None] ** 2)
+        splat = torch.exp(-(dx2 + dy2) / (2 * sigma[:, None, None] ** 2)) * window
+        onehot = F.one_hot(cls.long(), num_classes).float()
+        heatmap[b] = torch.einsum("mk,mhw->mkhw", onehot, splat).amax(dim=0)
+        index[b, :m] = (iy * w + ix).long()
+        mask[b, :m] = True
+        reg[b, :m] = torch.stack([
+            cx - ix, cy - iy, bx[:, 2], bx[:, 3].log(), bx[:, 4].log(), bx[:, 5].log(),
+            torch.sin(bx[:, 6]), torch.cos(bx[:, 6]),
+        ], dim=1)
+    return {"heatmap": heatmap, "index": index, "mask": mask, "reg": reg}
+
+
+def focal_loss(logits: torch.Tensor, target: torch.Tensor, alpha: float = 2.0, beta: float = 4.0) -> torch.Tensor:
+    """Penalty-reduced pixel-wise focal loss of CornerNet eq. 1, normalized by the number of
+    centres: positives ``-(1-p)^a log p`` where target == 1, negatives
+    ``-(1-y)^b p^a log(1-p)`` elsewhere."""
+    logp = F.logsigmoid(logits)
+    log1mp = F.logsigmoid(-logits)
+    p = logp.exp()
+    pos = target.eq(1).to(logits.dtype)
+    pos_loss = -((1 - p) ** alpha) * logp * pos
+    neg_loss = -((1 - target) ** beta) * (p ** alpha) * log1mp * (1 - pos)
+    return (pos_loss.sum() + neg_loss.sum()) / pos.sum().clamp(min=1)
+
+
+def head_loss(out: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """CenterPoint loss terms: ``heatmap`` (focal) and ``reg`` (L1 at centre cells, weight 0.25)."""
+    pred = out["reg"].flatten(2).transpose(1, 2)  # (B, H*W, 8)
+    idx = targets["index"].unsqueeze(-1).expand(-1, -1, REG_CHANNELS)
+    gathered = pred.gather(1, idx)
+    mask = targets["mask"].unsqueeze(-1).to(pred.dtype)
+    l1 = (F.l1_loss(gathered, targets["reg"], reduction="none") * mask).sum() / mask.sum().clamp(min=1)
+    return {"heatmap": focal_loss(out["heatmap"], targets["heatmap"]), "reg": REG_WEIGHT * l1}
+
+
+def circle_nms(centres: torch.Tensor, scores: torch.Tensor, radius: float) -> torch.Tensor:
+    """CenterPoint's circle NMS: greedily keep the highest score, drop others whose BEV centre lies
+    within ``radius`` metres. centres (M, 2), scores (M,) -> kept indices sorted by score."""
+    order = scores.argsort(descending=True)
+    c = centres[order]
+    close = torch.cdist(c, c) < radius
+    keep = torch.ones(len(order), dtype=torch.bool)
+    for i in range(len(order)):  # over detections (<= top-k), not points
+        if keep[i]:
+            later = close[i].clone()
+            later[: i + 1] = False
+            keep &= ~later
+    return order[keep]
+
+
+def decode(out: dict[str, torch.Tensor], grid: BevGrid, top_k: int = 100, score_threshold: float = 0.1,
+           nms_radius: float = 1.2) -> list[dict[str, torch.Tensor]]:
+    """Boxes from head outputs: 3x3 max-pool peaks of the sigmoid heatmap (CenterNet), top-k, score
+    threshold, then circle NMS. Returns per sample {"boxes": (M, 7), "scores": (M,), "labels": (M,)}."""
+    heat = out["heatmap"].sigmoid()
+    bsz, k, h, w = heat.shape
+    peaks = heat * (F.max_pool2d(heat, 3, stride=1, padding=1) == heat)
+    scores, flat = peaks.flatten(1).topk(min(top_k, k * h * w), dim=1)
+    labels, cell = flat // (h * w), flat % (h * w)
+    iy, ix = (cell // w).float(), (cell % w).float()
+    reg = out["reg"].flatten(2).gather(2, cell.unsqueeze(1).expand(-1, REG_CHANNELS, -1))  # (B, 8, k)
+    sx = (grid.x_range[1] - grid.x_range[0]) / w
+    sy = (grid.y_range[1] - grid.y_range[0]) / h
+    x = grid.x_range[0] + (ix + reg[:, 0]) * sx
+    y = grid.y_range[0] + (iy + reg[:, 1]) * sy
+    size = reg[:, 3:6].clamp(max=math.log(50.0)).exp()
+    yaw = torch.atan2(reg[:, 6], reg[:, 7])
+    boxes = torch.stack([x, y, reg[:, 2], size[:, 0], size[:, 1], size[:, 2], yaw], dim=-1)
+    results = []
+    for b in range(bsz):
+        sel = scores[b] > score_threshold
+        bx, sc, lb = boxes[b][sel], scores[b][sel], labels[b][sel]
+        keep = torch.cat([
+            torch.nonzero(lb == c, as_tuple=True)[0][circle_nms(bx[lb == c, :2], sc[lb == c], nms_radius)]
+            for c in range(k)
+        ]) if sel.any() else torch.zeros(0, dtype=torch.long)
+        keep = keep[sc[keep].argsort(descending=True)]
+        results.append({"boxes": bx[keep], "scores": sc[keep], "labels": lb[keep]})
+    return results

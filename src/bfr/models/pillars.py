@@ -1,0 +1,148 @@
+"""Pillars on a BEV grid (PointPillars, Lang et al., CVPR 2019): grid geometry, point decoration,
+the pillar feature stage (optionally fused with image features sampled at each point's calibrated
+projection, as in MVX-Net's PointFusion, Sindagi et al., ICRA 2019) and scatter-max to pillars.
+
+Scatter operations are pure PyTorch (``torch.unique`` + ``scatter_reduce``); no compiled ops.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+from torch import nn
+
+from bfr.models.projection import sample_levels
+from bfr.sparse import SparseTensor
+
+
+@dataclasses.dataclass(frozen=True)
+class BevGrid:
+    """The LiDAR-frame BEV grid (x forward, y left), in metres.
+
+    The default covers the front camera's view out to 51.2 m: KITTI's moderate difficulty needs a
+    2D box at least 25 px tall, which a 1.5 m car (f = 721 px) stops being at about 43 m.
+
+    ``nx`` cells along x (the BEV map's width axis) and ``ny`` along y (its height axis), so a BEV
+    map is (B, C, ny, nx) and cell (iy, ix) has centre (x0 + (ix + 0.5) cell, y0 + (iy + 0.5) cell).
+    """
+
+    x_range: tuple[float, float] = (0.0, 51.2)
+    y_range: tuple[float, float] = (-32.0, 32.0)
+    z_range: tuple[float, float] = (-3.0, 1.0)
+    cell: float = 0.4
+
+    @property
+    def nx(self) -> int:
+        return int(round((self.x_range[1] - self.x_range[0]) / self.cell))
+
+    @property
+    def ny(self) -> int:
+        return int(round((self.y_range[1] - self.y_range[0]) / self.cell))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "BevGrid":
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+    def in_range(self, xyz: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: points inside the grid's x, y and z ranges."""
+        lo = xyz.new_tensor([self.x_range[0], self.y_range[0], self.z_range[0]])
+        hi = xyz.new_tensor([self.x_range[1], self.y_range[1], self.z_range[1]])
+        return ((xyz >= lo) & (xyz < hi)).all(dim=1)
+
+    def cell_of(self, xy: torch.Tensor) -> torch.Tensor:
+        """(N, 2) long [iy, ix] of in-range points."""
+        ix = ((xy[:, 0] - self.x_range[0]) / self.cell).floor().long().clamp(0, self.nx - 1)
+        iy = ((xy[:, 1] - self.y_range[0]) / self.cell).floor().long().clamp(0, self.ny - 1)
+        return torch.stack([iy, ix], dim=1)
+
+    def cell_centres(self, ny: int | None = None, nx: int | None = None) -> torch.Tensor:
+        """(ny, nx, 2) LiDAR x, y of the cell centres of this grid resampled to ny x nx cells."""
+        ny, nx = ny or self.ny, nx or self.nx
+        x0, x1 = self.x_range
+        y0, y1 = self.y_range
+        xs = x0 + (torch.arange(nx, dtype=torch.float32) + 0.5) * (x1 - x0) / nx
+        ys = y0 + (torch.arange(ny, dtype=torch.float32) + 0.5) * (y1 - y0) / ny
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        return torch.stack([gx, gy], dim=-1)
+
+
+def linear_bn_relu(c_in: int, c_out: int) -> nn.Sequential:
+    """Per-point Linear (no bias) -> BatchNorm1d -> ReLU (the PointPillars PFN layer)."""
+    return nn.Sequential(nn.Linear(c_in, c_out, bias=False), nn.BatchNorm1d(c_out), nn.ReLU(inplace=True))
+
+
+#: Decorated point features: x, y, z, intensity, offset to the pillar's point mean (3), offset to
+#: the pillar centre (2) (PointPillars §2.1).
+POINT_FEATURES = 9
+
+
+class PillarStage(nn.Module):
+    """Pillar feature stage: decorate points, encode them, optionally fuse image features sampled at
+    every point's calibrated projection from every FPN level, and max-pool per occupied pillar.
+
+    ``forward(points, img_feats=None, lidar2img=None, image_size=None) -> SparseTensor`` with
+    features (P, out_channels) per occupied pillar and int32 indices (P, 3) [batch, iy, ix].
+
+    Args:
+        points: list of B (N_i, >=4) tensors (x, y, z, intensity, ...) in the LiDAR frame.
+        img_feats: tuple of (B, C_l, h_l, w_l) camera levels (the BFR-C boundary), or None for a
+            LiDAR-only stage.
+        lidar2img: (B, 3, 4) projection to the input image. image_size: (H, W) of that image.
+    """
+
+    def __init__(self, grid: BevGrid, out_channels: int = 64, point_channels: int = 32,
+                 image_channels: int = 0, fused_image_channels: int = 32):
+        super().__init__()
+        self.grid = grid
+        self.out_channels = out_channels
+        self.point_mlp = linear_bn_relu(POINT_FEATURES, point_channels)
+        self.use_image = image_channels > 0
+        fused = point_channels
+        if self.use_image:
+            self.image_mlp = linear_bn_relu(image_channels, fused_image_channels)
+            fused += fused_image_channels
+        self.fuse = linear_bn_relu(fused, out_channels)
+
+    def forward(self, points: list[torch.Tensor], img_feats: tuple[torch.Tensor, ...] | None = None,
+                lidar2img: torch.Tensor | None = None,
+                image_size: tuple[int, int] | None = None) -> SparseTensor:
+        grid = self.grid
+        ref = points[0] if points else torch.zeros(0, 4)
+        xyz_all = torch.cat([p[:, :3] for p in points]) if points else ref.new_zeros((0, 3))
+        inten_all = torch.cat([p[:, 3] for p in points]) if points else ref.new_zeros((0,))
+        batch_all = torch.cat([torch.full((p.shape[0],), i, dtype=torch.long) for i, p in enumerate(points)]
+                              ) if points else torch.zeros(0, dtype=torch.long)
+        keep = grid.in_range(xyz_all)
+        xyz, inten, bidx = xyz_all[keep], inten_all[keep], batch_all[keep]
+        cell = grid.cell_of(xyz)
+        flat = (bidx * grid.ny + cell[:, 0]) * grid.nx + cell[:, 1]
+        uniq, inverse = torch.unique(flat, return_inverse=True)
+        n_pillars = uniq.shape[0]
+
+        counts = torch.zeros(n_pillars, dtype=xyz.dtype).index_add_(0, inverse, torch.ones_like(inten))
+        mean = torch.zeros(n_pillars, 3, dtype=xyz.dtype).index_add_(0, inverse, xyz) / counts.clamp(min=1)[:, None]
+        centre = torch.stack([
+            grid.x_range[0] + (cell[:, 1].to(xyz.dtype) + 0.5) * grid.cell,
+            grid.y_range[0] + (cell[:, 0].to(xyz.dtype) + 0.5) * grid.cell,
+        ], dim=1)
+        decorated = torch.cat([xyz, inten[:, None], xyz - mean[inverse], xyz[:, :2] - centre], dim=1)
+        feats = self.point_mlp(decorated)
+        if self.use_image:
+            if img_feats is None or lidar2img is None or image_size is None:
+                raise ValueError("PillarStage built with image_channels > 0 needs img_feats, lidar2img, image_size")
+            sampled = sample_levels(img_feats, xyz, bidx, lidar2img, image_size)
+            feats = torch.cat([feats, self.image_mlp(sampled)], dim=1)
+        feats = self.fuse(feats)
+
+        pooled = feats.new_zeros((n_pillars, feats.shape[1])).scatter_reduce(
+            0, inverse[:, None].expand_as(feats), feats, reduce="amax", include_self=False)
+        ix = uniq % grid.nx
+        iy = (uniq // grid.nx) % grid.ny
+        b = uniq // (grid.nx * grid.ny)
+        indices = torch.stack([b, iy, ix], dim=1).to(torch.int32)
+        return SparseTensor(features=pooled, indices=indices, spatial_shape=(grid.ny, grid.nx),
+                            batch_size=len(points))

@@ -1,0 +1,245 @@
+"""Training of the reference hosts (``bfr train-host``): AdamW with linear warm-up and a cosine
+schedule, global flip / rotation / scaling augmentation, a tqdm progress bar with ETA, and an atomic
+checkpoint every epoch that a killed run resumes from.
+
+Determinism: the frame order of epoch e is ``default_rng([seed, e]).permutation``, the
+augmentation of batch k in epoch e draws from ``default_rng([seed, e, k])``, and the learning rate
+is a function of the global step, so a run resumed from the checkpoint of epoch e continues exactly
+the schedule of an uninterrupted run.
+
+Output folder layout::
+
+    OUT/epoch_003/host.safetensors, host.json     the host after epoch 3 (``load_host`` reads it)
+    OUT/epoch_003/optimizer.safetensors           AdamW moments
+    OUT/epoch_003/state.json                      epoch, step, optimizer hyperparameters, history
+    OUT/latest.json                               {"epoch": 3, "dir": "epoch_003"} (atomic pointer)
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from safetensors.torch import load as load_safetensors, save as save_safetensors
+from tqdm import tqdm
+
+from bfr.data._io import atomic_write_bytes, atomic_write_text
+from bfr.data.kitti import concat_annos, dontcare_annos
+from bfr.models.augment import GlobalAugment
+from bfr.models.base import FusionHost, HostConfig
+from bfr.models.checkpoint import build_host, load_host, save_host
+
+log = logging.getLogger(__name__)
+
+LATEST = "latest.json"
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Everything a host training run depends on (saved in each checkpoint's ``state.json``).
+
+    Attributes:
+        data: KITTI-layout root (``training/``, ``ImageSets/``). model: ``pointfusion`` | ``bevfusion``.
+        epochs: total epochs (the cosine schedule spans all of them). out: checkpoint folder.
+        seed: seed of initialization, frame order and augmentation. lidar_only: build the LiDAR-only twin.
+        batch_size, lr, weight_decay, warmup_steps, grad_clip: optimization (OpenPCDet-like defaults).
+        train_split / val_split: ImageSets names. max_train_frames: use only the first N train frames.
+        val_frames: evaluate Car AP_R40 on the first N val frames after every epoch (0: never).
+        threads: torch CPU threads. augment: apply ``GlobalAugment``.
+        host: ``HostConfig`` fields overriding the defaults (e.g. ``{"image_size": [96, 320]}``).
+    """
+
+    data: str
+    model: str = "pointfusion"
+    epochs: int = 10
+    out: str = "runs/host"
+    seed: int = 0
+    lidar_only: bool = False
+    batch_size: int = 4
+    lr: float = 2e-3
+    weight_decay: float = 0.01
+    warmup_steps: int = 200
+    grad_clip: float = 10.0
+    train_split: str = "train"
+    val_split: str = "val"
+    max_train_frames: int = 0
+    val_frames: int = 200
+    threads: int = 2
+    augment: bool = True
+    host: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def host_config(self) -> HostConfig:
+        fields = {"model": self.model, "use_camera": not self.lidar_only, **self.host}
+        return HostConfig.from_dict(fields)
+
+
+def learning_rate(step: int, total: int, base: float, warmup: int) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay from ``base`` to ``base / 100``."""
+    if step < warmup:
+        return base * (step + 1) / warmup
+    t = (step - warmup) / max(1, total - warmup)
+    return base * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
+
+
+def optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """AdamW state as flat safetensors-ready tensors ``"<param index>.<name>"`` + JSON-able groups."""
+    sd = opt.state_dict()
+    tensors = {f"{i}.{k}": torch.as_tensor(v).detach().clone().contiguous()
+               for i, st in sd["state"].items() for k, v in st.items()}
+    return tensors, {"param_groups": sd["param_groups"]}
+
+
+def load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
+    """Inverse of :func:`optimizer_tensors`."""
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        i, name = key.split(".", 1)
+        state.setdefault(int(i), {})[name] = value
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def make_optimizer(host: FusionHost, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW; no weight decay on biases and normalization parameters (1-D tensors)."""
+    decay = [p for p in host.parameters() if p.ndim > 1]
+    no_decay = [p for p in host.parameters() if p.ndim <= 1]
+    return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+
+
+def open_split(root: str, split: str) -> Any:
+    """The ``bfr.data.kitti.KittiDataset`` of ``split`` under ``root``."""
+    from bfr.data.kitti import KittiDataset
+    return KittiDataset(root, split=split)
+
+
+def latest_checkpoint(out: str | os.PathLike) -> Path | None:
+    """The newest complete epoch folder of a training run, or None."""
+    pointer = Path(out) / LATEST
+    if not pointer.is_file():
+        return None
+    return Path(out) / json.loads(pointer.read_text())["dir"]
+
+
+def save_checkpoint(out: Path, host: FusionHost, opt: torch.optim.Optimizer, state: dict[str, Any],
+                    provenance: dict[str, Any], keep: int = 2) -> Path:
+    """Write ``epoch_XXX/`` (host, optimizer, state) then atomically move ``latest.json`` to it."""
+    name = f"epoch_{state['epoch']:03d}"
+    tmp = out / f".{name}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    save_host(host, tmp, **provenance)
+    tensors, groups = optimizer_tensors(opt)
+    atomic_write_bytes(tmp / "optimizer.safetensors", save_safetensors(tensors))
+    atomic_write_text(tmp / "state.json", json.dumps({**state, **groups}, indent=2, sort_keys=True) + "\n")
+    final = out / name
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    atomic_write_text(out / LATEST, json.dumps({"epoch": state["epoch"], "dir": name}) + "\n")
+    for old in sorted(out.glob("epoch_*"))[:-keep]:
+        shutil.rmtree(old)
+    return final
+
+
+def gt_annos(frame: Any) -> dict[str, np.ndarray]:
+    """The frame's full annos (its objects plus its DontCare regions, which the KITTI protocol
+    needs to ignore detections there), as ``KittiDataset.gt_annos`` reads them."""
+    return concat_annos(frame.labels, dontcare_annos(frame.meta.get("dontcare_bbox", np.zeros((0, 4)))))
+
+
+def evaluate_host(host: FusionHost, frames: Sequence[Any], batch_size: int = 8,
+                  classes: tuple[str, ...] = ("Car",), progress: bool = True) -> dict[str, float]:
+    """KITTI metrics (``bfr.eval.kitti.evaluate``) of ``host`` on ``frames``."""
+    from bfr.eval.kitti import evaluate
+
+    host.eval()
+    dts, gts = [], []
+    for i in tqdm(range(0, len(frames), batch_size), desc="eval", disable=not progress, leave=False):
+        chunk = [frames[j] for j in range(i, min(i + batch_size, len(frames)))]
+        dts += host.predict(host.preprocess(chunk))
+        gts += [gt_annos(f) for f in chunk]
+    return evaluate(gts, [{k: v for k, v in d.items() if k != "boxes_lidar"} for d in dts], classes=classes)
+
+
+def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = None) -> FusionHost:
+    """Train (or resume) a host; returns it after the last epoch. See the module docstring."""
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    train_set = open_split(cfg.data, cfg.train_split)
+    n = len(train_set) if not cfg.max_train_frames else min(cfg.max_train_frames, len(train_set))
+    if n < cfg.batch_size:
+        raise ValueError(f"{cfg.data}: split {cfg.train_split!r} has {n} frames, fewer than batch size {cfg.batch_size}")
+    steps_per_epoch = n // cfg.batch_size
+    total = steps_per_epoch * cfg.epochs
+    command = command or " ".join(sys.argv)
+
+    torch.manual_seed(cfg.seed)
+    host = build_host(cfg.host_config())
+    opt = make_optimizer(host, cfg)
+    start_epoch, step, history = 0, 0, []
+    ckpt = latest_checkpoint(out) if resume else None
+    if ckpt is not None:
+        state = json.loads((ckpt / "state.json").read_text())
+        if state["train_config"] != dataclasses.asdict(cfg):
+            diff = {k: (state["train_config"].get(k), v) for k, v in dataclasses.asdict(cfg).items()
+                    if state["train_config"].get(k) != v}
+            raise ValueError(f"{ckpt}/state.json: cannot resume, the training config differs: {diff}")
+        host.load_state_dict(load_host(ckpt).state_dict())
+        load_optimizer(opt, load_safetensors((ckpt / "optimizer.safetensors").read_bytes()), state)
+        start_epoch, step, history = state["epoch"], state["step"], state["history"]
+        log.info("resumed %s from %s (epoch %d, step %d)", cfg.model, ckpt, start_epoch, step)
+    elif resume:
+        log.info("no checkpoint in %s: starting from scratch", out)
+    log.info("training %s%s on %d frames of %s: %d epochs x %d steps, batch %d, %d parameters",
+             cfg.model, " (LiDAR only)" if cfg.lidar_only else "", n, cfg.data, cfg.epochs, steps_per_epoch,
+             cfg.batch_size, sum(p.numel() for p in host.parameters()))
+
+    augment = GlobalAugment() if cfg.augment else None
+    val_set = open_split(cfg.data, cfg.val_split) if cfg.val_frames else None
+    for epoch in range(start_epoch, cfg.epochs):
+        host.train()
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(n)
+        sums: dict[str, float] = {}
+        t0 = time.time()
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", dynamic_ncols=True)
+        for k in bar:
+            rng = np.random.default_rng([cfg.seed, epoch, k])
+            frames = [train_set[int(i)] for i in order[k * cfg.batch_size:(k + 1) * cfg.batch_size]]
+            if augment is not None:
+                frames = [augment(f, rng) for f in frames]
+            lr = learning_rate(step, total, cfg.lr, cfg.warmup_steps)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            loss, terms = host.loss(host.preprocess(frames))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(host.parameters(), cfg.grad_clip)
+            opt.step()
+            step += 1
+            for name, v in {"loss": loss, **terms}.items():
+                sums[name] = sums.get(name, 0.0) + float(v.detach())
+            bar.set_postfix({k2: f"{v / (k + 1):.3f}" for k2, v in sums.items()} | {"lr": f"{lr:.1e}"})
+        elapsed = time.time() - t0
+        record = {"epoch": epoch + 1, "step": step, "seconds": round(elapsed, 1),
+                  "frames_per_s": round(steps_per_epoch * cfg.batch_size / elapsed, 2),
+                  **{k: round(v / steps_per_epoch, 5) for k, v in sums.items()}}
+        if val_set is not None:
+            frames = [val_set[i] for i in range(min(cfg.val_frames, len(val_set)))]
+            metrics = evaluate_host(host, frames, classes=tuple(host.config.classes))
+            record["val"] = {k: float(v) for k, v in metrics.items() if k.endswith("_R40")}
+        history.append(record)
+        log.info("epoch %d: %s", epoch + 1, json.dumps(record))
+        state = {"epoch": epoch + 1, "step": step, "history": history, "train_config": dataclasses.asdict(cfg)}
+        save_checkpoint(out, host, opt, state, {"seed": cfg.seed, "command": command, "epoch": epoch + 1,
+                                                "history": history})
+    return host.eval()
