@@ -96,20 +96,25 @@ class KittiCalib:
         """(N, 3) rectified camera coordinates -> (N, 3) LiDAR points (exact inverse)."""
         return _hom(_xyz(points_rect)) @ np.linalg.inv(self.lidar_to_rect_matrix)[:3].T
 
-    def rect_to_img(self, points_rect: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 3) rect -> (uv (N, 2) pixels, depth (N,)), dividing by the rectified z (OpenPCDet).
+    def rect_to_img(self, points_rect: np.ndarray, divide_by: str = "rect_z") -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) rect -> (uv (N, 2) pixels, depth (N,) = z_rect).
 
-        ``depth`` is ``w' - P2[2, 3]`` = z_rect (OpenPCDet's ``pts_rect_depth``).
+        ``divide_by="rect_z"`` (default) divides by the rectified z as OpenPCDet's ``rect_to_img``
+        (predicted 2D boxes, FOV flags); ``"w"`` divides by the homogeneous w' = z_rect + P2[2, 3] (the
+        devkit's projection, OpenPCDet ``corners3d_to_img_boxes``).
         """
+        if divide_by not in ("rect_z", "w"):
+            raise ValueError(f"divide_by must be 'rect_z' or 'w', got {divide_by!r}")
         xyz = _xyz(points_rect)
         proj = _hom(xyz) @ self.P2.T
+        denominator = xyz[:, 2:3] if divide_by == "rect_z" else proj[:, 2:3]
         with np.errstate(divide="ignore", invalid="ignore"):
-            uv = proj[:, :2] / xyz[:, 2:3]
+            uv = proj[:, :2] / denominator
         return uv, proj[:, 2] - self.P2[2, 3]
 
-    def lidar_to_img(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(N, >=3) LiDAR points -> (uv (N, 2), depth (N,)) in ``image_2``."""
-        return self.rect_to_img(self.lidar_to_rect(points))
+    def lidar_to_img(self, points: np.ndarray, divide_by: str = "rect_z") -> tuple[np.ndarray, np.ndarray]:
+        """(N, >=3) LiDAR points -> (uv (N, 2), depth (N,)) in ``image_2`` (see ``rect_to_img``)."""
+        return self.rect_to_img(self.lidar_to_rect(points), divide_by)
 
     def img_to_rect(self, u: np.ndarray, v: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """Pixels (u, v) (N,) at rectified depth (N,) -> (N, 3) rect; inverse of ``rect_to_img``."""
@@ -120,10 +125,10 @@ class KittiCalib:
         y = (v - cv) * depth / fv - self.P2[1, 3] / fv
         return np.stack([x, y, depth], axis=1)
 
-    def fov_mask(self, points: np.ndarray, image_shape: tuple[int, ...]) -> np.ndarray:
+    def fov_mask(self, points: np.ndarray, image_shape: tuple[int, ...], divide_by: str = "rect_z") -> np.ndarray:
         """(N,) bool: LiDAR points that project inside ``image_2`` of shape (H, W[, 3]) in front
-        of the camera (OpenPCDet ``get_fov_flag``)."""
-        uv, depth = self.lidar_to_img(points)
+        of the camera (OpenPCDet ``get_fov_flag`` with the default ``divide_by``)."""
+        uv, depth = self.lidar_to_img(points, divide_by)
         return in_image(uv, depth, image_shape)
 
 
