@@ -47,6 +47,11 @@ class LidarRepairConfig:
         points: selector of the raw points the point / range routes read (None when unused).
         grid: BEV geometry for the point / range routes: ``{"range": [x0, y0, x1, y1], "cell": [dx, dy]}``.
         lr: learning rate of this branch (paper §4.1: 2e-4).
+        candidate_hidden: width of the candidate builders (None: 64 for the dense routes, ``channels``
+            for the sparse candidates).
+        range_image: range route geometry ``{"beams": 32, "azimuth_bins": 512, "fov_deg": [-30, 10]}``
+            (None: those defaults).
+        sparse_dims: spatial dims D of the sparse indices (N, 1 + D) (3 for voxels, 2 for pillars).
         balance_weight, layerscale_weight, residual_weight, teacher_weight: auxiliary loss weights
             (paper §3.4: 0.01, 0.01, 1.0; the candidate teacher is on for the dense route only).
     """
@@ -61,6 +66,9 @@ class LidarRepairConfig:
     points: str | None = None
     grid: dict[str, Any] | None = None
     lr: float = 2e-4
+    candidate_hidden: int | None = None
+    range_image: dict[str, Any] | None = None
+    sparse_dims: int = 3
     balance_weight: float = 0.01
     layerscale_weight: float = 0.01
     residual_weight: float = 1.0
