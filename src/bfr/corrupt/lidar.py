@@ -1,0 +1,462 @@
+"""LiDAR corruptions: KITTI-C sensor noise, nuScenes-C FOV lost / motion compensation, nuScenes-R failures.
+
+Every entry re-implements the reference described in ``specs/corruptions.md`` (section numbers are
+given per entry) as vectorized numpy. Shared conventions:
+
+* Points are (N, C) float32; channels 0-2 are x, y, z, channel 3 the intensity (KITTI [0, 1],
+  nuScenes 0-255), channel 4 on nuScenes the ring index (0 = lowest beam, 31 = highest).
+* Noise that the reference adds "to every channel" touches x, y, z and intensity
+  (``NOISE_CHANNELS``). **Deviation:** extra channels (nuScenes ring index, sweep time) are left
+  untouched: jittering an integer ring id or a timestamp has no physical meaning and would break
+  ring-based beam selection downstream. For KITTI (C = 4) this is exactly the reference.
+* Removals keep the order of the surviving points (the reference does too for global ops).
+* The forward axis comes from ``frame.meta["forward_axis"]`` (``"x"`` KITTI, ``"y"`` nuScenes);
+  azimuths are measured from it (``azimuth_deg``).
+* Every function returns a new frame; the input arrays are never written to.
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from bfr.corrupt.registry import register
+from bfr.data.boxes import points_in_boxes
+from bfr.data.frame import Frame
+
+log = logging.getLogger(__name__)
+
+#: Channels the reference's "all channels" noise touches here: x, y, z, intensity.
+NOISE_CHANNELS = 4
+
+#: KITTI-C LiDAR source (spec §0).
+_KITTI_C = "thu-ml/3D_Corruptions_AD LiDAR_corruptions.py"
+
+#: Nominal elevations (deg) of the Velodyne HDL-32E beams, ring 0 (lowest) .. 31 (highest):
+#: -30.67 deg to +10.67 deg in 4/3 deg steps (HDL-32E datasheet; the same grid as BEVFusion's
+#: ``reduce_LiDAR_beams`` edges b[0] = 0.1862 rad, step 0.023275 rad, spec §3.3, and as the measured
+#: per-ring median elevations of the nuScenes fixture).
+HDL32E_ELEVATION_DEG = -30.67 + (4.0 / 3.0) * np.arange(32)
+
+#: Nominal vertical field of view (deg, top, bottom) of sensors without a ring channel, by beam
+#: count: 64 = Velodyne HDL-64E (KITTI; datasheet +2.0 to -24.8 deg), 32 = HDL-32E.
+NOMINAL_FOV_DEG = {64: (2.0, -24.8), 32: (10.67, -30.67)}
+
+
+# ----- shared primitives (also used by objects.py, geometric.py, multicorrupt.py) ---------------
+
+
+def forward_axis(frame: Frame) -> str:
+    """The frame's forward axis, ``"x"`` (KITTI, default) or ``"y"`` (nuScenes)."""
+    axis = frame.meta.get("forward_axis", "x")
+    if axis not in ("x", "y"):
+        raise ValueError(f"frame {frame.frame_id}: meta['forward_axis'] must be 'x' or 'y', got {axis!r}")
+    return axis
+
+
+def azimuth_deg(points: np.ndarray, axis: str) -> np.ndarray:
+    """(N,) azimuth in (-180, 180] degrees measured from the forward ``axis`` in the ground plane.
+
+    x forward (KITTI): ``atan2(y, x)``; y forward (nuScenes): ``atan2(x, y)``, which equals the
+    reference ``fov_filter`` angle ``(arctan(x / y) + pi [y < 0] + 2 pi) mod 2 pi`` wrapped (spec §2.24).
+    """
+    x, y = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64)
+    return np.degrees(np.arctan2(y, x) if axis == "x" else np.arctan2(x, y))
+
+
+def elevation_deg(points: np.ndarray) -> np.ndarray:
+    """(N,) elevation ``asin(z / |xyz|)`` in degrees (0 for points at the origin)."""
+    xyz = points[:, :3].astype(np.float64)
+    r = np.linalg.norm(xyz, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.degrees(np.arcsin(np.where(r > 0, xyz[:, 2] / np.where(r > 0, r, 1.0), 0.0)))
+
+
+def with_points(frame: Frame, points: np.ndarray) -> Frame:
+    """``frame`` with its points replaced by ``points`` as contiguous (N, C) float32."""
+    return frame.replace(points=np.ascontiguousarray(points, dtype=np.float32).reshape(-1, frame.points.shape[1]))
+
+
+def noise_width(points: np.ndarray) -> int:
+    """How many leading channels the point noise touches (``NOISE_CHANNELS`` or fewer)."""
+    return min(points.shape[1], NOISE_CHANNELS)
+
+
+def add_noise(points: np.ndarray, rows: np.ndarray | slice, noise: np.ndarray) -> np.ndarray:
+    """A copy of ``points`` (N, C) with ``noise`` (len(rows), k) added to the first k channels of ``rows``."""
+    out = points.astype(np.float32, copy=True)
+    out[rows, : noise.shape[1]] += noise.astype(np.float32)
+    return out
+
+
+def jitter(frame: Frame, rows: np.ndarray | slice, noise_fn, scale: float, rng: np.random.Generator) -> Frame:
+    """``frame`` whose points ``rows`` get ``noise_fn(rng, n_rows, k, scale)`` added to their first k
+    (``noise_width``) channels; ``noise_fn`` is one of the three noise laws below."""
+    points = frame.points
+    n_rows = len(points) if isinstance(rows, slice) else len(rows)
+    return with_points(frame, add_noise(points, rows, noise_fn(rng, n_rows, noise_width(points), scale)))
+
+
+def gaussian_noise(rng: np.random.Generator, n: int, k: int, sigma: float) -> np.ndarray:
+    """(n, k) N(0, sigma^2) (spec §2.8)."""
+    return rng.normal(0.0, sigma, size=(n, k))
+
+
+def uniform_noise(rng: np.random.Generator, n: int, k: int, half_width: float) -> np.ndarray:
+    """(n, k) U(-c, c) (spec §2.9)."""
+    return rng.uniform(-half_width, half_width, size=(n, k))
+
+
+def impulse_noise(rng: np.random.Generator, n: int, k: int, magnitude: float = 0.1) -> np.ndarray:
+    """(n, k) ``magnitude * (+-1)``, an independent sign per entry (spec §2.10)."""
+    return magnitude * rng.choice(np.array([-1.0, 1.0]), size=(n, k))
+
+
+def random_rows(rng: np.random.Generator, n: int, k: int) -> np.ndarray:
+    """``k`` distinct random row indices out of ``n``, sorted (the reference's ``choice(replace=False)``)."""
+    return np.sort(rng.choice(n, size=min(k, n), replace=False))
+
+
+def drop_random(points: np.ndarray, n_drop: int, rng: np.random.Generator) -> np.ndarray:
+    """``points`` without ``n_drop`` uniformly random rows, survivors in their original order."""
+    keep = np.ones(len(points), dtype=bool)
+    keep[random_rows(rng, len(points), n_drop)] = False
+    return points[keep]
+
+
+def in_box_index(points: np.ndarray, boxes) -> np.ndarray:
+    """(N,) int: the index of the first box containing each point, -1 outside every box.
+
+    One vectorized ``points_in_boxes`` call over all boxes; a point in several overlapping boxes
+    is assigned to the first (the reference processes boxes one after the other and would
+    corrupt such a point twice).
+    """
+    if boxes is None or len(boxes) == 0 or len(points) == 0:
+        return np.full(len(points), -1, dtype=np.int64)
+    mask = points_in_boxes(points[:, :3], boxes)
+    return np.where(mask.any(axis=1), mask.argmax(axis=1), -1)
+
+
+def _kitti_c_table(values) -> dict[int, float]:
+    """Severity 1..5 -> value."""
+    return {s: v for s, v in enumerate(values, start=1)}
+
+
+# ----- KITTI-C global LiDAR corruptions (spec §2.5-2.10) -----------------------------------------
+
+DENSITY = _kitti_c_table([0.2, 0.4, 0.6, 0.8, 1.0])
+
+
+@register(
+    "density",
+    modality="lidar",
+    suites=("kitti-c", "nuscenes-c"),
+    severities={s: {"fraction_of_30pct": f} for s, f in DENSITY.items()},
+    reference=f"{_KITTI_C}::density_dec_global (spec §2.5)",
+)
+def density(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Density decrease: remove ``int(f * int(0.3 N))`` uniformly random points (6-30 %)."""
+    n = len(frame.points)
+    return with_points(frame, drop_random(frame.points, int(DENSITY[severity] * int(0.3 * n)), rng))
+
+
+CUTOUT = _kitti_c_table([2, 3, 5, 7, 10])
+
+
+@register(
+    "cutout",
+    modality="lidar",
+    suites=("kitti-c", "nuscenes-c"),
+    severities={s: {"clusters": k, "cluster_fraction": 0.02} for s, k in CUTOUT.items()},
+    reference=f"{_KITTI_C}::cutout_local (spec §2.6)",
+)
+def cutout(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Cutout: K times, pick a random surviving point and delete its ``int(0.02 N)`` nearest points.
+
+    ``m = int(0.02 N)`` uses the original N (as the reference). **Deviation:** distances use x, y, z
+    only; the reference also includes the intensity (and for nuScenes the ring id), which makes the
+    "cluster" depend on reflectance rather than space (spec §2.6 BFR note).
+    """
+    points = frame.points
+    m = int(0.02 * len(points))
+    alive = np.ones(len(points), dtype=bool)
+    xyz = points[:, :3].astype(np.float64)
+    for _ in range(CUTOUT[severity]):
+        alive_idx = np.flatnonzero(alive)
+        if m == 0 or len(alive_idx) == 0:
+            break
+        centre = xyz[alive_idx[rng.integers(len(alive_idx))]]
+        dist = np.sum((xyz[alive_idx] - centre) ** 2, axis=1)
+        k = min(m, len(alive_idx))
+        alive[alive_idx[np.argpartition(dist, k - 1)[:k]]] = False
+    return with_points(frame, points[alive])
+
+
+CROSSTALK = _kitti_c_table([0.004, 0.008, 0.012, 0.016, 0.020])
+
+
+@register(
+    "crosstalk",
+    modality="lidar",
+    suites=("kitti-c", "nuscenes-c"),
+    severities={s: {"fraction": r, "sigma": 3.0} for s, r in CROSSTALK.items()},
+    reference=f"{_KITTI_C}::lidar_crosstalk_noise (spec §2.7)",
+)
+def crosstalk(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """LiDAR crosstalk: ``int(r N)`` random points get N(0, 3^2) on x, y, z and intensity."""
+    rows = random_rows(rng, len(frame.points), int(CROSSTALK[severity] * len(frame.points)))
+    return jitter(frame, rows, gaussian_noise, 3.0, rng)
+
+
+NOISE_SCALE = _kitti_c_table([0.02, 0.04, 0.06, 0.08, 0.10])
+
+
+@register(
+    "gaussian_l",
+    modality="lidar",
+    suites=("kitti-c", "nuscenes-c"),
+    severities={s: {"sigma": v} for s, v in NOISE_SCALE.items()},
+    reference=f"{_KITTI_C}::gaussian_noise (spec §2.8)",
+)
+def gaussian_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Gaussian (L): N(0, sigma^2) on x, y, z and intensity of every point."""
+    return jitter(frame, slice(None), gaussian_noise, NOISE_SCALE[severity], rng)
+
+
+@register(
+    "uniform_l",
+    modality="lidar",
+    suites=("kitti-c", "nuscenes-c"),
+    severities={s: {"half_width": v} for s, v in NOISE_SCALE.items()},
+    reference=f"{_KITTI_C}::uniform_noise (spec §2.9)",
+)
+def uniform_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Uniform (L): U(-c, c) on x, y, z and intensity of every point."""
+    return jitter(frame, slice(None), uniform_noise, NOISE_SCALE[severity], rng)
+
+
+IMPULSE_DIVISOR = _kitti_c_table([30, 25, 20, 15, 10])
+
+
+@register(
+    "impulse_l",
+    modality="lidar",
+    suites=("kitti-c", "nuscenes-c"),
+    severities={s: {"count": f"N//{d}", "magnitude": 0.1} for s, d in IMPULSE_DIVISOR.items()},
+    reference=f"{_KITTI_C}::impulse_noise (spec §2.10)",
+)
+def impulse_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Impulse (L): ``N // d`` random points get +-0.1 (independent sign) on x, y, z and intensity."""
+    rows = random_rows(rng, len(frame.points), len(frame.points) // IMPULSE_DIVISOR[severity])
+    return jitter(frame, rows, impulse_noise, 0.1, rng)
+
+
+# ----- azimuth windows: nuScenes-C FOV lost (spec §2.24), nuScenes-R limited FOV (spec §3.1) ------
+
+
+def keep_azimuth(frame: Frame, lo: float, hi: float) -> Frame:
+    """Keep the points whose azimuth from the forward axis lies in ``[lo, hi]`` degrees (inclusive)."""
+    phi = azimuth_deg(frame.points, forward_axis(frame))
+    return with_points(frame, frame.points[(phi >= lo) & (phi <= hi)])
+
+
+FOV_LOST = _kitti_c_table([105, 90, 75, 60, 45])
+
+
+@register(
+    "fov_lost",
+    modality="lidar",
+    suites=("nuscenes-c",),
+    severities={s: {"azimuth_deg": (-a, a)} for s, a in FOV_LOST.items()},
+    reference=f"{_KITTI_C}::fov_filter (spec §2.24)",
+)
+def fov_lost(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """FOV lost: keep the azimuth window [-a, a] around the forward axis, a = 105 ... 45 deg.
+
+    **Deviation:** the reference measures the angle from +y (nuScenes forward); here it is measured
+    from ``meta["forward_axis"]`` so that KITTI (x forward) keeps its front sector too.
+    """
+    return keep_azimuth(frame, -FOV_LOST[severity], FOV_LOST[severity])
+
+
+@register(
+    "limited_fov",
+    modality="lidar",
+    suites=("nuscenes-r",),
+    severities={1: {"azimuth_deg": (-60, 60)}},
+    reference="Yu et al. lidar-camera-robust-benchmark, LoadPointsFromMultiSweeps point_cloud_angle_range "
+    "(spec §3.1); MetaBEV Table 2 'Limited Field'",
+)
+def limited_fov(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Limited LiDAR FOV: keep azimuths in [-60, 60] deg (inclusive) around the forward axis."""
+    return keep_azimuth(frame, -60.0, 60.0)
+
+
+# ----- motion compensation (spec §2.24) ------------------------------------------------------------
+
+MOTION_COMP = {s: {"sigma_t": ct, "sigma_r": cr} for s, (ct, cr) in enumerate(
+    [(0.02, 0.002), (0.04, 0.004), (0.06, 0.006), (0.08, 0.008), (0.10, 0.010)], start=1)}
+
+#: Time slices of one sweep (reference ``lidar_split.num_step``).
+MOTION_SLICES = 100
+
+
+@register(
+    "motion_compensation",
+    modality="lidar",
+    suites=("nuscenes-c",),
+    severities=MOTION_COMP,
+    reference=f"{_KITTI_C}::fulltrajectory_noise + utils/lidar_split.py (spec §2.24)",
+)
+def motion_compensation(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Motion compensation error: the sweep is split into 100 azimuth (= time) slices and each slice's
+    compensation pose gets N(0, cr^2) on its 9 rotation entries and N(0, ct^2) on its translation.
+
+    Slices are equal azimuth intervals between the cloud's min and max azimuth, as in the reference
+    ``lidar_split``. Slice t's points become ``(I + E_t) p + d_t``. **Deviation:** the reference first
+    undoes the ego motion interpolated between two poses (G_t) and then re-applies the noisy pose
+    (G_t + E_t); the result differs from ours by ``E_t (G_t^-1 - I) p``, i.e. noise (<= 0.01) times the
+    ego motion within one sweep (~1 m), a few millimetres, so no ego poses are needed. Unlike the
+    reference (which returns only x, y, z, reordered by slice), intensity and extra channels are kept
+    and the point order is preserved.
+    """
+    points = frame.points
+    if len(points) == 0:
+        return with_points(frame, points)
+    params = MOTION_COMP[severity]
+    phi = azimuth_deg(points, forward_axis(frame))
+    lo, hi = phi.min(), phi.max()
+    width = max(hi - lo, 1e-9) / MOTION_SLICES
+    slice_of = np.clip(np.floor((phi - lo) / width), 0, MOTION_SLICES - 1).astype(np.int64)
+    rot = np.eye(3) + rng.normal(size=(MOTION_SLICES, 3, 3)) * params["sigma_r"]
+    trans = rng.normal(size=(MOTION_SLICES, 3)) * params["sigma_t"]
+    xyz = points[:, :3].astype(np.float64)
+    moved = np.einsum("nij,nj->ni", rot[slice_of], xyz) + trans[slice_of]
+    out = points.copy()
+    out[:, :3] = moved
+    return with_points(frame, out)
+
+
+# ----- beams (spec §3.3) ---------------------------------------------------------------------------
+
+
+def ring_channel(frame: Frame) -> int | None:
+    """The column holding the ring index, or None: ``meta["ring_channel"]`` when given, else column 4
+    when the cloud has >= 5 columns holding integers in [0, 31] (nuScenes LIDAR_TOP)."""
+    if "ring_channel" in frame.meta:
+        return frame.meta["ring_channel"]
+    points = frame.points
+    if points.shape[1] < 5:
+        return None
+    ring = points[:, 4]
+    if len(ring) and (np.any(ring != np.round(ring)) or ring.min() < 0 or ring.max() > 31):
+        return None
+    return 4
+
+
+def estimate_beams(elevation: np.ndarray, num_beams: int, iterations: int = 50) -> tuple[np.ndarray, np.ndarray]:
+    """Beam index per point from elevation alone -> ``(beam (N,) int, centres (B,) deg ascending)``.
+
+    For clouds without a ring channel (KITTI), following the pitch-angle clustering used to label
+    KITTI beams in Wei et al., "LiDAR Distillation" (ECCV 2022): 1-D K-means (Lloyd) on the elevation
+    angles with ``num_beams`` clusters, initialised on the sensor's nominal beam grid
+    (``NOMINAL_FOV_DEG``, uniform between the 0.5 and 99.5 % elevation quantiles for unknown sensors).
+    Because the data are 1-D, each Lloyd step is exact and O(B log N): clusters are contiguous runs
+    of the sorted elevations, their means come from prefix sums. Beam 0 is the lowest (as nuScenes
+    rings). Elevations of points closer than a few metres are distorted by the lasers' offsets from
+    the sensor origin, so their beam labels are less reliable (measured on the nuScenes fixture,
+    against its ring channel: 100 % agreement beyond 10 m).
+    """
+    if len(elevation) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(num_beams)
+    if num_beams in NOMINAL_FOV_DEG:
+        top, bottom = NOMINAL_FOV_DEG[num_beams]
+    else:
+        bottom, top = np.quantile(elevation, [0.005, 0.995])
+    centres = np.linspace(bottom, top, num_beams)
+    ordered = np.sort(elevation)
+    prefix = np.concatenate([[0.0], np.cumsum(ordered)])
+    for _ in range(iterations):
+        bounds = np.concatenate([[0], np.searchsorted(ordered, (centres[1:] + centres[:-1]) / 2), [len(ordered)]])
+        count = np.diff(bounds)
+        total = prefix[bounds[1:]] - prefix[bounds[:-1]]
+        new = np.where(count > 0, total / np.maximum(count, 1), centres)
+        if np.allclose(new, centres, atol=1e-6):
+            break
+        centres = new
+    beam = np.searchsorted((centres[1:] + centres[:-1]) / 2, elevation)
+    return beam.astype(np.int64), centres
+
+
+def keep_beams(frame: Frame, rings32: tuple[int, ...]) -> Frame:
+    """Keep the points of the beams named by HDL-32E ring ids ``rings32`` (0 = lowest).
+
+    With a ring channel (nuScenes) the ids are used directly. Without one, beams are estimated with
+    ``estimate_beams`` (``meta["lidar_beams"]`` clusters, default 64 for KITTI's HDL-64E) and, for
+    each requested ring, the estimated beam whose centre elevation is nearest to that ring's nominal
+    elevation (``HDL32E_ELEVATION_DEG``) is kept, so that the kept beams look where the reference's
+    kept beams look.
+    """
+    points = frame.points
+    ring_col = ring_channel(frame)
+    if ring_col is not None:
+        beam = np.round(points[:, ring_col]).astype(np.int64)
+        chosen = np.asarray(rings32)
+    else:
+        beam, centres = estimate_beams(elevation_deg(points), int(frame.meta.get("lidar_beams", 64)))
+        targets = HDL32E_ELEVATION_DEG[list(rings32)]
+        chosen = np.unique(np.abs(centres[None, :] - targets[:, None]).argmin(axis=1))
+    return with_points(frame, points[np.isin(beam, chosen)])
+
+
+#: BEVFusion ``reduce_LiDAR_beams`` 4-beam ids 7, 9, 11, 13 (counted from the top, spec §3.3) as
+#: HDL-32E ring ids (ring = 31 - id): elevations +1.3, -1.3, -4.0, -6.7 deg.
+BEVFUSION_4_BEAMS = (18, 20, 22, 24)
+
+
+@register(
+    "beam_reduction",
+    modality="lidar",
+    suites=("nuscenes-r",),
+    severities={1: {"beams": 4, "rings": BEVFUSION_4_BEAMS}},
+    reference="mit-han-lab/bevfusion loading_utils.py::reduce_LiDAR_beams, used by MetaBEV (spec §3.3)",
+)
+def beam_reduction(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Beam reduction to 4 beams: BEVFusion's beam ids 7, 9, 11, 13 (= HDL-32E rings 24, 22, 20, 18).
+
+    **Deviation:** the reference bins elevation into fixed 32-beam intervals; here the ring channel is
+    used when present (exact on nuScenes, spec §3.3 recommendation) and beams are estimated by
+    elevation clustering otherwise (``keep_beams``), so that a 64-beam KITTI cloud also keeps 4 beams.
+    """
+    return keep_beams(frame, BEVFUSION_4_BEAMS)
+
+
+@register(
+    "lidar_drop",
+    modality="lidar",
+    suites=("nuscenes-r",),
+    severities={1: {"points": 0}},
+    reference="MetaBEV 'LiDAR missing' extreme sensor failure (spec §3.4; exact implementation unpublished)",
+)
+def lidar_drop(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """LiDAR drop: the point cloud becomes empty, (0, C). Hosts must accept an empty cloud."""
+    return with_points(frame, frame.points[:0])
+
+
+@register(
+    "object_failure",
+    modality="lidar",
+    suites=("nuscenes-r",),
+    severities={1: {"rate": 0.5}},
+    reference="Yu et al. lidar-camera-robust-benchmark Randomdropforeground (spec §3.2); MetaBEV 'Missing Objects'",
+)
+def object_failure(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Object failure: with probability 0.5 per frame, delete every point inside every GT box.
+
+    The Bernoulli draw comes from the frame's generator (the reference precomputes it with seed 0
+    over the nuScenes sample order). Boxes are kept (they are still the ground truth).
+    """
+    hit = rng.random() < 0.5
+    if not hit or frame.boxes is None or len(frame.boxes) == 0:
+        return frame.replace(points=frame.points.copy())
+    return with_points(frame, frame.points[in_box_index(frame.points, frame.boxes) < 0])
