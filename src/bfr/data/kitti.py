@@ -143,13 +143,14 @@ def format_label(annos: Mapping[str, np.ndarray], *, result: bool = False, decim
         decimals = RESULT_DECIMALS if result else LABEL_DECIMALS
     names = np.asarray(annos["name"])
     n = len(names)
-    truncated = np.asarray(annos.get("truncated", np.full(n, -1.0)), dtype=np.float64)
+    truncated = [_fmt(v, decimals, name == "DontCare") for v, name in zip(annos["truncated"], names)] \
+        if "truncated" in annos else ["-1"] * n
     occluded = np.asarray(annos.get("occluded", np.full(n, -1)))
     dims_hwl = np.asarray(annos["dimensions"], dtype=np.float64).reshape(-1, 3)[:, [1, 2, 0]]
     lines = []
     for i, name in enumerate(names):
         dc = name == "DontCare"
-        fields = [str(name), _fmt(truncated[i], decimals, dc), str(int(occluded[i])),
+        fields = [str(name), truncated[i], str(int(occluded[i])),
                   _fmt(annos["alpha"][i], decimals, dc)]
         fields += [f"{v:.{decimals}f}" for v in np.asarray(annos["bbox"][i], dtype=np.float64)]
         fields += [_fmt(v, decimals, dc) for v in dims_hwl[i]]
