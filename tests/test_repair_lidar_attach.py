@@ -1,0 +1,104 @@
+"""BFR-L attached to a frozen host through ``bfr.attach`` (issue 4): exact identity alone and with
+BFR-C, live boundaries, training gradients confined to the repair, save / load."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+import bfr
+from bfr.host.toy import ToyFusionHost, toy_batch
+from bfr.repair.losses import lidar_losses
+
+POINTS = ":input[0]['points']"
+DENSE = bfr.LidarRepairConfig(
+    "pts_bbox_head.transformer:input[0]", 32, points=POINTS, candidate_hidden=8,
+    grid={"range": [0.0, -20.0, 40.0, 20.0], "cell": [1.25, 1.25]},  # the toy host's 32 x 32 BEV
+    range_image={"beams": 8, "azimuth_bins": 64, "fov_deg": [-25.0, 5.0]})
+SPARSE = bfr.LidarRepairConfig("backbone_3d.conv3[0]", 32, kind="sparse", candidates=["neighbour", "mlp"],
+                               sparse_dims=2)  # pillar indices [batch, y, x]
+CAMERA = bfr.CameraRepairConfig("img_neck", [16, 16, 8], bottleneck=8, groups=4)
+
+VARIANTS = {
+    "dense BFR-L": bfr.RepairConfig(lidar=[DENSE]),
+    "sparse BFR-L": bfr.RepairConfig(lidar=[SPARSE]),
+    "sparse + dense BFR-L": bfr.RepairConfig(lidar=[SPARSE, DENSE]),
+    "BFR-CL (dense)": bfr.RepairConfig(camera=CAMERA, lidar=[DENSE]),
+    "BFR-CL (sparse)": bfr.RepairConfig(camera=CAMERA, lidar=[SPARSE]),
+}
+
+
+def trained_looking_host(seed: int = 0) -> ToyFusionHost:
+    """The toy host with non-trivial BatchNorm statistics, in eval mode."""
+    torch.manual_seed(seed)
+    host = ToyFusionHost(width=8, fpn_channels=[16, 16, 8]).train()
+    with torch.no_grad():
+        host(toy_batch(host, seed=7))
+    return host.eval()
+
+
+def scale_lidar_gammas(repaired: bfr.RepairedHost, value: float) -> None:
+    with torch.no_grad():
+        for name, m in repaired.repairs.items():
+            if name.startswith("lidar_"):
+                m.router.gamma.fill_(value)
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_identity_at_init_and_live_boundary(variant):
+    host = trained_looking_host()
+    batch = toy_batch(host)
+    with torch.no_grad():
+        ref = host(batch)
+    repaired = bfr.attach(host, VARIANTS[variant], check_identity=batch)
+    assert repaired.verify_identity(batch).ok
+    repaired.train()  # training mode too (aux terms computed) leaves the output bitwise unchanged
+    out = repaired(batch)
+    assert all(torch.equal(ref[k], out[k]) for k in ref)
+    for name, m in repaired.repairs.items():
+        if name.startswith("lidar_"):
+            assert m.aux and m.rho is not None
+    repaired.eval()
+    scale_lidar_gammas(repaired, 0.5)
+    with torch.no_grad():
+        changed = repaired(batch)
+    assert not torch.equal(changed["heatmap"], ref["heatmap"])
+    with pytest.raises(bfr.IdentityError):
+        repaired.verify_identity(batch)
+
+
+def test_training_step_reaches_repair_only():
+    host = trained_looking_host()
+    batch = toy_batch(host)
+    host_state = {k: v.clone() for k, v in host.state_dict().items()}
+    repaired = bfr.attach(host, bfr.RepairConfig(camera=CAMERA, lidar=[SPARSE, DENSE]))
+    scale_lidar_gammas(repaired, 0.1)  # as after a few steps: the write-back is open
+    repaired.train()
+    loss = repaired.loss(batch)
+    clean = torch.tensor([True, False])
+    for i, cfg in enumerate(repaired.config.lidar):
+        terms = lidar_losses(repaired.repairs[f"lidar_{i}"], cfg, clean)
+        assert set(terms) >= {"lidar_balance", "lidar_layerscale", "lidar_residual"}
+        loss = loss + sum(terms.values())
+    loss.backward()
+    assert all(p.grad is None for p in host.parameters())
+    for i in (0, 1):
+        lidar = repaired.repairs[f"lidar_{i}"]
+        for n, p in lidar.named_parameters():
+            assert p.grad is not None and p.grad.abs().sum() > 0, f"lidar_{i}.{n}"
+    torch.optim.SGD(repaired.trainable_parameters(), lr=0.1).step()
+    assert all(torch.equal(host_state[k], v) for k, v in host.state_dict().items())
+
+
+def test_save_load_round_trip_with_lidar(tmp_path):
+    host = trained_looking_host()
+    batch = toy_batch(host)
+    repaired = bfr.attach(host, bfr.RepairConfig(lidar=[SPARSE, DENSE]))
+    scale_lidar_gammas(repaired, 0.3)
+    with torch.no_grad():
+        ref = repaired(batch)
+    out_dir = repaired.save_repair(tmp_path / "bfr_l")
+    loaded = bfr.load_repair(trained_looking_host(), out_dir)
+    with torch.no_grad():
+        again = loaded(batch)
+    assert all(torch.equal(ref[k], again[k]) for k in ref)
+    assert loaded.config.lidar[1].range_image == DENSE.range_image
