@@ -93,20 +93,25 @@ def _register_image(name: str, severities: Mapping[int, object], reference: str,
     return deco
 
 
-def _filter2d(x: np.ndarray, kernel: np.ndarray, pad_mode: str) -> np.ndarray:
-    """Correlate each channel of float32 ``x`` (H, W, 3) with ``kernel`` (kh, kw), odd sizes, by FFT.
+def _filter_image(image: np.ndarray, kernel: np.ndarray, pad_mode: str) -> np.ndarray:
+    """Correlate each channel of ``image`` (H, W, 3) uint8 with ``kernel`` (kh, kw), odd sizes, by
+    FFT; clip and truncate to uint8.
 
     ``pad_mode`` is a ``numpy.pad`` mode for the border ("reflect" = OpenCV BORDER_REFLECT_101,
     "edge" = replicate).
     """
+    _check_image(image)
     kh, kw = kernel.shape
+    x = image.astype(np.float32)
     padded = np.pad(x, ((kh // 2, kh // 2), (kw // 2, kw // 2), (0, 0)), mode=pad_mode)
     flipped = kernel[::-1, ::-1].astype(np.float32)[:, :, None]
     out = scipy.fft.irfftn(
         scipy.fft.rfftn(padded, s=padded.shape[:2], axes=(0, 1))
         * scipy.fft.rfftn(flipped, s=padded.shape[:2], axes=(0, 1)),
         s=padded.shape[:2], axes=(0, 1))
-    return out[kh - 1:kh - 1 + x.shape[0], kw - 1:kw - 1 + x.shape[1]].astype(np.float32)
+    out = out[kh - 1:kh - 1 + x.shape[0], kw - 1:kw - 1 + x.shape[1]]
+    # drop the FFT round-off (~1e-4 grey levels) so flat regions stay flat under the truncation
+    return np.clip(np.round(out, 2), 0, 255).astype(np.uint8)
 
 
 def _gaussian(x: np.ndarray, sigma: float) -> np.ndarray:
@@ -164,7 +169,7 @@ def defocus_blur(image: np.ndarray, params: tuple[float, float], rng=None) -> np
     g = np.exp(-((np.arange(ksize) - (ksize - 1) / 2) ** 2) / (2 * alias_blur ** 2))
     g /= g.sum()
     kernel = ndi.convolve1d(ndi.convolve1d(disk, g, axis=0, mode="mirror"), g, axis=1, mode="mirror")
-    return _to_uint8(_filter2d(_unit(image), kernel, "reflect"))
+    return _filter_image(image, kernel, "reflect")
 
 
 def _disjoint_swap_classes(height: int, width: int, max_delta: int):
@@ -177,18 +182,18 @@ def _disjoint_swap_classes(height: int, width: int, max_delta: int):
             yield rows[r0::step], cols[c0::step]
 
 
-def glass_blur(image: np.ndarray, params: tuple[float, int, int], rng: np.random.Generator) -> np.ndarray:
-    """Gaussian blur, local pixel shuffle, Gaussian blur (imagecorruptions ``glass_blur``).
+def local_shuffle(x: np.ndarray, max_delta: int, iterations: int, rng: np.random.Generator) -> np.ndarray:
+    """Swap each pixel of the scan range with a random neighbour, ``iterations`` times; a copy.
 
-    ``params = (sigma, max_delta, iterations)``. Each pixel (h, w) of the scan range swaps with
-    (h+dy, w+dx), dx, dy uniform integers in [-max_delta, max_delta). Deviation: the reference walks
-    the pixels one by one in reverse raster order (a serial loop); here the pixels are split into
+    The scan range is rows max_delta+1 .. H-max_delta and the same for columns (0-based); pixel
+    (h, w) swaps with (h+dy, w+dx), dx, dy uniform integers in [-max_delta, max_delta) (the
+    reference's ``randint`` high end is exclusive). Deviation from imagecorruptions: the reference
+    visits the pixels one by one in reverse raster order (a serial loop); here they are split into
     (2*max_delta+1)^2 lattice classes whose swaps cannot touch each other, and each class swaps at
     once. The result is still a permutation of local pixels with the same displacement law; only
     the visiting order (hence the realization) differs.
     """
-    sigma, max_delta, iterations = params
-    x = (_gaussian(_unit(image), sigma) * np.float32(255.0)).astype(np.uint8)
+    x = x.copy()
     h, w = x.shape[:2]
     for _ in range(iterations):
         for rows, cols in _disjoint_swap_classes(h, w, max_delta):
@@ -197,8 +202,17 @@ def glass_blur(image: np.ndarray, params: tuple[float, int, int], rng: np.random
             hh, ww = np.meshgrid(rows, cols, indexing="ij")
             d = rng.integers(-max_delta, max_delta, size=(2,) + hh.shape)
             h2, w2 = hh + d[0], ww + d[1]
-            a, b = x[hh, ww].copy(), x[h2, w2].copy()
+            a, b = x[hh, ww], x[h2, w2]  # fancy indexing copies
             x[hh, ww], x[h2, w2] = b, a
+    return x
+
+
+def glass_blur(image: np.ndarray, params: tuple[float, int, int], rng: np.random.Generator) -> np.ndarray:
+    """Gaussian blur (cast to uint8), :func:`local_shuffle`, Gaussian blur (imagecorruptions
+    ``glass_blur``); ``params = (sigma, max_delta, iterations)``."""
+    sigma, max_delta, iterations = params
+    x = (_gaussian(_unit(image), sigma) * np.float32(255.0)).astype(np.uint8)
+    x = local_shuffle(x, max_delta, iterations, rng)
     return _to_uint8(_gaussian(x.astype(np.float32) / np.float32(255.0), sigma))
 
 
@@ -225,7 +239,7 @@ def linear_motion_blur(image: np.ndarray, params: tuple[int, float], rng: np.ran
     replicated border (imagecorruptions ``motion_blur``)."""
     radius, sigma = params
     angle = rng.uniform(-45.0, 45.0)
-    return _to_uint8(_filter2d(_unit(image), _line_kernel(radius, sigma, angle), "edge"))
+    return _filter_image(image, _line_kernel(radius, sigma, angle), "edge")
 
 
 def _zoom_layers(x: torch.Tensor, factors: np.ndarray) -> torch.Tensor:
