@@ -42,11 +42,15 @@ class ToyFPN(nn.Module):
 
 
 class ToyImageBackbone(nn.Module):
-    def __init__(self, width: int, levels: int) -> None:
+    """A plain strided conv stack: ``levels`` stages of ``depth`` conv-BN-ReLU blocks, channels doubling."""
+
+    def __init__(self, width: int, levels: int, depth: int = 1) -> None:
         super().__init__()
         chans = [width * 2**i for i in range(levels)]
         self.stem = conv_bn(3, width, 2)
-        self.stages = nn.ModuleList(conv_bn(c_in, c_out, 2) for c_in, c_out in zip([width] + chans[:-1], chans))
+        self.stages = nn.ModuleList(
+            nn.Sequential(conv_bn(c_in, c_out, 2), *(conv_bn(c_out, c_out) for _ in range(depth - 1)))
+            for c_in, c_out in zip([width] + chans[:-1], chans))
         self.channels = chans
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
@@ -117,6 +121,7 @@ class ToyFusionHost(nn.Module):
     Args:
         width: base image width (channels of the finest backbone stage).
         levels: number of FPN levels returned by ``img_neck``.
+        depth: conv blocks per image backbone stage.
         fpn_channels: channels per FPN level (levels may differ); default all ``2 * width``.
         bev: (H, W) cells of the BEV grid; ``bev_range`` the (x0, y0, x1, y1) metres it covers.
     """
@@ -125,6 +130,7 @@ class ToyFusionHost(nn.Module):
         self,
         width: int = 8,
         levels: int = 3,
+        depth: int = 1,
         fpn_channels: list[int] | None = None,
         point_channels: int = 32,
         bev: tuple[int, int] = (32, 32),
@@ -133,7 +139,7 @@ class ToyFusionHost(nn.Module):
         super().__init__()
         fpn_channels = fpn_channels or [2 * width] * levels
         self.bev, self.bev_range = bev, bev_range
-        self.img_backbone = ToyImageBackbone(width, levels)
+        self.img_backbone = ToyImageBackbone(width, levels, depth)
         self.img_neck = ToyFPN(self.img_backbone.channels, fpn_channels)
         self.backbone_3d = Backbone3D(width, point_channels)
         in_point = 4 + sum(fpn_channels) + width
