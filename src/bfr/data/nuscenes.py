@@ -1,0 +1,231 @@
+"""nuScenes samples as ``Frame`` objects: from an mmdet3d-style info record (the shared fixture's
+``sample_info.json``) or from the official table layout through ``nuscenes-devkit``.
+
+Conventions (nuScenes devkit ``nuscenes.py`` / ``utils/data_classes.py``; mmdet3d v1.1 info files):
+LIDAR_TOP points are float32 (x, y, z, intensity 0-255, ring index) with x right, **y forward**, z up;
+boxes are ``Boxes3D`` in the LiDAR frame with geometric-centre z, ``l`` along the heading (devkit
+``size`` is w, l, h), yaw from the box rotation expressed in the LiDAR frame. The camera chain is
+mmdet3d's: ``lidar2cam = inv(cam2ego) · inv(ego2global@cam) · ego2global@lidar · lidar2ego``.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from bfr.data.boxes import Boxes3D
+from bfr.data.calib import NuScenesCalib, NuScenesCameraCalib
+from bfr.data.errors import DataFormatError
+from bfr.data.frame import Frame
+from bfr.data.kitti import read_image, read_points
+
+log = logging.getLogger(__name__)
+
+#: The six cameras in nuScenes / mmdet3d order.
+CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT")
+#: The ten detection classes (evaluation.md §5.1), in mmdet3d's label order.
+DETECTION_CLASSES = ("car", "truck", "trailer", "bus", "construction_vehicle", "bicycle", "motorcycle",
+                     "pedestrian", "traffic_cone", "barrier")
+#: nuScenes category -> detection class (devkit ``eval/detection/utils.category_to_detection_name``);
+#: other categories are not detection targets.
+CATEGORY_TO_DETECTION = {
+    "movable_object.barrier": "barrier", "vehicle.bicycle": "bicycle", "vehicle.bus.bendy": "bus",
+    "vehicle.bus.rigid": "bus", "vehicle.car": "car", "vehicle.construction": "construction_vehicle",
+    "vehicle.motorcycle": "motorcycle", "human.pedestrian.adult": "pedestrian",
+    "human.pedestrian.child": "pedestrian", "human.pedestrian.construction_worker": "pedestrian",
+    "human.pedestrian.police_officer": "pedestrian", "movable_object.trafficcone": "traffic_cone",
+    "vehicle.trailer": "trailer", "vehicle.truck": "truck",
+}
+#: Class name given to boxes whose category is not a detection class (mmdet3d label -1).
+IGNORE = "ignore"
+
+
+def _field(record: Mapping[str, Any], key: str, path: Path, where: str) -> Any:
+    if key not in record:
+        raise DataFormatError(path, f"missing field {where}{key!r}")
+    return record[key]
+
+
+def _labels(names: Any, bbox_label: Any, velocity: Any, num_lidar: Any, num_radar: Any, valid: Any) -> dict:
+    """The per-box label arrays of a nuScenes frame (M rows each)."""
+    return {
+        "name": np.array(names, dtype="<U32"),
+        "bbox_label": np.array(bbox_label, dtype=np.int64),
+        "velocity": np.array(velocity, dtype=np.float64).reshape(-1, 2),
+        "num_lidar_pts": np.array(num_lidar, dtype=np.int64),
+        "num_radar_pts": np.array(num_radar, dtype=np.int64),
+        "valid": np.array(valid, dtype=bool),
+    }
+
+
+def read_sample_info(
+    path: str | os.PathLike, data_root: str | os.PathLike | None = None, *, load_images: bool = True,
+    nonfinite: str = "raise",
+) -> Frame:
+    """Read an mmdet3d v1.1-style info JSON (``{"metainfo": ..., "sample": {...}}``, the layout of the
+    shared fixture) into a ``Frame``: points (N, 5), the six camera images, ``NuScenesCalib``, the
+    annotated boxes, ``labels`` (``name``, ``bbox_label``, ``velocity`` (M, 2) LiDAR frame,
+    ``num_lidar_pts``, ``num_radar_pts``, ``valid``) and ``meta`` (``forward_axis="y"``, token,
+    timestamps, ``cam_instances``). Files are looked up under ``data_root/samples/<sensor>/``
+    (``data_root`` defaults to the JSON's folder)."""
+    path = Path(path)
+    root = Path(data_root) if data_root is not None else path.parent
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise DataFormatError(path, f"not valid JSON: {exc.msg}", exc.lineno) from None
+    sample = _field(info, "sample", path, "")
+    categories = _field(_field(info, "metainfo", path, ""), "categories", path, "metainfo.")
+    label_names = {int(v): k for k, v in categories.items()}
+    lidar = _field(sample, "lidar_points", path, "sample.")
+    num_features = int(lidar.get("num_pts_feats", 5))
+    points = read_points(root / "samples" / "LIDAR_TOP" / _field(lidar, "lidar_path", path, "sample.lidar_points."),
+                         num_features, nonfinite=nonfinite)
+    images, cameras, image_meta = {}, {}, {}
+    for cam, record in _field(sample, "images", path, "sample.").items():
+        where = f"sample.images.{cam}."
+        cameras[cam] = NuScenesCameraCalib(
+            cam2img=_field(record, "cam2img", path, where), lidar2cam=_field(record, "lidar2cam", path, where),
+            cam2ego=_field(record, "cam2ego", path, where))
+        image_path = root / "samples" / cam / _field(record, "img_path", path, where)
+        if load_images:
+            images[cam] = read_image(image_path)
+        image_meta[cam] = {"path": image_path, "timestamp": record.get("timestamp"),
+                           "sample_data_token": record.get("sample_data_token")}
+    calib = NuScenesCalib(lidar2ego=_field(lidar, "lidar2ego", path, "sample.lidar_points."),
+                          ego2global=_field(sample, "ego2global", path, "sample."), cameras=cameras)
+    instances = _field(sample, "instances", path, "sample.")
+    for i, inst in enumerate(instances):
+        for key in ("bbox_3d", "bbox_label"):
+            _field(inst, key, path, f"sample.instances[{i}].")
+    bbox_label = [int(inst["bbox_label"]) for inst in instances]
+    labels = _labels(
+        names=[label_names.get(lab, IGNORE) for lab in bbox_label], bbox_label=bbox_label,
+        velocity=[inst.get("velocity", [np.nan, np.nan])[:2] for inst in instances],
+        num_lidar=[inst.get("num_lidar_pts", -1) for inst in instances],
+        num_radar=[inst.get("num_radar_pts", -1) for inst in instances],
+        valid=[bool(inst.get("bbox_3d_isvalid", True)) for inst in instances],
+    )
+    meta = {
+        "dataset": "nuscenes", "forward_axis": "y", "token": sample.get("token"),
+        "timestamp": sample.get("timestamp"), "version": info["metainfo"].get("version"),
+        "cameras": image_meta, "cam_instances": sample.get("cam_instances", {}),
+        "image_shape": {cam: img.shape[:2] for cam, img in images.items()},
+    }
+    boxes = Boxes3D(np.array([inst["bbox_3d"][:7] for inst in instances], dtype=np.float64).reshape(-1, 7))
+    return Frame(frame_id=str(sample.get("token", path.stem)), points=points, images=images, calib=calib,
+                 boxes=boxes, labels=labels, meta=meta)
+
+
+# ----- official table layout (nuscenes-devkit) ----------------------------------------------------
+def quaternion_to_matrix(quaternion: Any) -> np.ndarray:
+    """(3, 3) rotation of a unit quaternion given as nuScenes stores it: (w, x, y, z)."""
+    w, x, y, z = np.asarray(quaternion, dtype=np.float64) / np.linalg.norm(quaternion)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def pose_matrix(record: Mapping[str, Any]) -> np.ndarray:
+    """(4, 4) transform of a ``calibrated_sensor`` or ``ego_pose`` record (``rotation`` w, x, y, z and
+    ``translation``): sensor -> ego, or ego -> global."""
+    matrix = np.eye(4)
+    matrix[:3, :3] = quaternion_to_matrix(record["rotation"])
+    matrix[:3, 3] = record["translation"]
+    return matrix
+
+
+def load_nuscenes_sample(nusc: Any, sample_token: str, *, load_images: bool = True, nonfinite: str = "raise") -> Frame:
+    """Read one sample of the official table layout into a ``Frame`` (same fields as
+    ``read_sample_info``). ``nusc`` is a ``nuscenes.nuscenes.NuScenes`` (only its ``get``,
+    ``get_sample_data_path`` and ``box_velocity`` are used). Boxes: every ``sample_annotation`` of
+    the sample, moved from the global frame into the LiDAR frame; class names via
+    ``CATEGORY_TO_DETECTION`` (``IGNORE`` for other categories)."""
+    sample = nusc.get("sample", sample_token)
+    lidar_sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+    lidar2ego = pose_matrix(nusc.get("calibrated_sensor", lidar_sd["calibrated_sensor_token"]))
+    ego2global = pose_matrix(nusc.get("ego_pose", lidar_sd["ego_pose_token"]))
+    lidar2global = ego2global @ lidar2ego
+    points = read_points(nusc.get_sample_data_path(lidar_sd["token"]), 5, nonfinite=nonfinite)
+    images, cameras, image_meta = {}, {}, {}
+    for cam in CAMERAS:
+        if cam not in sample["data"]:
+            continue
+        sd = nusc.get("sample_data", sample["data"][cam])
+        sensor = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        cam2ego = pose_matrix(sensor)
+        cam_ego2global = pose_matrix(nusc.get("ego_pose", sd["ego_pose_token"]))
+        lidar2cam = np.linalg.inv(cam2ego) @ np.linalg.inv(cam_ego2global) @ lidar2global
+        cameras[cam] = NuScenesCameraCalib(cam2img=sensor["camera_intrinsic"], lidar2cam=lidar2cam, cam2ego=cam2ego)
+        image_path = Path(nusc.get_sample_data_path(sd["token"]))
+        if load_images:
+            images[cam] = read_image(image_path)
+        image_meta[cam] = {"path": image_path, "timestamp": sd["timestamp"] / 1e6, "sample_data_token": sd["token"]}
+    global2lidar = np.linalg.inv(lidar2global)
+    rows, names, velocity, num_lidar, num_radar = [], [], [], [], []
+    for ann_token in sample["anns"]:
+        ann = nusc.get("sample_annotation", ann_token)
+        category = nusc.get("category", nusc.get("instance", ann["instance_token"])["category_token"])["name"]
+        rotation = global2lidar[:3, :3] @ quaternion_to_matrix(ann["rotation"])
+        center = global2lidar[:3, :3] @ np.asarray(ann["translation"]) + global2lidar[:3, 3]
+        width, length, height = ann["size"]
+        rows.append([*center, length, width, height, np.arctan2(rotation[1, 0], rotation[0, 0])])
+        names.append(CATEGORY_TO_DETECTION.get(category, IGNORE))
+        velocity.append((global2lidar[:3, :3] @ np.asarray(nusc.box_velocity(ann_token), dtype=np.float64))[:2])
+        num_lidar.append(ann["num_lidar_pts"])
+        num_radar.append(ann["num_radar_pts"])
+    class_index = {name: i for i, name in enumerate(DETECTION_CLASSES)}
+    labels = _labels(names, [class_index.get(n, -1) for n in names], velocity, num_lidar, num_radar,
+                     valid=np.add(num_lidar, num_radar, dtype=np.int64) > 0)
+    meta = {
+        "dataset": "nuscenes", "forward_axis": "y", "token": sample_token, "timestamp": sample["timestamp"] / 1e6,
+        "cameras": image_meta, "image_shape": {cam: img.shape[:2] for cam, img in images.items()},
+    }
+    calib = NuScenesCalib(lidar2ego=lidar2ego, ego2global=ego2global, cameras=cameras)
+    return Frame(frame_id=sample_token, points=points, images=images, calib=calib,
+                 boxes=Boxes3D(np.array(rows, dtype=np.float64).reshape(-1, 7)), labels=labels, meta=meta)
+
+
+class NuScenesDataset:
+    """Samples of a nuScenes release in the official table layout (``DATAROOT/<version>/*.json``,
+    ``DATAROOT/samples/``) through ``nuscenes-devkit`` (optional extra ``bfr[nuscenes]``).
+
+    ``ds[i]`` or ``ds[sample_token]`` -> ``Frame`` (``load_nuscenes_sample``). ``sample_tokens``
+    restricts and orders the samples (default: the ``sample`` table's order).
+    """
+
+    def __init__(self, dataroot: str | os.PathLike, version: str = "v1.0-mini", *,
+                 sample_tokens: list[str] | None = None, load_images: bool = True, nusc: Any = None):
+        if nusc is None:
+            try:
+                from nuscenes.nuscenes import NuScenes
+            except ImportError as exc:
+                raise ImportError(
+                    "reading the nuScenes table layout needs nuscenes-devkit: pip install 'bfr[nuscenes]' "
+                    "(it pins numpy<2; in a numpy-2 environment use pip install --no-deps nuscenes-devkit "
+                    "plus pyquaternion, opencv-python-headless, shapely, scikit-learn, descartes, cachetools)"
+                ) from exc
+            nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+        self.nusc = nusc
+        self.load_images = load_images
+        self.sample_tokens = list(sample_tokens) if sample_tokens is not None else [s["token"] for s in nusc.sample]
+        self._index = {token: i for i, token in enumerate(self.sample_tokens)}
+        log.info("nuScenes %s %s: %d samples", dataroot, version, len(self.sample_tokens))
+
+    def __len__(self) -> int:
+        return len(self.sample_tokens)
+
+    def __getitem__(self, key: int | str) -> Frame:
+        if isinstance(key, str):
+            if key not in self._index:
+                raise KeyError(f"sample token {key!r} is not in this dataset")
+            token = key
+        else:
+            token = self.sample_tokens[key]
+        return load_nuscenes_sample(self.nusc, token, load_images=self.load_images)
