@@ -3,13 +3,13 @@ fixtures (``../shared/fixtures``) and small synthetic frames with objects of kno
 from __future__ import annotations
 
 import functools
-import json
 from pathlib import Path
 
 import numpy as np
 
-from bfr.data import Boxes3D, Frame, NuScenesCalib, NuScenesCameraCalib
-from bfr.data.kitti import KittiDataset, read_calib, read_image
+from bfr.data import Boxes3D, Frame, points_in_boxes
+from bfr.data.kitti import KittiDataset, read_calib
+from bfr.data.nuscenes import read_sample_info
 
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
 
@@ -34,19 +34,8 @@ def kitti_frame(frame_id: str) -> Frame:
 @functools.lru_cache(maxsize=None)
 def nuscenes_frame() -> Frame:
     """The real nuScenes keyframe: (34688, 5) points with ring ids, 69 boxes, CAM_FRONT only."""
-    root = FIXTURES / "nuscenes"
-    sample = json.loads((root / "sample_info.json").read_text())["sample"]
-    lidar = sample["lidar_points"]
-    points = np.fromfile(root / "samples" / "LIDAR_TOP" / lidar["lidar_path"], dtype=np.float32).reshape(-1, 5)
-    cameras = {
-        name: NuScenesCameraCalib(cam2img=cam["cam2img"], lidar2cam=cam["lidar2cam"], cam2ego=cam["cam2ego"])
-        for name, cam in sample["images"].items()
-    }
-    calib = NuScenesCalib(lidar2ego=lidar["lidar2ego"], ego2global=sample["ego2global"], cameras=cameras)
-    front = read_image(root / "samples" / "CAM_FRONT" / sample["images"]["CAM_FRONT"]["img_path"])
-    boxes = Boxes3D([inst["bbox_3d"] for inst in sample["instances"]])
-    return Frame(frame_id=sample["token"], points=points, images={"CAM_FRONT": front}, calib=calib,
-                 boxes=boxes, meta={"dataset": "nuscenes", "forward_axis": "y"})
+    frame = read_sample_info(FIXTURES / "nuscenes" / "sample_info.json")
+    return frame.replace(images={"CAM_FRONT": frame.images["CAM_FRONT"]})
 
 
 def synthetic_frame(n_background: int = 4000, per_box: int = 300, seed: int = 0, channels: int = 4,
@@ -77,3 +66,9 @@ def same_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(len(b),) bool: row i of ``b`` equals some row of ``a`` byte for byte."""
     view = lambda x: np.ascontiguousarray(x).view(np.dtype((np.void, x.dtype.itemsize * x.shape[1]))).ravel()  # noqa: E731
     return np.isin(view(b), view(a))
+
+
+def first_box(points: np.ndarray, boxes) -> np.ndarray:
+    """(N,) index of the first box containing each point, -1 outside all (for checking the corruptions)."""
+    mask = points_in_boxes(points[:, :3], boxes)
+    return np.where(mask.any(1), mask.argmax(1), -1)

@@ -4,17 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _corrupt_frames import kitti_frame, nuscenes_frame, synthetic_frame
+from _corrupt_frames import first_box, kitti_frame, nuscenes_frame, synthetic_frame
 
 from bfr.corrupt import apply, info, names
 from bfr.data import points_in_boxes
 
 GEOMETRIC = ["shear", "scale", "rotation"]
-
-
-def _first_box(points, boxes):
-    mask = points_in_boxes(points[:, :3], boxes)
-    return np.where(mask.any(1), mask.argmax(1), -1)
 
 
 def _to_box_frame(xyz, box):
@@ -39,7 +34,7 @@ def test_contract(name):
     assert out.images["image_2"].tobytes() == frame.images["image_2"].tobytes()
     assert apply(frame, name, 5, seed=0).points.tobytes() == out.points.tobytes()
     assert apply(frame, name, 5, seed=1).points.tobytes() != out.points.tobytes()
-    first = _first_box(frame.points, frame.boxes)
+    first = first_box(frame.points, frame.boxes)
     moved = np.any(out.points != frame.points, axis=1)
     assert moved[first >= 0].mean() > 0.99 and not moved[first < 0].any()
     assert np.array_equal(out.points[:, 3], frame.points[:, 3])
@@ -53,7 +48,7 @@ def test_contract(name):
 
 def test_rotation_is_a_rigid_turn_about_each_box_centre():
     frame = kitti_frame("000008")
-    first = _first_box(frame.points, frame.boxes)
+    first = first_box(frame.points, frame.boxes)
     for s, c in enumerate((1, 3, 5, 7, 9), start=1):
         out = apply(frame, "rotation", s, seed=s)
         old, new = frame.boxes.tensor.astype(np.float64), out.boxes.tensor.astype(np.float64)
@@ -70,7 +65,7 @@ def test_rotation_is_a_rigid_turn_about_each_box_centre():
 
 def test_scale_stretches_one_box_axis():
     frame = synthetic_frame()
-    first = _first_box(frame.points, frame.boxes)
+    first = first_box(frame.points, frame.boxes)
     for s, c in enumerate((0.04, 0.08, 0.12, 0.16, 0.20), start=1):
         out = apply(frame, "scale", s, seed=s)
         old, new = frame.boxes.tensor.astype(np.float64), out.boxes.tensor.astype(np.float64)
@@ -91,7 +86,7 @@ def test_scale_stretches_one_box_axis():
 
 def test_shear_displacement_grows_and_boxes_stay():
     frame = synthetic_frame(per_box=1000)
-    first = _first_box(frame.points, frame.boxes)
+    first = first_box(frame.points, frame.boxes)
     means = []
     for s in range(1, 6):
         out = apply(frame, "shear", s, seed=0)

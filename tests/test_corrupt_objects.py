@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _corrupt_frames import kitti_frame, nuscenes_frame, same_rows, synthetic_frame
+from _corrupt_frames import first_box, kitti_frame, nuscenes_frame, same_rows, synthetic_frame
 
 from bfr.corrupt import apply, info, names
-from bfr.data import Boxes3D, points_in_boxes
+from bfr.data import Boxes3D
 
 OBJECT_ENTRIES = ["moving_object", "local_density", "local_cutout", "local_gaussian", "local_uniform", "local_impulse"]
 DROP_FRACTION = {"local_density": (0.1, 0.2, 0.3, 0.4, 0.5), "local_cutout": (0.3, 0.4, 0.5, 0.6, 0.7)}
@@ -17,8 +17,7 @@ DROP_FRACTION = {"local_density": (0.1, 0.2, 0.3, 0.4, 0.5), "local_cutout": (0.
 
 def _in_box_counts(points, boxes):
     """(M,) points per box, each point counted for its first box (independent of the code under test)."""
-    mask = points_in_boxes(points[:, :3], boxes)
-    first = np.where(mask.any(1), mask.argmax(1), -1)
+    first = first_box(points, boxes)
     return np.bincount(first[first >= 0], minlength=len(boxes)), first
 
 
