@@ -81,6 +81,17 @@ def info(name: str) -> CorruptionInfo:
         raise KeyError(f"unknown corruption {name!r}; known: {', '.join(_REGISTRY)}") from None
 
 
+def parse_severities(text: str) -> tuple[int, ...]:
+    """``"1-5"`` -> (1, 2, 3, 4, 5); ``"2"`` -> (2,); ``"1,3"`` -> (1, 3) (the CLI's severity syntax)."""
+    try:
+        if "-" in text:
+            lo, hi = (int(x) for x in text.split("-"))
+            return tuple(range(lo, hi + 1))
+        return tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"severities {text!r}: expected a range like 1-5 or a list like 1,3") from None
+
+
 def rng_for(seed: int, frame_id: str, name: str, severity: int, modality: str = "") -> np.random.Generator:
     """One generator per (seed, frame id, corruption, severity, modality), stable across processes."""
     key = f"{seed}|{frame_id}|{name}|{severity}|{modality}".encode()
