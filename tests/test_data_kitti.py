@@ -213,8 +213,11 @@ def test_bad_image(tmp_path):
 def test_imageset_id_without_files(kitti_fixture_root, tmp_path):
     root = tmp_path / "kitti"
     shutil.copytree(kitti_fixture_root, root)
-    (root / "ImageSets" / "val.txt").write_text("000000\n000008\n000042\n")
-    with pytest.raises(DataFormatError, match=r"val\.txt:3: frame id '000042' is listed but .*velodyne/000042\.bin"):
+    (root / "ImageSets" / "val.txt").write_text("000000\n\n000008\n000042\n")
+    with pytest.raises(DataFormatError, match=r"val\.txt:4: frame id '000042' is listed but .*velodyne/000042\.bin"):
+        kitti.KittiDataset(root, "val")
+    (root / "ImageSets" / "val.txt").write_text("000000\n000008\n000000\n")
+    with pytest.raises(DataFormatError, match=r"val\.txt:3: frame id '000000' repeats line 1"):
         kitti.KittiDataset(root, "val")
     with pytest.raises(FileNotFoundError, match=r"ImageSets/train\.txt: no ImageSets file for split 'train'"):
         kitti.KittiDataset(root, "train")

@@ -1,6 +1,7 @@
 """Data layer: frames, calibration, boxes, KITTI / KITTI-C / nuScenes readers and writers."""
 from bfr.data.boxes import Boxes3D, points_in_boxes
 from bfr.data.calib import KittiCalib, NuScenesCalib, NuScenesCameraCalib
+from bfr.data.dataset import FrameDataset, collate_frames
 from bfr.data.errors import DataFormatError
 from bfr.data.frame import Frame
 
@@ -8,8 +9,10 @@ __all__ = [
     "Boxes3D",
     "DataFormatError",
     "Frame",
+    "FrameDataset",
     "KittiCalib",
     "NuScenesCalib",
     "NuScenesCameraCalib",
+    "collate_frames",
     "points_in_boxes",
 ]

@@ -36,6 +36,7 @@ from PIL import Image, UnidentifiedImageError
 from bfr.data._io import atomic_write_bytes, atomic_write_text
 from bfr.data.boxes import Boxes3D
 from bfr.data.calib import KITTI_CALIB_KEYS, KittiCalib
+from bfr.data.dataset import FrameSource
 from bfr.data.errors import DataFormatError
 from bfr.data.frame import Frame
 
@@ -379,20 +380,31 @@ def find_kittic_dir(
 
 
 # ----- dataset ----------------------------------------------------------------------------------
-def read_imageset(path: str | os.PathLike) -> list[str]:
-    """Frame ids of an ``ImageSets/<split>.txt`` file (one per line, blank lines skipped)."""
+def imageset_entries(path: str | os.PathLike) -> list[tuple[int, str]]:
+    """(line number, frame id) of each entry of an ``ImageSets/<split>.txt`` file (one id per line,
+    blank lines skipped; a repeated id is an error)."""
     path = Path(path)
-    ids = []
+    entries: list[tuple[int, str]] = []
+    seen: dict[str, int] = {}
     with open(path, encoding="utf-8") as fh:
         for lineno, text in enumerate(fh, start=1):
             tokens = text.split()
             if len(tokens) > 1:
                 raise DataFormatError(path, f"expected one frame id per line, got {text.strip()!r}", lineno)
-            ids += tokens
-    return ids
+            if tokens:
+                if tokens[0] in seen:
+                    raise DataFormatError(path, f"frame id {tokens[0]!r} repeats line {seen[tokens[0]]}", lineno)
+                seen[tokens[0]] = lineno
+                entries.append((lineno, tokens[0]))
+    return entries
 
 
-class KittiDataset:
+def read_imageset(path: str | os.PathLike) -> list[str]:
+    """Frame ids of an ``ImageSets/<split>.txt`` file, in file order."""
+    return [fid for _, fid in imageset_entries(path)]
+
+
+class KittiDataset(FrameSource):
     """KITTI (or KITTI-C) frames of one split as ``Frame`` objects.
 
     ``ds[i]`` or ``ds["000008"]`` -> ``Frame`` with ``points`` (N, 4) float32, ``images={"image_2": ...}``,
@@ -438,15 +450,15 @@ class KittiDataset:
             for part in self.part_dirs:
                 if (self.corrupted_dir / part).is_dir():
                     self.part_dirs[part] = self.corrupted_dir / part
-        self.frame_ids = read_imageset(self.imageset)
-        self._index = {fid: i for i, fid in enumerate(self.frame_ids)}
-        self._check_files()
+        entries = imageset_entries(self.imageset)
+        super().__init__([fid for _, fid in entries], str(self.imageset))
+        self._check_files(entries)
         log.info("KITTI %s split %r: %d frames%s", self.root, split, len(self.frame_ids),
                  f" ({corruption} severity {severity} from {self.corrupted_dir})" if corruption else "")
 
-    def _check_files(self) -> None:
+    def _check_files(self, entries: list[tuple[int, str]]) -> None:
         """Every listed id has all its files; the error names the ImageSets line."""
-        for lineno, fid in enumerate(self.frame_ids, start=1):
+        for lineno, fid in entries:
             for part, folder in self.part_dirs.items():
                 path = folder / PARTS[part].format(fid)
                 if not path.is_file():
@@ -454,27 +466,17 @@ class KittiDataset:
                         self.imageset, f"frame id {fid!r} is listed but {path} does not exist", lineno
                     )
 
-    def __len__(self) -> int:
-        return len(self.frame_ids)
-
-    def _frame_id(self, key: int | str) -> str:
-        if isinstance(key, str):
-            if key not in self._index:
-                raise KeyError(f"frame id {key!r} is not in {self.imageset}")
-            return key
-        return self.frame_ids[key]
-
     def paths(self, key: int | str) -> dict[str, Path]:
         """Part name -> file of one frame (corrupted parts from the KITTI-C folder)."""
-        fid = self._frame_id(key)
+        fid = self.resolve(key)
         return {part: folder / PARTS[part].format(fid) for part, folder in self.part_dirs.items()}
 
     def gt_annos(self, key: int | str) -> dict[str, np.ndarray]:
         """The frame's full label annos, DontCare rows included (what the KITTI evaluator takes)."""
         return read_label(self.paths(key)["label_2"])
 
-    def __getitem__(self, key: int | str) -> Frame:
-        fid = self._frame_id(key)
+    def load(self, fid: str) -> Frame:
+        """The frame ``fid`` (``ds[i]`` / ``ds[fid]``)."""
         paths = self.paths(fid)
         points = read_points(paths["velodyne"], 4, nonfinite=self.nonfinite)
         calib = read_calib(paths["calib"])
@@ -495,9 +497,6 @@ class KittiDataset:
         }
         return Frame(frame_id=fid, points=points, images=images, calib=calib, boxes=boxes,
                      labels=labels, meta=meta)
-
-    def __iter__(self):
-        return (self[i] for i in range(len(self)))
 
 
 # ----- writer -----------------------------------------------------------------------------------

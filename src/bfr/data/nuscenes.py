@@ -19,6 +19,7 @@ import numpy as np
 
 from bfr.data.boxes import Boxes3D
 from bfr.data.calib import NuScenesCalib, NuScenesCameraCalib
+from bfr.data.dataset import FrameSource
 from bfr.data.errors import DataFormatError
 from bfr.data.frame import Frame
 from bfr.data.kitti import read_image, read_points
@@ -192,12 +193,12 @@ def load_nuscenes_sample(nusc: Any, sample_token: str, *, load_images: bool = Tr
                  boxes=Boxes3D(np.array(rows, dtype=np.float64).reshape(-1, 7)), labels=labels, meta=meta)
 
 
-class NuScenesDataset:
+class NuScenesDataset(FrameSource):
     """Samples of a nuScenes release in the official table layout (``DATAROOT/<version>/*.json``,
     ``DATAROOT/samples/``) through ``nuscenes-devkit`` (optional extra ``bfr[nuscenes]``).
 
-    ``ds[i]`` or ``ds[sample_token]`` -> ``Frame`` (``load_nuscenes_sample``). ``sample_tokens``
-    restricts and orders the samples (default: the ``sample`` table's order).
+    ``ds[i]`` or ``ds[sample_token]`` -> ``Frame`` (``load_nuscenes_sample``); ``frame_ids`` are the
+    sample tokens, ``sample_tokens`` restricts and orders them (default: the ``sample`` table's order).
     """
 
     def __init__(self, dataroot: str | os.PathLike, version: str = "v1.0-mini", *,
@@ -214,18 +215,10 @@ class NuScenesDataset:
             nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
         self.nusc = nusc
         self.load_images = load_images
-        self.sample_tokens = list(sample_tokens) if sample_tokens is not None else [s["token"] for s in nusc.sample]
-        self._index = {token: i for i, token in enumerate(self.sample_tokens)}
-        log.info("nuScenes %s %s: %d samples", dataroot, version, len(self.sample_tokens))
+        tokens = list(sample_tokens) if sample_tokens is not None else [s["token"] for s in nusc.sample]
+        super().__init__(tokens, f"nuScenes {version} at {dataroot}")
+        log.info("nuScenes %s %s: %d samples", dataroot, version, len(self.frame_ids))
 
-    def __len__(self) -> int:
-        return len(self.sample_tokens)
-
-    def __getitem__(self, key: int | str) -> Frame:
-        if isinstance(key, str):
-            if key not in self._index:
-                raise KeyError(f"sample token {key!r} is not in this dataset")
-            token = key
-        else:
-            token = self.sample_tokens[key]
+    def load(self, token: str) -> Frame:
+        """The sample ``token`` (``ds[i]`` / ``ds[token]``)."""
         return load_nuscenes_sample(self.nusc, token, load_images=self.load_images)
