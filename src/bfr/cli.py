@@ -15,6 +15,7 @@ import sys
 COMMAND_MODULES = [
     "bfr.demo",
     "bfr.models.cli",
+    "bfr.sim.cli",
 ]
 
 

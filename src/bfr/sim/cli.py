@@ -1,0 +1,37 @@
+"""``bfr sim``: write the synthetic KITTI-format world (the project's embedded default dataset)."""
+from __future__ import annotations
+
+import argparse
+import logging
+
+log = logging.getLogger(__name__)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sim", help="generate the synthetic KITTI-format dataset",
+        description="Generate a synthetic street world in the exact KITTI object layout "
+        "(training/{velodyne,image_2,calib,label_2}, ImageSets/{train,val,trainval}.txt): an "
+        "HDL-64E-like ray-cast LiDAR scan and a 1242x375 image_2 render of the same scene per frame, "
+        "with KITTI labels. Frame k depends only on (seed, k); finished frames are skipped, so an "
+        "interrupted run resumes where it stopped.",
+    )
+    p.add_argument("--out", required=True, help="dataset root to write (created if missing)")
+    p.add_argument("--train", type=int, required=True, help="number of training frames (ids 0 .. N-1)")
+    p.add_argument("--val", type=int, required=True, help="number of validation frames (the next M ids)")
+    p.add_argument("--seed", type=int, default=0, help="world seed; same seed, same files (default: 0)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="parallel worker processes (default: 1; each frame is independent)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from bfr.sim.generate import write_dataset  # heavy imports (embreex, trimesh) only when used
+
+    if args.train < 0 or args.val < 0 or args.workers < 1:
+        raise SystemExit("bfr sim: --train and --val must be >= 0 and --workers >= 1")
+    stats = write_dataset(args.out, args.train, args.val, seed=args.seed, workers=args.workers,
+                          progress=not args.no_progress)
+    log.info("bfr sim: %d frames generated, %d already present, in %s", stats["generated"], stats["skipped"], args.out)
+    return 0

@@ -1,0 +1,111 @@
+"""One synthetic frame from ``(seed, k)`` and a whole KITTI-layout dataset on disk.
+
+Frame ``k`` of seed ``S`` depends only on ``numpy.random.default_rng([S, k])``: the scene, the
+LiDAR noise and the camera noise draw from independent child generators spawned from it, so a
+frame is identical whichever worker makes it and in whatever order. Frames are written with the
+data layer's atomic writers (``bfr.data.kitti.write_frame``: velodyne, image_2, calib, then
+label_2); a frame whose ``label_2`` file exists is complete and is skipped on resume.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import multiprocessing
+import os
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from bfr.data.frame import Frame
+from bfr.data.kitti import write_frame, write_imagesets
+from bfr.sim import camera, labels, lidar
+from bfr.sim.scene import Scene, build_scene
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class SimFrame:
+    """A generated frame plus what only the simulator knows: the ``scene``, the render's
+    ``instance`` mask (H, W) int32, each LiDAR point's ``point_instance`` (N,) and the per-object
+    ``views`` (``labels.ObjectView``) the labels were made from."""
+
+    frame: Frame
+    scene: Scene
+    instance: np.ndarray
+    point_instance: np.ndarray
+    views: list[labels.ObjectView]
+
+
+def frame_id(k: int) -> str:
+    return f"{k:06d}"
+
+
+def generate_frame(seed: int, k: int) -> SimFrame:
+    """Build, scan, render and label frame ``k`` of world ``seed``."""
+    scene_rng, lidar_rng, camera_rng = np.random.default_rng([seed, k]).spawn(3)
+    scene = build_scene(scene_rng)
+    points, point_instance = lidar.scan(scene, lidar_rng)
+    image, instance = camera.render(scene, camera_rng)
+    calib = camera.kitti_calib()
+    front = points[:, 0] > 0.0
+    views = labels.object_views(scene, instance, points[front], calib)
+    annos, boxes, dontcare = labels.make_annos(scene, views, calib)
+    frame = Frame(
+        frame_id=frame_id(k), points=points, images={"image_2": image}, calib=calib, boxes=boxes, labels=annos,
+        meta={"dataset": "bfr-sim", "seed": seed, "index": k, "forward_axis": "x",
+              "image_shape": camera.IMAGE_SHAPE, "dontcare_bbox": dontcare},
+    )
+    return SimFrame(frame, scene, instance, point_instance, views)
+
+
+def is_done(root: Path, k: int) -> bool:
+    """Frame ``k`` is complete on disk (its label file, written last, exists)."""
+    return (root / "training" / "label_2" / f"{frame_id(k)}.txt").is_file()
+
+
+def _make(job: tuple[str, int, int]) -> int:
+    root, seed, k = job
+    write_frame(root, generate_frame(seed, k).frame)
+    return k
+
+
+_ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def write_dataset(root: str | os.PathLike, n_train: int, n_val: int, seed: int = 0, workers: int = 1,
+                  progress: bool = True) -> dict[str, int]:
+    """Write frames ``0 .. n_train + n_val - 1`` of world ``seed`` under ``root`` in the KITTI layout
+    with ``ImageSets/{train,val,trainval}.txt`` (train: the first ``n_train`` ids). Finished frames
+    are skipped, so an interrupted run resumes. Returns ``{"generated": ..., "skipped": ...}``."""
+    root = Path(root)
+    total = n_train + n_val
+    todo = [k for k in range(total) if not is_done(root, k)]
+    log.info("bfr sim: world seed %d -> %s: %d frames (%d train, %d val), %d already done, %d workers",
+             seed, root, total, n_train, n_val, total - len(todo), workers)
+    jobs = [(str(root), seed, k) for k in todo]
+    bar = tqdm(total=len(todo), desc="bfr sim", unit="frame", disable=not progress)
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            _make(job)
+            bar.update()
+    else:
+        # one BLAS thread per worker (the workers already fill the cores); children read it at start
+        saved = {key: os.environ.get(key) for key in _ONE_THREAD}
+        os.environ.update(_ONE_THREAD)
+        try:
+            pool = multiprocessing.get_context("spawn").Pool(workers)
+        finally:
+            for key, value in saved.items():
+                if value is None:
+                    os.environ.pop(key)
+                else:
+                    os.environ[key] = value
+        with pool:
+            for _ in pool.imap_unordered(_make, jobs):
+                bar.update()
+    bar.close()
+    ids = [frame_id(k) for k in range(total)]
+    write_imagesets(root, {"train": ids[:n_train], "val": ids[n_train:], "trainval": ids})
+    return {"generated": len(todo), "skipped": total - len(todo)}

@@ -1,0 +1,338 @@
+"""Procedural meshes of the synthetic world: vehicles, people, car-sized clutter and street furniture.
+
+Every model is a list of convex :class:`Part` s in the object frame (x forward along the length,
+y to the left, z up, the ground at z = 0, the footprint centred on the origin). Convexity matters:
+the label code gets an object's full (unoccluded) image silhouette as the union of the convex hulls
+of each part's projected vertices (``bfr.sim.labels``).
+
+Sizes are drawn from KITTI's label statistics (mean +- std of ``h, w, l`` over the training set, as
+commonly tabulated for KITTI, e.g. the per-class anchor sizes of OpenPCDet's KITTI configs:
+Car 3.9 x 1.6 x 1.56, Pedestrian 0.8 x 0.6 x 1.73, Cyclist 1.76 x 0.6 x 1.73): see ``SIZE_STATS``.
+The clutter classes (hedges, bushes, boulders, covered trailers, containers, dumpsters) are drawn at
+car sizes on purpose, so that a Car is told apart from them by appearance (paint, windows, wheels,
+lights) rather than by its LiDAR outline (issue 7: with box-shaped clutter the camera added nothing).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+import trimesh
+from scipy.spatial import ConvexHull
+
+from bfr.sim.materials import MATERIAL_ID
+
+#: Per-class size statistics ``(mean, std)`` of ``l, w, h`` in metres. Car: KITTI training-set
+#: statistics h 1.53 +- 0.14, w 1.63 +- 0.10, l 3.88 +- 0.43 (the figures issue 7 quotes from the
+#: KITTI labels); Van / Truck / Pedestrian / Cyclist: KITTI label means (OpenPCDet / SECOND anchor
+#: sizes and dataset statistics), with spreads chosen by hand.
+SIZE_STATS = {
+    "Car": ((3.88, 0.43), (1.63, 0.10), (1.53, 0.14)),
+    "Van": ((5.08, 0.45), (1.90, 0.12), (2.20, 0.20)),
+    "Truck": ((10.1, 2.0), (2.59, 0.15), (3.25, 0.30)),
+    "Pedestrian": ((0.84, 0.15), (0.66, 0.10), (1.76, 0.11)),
+    "Cyclist": ((1.76, 0.15), (0.60, 0.08), (1.74, 0.10)),
+}
+
+#: Car-sized clutter: name -> (l range, w range, h range) in metres.
+CLUTTER_SIZES = {
+    "hedge": ((2.8, 6.0), (1.0, 1.8), (1.1, 1.8)),
+    "bush": ((2.6, 4.6), (1.4, 2.1), (1.1, 1.7)),
+    "boulder": ((2.4, 4.2), (1.5, 2.1), (1.0, 1.6)),
+    "trailer": ((3.2, 4.6), (1.6, 1.9), (1.3, 1.7)),
+    "container": ((3.0, 6.0), (2.0, 2.4), (1.4, 2.5)),
+    "dumpster": ((1.9, 4.6), (1.3, 1.9), (1.2, 1.7)),
+}
+
+_TIRE = (0.05, 0.05, 0.05)
+_GLASS = (0.07, 0.09, 0.11)
+_HEADLIGHT = (0.95, 0.95, 0.88)
+_TAILLIGHT = (0.80, 0.05, 0.04)
+_PLATE = (0.92, 0.92, 0.90)
+
+
+@dataclasses.dataclass
+class Part:
+    """One convex piece: ``vertices`` (V, 3) float64, ``faces`` (F, 3) int, per-face ``material``
+    (F,) int (``materials.MATERIAL_ID``) and ``color`` (F, 3) float albedo in [0, 1]."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    material: np.ndarray
+    color: np.ndarray
+
+
+Mesh = tuple[np.ndarray, np.ndarray]  # (vertices (V, 3) float64, faces (F, 3) int64)
+
+_UNIT_BOX = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+_UNIT_BOX = (np.asarray(_UNIT_BOX.vertices), np.asarray(_UNIT_BOX.faces, dtype=np.int64))
+_ICOSPHERES = {n: np.asarray(trimesh.creation.icosphere(subdivisions=n).vertices) for n in (1, 2)}
+
+
+def part(mesh: Mesh, material: str, color) -> Part:
+    """A part made of one material and one albedo."""
+    vertices, faces = mesh
+    n = len(faces)
+    return Part(
+        np.asarray(vertices, dtype=np.float64),
+        np.asarray(faces, dtype=np.int64),
+        np.full(n, MATERIAL_ID[material], dtype=np.int16),
+        np.tile(np.asarray(color, dtype=np.float32), (n, 1)),
+    )
+
+
+def face_normals(mesh: Mesh) -> np.ndarray:
+    """(F, 3) unit face normals (counter-clockwise faces point outwards)."""
+    v = mesh[0][mesh[1]]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def hull(points: np.ndarray) -> Mesh:
+    """Convex hull (scipy / Qhull) of (P, 3) points with outward-facing triangles."""
+    points = np.asarray(points, dtype=np.float64)
+    faces = ConvexHull(points).simplices.astype(np.int64)
+    outward = np.einsum("ij,ij->i", face_normals((points, faces)),
+                        points[faces].mean(axis=1) - points.mean(axis=0)) > 0
+    faces[~outward] = faces[~outward][:, ::-1]
+    used, faces = np.unique(faces, return_inverse=True)
+    return points[used], faces.reshape(-1, 3)
+
+
+def icosphere(subdivisions: int, radius: float = 1.0, center=(0.0, 0.0, 0.0)) -> Mesh:
+    """An icosphere (cached unit mesh, scaled and moved)."""
+    v, f = _unit_icosphere(subdivisions)
+    return v * radius + np.asarray(center), f
+
+
+def box(center, size) -> Mesh:
+    """Axis-aligned box of ``size`` (3,) at ``center`` (3,)."""
+    return _UNIT_BOX[0] * np.asarray(size) + np.asarray(center), _UNIT_BOX[1]
+
+
+def cylinder(center, radius: float, length: float, axis: str, sections: int = 12) -> Mesh:
+    """Cylinder along ``axis`` ("x", "y" or "z")."""
+    v, f = _unit_cylinder(sections)
+    order = {"x": [2, 0, 1], "y": [0, 2, 1], "z": [0, 1, 2]}[axis]
+    v = (v * [radius, radius, length])[:, order] + np.asarray(center)
+    return v, (f[:, ::-1] if axis == "y" else f)  # swapping two axes mirrors: keep faces outward
+
+
+@functools.lru_cache(maxsize=None)
+def _unit_icosphere(subdivisions: int) -> Mesh:
+    return hull(_ICOSPHERES[subdivisions])
+
+
+@functools.lru_cache(maxsize=None)
+def _unit_cylinder(sections: int) -> Mesh:
+    """Radius 1, length 1, along z, centred on the origin."""
+    a = np.linspace(0, 2 * np.pi, sections, endpoint=False)
+    ring = np.column_stack([np.cos(a), np.sin(a)])
+    return hull(np.concatenate([np.column_stack([ring, np.full(sections, -0.5)]),
+                                np.column_stack([ring, np.full(sections, 0.5)])]))
+
+
+def chamfered_slab(x0, x1, y_half, z0, z1, inset_top_front, inset_top_back, inset_top_side, corner):
+    """Hull of a slab from ``z0`` to ``z1`` with chamfered plan corners and an inset top face:
+    the rounded lower body of a vehicle. Returns (P, 3) points."""
+    bottom = np.array([
+        [x1, y_half - corner], [x1 - corner, y_half], [x0 + corner, y_half], [x0, y_half - corner],
+    ])
+    bottom = np.concatenate([bottom, bottom * [1, -1]])
+    top = bottom.copy()
+    top[:, 0] = np.clip(top[:, 0], x0 + inset_top_back, x1 - inset_top_front)
+    top[:, 1] = np.clip(top[:, 1], -(y_half - inset_top_side), y_half - inset_top_side)
+    return np.concatenate([
+        np.column_stack([bottom, np.full(8, z0)]), np.column_stack([top, np.full(8, z1)]),
+    ])
+
+
+def _glass_by_normal(mesh: Mesh, color) -> Part:
+    """A cabin: faces whose normal points up are painted roof, the others glass."""
+    p = part(mesh, "glass", _GLASS)
+    roof = face_normals(mesh)[:, 2] > 0.8
+    p.material[roof] = MATERIAL_ID["paint"]
+    p.color[roof] = color
+    return p
+
+
+def _wheels(xs, y_half: float, radius: float, width: float) -> list[Part]:
+    """Tyres at x positions ``xs`` on both sides, with grey rims on the outer caps."""
+    parts = []
+    for x in xs:
+        for s in (1, -1):
+            mesh = cylinder((x, s * (y_half - width / 2), radius), radius, width, "y")
+            p = part(mesh, "tire", _TIRE)
+            cap = np.abs(face_normals(mesh)[:, 1]) > 0.9
+            p.material[cap] = MATERIAL_ID["metal"]
+            p.color[cap] = (0.32, 0.32, 0.34)
+            parts.append(p)
+    return parts
+
+
+def _lights(l: float, w: float, z: float, x_front: float, x_back: float) -> list[Part]:
+    """Head lights, tail lights and number plates (bright in LiDAR intensity, as real plates are)."""
+    parts = []
+    for s in (1, -1):
+        parts.append(part(box((x_front, s * (w / 2 - 0.26), z), (0.10, 0.30, 0.12)), "light", _HEADLIGHT))
+        parts.append(part(box((x_back, s * (w / 2 - 0.22), z + 0.05), (0.10, 0.26, 0.12)), "light", _TAILLIGHT))
+    parts.append(part(box((x_front + 0.005, 0, z - 0.16), (0.10, 0.52, 0.11)), "plate", _PLATE))
+    parts.append(part(box((x_back - 0.005, 0, z - 0.10), (0.10, 0.52, 0.11)), "plate", _PLATE))
+    return parts
+
+
+def car(rng: np.random.Generator, l: float, w: float, h: float, color) -> list[Part]:
+    """A passenger car: rounded lower body, glazed cabin with a sloped windshield, four wheels,
+    lights and plates. Size ``l, w, h`` is the full extent (the label box)."""
+    r = float(np.clip(0.21 * h, 0.27, 0.36))
+    z_belt = h * rng.uniform(0.52, 0.6)
+    body = chamfered_slab(-l / 2, l / 2, w / 2, 0.22 * h, z_belt, 0.35, 0.22, 0.08, 0.22)
+    cab_back = -l / 2 + l * rng.uniform(0.14, 0.26)  # hatchbacks have a short tail
+    cab_front = l / 2 - l * rng.uniform(0.28, 0.36)
+    cabin = np.array([
+        [cab_front, w / 2 - 0.08, z_belt - 0.02], [cab_back, w / 2 - 0.08, z_belt - 0.02],
+        [cab_front - 0.5 * (h - z_belt) / 0.45 * 0.6, w / 2 - 0.22, h],
+        [cab_back + 0.25, w / 2 - 0.22, h],
+    ])
+    cabin = np.concatenate([cabin, cabin * [1, -1, 1]])
+    parts = [part(hull(body), "paint", color), _glass_by_normal(hull(cabin), color)]
+    parts += _wheels((0.34 * l, -0.33 * l), w / 2 + 0.01, r, 0.22)
+    parts += _lights(l, w, 0.45 * h, l / 2 - 0.08, -l / 2 + 0.08)
+    return parts
+
+
+def van(rng: np.random.Generator, l: float, w: float, h: float, color) -> list[Part]:
+    """A van: tall box body with a short sloped nose, windshield and front side windows."""
+    r = 0.34
+    nose = rng.uniform(0.7, 1.0)
+    lower = chamfered_slab(-l / 2, l / 2, w / 2, 0.22 * h, 0.5 * h, 0.25, 0.02, 0.02, 0.15)
+    upper = np.array([
+        [l / 2 - 0.2, w / 2 - 0.04, 0.49 * h], [-l / 2, w / 2 - 0.04, 0.49 * h],
+        [l / 2 - nose, w / 2 - 0.1, h], [-l / 2, w / 2 - 0.1, h],
+    ])
+    upper = np.concatenate([upper, upper * [1, -1, 1]])
+    cab = hull(upper)
+    p_upper = part(cab, "paint", color)
+    front = face_normals(cab)[:, 0] > 0.3
+    p_upper.material[front] = MATERIAL_ID["glass"]
+    p_upper.color[front] = _GLASS
+    parts = [part(hull(lower), "paint", color), p_upper]
+    for s in (1, -1):  # side windows of the driver's cab
+        parts.append(part(box((l / 2 - nose - 0.45, s * (w / 2 - 0.08), 0.74 * h), (0.9, 0.06, 0.34 * h)),
+                          "glass", _GLASS))
+    parts += _wheels((0.36 * l, -0.34 * l), w / 2 + 0.01, r, 0.24)
+    parts += _lights(l, w, 0.42 * h, l / 2 - 0.06, -l / 2 + 0.04)
+    return parts
+
+
+def truck(rng: np.random.Generator, l: float, w: float, h: float, color) -> list[Part]:
+    """A box truck: driver's cab with a windshield, a cargo box, six wheels."""
+    cab_l = 2.3
+    cab_h = min(h, rng.uniform(2.6, 3.0))
+    cab = hull(chamfered_slab(l / 2 - cab_l, l / 2, w / 2, 0.45, cab_h, 0.35, 0.0, 0.1, 0.1))
+    p_cab = part(cab, "paint", color)
+    front = face_normals(cab)[:, 0] > 0.3
+    p_cab.material[front] = MATERIAL_ID["glass"]
+    p_cab.color[front] = _GLASS
+    cargo_color = np.asarray([0.85, 0.85, 0.83]) if rng.random() < 0.6 else np.asarray(color) * 0.9
+    cargo = box((-(cab_l + 0.1) / 2, 0, (0.9 + h) / 2), (l - cab_l - 0.1, w, h - 0.9))
+    parts = [p_cab, part(cargo, "paint", cargo_color),
+             part(box((0, 0, 0.7), (l - 0.4, w - 0.4, 0.35)), "plastic", (0.1, 0.1, 0.1))]
+    parts += _wheels((l / 2 - 1.2, -l / 2 + 1.5, -l / 2 + 2.6), w / 2, 0.5, 0.3)
+    parts += _lights(l, w, 0.8, l / 2 - 0.06, -l / 2 + 0.04)
+    return parts
+
+
+def pedestrian(rng: np.random.Generator, l: float, w: float, h: float, color) -> list[Part]:
+    """A walking person: legs in stride, torso, arms, head (skin), clothes in ``color``."""
+    stride = rng.uniform(-0.25, 0.25) * l
+    leg_h = 0.48 * h
+    trousers = rng.uniform(0.05, 0.35, 3)
+    parts = [
+        part(box((stride, 0.1, leg_h / 2), (0.16, 0.15, leg_h)), "cloth", trousers),
+        part(box((-stride, -0.1, leg_h / 2), (0.16, 0.15, leg_h)), "cloth", trousers),
+        part(box((0, 0, 0.66 * h), (0.26, 0.42 * w / 0.66, 0.34 * h)), "cloth", color),
+    ]
+    for s in (1, -1):
+        parts.append(part(box((s * stride * 0.6, s * 0.26 * w / 0.66, 0.63 * h), (0.1, 0.09, 0.3 * h)),
+                          "cloth", color))
+    head = icosphere(1, 0.105 * h / 1.76, (0, 0, 0.92 * h))
+    parts.append(part(head, "skin", (0.75, 0.57, 0.45)))
+    return parts
+
+
+def cyclist(rng: np.random.Generator, l: float, w: float, h: float, color) -> list[Part]:
+    """A rider on a bicycle: two thin wheels, a frame, and a forward-leaning rider."""
+    wheel_r = 0.34
+    parts = [part(cylinder((s * (l / 2 - wheel_r), 0, wheel_r), wheel_r, 0.05, "y", 16), "tire", _TIRE)
+             for s in (1, -1)]
+    frame_color = rng.uniform(0.1, 0.9, 3)
+    parts.append(part(hull(np.array([[l / 2 - wheel_r, -0.02, wheel_r], [-(l / 2 - wheel_r), 0.02, wheel_r],
+                                     [0.05, -0.02, 0.9], [0.35, 0.02, 1.0]])), "paint", frame_color))
+    parts.append(part(box((-0.05, 0, 0.62 * h), (0.35, 0.36, 0.3 * h)), "cloth", color))   # torso, leaning
+    parts.append(part(box((0.0, 0.14, 0.4 * h), (0.14, 0.12, 0.36 * h)), "cloth", color * 0.5))
+    parts.append(part(box((0.12, -0.14, 0.36 * h), (0.14, 0.12, 0.32 * h)), "cloth", color * 0.5))
+    parts.append(part(box((0.3, 0, 0.72 * h), (0.4, 0.42, 0.07)), "cloth", color))          # arms
+    parts.append(part(icosphere(1, 0.11, (0.1, 0, h - 0.12)), "skin", (0.75, 0.57, 0.45)))
+    return parts
+
+
+def blob(rng: np.random.Generator, l, w, h, exponent: float, bump: float, subdivisions: int = 2) -> Mesh:
+    """Convex hull of a bumpy superellipsoid of extent ``l, w, h`` sitting on the ground.
+    ``exponent`` < 1 gives a boxy shape (hedge), 1 an ellipsoid (bush), ``bump`` is the relative
+    radial noise."""
+    v = _ICOSPHERES[subdivisions]
+    v = np.sign(v) * np.abs(v) ** exponent
+    v *= 1.0 + bump * rng.uniform(-1, 1, (len(v), 1))
+    v = v / np.abs(v).max(axis=0)
+    v = v * [l / 2, w / 2, h / 2] + [0, 0, h / 2]
+    v[:, 2] = np.maximum(v[:, 2], 0.0)
+    return hull(v)
+
+
+def clutter(kind: str, rng: np.random.Generator, l: float, w: float, h: float) -> list[Part]:
+    """Car-sized background objects whose LiDAR outline resembles a car's (not labelled)."""
+    if kind == "hedge":
+        green = np.array([0.12, 0.30, 0.08]) * rng.uniform(0.7, 1.3)
+        return [part(blob(rng, l, w, h, 0.35, 0.04), "foliage", green)]
+    if kind == "bush":
+        green = np.array([0.16, 0.33, 0.10]) * rng.uniform(0.7, 1.3)
+        return [part(blob(rng, l, w, h, 0.8, 0.12), "foliage", green)]
+    if kind == "boulder":
+        grey = np.full(3, rng.uniform(0.35, 0.6)) * [1.0, 0.97, 0.92]
+        return [part(blob(rng, l, w, h, 0.9, 0.22, 1), "rock", grey)]
+    if kind == "trailer":
+        # a tarp-covered trailer: a car-like hump (high middle, lower ends) on two central wheels
+        tarp = np.array([(0.25, 0.3, 0.45), (0.3, 0.3, 0.3), (0.2, 0.3, 0.18), (0.5, 0.45, 0.3),
+                         (0.55, 0.55, 0.55)][rng.integers(5)])
+        lower = chamfered_slab(-l / 2, l / 2, w / 2, 0.3, 0.58 * h, 0.1, 0.1, 0.05, 0.08)
+        top = blob(rng, 0.62 * l, w - 0.2, h - 0.5 * h, 0.6, 0.03)
+        top = (top[0] + [rng.uniform(-0.1, 0.1) * l, 0, 0.5 * h], top[1])
+        parts = [part(hull(lower), "fabric", tarp), part(top, "fabric", tarp),
+                 part(box((l / 2 + 0.5, 0, 0.4), (1.0, 0.1, 0.08)), "metal", (0.2, 0.2, 0.2))]
+        return parts + _wheels((0.0,), w / 2 + 0.05, 0.3, 0.18)
+    if kind == "container":
+        paint = np.array([(0.55, 0.22, 0.12), (0.15, 0.28, 0.5), (0.6, 0.5, 0.2), (0.25, 0.4, 0.25),
+                          (0.5, 0.5, 0.5)][rng.integers(5)])
+        return [part(box((0, 0, h / 2), (l, w, h)), "ribbed", paint)]
+    if kind == "dumpster":
+        plastic = np.array([(0.1, 0.3, 0.15), (0.1, 0.2, 0.45), (0.3, 0.3, 0.32), (0.5, 0.35, 0.1)][rng.integers(4)])
+        pts = np.array([[l / 2, w / 2, 0.15], [-l / 2, w / 2, 0.15],
+                        [l / 2 + 0.2 * h, w / 2, h], [-l / 2 - 0.2 * h, w / 2, h]])
+        pts[:, 0] *= l / (l + 0.4 * h)
+        pts = np.concatenate([pts, pts * [1, -1, 1]])
+        legs = [part(box((s * l * 0.35, 0, 0.075), (0.15, w * 0.8, 0.15)), "metal", (0.15, 0.15, 0.15))
+                for s in (1, -1)]
+        return [part(hull(pts), "plastic", plastic)] + legs
+    raise ValueError(f"unknown clutter kind {kind!r}; expected one of {sorted(CLUTTER_SIZES)}")
+
+
+VEHICLE_BUILDERS = {"Car": car, "Van": van, "Truck": truck, "Pedestrian": pedestrian, "Cyclist": cyclist}
+
+
+def transform(parts: list[Part], yaw: float, xyz) -> list[Part]:
+    """Parts rotated by ``yaw`` around +z and moved to ``xyz`` (the ground point under the centre)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    return [dataclasses.replace(p, vertices=p.vertices @ rot.T + np.asarray(xyz)) for p in parts]
