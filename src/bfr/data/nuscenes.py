@@ -22,7 +22,7 @@ from bfr.data.calib import NuScenesCalib, NuScenesCameraCalib
 from bfr.data.dataset import FrameSource
 from bfr.data.errors import DataFormatError
 from bfr.data.frame import Frame
-from bfr.data.kitti import read_image, read_points
+from bfr.data.kitti import read_image, read_image_shape, read_points
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +96,8 @@ def read_sample_info(
         if load_images:
             images[cam] = read_image(image_path)
         image_meta[cam] = {"path": image_path, "timestamp": record.get("timestamp"),
-                           "sample_data_token": record.get("sample_data_token")}
+                           "sample_data_token": record.get("sample_data_token"),
+                           "shape": images[cam].shape[:2] if load_images else read_image_shape(image_path)}
     calib = NuScenesCalib(lidar2ego=_field(lidar, "lidar2ego", path, "sample.lidar_points."),
                           ego2global=_field(sample, "ego2global", path, "sample."), cameras=cameras)
     instances = _field(sample, "instances", path, "sample.")
@@ -115,7 +116,7 @@ def read_sample_info(
         "dataset": "nuscenes", "forward_axis": "y", "token": sample.get("token"),
         "timestamp": sample.get("timestamp"), "version": info["metainfo"].get("version"),
         "cameras": image_meta, "cam_instances": sample.get("cam_instances", {}),
-        "image_shape": {cam: img.shape[:2] for cam, img in images.items()},
+        "image_shape": {cam: m["shape"] for cam, m in image_meta.items()},
     }
     boxes = Boxes3D(np.array([inst["bbox_3d"][:7] for inst in instances], dtype=np.float64).reshape(-1, 7))
     return Frame(frame_id=str(sample.get("token", path.stem)), points=points, images=images, calib=calib,
@@ -167,7 +168,8 @@ def load_nuscenes_sample(nusc: Any, sample_token: str, *, load_images: bool = Tr
         image_path = Path(nusc.get_sample_data_path(sd["token"]))
         if load_images:
             images[cam] = read_image(image_path)
-        image_meta[cam] = {"path": image_path, "timestamp": sd["timestamp"] / 1e6, "sample_data_token": sd["token"]}
+        image_meta[cam] = {"path": image_path, "timestamp": sd["timestamp"] / 1e6, "sample_data_token": sd["token"],
+                           "shape": images[cam].shape[:2] if load_images else read_image_shape(image_path)}
     global2lidar = np.linalg.inv(lidar2global)
     rows, names, velocity, num_lidar, num_radar = [], [], [], [], []
     for ann_token in sample["anns"]:
@@ -186,7 +188,7 @@ def load_nuscenes_sample(nusc: Any, sample_token: str, *, load_images: bool = Tr
                      valid=np.add(num_lidar, num_radar, dtype=np.int64) > 0)
     meta = {
         "dataset": "nuscenes", "forward_axis": "y", "token": sample_token, "timestamp": sample["timestamp"] / 1e6,
-        "cameras": image_meta, "image_shape": {cam: img.shape[:2] for cam, img in images.items()},
+        "cameras": image_meta, "image_shape": {cam: m["shape"] for cam, m in image_meta.items()},
     }
     calib = NuScenesCalib(lidar2ego=lidar2ego, ego2global=ego2global, cameras=cameras)
     return Frame(frame_id=sample_token, points=points, images=images, calib=calib,
