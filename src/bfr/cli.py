@@ -14,6 +14,7 @@ import sys
 #: Modules that contribute sub-commands, in the order ``bfr --help`` lists them.
 COMMAND_MODULES = [
     "bfr.demo",
+    "bfr.corrupt.cli",
     "bfr.data.cli",
     "bfr.models.cli",
     "bfr.sim.cli",

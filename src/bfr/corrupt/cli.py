@@ -1,0 +1,320 @@
+"""``bfr corrupt``: write a KITTI-C-layout corrupted copy of a KITTI split; ``bfr corrupt show``
+renders one corruption (image and bird's-eye view, clean beside corrupted).
+
+Output layout (``bfr.data.kitti``): ``OUT/kitti_c/<corruption>/<severity>/<part>/<id>.*`` holds the
+parts a corruption changes (``velodyne`` for LiDAR, ``image_2`` for camera, both for both,
+``calib`` for calibration; ``label_2`` for every non-camera corruption, regenerated from the boxes
+when a corruption moved them). When ``OUT`` is not the source root, ``OUT`` also gets the clean
+``training/`` files (hard links where possible, copies otherwise) and ``ImageSets/<split>.txt``, so
+``KittiDataset(OUT, split, corruption=name, severity=s)`` reads it directly.
+
+Every file is written atomically; a (frame, corruption, severity) whose files all exist is
+skipped, so an interrupted run resumes where it stopped. ``OUT/kitti_c/manifest.json`` records the
+seed and what was written; resuming with another seed is refused (``--overwrite`` rewrites).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import multiprocessing as mp
+import os
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from bfr.corrupt.registry import apply, info, names
+from bfr.data import Frame
+from bfr.data._io import atomic_write_bytes, atomic_write_text
+from bfr.data.kitti import (
+    KITTIC_DIRNAME, PARTS, KittiDataset, boxes_to_annos, kittic_frame_dir, write_imagesets, write_kittic_frame,
+)
+
+log = logging.getLogger(__name__)
+
+#: Frame parts each modality's corruptions write into their KITTI-C folder.
+MODALITY_PARTS = {
+    "camera": ("image_2",),
+    "lidar": ("velodyne", "label_2"),
+    "both": ("velodyne", "image_2", "label_2"),
+    "calibration": ("calib", "label_2"),
+}
+
+
+def parse_severities(text: str) -> list[int]:
+    """``"1-5"``, ``"1,3,5"`` or ``"2"`` -> sorted severities."""
+    out: set[int] = set()
+    try:
+        for piece in text.split(","):
+            lo, _, hi = piece.strip().partition("-")
+            out.update(range(int(lo), int(hi or lo) + 1))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--severities {text!r}: expected e.g. 1-5, 1,3,5 or 2") from None
+    if not out:
+        raise argparse.ArgumentTypeError(f"--severities {text!r} selects nothing")
+    return sorted(out)
+
+
+def plan_jobs(corruptions: Iterable[str], severities: Iterable[int]) -> list[tuple[str, int]]:
+    """(name, severity) pairs to write: each name at the requested severities it has."""
+    jobs = []
+    for name in corruptions:
+        have = [s for s in severities if s in info(name).severities]
+        skipped = sorted(set(severities) - set(have))
+        if skipped:
+            log.warning("%s has no severity %s (it has %s); skipping those", name, skipped,
+                        sorted(info(name).severities))
+        jobs.extend((name, s) for s in have)
+    if not jobs:
+        raise ValueError("no (corruption, severity) pair to write")
+    return jobs
+
+
+def _frame_files(out: Path, name: str, severity: int, fid: str) -> list[Path]:
+    base = kittic_frame_dir(out, name, severity)
+    return [base / part / PARTS[part].format(fid) for part in MODALITY_PARTS[info(name).modality]]
+
+
+def _labels_for(clean: Frame, corrupted: Frame):
+    """The annos to write: regenerated from the boxes when the corruption moved them but left
+    ``labels`` alone (geometric ops); class, truncation, occlusion and 2D box are kept."""
+    if corrupted.labels is not clean.labels or corrupted.boxes is clean.boxes or clean.labels is None:
+        return corrupted.labels
+    lab = clean.labels
+    return boxes_to_annos(corrupted.boxes, lab["name"], corrupted.calib, truncated=lab["truncated"],
+                          occluded=lab["occluded"], bbox=lab["bbox"])
+
+
+def _mirror(src: Path, dst: Path) -> None:
+    """Hard-link ``src`` to ``dst`` (atomically, via a temporary name); copy when links fail."""
+    if dst.exists():
+        return
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+    try:
+        os.link(src, tmp)
+        os.replace(tmp, dst)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        atomic_write_bytes(dst, src.read_bytes())
+
+
+# ----- worker -----------------------------------------------------------------------------------
+
+_WORKER: dict = {}
+
+
+def _init_worker(data: str, split: str, out: str, jobs: list[tuple[str, int]], seed: int, overwrite: bool) -> None:
+    try:
+        import torch
+
+        torch.set_num_threads(1)  # one process per core; no intra-op threads on top
+    except ImportError:  # pragma: no cover - torch is a core dependency
+        pass
+    _WORKER.update(ds=KittiDataset(data, split=split), out=Path(out), jobs=jobs, seed=seed,
+                   overwrite=overwrite, mirror=Path(out).resolve() != Path(data).resolve())
+
+
+def _corrupt_frame(fid: str) -> tuple[str, int, int]:
+    """Write every pending (corruption, severity) of frame ``fid``; returns (fid, written, skipped)."""
+    w = _WORKER
+    out: Path = w["out"]
+    ds: KittiDataset = w["ds"]
+    if w["mirror"]:
+        for part, src in ds.paths(fid).items():
+            _mirror(src, out / "training" / part / src.name)
+    pending = [(n, s) for n, s in w["jobs"]
+               if w["overwrite"] or not all(p.is_file() for p in _frame_files(out, n, s, fid))]
+    if not pending:
+        return fid, 0, len(w["jobs"])
+    frame = ds[fid]
+    for name, severity in pending:
+        corrupted = apply(frame, name, severity, seed=w["seed"])
+        parts = MODALITY_PARTS[info(name).modality]
+        if "label_2" in parts:
+            corrupted = corrupted.replace(labels=_labels_for(frame, corrupted))
+        write_kittic_frame(out, name, severity, corrupted, parts=parts)
+    return fid, len(pending), len(w["jobs"]) - len(pending)
+
+
+# ----- manifest -----------------------------------------------------------------------------------
+
+
+def _check_manifest(out: Path, seed: int, split: str, jobs: list[tuple[str, int]],
+                    overwrite: bool) -> tuple[Path, dict]:
+    """The manifest path and its updated content; refuses to mix seeds or splits in one copy."""
+    path = out / KITTIC_DIRNAME / "manifest.json"
+    entries: dict[str, list[int]] = {}
+    if path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path}: not a valid manifest ({err}); remove it or pass --overwrite") from None
+        if not overwrite and (old.get("seed") != seed or old.get("split") != split):
+            raise ValueError(f"{path}: this copy was written with seed {old.get('seed')} split "
+                             f"{old.get('split')!r}, not seed {seed} split {split!r}; "
+                             "pass --overwrite to rewrite it")
+        entries = {k: list(v) for k, v in old.get("corruptions", {}).items()}
+    for name, s in jobs:
+        entries[name] = sorted(set(entries.get(name, [])) | {s})
+    return path, {"seed": seed, "split": split, "corruptions": entries}
+
+
+def run_corrupt(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    data, out = Path(args.data), Path(args.out)
+    corruptions = args.names or names(args.suite)
+    jobs = plan_jobs(corruptions, args.severities)
+    ds = KittiDataset(data, split=args.split)
+    fids = list(args.frames) if args.frames else list(ds.frame_ids)
+    for fid in fids:
+        ds.paths(fid)  # unknown ids fail here, naming the ImageSets file
+    manifest_path, manifest = _check_manifest(out, args.seed, args.split, jobs, args.overwrite)
+    if out.resolve() != data.resolve():
+        write_imagesets(out, {args.split: ds.frame_ids})
+    log.info("corrupting %d frames of %s split %r: %d corruptions x severities -> %d jobs per frame, "
+             "seed %d, %d workers, into %s", len(fids), data, args.split, len(set(n for n, _ in jobs)),
+             len(jobs), args.seed, args.workers, out)
+    init = (str(data), args.split, str(out), jobs, args.seed, args.overwrite)
+    written = skipped = 0
+    bar = tqdm(total=len(fids), unit="frame", desc="bfr corrupt")
+    if args.workers <= 1:
+        _init_worker(*init)
+        results = map(_corrupt_frame, fids)
+        pool = None
+    else:
+        pool = mp.get_context("spawn").Pool(args.workers, initializer=_init_worker, initargs=init)
+        results = pool.imap_unordered(_corrupt_frame, fids)
+    try:
+        for _, n_written, n_skipped in results:
+            written, skipped = written + n_written, skipped + n_skipped
+            bar.update(1)
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.close()
+            pool.join()
+    atomic_write_text(manifest_path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    log.info("wrote %d (frame, corruption, severity) outputs, skipped %d already present", written, skipped)
+    return 0
+
+
+# ----- show -----------------------------------------------------------------------------------------
+
+
+def _bev(ax, frame: Frame, title: str, extent: float) -> None:
+    """Bird's-eye view: forward up, left to the left; points coloured by intensity; box outlines."""
+    forward = frame.meta.get("forward_axis", "x")
+    pts = frame.points
+    fwd, left = (pts[:, 0], pts[:, 1]) if forward == "x" else (pts[:, 1], -pts[:, 0])
+    intensity = pts[:, 3] if pts.shape[1] > 3 else np.zeros(len(pts))
+    if len(pts) and intensity.max() > 1.0:  # nuScenes 0-255
+        intensity = intensity / 255.0
+    ax.scatter(-left, fwd, c=np.clip(intensity, 0, 1), s=0.3, cmap="viridis", vmin=0, vmax=1, linewidths=0)
+    if frame.boxes is not None and len(frame.boxes):
+        corners = frame.boxes.corners()[:, :4, :2]  # (M, 4, 2) bottom face x, y
+        for c in corners:
+            f, l = (c[:, 0], c[:, 1]) if forward == "x" else (c[:, 1], -c[:, 0])
+            ax.plot(np.append(-l, -l[0]), np.append(f, f[0]), color="red", linewidth=0.8)
+    ax.set_xlim(-extent, extent)
+    ax.set_ylim(-extent / 4 if forward == "x" else -extent, extent)
+    ax.set_aspect("equal")
+    ax.set_title(f"{title}: {len(pts)} points")
+    ax.set_xlabel("right (m)")
+    ax.set_ylabel("forward (m)")
+
+
+def run_show(args: argparse.Namespace) -> int:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ds = KittiDataset(args.data, split=args.split)
+    clean = ds[args.frame]
+    corrupted = apply(clean, args.name, args.severity, seed=args.seed)
+    cam = args.camera or (sorted(clean.images)[0] if clean.images else None)
+    if cam is not None and cam not in clean.images:
+        raise ValueError(f"--camera {cam!r}: frame {args.frame} has cameras {sorted(clean.images)}")
+    rows = 2 if cam is not None else 1
+    fig, axes = plt.subplots(rows, 2, figsize=(14, 4.2 * rows + (2.5 if rows == 2 else 0)),
+                             squeeze=False, gridspec_kw={"height_ratios": [1, 2.2] if rows == 2 else [1]})
+    label = f"{args.name} s{args.severity}"
+    if cam is not None:
+        for ax, frame, title in ((axes[0, 0], clean, "clean"), (axes[0, 1], corrupted, label)):
+            ax.imshow(frame.images[cam])
+            ax.set_title(f"{title}: {cam}")
+            ax.axis("off")
+    for ax, frame, title in ((axes[-1, 0], clean, "clean"), (axes[-1, 1], corrupted, label)):
+        _bev(ax, frame, title, args.range)
+    fig.suptitle(f"frame {args.frame}: {args.name} ({info(args.name).modality}) severity {args.severity}, "
+                 f"seed {args.seed}")
+    fig.tight_layout()
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
+    fig.savefig(tmp, dpi=args.dpi)
+    plt.close(fig)
+    os.replace(tmp, out)
+    log.info("rendered %s severity %d of frame %s to %s", args.name, args.severity, args.frame, out)
+    return 0
+
+
+# ----- parser ---------------------------------------------------------------------------------------
+
+
+def _common(p: argparse.ArgumentParser, data_required: bool) -> None:
+    p.add_argument("--data", required=data_required, metavar="ROOT",
+                   help="KITTI root holding ImageSets/ and training/ (the clean frames)")
+    p.add_argument("--split", default="val", help="ImageSets split to read (default: val)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="corruption seed; same seed, same bytes, in any process and frame order (default: 0)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "corrupt", help="write a KITTI-C-layout corrupted copy of a KITTI split",
+        description="Corrupt every frame of a KITTI split with each corruption of a suite at each "
+        "severity and write the result in the KITTI-C layout (OUT/kitti_c/<name>/<severity>/...). "
+        "Parallel over frames, resumable (finished frames are skipped), atomic writes. "
+        "'bfr corrupt show ...' renders one corruption instead.")
+    _common(p, data_required=False)
+    p.add_argument("--suite", default="kitti-c",
+                   help="registry suite to write (kitti-c, kitti-c-extra, nuscenes-c, nuscenes-r, "
+                   "multicorrupt, image-mix; default: kitti-c); ignored when --names is given")
+    p.add_argument("--names", nargs="+", metavar="NAME", help="corruption names instead of a whole suite")
+    p.add_argument("--severities", type=parse_severities, default=parse_severities("1-5"),
+                   help="severities, e.g. 1-5, 1,3,5 or 2 (default: 1-5); a corruption is written at "
+                   "those of them it has")
+    p.add_argument("--out", metavar="ROOT_C", help="output root (may be the --data root itself)")
+    p.add_argument("--frames", nargs="+", metavar="ID", help="only these frame ids (default: the whole split)")
+    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)),
+                   help="worker processes (default: one per CPU core); 1 runs in this process")
+    p.add_argument("--overwrite", action="store_true",
+                   help="rewrite outputs that exist, and accept a different seed than the manifest's")
+    p.set_defaults(func=run)
+    actions = p.add_subparsers(dest="corrupt_action", metavar="ACTION")
+    s = actions.add_parser("show", help="render one corruption of one frame to an image",
+                           description="Render the camera image and a bird's-eye view of the points, "
+                           "clean beside corrupted, for one corruption at one severity.")
+    _common(s, data_required=True)
+    s.add_argument("--frame", required=True, metavar="ID", help="frame id, e.g. 000008")
+    s.add_argument("--name", required=True, help="corruption name (see 'bfr corrupt --help' suites)")
+    s.add_argument("--severity", type=int, default=3, help="severity (default: 3)")
+    s.add_argument("--out", required=True, metavar="PNG", help="output image file, e.g. fog.png")
+    s.add_argument("--camera", help="camera to show (default: the first by name, image_2 on KITTI)")
+    s.add_argument("--range", type=float, default=40.0, help="bird's-eye half-width in metres (default: 40)")
+    s.add_argument("--dpi", type=int, default=110, help="output resolution (default: 110)")
+    s.set_defaults(func=run_show)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``bfr corrupt`` (the writer); ``bfr corrupt show`` dispatches to :func:`run_show`."""
+    if args.data is None or args.out is None:
+        raise SystemExit("bfr corrupt: --data and --out are required (or use 'bfr corrupt show ...')")
+    if args.workers < 1:
+        raise SystemExit(f"bfr corrupt: --workers must be >= 1, got {args.workers}")
+    return run_corrupt(args)
+
