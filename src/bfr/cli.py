@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "bfr.data.cli",
     "bfr.models.cli",
     "bfr.sim.cli",
+    "bfr.train",
 ]
 
 

@@ -1,0 +1,381 @@
+"""Repair training (``bfr repair``): BFR-C, BFR-L or BFR-CL through the frozen host's own loss.
+
+Only the repair parameters are in AdamW, with the paper's per-branch learning rates (§4.1: BFR-C
+4.63e-4, BFR-L 2e-4; BFR-CL keeps both groups, no joint retuning). Each training frame is corrupted
+by the :class:`~bfr.corrupt.sampler.CorruptionSampler` (camera p = 0.8 from the 12-family image mix
+at severities 1-3, two composed with p = 0.3; LiDAR p = 0.5), whose clean indicators m_C / m_L feed
+the clean-residual terms; the model never sees what was applied. The objective is the host's
+detection loss plus the auxiliary terms of §3.4 with the paper's weights. Host normalization stays in
+eval mode throughout (``RepairedHost.train``).
+
+Single process, or ``torchrun --nproc_per_node N -m bfr.cli repair ...``: the objective is wrapped in
+``DistributedDataParallel`` (gloo on CPU, nccl on CUDA), frames are split by a ``DistributedSampler``
+and rank 0 writes the checkpoints.
+
+Output folder::
+
+    OUT/epoch_002/repair.safetensors, repair.json   the repair after epoch 2 (``bfr.load_repair`` reads it)
+    OUT/epoch_002/optimizer.safetensors, state.json AdamW moments; epoch, step, loss history
+    OUT/latest.json                                 {"epoch": 2, "dir": "epoch_002"} (atomic pointer)
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import shutil
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+import torch.distributed as dist
+from safetensors.torch import load as load_safetensors, load_file, save as save_safetensors
+from torch import nn
+from tqdm import tqdm
+
+import bfr
+from bfr.corrupt.registry import parse_severities
+from bfr.data._io import atomic_write_bytes, atomic_write_text
+from bfr.repair.losses import camera_residual_loss, lidar_losses
+
+log = logging.getLogger(__name__)
+
+LATEST = "latest.json"
+VARIANTS = ("c", "l", "cl")
+
+
+@dataclasses.dataclass
+class RepairTrainConfig:
+    """Everything a repair training run depends on (saved in every checkpoint's ``state.json``).
+
+    Attributes:
+        host: host checkpoint folder (``bfr.models.checkpoint.load_host``). data: KITTI-layout root.
+        variant: ``c`` (BFR-C), ``l`` (BFR-L) or ``cl`` (both, jointly). out: checkpoint folder.
+        epochs: passes over the training frames (paper: 6). batch_size: frames per step and process.
+        lr_camera / lr_lidar: per-branch AdamW learning rates (paper §4.1). weight_decay: AdamW decay.
+        camera_p / compose_p / lidar_p / severities: the corruption sampler (paper §4.1).
+        camera_residual_weight: lambda_C of eq. 8 (paper: 0 on the KITTI hosts, 1 on MoME).
+        bottleneck: BFR-C bottleneck b. split: ImageSets split to train on. holdout: the last N frames
+        of ``split`` are left out of training (for choosing hyperparameters, never the reported val).
+        max_frames: use only the first N frames (0: all). max_steps: stop after N optimizer steps
+        (0: run every epoch). seed: corruption draws, frame order, repair initialization.
+        threads: torch CPU threads per process. workers: DataLoader worker processes.
+    """
+
+    host: str
+    data: str
+    variant: str = "cl"
+    out: str = "runs/repair"
+    epochs: int = 6
+    batch_size: int = 4
+    lr_camera: float = 4.63e-4
+    lr_lidar: float = 2e-4
+    weight_decay: float = 0.01
+    camera_p: float = 0.8
+    compose_p: float = 0.3
+    lidar_p: float = 0.5
+    severities: tuple[int, ...] = (1, 2, 3)
+    camera_residual_weight: float = 0.0
+    bottleneck: int = 64
+    split: str = "train"
+    holdout: int = 0
+    max_frames: int = 0
+    max_steps: int = 0
+    seed: int = 0
+    threads: int = 2
+    workers: int = 0
+    grad_clip: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        self.severities = tuple(int(s) for s in self.severities)
+
+
+class CorruptedFrames(torch.utils.data.Dataset):
+    """Frames of a dataset corrupted by the training sampler for the current epoch.
+
+    ``ds[i] -> (Frame, CorruptionRecord)``; :meth:`set_epoch` changes the draws (call it before
+    creating the epoch's iterator so that workers see it).
+    """
+
+    def __init__(self, frames: Any, indices: Sequence[int], sampler: Any) -> None:
+        self.frames, self.indices, self.sampler, self.epoch = frames, list(indices), sampler, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, i: int) -> Any:
+        return self.sampler(self.frames[self.indices[i]], self.epoch)
+
+
+def _as_list(items: list[Any]) -> list[Any]:
+    return items
+
+
+class RepairObjective(nn.Module):
+    """Host detection loss + the repairs' auxiliary terms; the module DDP wraps.
+
+    ``forward(batch, camera_clean (B,) bool, lidar_clean (B,) bool) -> (total, {name: term})``.
+    """
+
+    def __init__(self, repaired: bfr.RepairedHost, camera_residual_weight: float) -> None:
+        super().__init__()
+        self.repaired = repaired
+        self.camera_residual_weight = camera_residual_weight
+
+    def forward(self, batch: Any, camera_clean: torch.Tensor, lidar_clean: torch.Tensor) -> Any:
+        out = self.repaired.loss(batch)
+        det, terms = out if isinstance(out, tuple) else (out, {})
+        terms = {f"det/{k}": v for k, v in terms.items()}
+        terms["det"] = det
+        repairs = self.repaired.repairs
+        aux: dict[str, torch.Tensor] = {}
+        if "camera" in repairs and self.camera_residual_weight:
+            aux["camera_residual"] = camera_residual_loss(repairs["camera"].deltas, camera_clean,
+                                                          self.camera_residual_weight)
+        for i, cfg in enumerate(self.repaired.config.lidar):
+            for name, value in lidar_losses(repairs[f"lidar_{i}"], cfg, lidar_clean).items():
+                aux[f"{name}/{i}" if len(self.repaired.config.lidar) > 1 else name] = value
+        total = det + sum(aux.values()) if aux else det
+        terms.update(aux)
+        return total, terms
+
+
+def distributed_context() -> tuple[int, int, torch.device]:
+    """(rank, world size, device); initializes the process group under torchrun."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        dist.init_process_group(backend)
+    rank = dist.get_rank() if dist.is_initialized() else 0
+    if torch.cuda.is_available():
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)
+        return rank, world, torch.device("cuda", local)
+    return rank, world, torch.device("cpu")
+
+
+def latest_checkpoint(out: str | os.PathLike) -> Path | None:
+    """The newest complete epoch folder of a run, or None."""
+    pointer = Path(out) / LATEST
+    if not pointer.is_file():
+        return None
+    return Path(out) / json.loads(pointer.read_text())["dir"]
+
+
+def resolve_repair_dir(path: str | os.PathLike) -> Path:
+    """A repair folder, or a training run's folder (its latest epoch)."""
+    p = Path(path)
+    if (p / "repair.json").is_file():
+        return p
+    latest = latest_checkpoint(p)
+    if latest is None:
+        raise bfr.RepairCheckpointError(
+            f"{p}: neither a repair folder (repair.json) nor a training run ({LATEST})")
+    return latest
+
+
+def build_optimizer(repaired: bfr.RepairedHost, cfg: RepairTrainConfig) -> torch.optim.AdamW:
+    """AdamW over the repair only: one group per branch at its paper learning rate."""
+    groups = []
+    for name, module in repaired.repairs.items():
+        params = [p for p in module.parameters() if p.requires_grad]
+        lr = cfg.lr_camera if name == "camera" else cfg.lr_lidar
+        groups.append({"params": params, "lr": lr, "initial_lr": lr, "name": name})
+    return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
+
+
+def save_checkpoint(out: Path, repaired: bfr.RepairedHost, opt: torch.optim.Optimizer,
+                    state: dict[str, Any], keep: int = 2) -> Path:
+    """Write ``epoch_XXX/`` (repair, optimizer, state) then atomically point ``latest.json`` at it."""
+    from bfr.models.train import optimizer_tensors
+
+    name = f"epoch_{state['epoch']:03d}"
+    tmp = out / f".{name}.tmp"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    repaired.save_repair(tmp)
+    tensors, groups = optimizer_tensors(opt)
+    atomic_write_bytes(tmp / "optimizer.safetensors", save_safetensors(tensors))
+    atomic_write_text(tmp / "state.json", json.dumps({**state, **groups}, indent=2, sort_keys=True) + "\n")
+    final = out / name
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+    atomic_write_text(out / LATEST, json.dumps({"epoch": state["epoch"], "dir": name}) + "\n")
+    for old in sorted(out.glob("epoch_*"))[:-keep]:
+        shutil.rmtree(old)
+    return final
+
+
+def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | None = None) -> bfr.RepairedHost:
+    """Train (or resume) a repair on a frozen host; returns the repaired host after the last epoch."""
+    from bfr.corrupt.sampler import CorruptionSampler
+    from bfr.data.kitti import KittiDataset
+    from bfr.host.recipes import recipe_for_host
+    from bfr.models.checkpoint import load_host
+    from bfr.models.train import load_optimizer
+
+    torch.set_num_threads(cfg.threads)
+    rank, world, device = distributed_context()
+    torch.manual_seed(cfg.seed)
+    out = Path(cfg.out)
+    host = load_host(cfg.host).to(device)
+    config = recipe_for_host(host, cfg.variant, bottleneck=cfg.bottleneck)
+    if config.camera is not None:
+        config.camera.lr, config.camera.residual_weight = cfg.lr_camera, cfg.camera_residual_weight
+    for lcfg in config.lidar:
+        lcfg.lr = cfg.lr_lidar
+    repaired = bfr.attach(host, config).to(device)
+    opt = build_optimizer(repaired, cfg)
+    state: dict[str, Any] = {"epoch": 0, "step": 0, "history": [], "config": dataclasses.asdict(cfg),
+                             "command": command or " ".join(sys.argv)}
+    last = latest_checkpoint(out) if resume else None
+    if last is not None:
+        repaired.repairs.load_state_dict(load_file(str(last / "repair.safetensors")))
+        saved = json.loads((last / "state.json").read_text())
+        load_optimizer(opt, load_safetensors((last / "optimizer.safetensors").read_bytes()), saved)
+        state.update({k: saved[k] for k in ("epoch", "step", "history")})
+        if rank == 0:
+            log.info("resuming %s from %s (epoch %d, step %d)", cfg.variant, last, state["epoch"], state["step"])
+
+    frames = KittiDataset(cfg.data, split=cfg.split)
+    n = len(frames) - cfg.holdout
+    if cfg.max_frames:
+        n = min(n, cfg.max_frames)
+    if n <= 0:
+        raise ValueError(f"{cfg.data}: split {cfg.split!r} leaves no training frame "
+                         f"({len(frames)} frames, holdout {cfg.holdout})")
+    sampler = CorruptionSampler(cfg.seed, camera_p=cfg.camera_p, compose_p=cfg.compose_p,
+                                lidar_p=cfg.lidar_p, severities=cfg.severities)
+    data = CorruptedFrames(frames, range(n), sampler)
+    dist_sampler = (torch.utils.data.distributed.DistributedSampler(data, world, rank, seed=cfg.seed)
+                    if world > 1 else None)
+    objective: nn.Module = RepairObjective(repaired, cfg.camera_residual_weight)
+    if world > 1:
+        objective = nn.parallel.DistributedDataParallel(
+            objective, device_ids=[device.index] if device.type == "cuda" else None,
+            find_unused_parameters=True, broadcast_buffers=False)
+    trainable = repaired.parameter_counts()[0]
+    if rank == 0:
+        log.info("training BFR-%s on %s: %d frames x %d epochs, %d trainable params, world size %d, "
+                 "corruption p camera %.2f / lidar %.2f", cfg.variant.upper(), cfg.host, n, cfg.epochs,
+                 trainable, world, cfg.camera_p, cfg.lidar_p)
+
+    repaired.train()
+    done = False
+    while state["epoch"] < cfg.epochs and not done:
+        epoch = state["epoch"]
+        data.set_epoch(epoch)
+        if dist_sampler is not None:
+            dist_sampler.set_epoch(epoch)
+        loader = torch.utils.data.DataLoader(
+            data, batch_size=cfg.batch_size, shuffle=dist_sampler is None, sampler=dist_sampler,
+            num_workers=cfg.workers, collate_fn=_as_list,
+            generator=torch.Generator().manual_seed(cfg.seed * 1000 + epoch))
+        sums: dict[str, float] = {}
+        bar = tqdm(loader, desc=f"BFR-{cfg.variant.upper()} epoch {epoch + 1}/{cfg.epochs}",
+                   disable=rank != 0, dynamic_ncols=True)
+        steps = 0
+        for items in bar:
+            batch = host.preprocess([f for f, _ in items])
+            camera_clean = torch.tensor([r.camera_clean for _, r in items], device=device)
+            lidar_clean = torch.tensor([r.lidar_clean for _, r in items], device=device)
+            total, terms = objective(batch, camera_clean, lidar_clean)
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(repaired.trainable_parameters(), cfg.grad_clip)
+            opt.step()
+            state["step"] += 1
+            steps += 1
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            bar.set_postfix(loss=f"{float(total.detach()):.3f}")
+            if cfg.max_steps and state["step"] >= cfg.max_steps:
+                done = True
+                break
+        state["epoch"] = epoch + 1
+        means = {k: v / max(steps, 1) for k, v in sums.items()}
+        state["history"].append({"epoch": epoch + 1, "steps": steps, **means})
+        if rank == 0:
+            log.info("epoch %d: %s", epoch + 1, ", ".join(f"{k} {v:.4f}" for k, v in sorted(means.items())))
+            save_checkpoint(out, repaired, opt, state)
+        if world > 1:
+            dist.barrier()
+    if world > 1:
+        check_ranks_agree(repaired, out, rank)
+    repaired.eval()
+    return repaired
+
+
+def check_ranks_agree(repaired: bfr.RepairedHost, out: Path, rank: int) -> None:
+    """Gather every rank's repair-weight digest and host fingerprint; rank 0 writes ``OUT/ranks.json``
+    and raises if DDP left the ranks with different repairs or any host changed."""
+    import hashlib
+
+    from bfr.host.freeze import fingerprint
+
+    state = repaired.repairs.state_dict()
+    digest = hashlib.sha256(save_safetensors({k: v.detach().cpu().contiguous() for k, v in state.items()}))
+    mine = {"rank": rank, "repair_sha256": digest.hexdigest(), "host_fingerprint": fingerprint(repaired.host)}
+    gathered: list[Any] = [None] * dist.get_world_size()
+    dist.all_gather_object(gathered, mine)
+    if rank == 0:
+        atomic_write_text(out / "ranks.json", json.dumps(gathered, indent=2) + "\n")
+    if len({g["repair_sha256"] for g in gathered}) != 1 or len({g["host_fingerprint"] for g in gathered}) != 1:
+        raise RuntimeError(f"distributed ranks disagree after training: {gathered}")
+
+
+# --- CLI ------------------------------------------------------------------------------------------
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "repair", help="train a BFR repair on a frozen host",
+        description="Train BFR-C, BFR-L or BFR-CL through a frozen host's detection loss. Only the repair "
+        "is optimized; host weights and normalization statistics never change. Under torchrun the repair "
+        "is trained with DistributedDataParallel. A killed run resumes from its last epoch.")
+    d = RepairTrainConfig("", "")
+    p.add_argument("--host", required=True, help="host checkpoint folder (from `bfr train-host`)")
+    p.add_argument("--data", required=True, help="KITTI-layout dataset root (training/, ImageSets/)")
+    p.add_argument("--variant", choices=VARIANTS, default=d.variant, help="c = BFR-C, l = BFR-L, cl = both")
+    p.add_argument("--out", default=None, help="checkpoint folder (default: runs/repair-<variant>)")
+    p.add_argument("--epochs", type=int, default=d.epochs, help=f"epochs (default {d.epochs}, as the paper)")
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="frames per step and process")
+    p.add_argument("--lr-camera", type=float, default=d.lr_camera, help="BFR-C learning rate (paper 4.63e-4)")
+    p.add_argument("--lr-lidar", type=float, default=d.lr_lidar, help="BFR-L learning rate (paper 2e-4)")
+    p.add_argument("--camera-p", type=float, default=d.camera_p, help="probability of a camera corruption")
+    p.add_argument("--compose-p", type=float, default=d.compose_p, help="probability of composing two")
+    p.add_argument("--lidar-p", type=float, default=d.lidar_p, help="probability of a LiDAR corruption")
+    p.add_argument("--severities", default="1-3", help="training severities, e.g. 1-3 or 1,2")
+    p.add_argument("--camera-residual-weight", type=float, default=d.camera_residual_weight,
+                   help="lambda_C of the clean-camera residual (paper: 0 on KITTI hosts)")
+    p.add_argument("--bottleneck", type=int, default=d.bottleneck, help="BFR-C bottleneck width")
+    p.add_argument("--split", default=d.split, help="ImageSets split to train on")
+    p.add_argument("--holdout", type=int, default=0, help="leave the last N frames out (model selection)")
+    p.add_argument("--max-frames", type=int, default=0, help="train on the first N frames only")
+    p.add_argument("--max-steps", type=int, default=0, help="stop after N optimizer steps (smoke runs)")
+    p.add_argument("--seed", type=int, default=0, help="seed of corruptions, order and initialization")
+    p.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads per process")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
+    p.add_argument("--no-resume", action="store_true", help="start over even if OUT has a checkpoint")
+    p.set_defaults(func=run)
+
+
+def run(args: Any) -> int:
+    cfg = RepairTrainConfig(
+        host=args.host, data=args.data, variant=args.variant, out=args.out or f"runs/repair-{args.variant}",
+        epochs=args.epochs, batch_size=args.batch_size, lr_camera=args.lr_camera, lr_lidar=args.lr_lidar,
+        camera_p=args.camera_p, compose_p=args.compose_p, lidar_p=args.lidar_p,
+        severities=parse_severities(args.severities), camera_residual_weight=args.camera_residual_weight,
+        bottleneck=args.bottleneck, split=args.split, holdout=args.holdout, max_frames=args.max_frames,
+        max_steps=args.max_steps, seed=args.seed, threads=args.threads, workers=args.workers)
+    train_repair(cfg, resume=not args.no_resume, command="bfr " + " ".join(sys.argv[1:]))
+    return 0

@@ -1,0 +1,96 @@
+"""Repair training (issue 9): single process, resume, and two-process DDP with torchrun."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+import bfr
+from bfr.host.freeze import fingerprint
+from bfr.models.base import HostConfig
+from bfr.models.checkpoint import build_host, load_host, save_host
+from bfr.train import RepairTrainConfig, latest_checkpoint, resolve_repair_dir, train_repair
+
+TINY = dict(image_size=[32, 96], image_channels=[8, 8, 16, 16], fpn_channels=8, pillar_channels=16,
+            bev_channels=[16, 16], grid={"x_range": [0.0, 51.2], "y_range": [-25.6, 25.6],
+                                         "z_range": [-3.0, 1.0], "cell": 1.6})
+
+
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory, kitti_fixture_root):
+    """The two real KITTI fixture frames as a train split, and an untrained tiny host checkpoint."""
+    root = tmp_path_factory.mktemp("kitti")
+    data = root / "data"
+    shutil.copytree(kitti_fixture_root, data)
+    (data / "ImageSets" / "train.txt").write_text("000008\n000000\n")
+    torch.manual_seed(0)
+    host_dir = save_host(build_host(HostConfig.from_dict({"model": "pointfusion", **TINY})), root / "host")
+    return data, host_dir
+
+
+def config(tiny_world, out: Path, **kw) -> RepairTrainConfig:
+    data, host_dir = tiny_world
+    base = dict(host=str(host_dir), data=str(data), variant="cl", out=str(out), epochs=1, batch_size=2,
+                threads=1, bottleneck=8)
+    return RepairTrainConfig(**{**base, **kw})
+
+
+def test_training_updates_only_the_repair_and_resumes(tiny_world, tmp_path):
+    _, host_dir = tiny_world
+    host_bytes = (host_dir / "host.safetensors").read_bytes()
+    reference = fingerprint(load_host(host_dir))
+    repaired = train_repair(config(tiny_world, tmp_path / "run", camera_p=1.0, lidar_p=1.0), resume=False)
+    assert fingerprint(repaired.host) == reference  # host weights and BN statistics unchanged
+    assert all(p.grad is None for p in repaired.host.parameters())
+    gamma = repaired.repairs["camera"].gammas[0]
+    assert torch.count_nonzero(gamma) > 0  # the zero-initialized scale moved: the repair trained
+    last = latest_checkpoint(tmp_path / "run")
+    assert last is not None and last.name == "epoch_001"
+    state = json.loads((last / "state.json").read_text())
+    assert state["epoch"] == 1 and state["step"] == 1
+    assert {"det", "lidar_balance", "lidar_layerscale"} <= set(state["history"][0])
+    assert (host_dir / "host.safetensors").read_bytes() == host_bytes
+    # The checkpoint is a loadable repair-only folder for the same host.
+    loaded = bfr.load_repair(load_host(host_dir), resolve_repair_dir(tmp_path / "run"))
+    saved = load_file(str(last / "repair.safetensors"))
+    assert all(torch.equal(saved[k], v) for k, v in loaded.repairs.state_dict().items())
+    # Resume: a second epoch starts from the saved state, not from scratch.
+    again = train_repair(config(tiny_world, tmp_path / "run", epochs=2), resume=True)
+    state2 = json.loads((latest_checkpoint(tmp_path / "run") / "state.json").read_text())
+    assert state2["epoch"] == 2 and state2["step"] == 2 and len(state2["history"]) == 2
+    assert fingerprint(again.host) == reference
+
+
+def test_bad_variant_and_empty_split(tiny_world, tmp_path):
+    with pytest.raises(ValueError, match="variant"):
+        config(tiny_world, tmp_path, variant="x")
+    with pytest.raises(ValueError, match="no training frame"):
+        train_repair(config(tiny_world, tmp_path / "r", holdout=2), resume=False)
+    with pytest.raises(bfr.RepairCheckpointError, match="neither a repair folder"):
+        resolve_repair_dir(tmp_path)
+
+
+def test_torchrun_two_processes_keep_ranks_identical(tiny_world, tmp_path):
+    data, host_dir = tiny_world
+    out = tmp_path / "ddp"
+    torchrun = Path(sys.executable).with_name("torchrun")
+    cmd = [str(torchrun), "--nproc_per_node", "2", "--master_port", "29631", "-m", "bfr.cli", "repair",
+           "--host", str(host_dir), "--data", str(data), "--variant", "c", "--out", str(out),
+           "--epochs", "1", "--batch-size", "1", "--threads", "1", "--bottleneck", "8", "--camera-p", "1"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ranks = json.loads((out / "ranks.json").read_text())
+    assert [r["rank"] for r in ranks] == [0, 1]
+    assert ranks[0]["repair_sha256"] == ranks[1]["repair_sha256"]
+    assert ranks[0]["host_fingerprint"] == ranks[1]["host_fingerprint"] == fingerprint(load_host(host_dir))
+    # Each rank took one step on its own frame; DDP averaged the gradients, so the repair moved.
+    repaired = bfr.load_repair(load_host(host_dir), resolve_repair_dir(out))
+    assert torch.count_nonzero(repaired.repairs["camera"].gammas[0]) > 0
