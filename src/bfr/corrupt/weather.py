@@ -1,0 +1,451 @@
+"""KITTI-C weather: snow, rain, fog and strong sunlight, on both modalities (spec §1.1, §2.1-2.4).
+
+Each entry corrupts the LiDAR points and every camera image of a frame. The registry's generator
+is split (``rng.spawn(2)``) into one stream for the points and one for the images, so the image
+realization does not depend on the point cloud and vice versa. Calibration, boxes and labels are
+shared with the input frame, untouched.
+
+LiDAR physics lives in :mod:`bfr.corrupt.lisa` (rain, snow), :mod:`bfr.corrupt.fog_model` (fog)
+and :mod:`bfr.corrupt.mie`. Camera parts re-implement, from the spec's descriptions:
+imagecorruptions ``snow`` and ``fog`` (Michaelis et al. 2019, spec §5), imgaug 0.4.0 ``RainLayer``
+(Jung et al., imgaug), Automold ``add_sun_flare`` (Saxena, "Automold", 2018) as modified by
+KITTI-C, and KITTI-C's gray / value post-processing. Intensity scale: KITTI reflectance is in
+[0, 1], nuScenes intensity in 0-255 (``frame.meta["dataset"] == "nuscenes"``).
+"""
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import scipy.ndimage as ndi
+import torch
+from PIL import Image
+from scipy.signal import fftconvolve
+
+from bfr.corrupt.camera import _line_kernel, _to_uint8, _unit, map_images
+from bfr.corrupt.fog_model import simulate_fog
+from bfr.corrupt.lidar import add_noise, random_rows, with_points
+from bfr.corrupt.lisa import LOST, MARSHALL_GUNN, MARSHALL_PALMER, ParticleModel, lisa
+from bfr.corrupt.registry import register
+from bfr.data.frame import Frame
+
+log = logging.getLogger(__name__)
+
+SUITES = ("kitti-c", "nuscenes-c")
+_REF = "thu-ml/3D_Corruptions_AD"
+
+#: LISA rates (mm/h) of KITTI-C snow and rain (spec §1.2; the reference list's 6th value is unused).
+RATES = (0.20, 0.73, 1.5625, 3.125, 7.29)
+#: imagecorruptions snow (mean, std, zoom, threshold, blur radius, blur sigma, blend), spec §5.
+SNOW_LAYER = (
+    (0.1, 0.3, 3.0, 0.5, 10, 4, 0.8),
+    (0.2, 0.3, 2.0, 0.5, 12, 4, 0.7),
+    (0.55, 0.3, 4.0, 0.9, 12, 8, 0.7),
+    (0.55, 0.3, 4.5, 0.85, 12, 8, 0.65),
+    (0.55, 0.3, 2.5, 0.85, 12, 12, 0.55),
+)
+#: imgaug RainLayer density range per severity (spec §2.2).
+RAIN_DENSITY = ((0.01, 0.06), (0.06, 0.10), (0.10, 0.15), (0.15, 0.20), (0.20, 0.25))
+#: Hahner fog attenuation alpha (1/m) and the camera gray ratio (spec §2.3).
+FOG_ALPHA = (0.005, 0.01, 0.02, 0.03, 0.06)
+FOG_GRAY = (0.1, 0.2, 0.3, 0.4, 0.5)
+#: imagecorruptions fog (strength, wibble decay) per severity (spec §5).
+FOG_FRACTAL = ((1.5, 2.0), (2.0, 2.0), (2.5, 1.7), (2.5, 1.5), (3.0, 1.4))
+#: Strong sunlight: flare sigma (px), fusion LiDAR noise ratio, LiDAR-only glare ratio (spec §2.4).
+SUN_SIGMA = (30, 40, 50, 60, 70)
+SUN_POINT_RATIO = (0.004, 0.008, 0.012, 0.016, 0.020)
+GLARE_RATIO = (0.010, 0.020, 0.030, 0.040, 0.050)
+
+SNOW_SEVERITIES = {s: {"rate_mm_h": RATES[s - 1], "model": "Marshall-Gunn", "image_snow": SNOW_LAYER[s - 1],
+                       "gray": 0.3, "value": 0.7} for s in range(1, 6)}
+RAIN_SEVERITIES = {s: {"rate_mm_h": RATES[s - 1], "model": "Marshall-Palmer",
+                       "rain_density": RAIN_DENSITY[s - 1], "gray": 0.3, "value": 0.7} for s in range(1, 6)}
+FOG_SEVERITIES = {s: {"alpha": FOG_ALPHA[s - 1], "gamma": 1e-6, "noise_m": 1.0,
+                      "image_fog": FOG_FRACTAL[s - 1], "gray": FOG_GRAY[s - 1]} for s in range(1, 6)}
+SUN_SEVERITIES = {s: {"flare_sigma_px": SUN_SIGMA[s - 1], "point_noise_ratio": SUN_POINT_RATIO[s - 1],
+                      "point_noise_sigma_m": 3.0, "glare_ratio_lidar_only": GLARE_RATIO[s - 1]}
+                  for s in range(1, 6)}
+
+
+# ----- shared helpers ---------------------------------------------------------------------------
+
+
+def intensity_max(frame: Frame) -> float:
+    """Full scale of the intensity channel: 255 for nuScenes, 1 for KITTI (and KITTI-format data)."""
+    return 255.0 if frame.meta.get("dataset") == "nuscenes" else 1.0
+
+
+def kittic_tone(image: np.ndarray, gray: float, value: float | None) -> np.ndarray:
+    """KITTI-C's weather post-processing of a uint8 image (spec §2.1 steps 2-3).
+
+    ``img = uint8(gray * 128 + (1 - gray) * img)``; then, if ``value`` is given, the HSV value is
+    rescaled to ``V / max(V) * 256 * value``. At fixed hue and saturation RGB is proportional to V,
+    so the rescale multiplies RGB by ``256 * value / max(V)`` (exact, without the reference's
+    8-bit HSV round trip).
+    """
+    x = (np.float32(gray * 128.0) + np.float32(1.0 - gray) * image.astype(np.float32)).astype(np.uint8)
+    if value is None:
+        return x
+    v_max = float(x.max())
+    if v_max == 0:
+        return x
+    return np.clip(x.astype(np.float32) * np.float32(256.0 * value / v_max), 0, 255).astype(np.uint8)
+
+
+def _split(rng: np.random.Generator) -> tuple[np.random.Generator, np.random.Generator]:
+    """(lidar_rng, camera_rng): independent child streams of the entry's generator."""
+    lidar_rng, camera_rng = rng.spawn(2)
+    return lidar_rng, camera_rng
+
+
+def _resize(plane: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Bicubic resize of a float (h, w) plane to ``shape`` (H, W)."""
+    img = Image.fromarray(np.ascontiguousarray(plane, dtype=np.float32))
+    return np.asarray(img.resize((shape[1], shape[0]), Image.BICUBIC), dtype=np.float32)
+
+
+def _zoom_bilinear(plane: np.ndarray, zoom: float) -> np.ndarray:
+    """``scipy.ndimage.zoom(plane, zoom, order=1)`` (corner-aligned bilinear) via torch, float32."""
+    h, w = plane.shape
+    size = (int(round(h * zoom)), int(round(w * zoom)))
+    with torch.no_grad():
+        t = torch.nn.functional.interpolate(torch.from_numpy(plane)[None, None], size=size,
+                                            mode="bilinear", align_corners=True)
+    return t[0, 0].numpy()
+
+
+def _correlate(plane: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """Correlate a float32 (H, W) plane with a (2k+1, 2k+1) kernel, zero border, same size.
+
+    Line kernels are sparse: up to 64 taps are summed as shifted copies, longer ones go by FFT.
+    """
+    taps = np.argwhere(kernel != 0)
+    if len(taps) > 64:
+        return fftconvolve(plane, kernel[::-1, ::-1].astype(np.float32), mode="same").astype(np.float32)
+    k = kernel.shape[0] // 2
+    h, w = plane.shape
+    padded = np.pad(plane, k)
+    out = np.zeros_like(plane)
+    for i, j in taps:
+        out += np.float32(kernel[i, j]) * padded[i : i + h, j : j + w]
+    return out
+
+
+def _lisa_frame(frame: Frame, model: ParticleModel, rate: float, rng: np.random.Generator) -> Frame:
+    """``frame`` with LISA applied to its points; lost points are dropped (spec §2.2 [BUG] (a))."""
+    scale = intensity_max(frame)
+    points, labels = lisa(frame.points, rate, model, rng, intensity_scale=1.0 / scale)
+    return with_points(frame, points[labels != LOST])
+
+
+# ----- snow ---------------------------------------------------------------------------------------
+
+
+def snow_image(image: np.ndarray, params: tuple, rng: np.random.Generator) -> np.ndarray:
+    """imagecorruptions ``snow`` with ``params = (mean, std, zoom, threshold, radius, sigma, blend)``.
+
+    A normal(mean, std) layer, zoomed about its centre (drawn directly at the crop size
+    ``ceil(H / zoom) x ceil(W / zoom)`` and upsampled, order 1), thresholded, clipped to [0, 1],
+    motion-blurred (one-sided line kernel, angle ~ U(-135, -45) degrees) and quantized to 8 bits;
+    the image is whitened ``x <- b x + (1 - b) max(x, 1.5 gray + 0.5)`` and the layer plus the
+    layer rotated by 180 degrees is added.
+    """
+    mean, std, zoom, threshold, radius, sigma, blend = params
+    x = _unit(image)
+    h, w = x.shape[:2]
+    ch, cw = int(np.ceil(h / zoom)), int(np.ceil(w / zoom))
+    layer = rng.normal(mean, std, size=(ch, cw)).astype(np.float32)
+    layer = _zoom_bilinear(layer, zoom)
+    top, left = (layer.shape[0] - h) // 2, (layer.shape[1] - w) // 2
+    layer = layer[top : top + h, left : left + w]
+    layer = np.clip(np.where(layer < threshold, 0.0, layer), 0.0, 1.0)
+    kernel = _line_kernel(int(radius), float(sigma), rng.uniform(-135.0, -45.0))
+    layer = _correlate(layer, kernel)
+    layer = (np.round(np.clip(layer, 0, 1) * 255.0) / 255.0).astype(np.float32)[..., None]
+    gray = x @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
+    x = blend * x + (1 - blend) * np.maximum(x, gray[..., None] * 1.5 + 0.5)
+    return _to_uint8(x + layer + layer[::-1, ::-1])
+
+
+@register("snow", modality="both", suites=SUITES, severities=SNOW_SEVERITIES,
+          reference=f"{_REF} snow_sim (LISA, Marshall-Gunn) + ImageAddSnow; spec §2.1")
+def snow(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Snowfall at a water-equivalent rate R = 0.2 / 0.73 / 1.5625 / 3.125 / 7.29 mm/h.
+
+    LiDAR: LISA in Marshall-Gunn mode (ice, n = 1.3031), see :mod:`bfr.corrupt.lisa`. Camera:
+    imagecorruptions snow at the same severity, then gray 0.3 and value 0.7 (:func:`kittic_tone`).
+
+    Deviations from the reference: LISA's lost points are dropped and its label / intensity-loss
+    columns are not returned (spec [BUG] (a)); the ice Mie table is computed here (the reference
+    needed PyMieScatt and minutes); the Monte Carlo is vectorized (same law, tabulated);
+    randomness comes from the frame's generator, not global numpy.
+    """
+    p = SNOW_SEVERITIES[severity]
+    lidar_rng, camera_rng = _split(rng)
+    out = _lisa_frame(frame, MARSHALL_GUNN, p["rate_mm_h"], lidar_rng)
+    return map_images(
+        out, lambda img, r: kittic_tone(snow_image(img, p["image_snow"], r), p["gray"], p["value"]), camera_rng
+    )
+
+
+# ----- rain ---------------------------------------------------------------------------------------
+
+
+def rain_image(image: np.ndarray, density_range: tuple[float, float], rng: np.random.Generator) -> np.ndarray:
+    """One imgaug ``RainLayer`` with KITTI-C's parameters (spec §2.2).
+
+    Per image: density ~ U(density_range), density uniformity ~ U(0.8, 1), drop size ~ U(0.4, 0.6),
+    angle ~ U(-15, 15) degrees from vertical, speed ~ U(0.04, 0.2), blur fraction ~ U(1e-4, 1e-3).
+    Salt noise at the drop resolution ``(1 - drop_size) * (H, W)``, gated by a bicubically upsampled
+    8 x 8 Beta(1, 1 - uniformity) field, upsampled bicubically, Gaussian-blurred
+    (sigma = fraction * max(H, W) clipped to [0.5, 3.75]) and motion-blurred along the fall
+    direction over ``speed * max(H, W)`` pixels; the drop layer blends the image toward a drop
+    gray level. [AMBIG] imgaug derives that gray level (110-240) from the noise sum; here it is
+    drawn ~ U(110, 240). drop_size_uniformity ~ U(0.2, 0.5) only changes snowflakes in imgaug
+    (its rain layer skips the gamma step) and is not used.
+    """
+    h, w = image.shape[:2]
+    density = rng.uniform(*density_range)
+    uniformity = rng.uniform(0.8, 1.0)
+    drop_size = rng.uniform(0.4, 0.6)
+    angle = rng.uniform(-15.0, 15.0)
+    speed = rng.uniform(0.04, 0.20)
+    blur_fraction = rng.uniform(1e-4, 1e-3)
+    scale = 1.0 - drop_size
+    hd, wd = max(int(h * scale), 1), max(int(w * scale), 1)
+    salt = rng.random((hd, wd)) < density
+    noise = np.where(salt, 255.0 * (0.5 + np.abs(rng.beta(0.5, 0.5, (hd, wd)) - 0.5)), 0.0).astype(np.float32)
+    gate = rng.beta(1.0, max(1.0 - uniformity, 1e-3), size=(8, 8)).astype(np.float32)
+    noise *= np.clip(_resize(gate, (hd, wd)), 0.0, 1.0)
+    noise = np.clip(_resize(noise, (h, w)), 0.0, 255.0)
+    sigma = float(np.clip(max(h, w) * blur_fraction, 0.5, 3.75))
+    noise = ndi.gaussian_filter(noise, sigma, mode="nearest")
+    length = int(speed * max(h, w))
+    if length > 1:
+        # streak along the fall direction: angle 0 = vertical (imgaug), _line_kernel's 0 = +u
+        kernel = _line_kernel(length // 2, 1e6, 90.0 + angle)
+        noise = _correlate(noise, kernel)
+    alpha = np.clip(noise / 255.0, 0.0, 1.0)[..., None].astype(np.float32)
+    drop_gray = np.float32(rng.uniform(110.0, 240.0))
+    out = (1 - alpha) * image.astype(np.float32) + alpha * drop_gray
+    return np.clip(out, 0, 255).astype(np.uint8)
+
+
+@register("rain", modality="both", suites=SUITES, severities=RAIN_SEVERITIES,
+          reference=f"{_REF} rain_sim (LISA, Marshall-Palmer) + ImageAddRain; spec §2.2")
+def rain(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Rain at R = 0.2 / 0.73 / 1.5625 / 3.125 / 7.29 mm/h.
+
+    LiDAR: LISA in Marshall-Palmer mode (water, n = 1.328): attenuation, range noise, particle
+    returns, lost points. Camera: an imgaug-style rain layer (:func:`rain_image`), then gray 0.3
+    and value 0.7.
+
+    Deviations: LiDAR output is x, y, z, intensity (+ the input's extra channels) with lost points
+    dropped, not LISA's N x 6 array with zero rows (spec [BUG] (a)); the Monte Carlo is
+    vectorized (same law, tabulated, :mod:`bfr.corrupt.lisa`); the camera layer is a
+    re-implementation, not bit-identical to imgaug.
+    """
+    p = RAIN_SEVERITIES[severity]
+    lidar_rng, camera_rng = _split(rng)
+    out = _lisa_frame(frame, MARSHALL_PALMER, p["rate_mm_h"], lidar_rng)
+    return map_images(
+        out, lambda img, r: kittic_tone(rain_image(img, p["rain_density"], r), p["gray"], p["value"]), camera_rng
+    )
+
+
+# ----- fog ----------------------------------------------------------------------------------------
+
+_FRACTAL_MARGIN = 64  # px; the fine levels (step <= 32) move information at most 62 px
+_FINE_STEP = 32  # levels of this step and finer run on the cropped window only
+
+
+def plasma_fractal(shape: tuple[int, int], decay: float, rng: np.random.Generator) -> np.ndarray:
+    """Diamond-square plasma fractal (Fournier, Fussell & Carpenter, CACM 1982) as imagecorruptions
+    draws it: a periodic map of side ``2^k >= max(shape)``, corner value 0, each new point the
+    mean of its 4 neighbours plus ``wibble * U(-wibble, wibble)``, ``wibble = 100`` divided by
+    ``decay`` per level; normalized to [0, 1] and cropped to ``shape`` (H, W).
+
+    Levels of step > 32 are drawn on the whole map, the finer ones only on the crop plus a 64 px
+    margin (exact there: the levels of step 32 ... 2 reach 62 px in all). Deviation: the result is
+    normalized over that window rather than over the whole map, and the random stream differs.
+    """
+    h, w = shape
+    size = 1 << int(np.ceil(np.log2(max(h, w, 2))))
+    a = np.zeros((size, size), dtype=np.float64)
+    wibble, step = 100.0, size
+    if size > 4 * _FRACTAL_MARGIN:
+        while step > _FINE_STEP:
+            _diamond_square_level(a, step, wibble, rng)
+            step, wibble = step // 2, wibble / decay
+        m = _FRACTAL_MARGIN
+        n_rows, n_cols = (-(-(n + 2 * m) // _FINE_STEP) * _FINE_STEP for n in (h, w))
+        a = a[np.ix_(np.arange(-m, n_rows - m) % size, np.arange(-m, n_cols - m) % size)]
+    else:
+        m = 0
+    while step >= 2:
+        _diamond_square_level(a, step, wibble, rng)
+        step, wibble = step // 2, wibble / decay
+    out = a[m : m + h, m : m + w]
+    out = out - out.min()
+    peak = out.max()
+    return (out / peak if peak > 0 else out).astype(np.float32)
+
+
+def _diamond_square_level(a: np.ndarray, step: int, wibble: float, rng: np.random.Generator) -> None:
+    """One diamond-square level in place on ``a`` (both sides multiples of ``step``), whose points
+    on the ``step`` grid are set; neighbours are periodic (``np.roll``)."""
+    half = step // 2
+    amp = wibble * wibble
+    corners = a[0::step, 0::step]
+    s = corners + np.roll(corners, -1, 0)
+    s = s + np.roll(s, -1, 1)
+    a[half::step, half::step] = s / 4.0 + rng.uniform(-amp, amp, size=s.shape)
+    centres = a[half::step, half::step]
+    # edge midpoints on corner rows: corners left / right, centres above / below
+    ring = corners + np.roll(corners, -1, 1) + centres + np.roll(centres, 1, 0)
+    a[0::step, half::step] = ring / 4.0 + rng.uniform(-amp, amp, size=s.shape)
+    # edge midpoints on corner columns: corners above / below, centres left / right
+    ring = corners + np.roll(corners, -1, 0) + centres + np.roll(centres, 1, 1)
+    a[half::step, 0::step] = ring / 4.0 + rng.uniform(-amp, amp, size=s.shape)
+
+
+def fog_image(image: np.ndarray, params: tuple[float, float], rng: np.random.Generator) -> np.ndarray:
+    """imagecorruptions ``fog``: ``clip((x + c0 * fractal) * max(x) / (max(x) + c0))`` with
+    ``params = (c0, wibble decay)``, ``x`` in [0, 1]."""
+    strength, decay = params
+    x = _unit(image)
+    peak = float(x.max())
+    x = x + np.float32(strength) * plasma_fractal(x.shape[:2], decay, rng)[..., None]
+    return _to_uint8(x * np.float32(peak / (peak + strength)))
+
+
+@register("fog", modality="both", suites=SUITES, severities=FOG_SEVERITIES,
+          reference=f"{_REF} fog_sim (Hahner et al. ICCV 2021) + ImageAddFog; spec §2.3")
+def fog(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Fog of attenuation alpha = 0.005 / 0.01 / 0.02 / 0.03 / 0.06 per metre.
+
+    LiDAR: Hahner et al.'s hard + soft target model (:mod:`bfr.corrupt.fog_model`), gamma 1e-6,
+    range noise 1 m (variant 'v1'); points move to their fog echo or lose intensity, none is
+    removed. Camera: imagecorruptions fog at the same severity, then gray ratio 0.1 ... 0.5.
+
+    Deviations: [BUG] intensity scale fixed as the spec recommends (KITTI reflectance is
+    multiplied by 255 before the model and divided after; the reference passed [0, 1] and turned
+    almost every point into fog); [BUG] every severity uses the soft-target table of its own alpha
+    (computed here; the reference silently shared tables when some were missing); the range noise
+    draws from the frame's generator (reference: a module-level ``default_rng(42)``).
+    """
+    p = FOG_SEVERITIES[severity]
+    lidar_rng, camera_rng = _split(rng)
+    scale = intensity_max(frame)
+    points, _ = simulate_fog(frame.points, p["alpha"], lidar_rng, noise=p["noise_m"],
+                             intensity_scale=255.0 / scale, gamma=p["gamma"])
+    out = with_points(frame, points)
+    return map_images(out, lambda img, r: kittic_tone(fog_image(img, p["image_fog"], r), p["gray"], None),
+                      camera_rng)
+
+
+# ----- strong sunlight ------------------------------------------------------------------------------
+
+
+def front_camera(frame: Frame) -> str | None:
+    """The camera that gets the sun: ``CAM_FRONT`` (nuScenes), ``image_2`` (KITTI), else the first."""
+    for name in ("CAM_FRONT", "image_2"):
+        if name in frame.images:
+            return name
+    return min(frame.images) if frame.images else None
+
+
+def project(frame: Frame, camera: str, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(uv (N, 2), depth (N,)) of LiDAR ``points`` in ``camera`` with the frame's calibration."""
+    calib = frame.calib
+    if hasattr(calib, "cameras"):  # nuScenes: one calibration per camera
+        return calib.lidar_to_img(points, camera)
+    return calib.lidar_to_img(points)
+
+
+def _gaussian_blob(u: np.ndarray, v: np.ndarray, cu: float, cv: float, sigma: float) -> np.ndarray:
+    """(H, W) float32 ``exp(-((u - cu)^2 + (v - cv)^2) / (2 sigma^2))`` as an outer product."""
+    gu = np.exp(-((u - cu) ** 2) / (2.0 * sigma**2)).astype(np.float32)
+    gv = np.exp(-((v - cv) ** 2) / (2.0 * sigma**2)).astype(np.float32)
+    return gv[:, None] * gu[None, :]
+
+
+def _lightness2(image: np.ndarray) -> np.ndarray:
+    """(H, W) int16: twice the HLS lightness ``max(R, G, B) + min(R, G, B)`` of a uint8 image."""
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    return np.maximum(np.maximum(r, g), b).astype(np.int16) + np.minimum(np.minimum(r, g), b)
+
+
+def sun_flare(image: np.ndarray, sigma: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
+    """Automold ``add_sun_flare`` as KITTI-C configures it (spec §2.4): one secondary flare and a
+    white Gaussian main flare of standard deviation ``sigma`` px.
+
+    Sun centre ``(u, v) ~ (U(0.25, 0.75) W, U(0.30, 0.45) H)``. The secondary flare sits at a
+    random point (10 px steps of u) of the line from the sun through the image centre: radius
+    ~ randint(1, H/15), colour ~ randint(205, 255) per channel, opacity ~ U(0.2, 0.5).
+    [AMBIG] its "Gaussian blob with finetune 4" is rendered as ``opacity * exp(-d^2 / 2 (r/2)^2)``.
+    Main flare: blend toward white with weight ``min(1.5 exp(-d^2 / 2 sigma^2), 1)``. A pixel is
+    only replaced where its HLS lightness grows.
+
+    Returns:
+        ``(image, centre_uv (2,), sun_radius_px)``: the flared image, the sun centre and half
+        the horizontal extent of the main-flare mask (weight > 0.8, i.e. about 1.12 sigma).
+    """
+    h, w = image.shape[:2]
+    u0, v0 = rng.uniform(0.25, 0.75) * w, rng.uniform(0.30, 0.45) * h
+    u = np.arange(w, dtype=np.float32)
+    v = np.arange(h, dtype=np.float32)
+    x = image.astype(np.float32)
+    # secondary flare on the sun -> image-centre line
+    du, dv = w / 2.0 - u0, h / 2.0 - v0
+    slope = dv / du if du != 0 else 0.0
+    us = np.arange(0, w, 10, dtype=np.float64)
+    vs = v0 + (us - u0) * slope
+    inside = (vs >= 0) & (vs < h)
+    if inside.any():
+        pick = rng.integers(int(inside.sum()))
+        cu, cv = us[inside][pick], vs[inside][pick]
+        radius = rng.integers(1, max(int(h / 15), 1) + 1)
+        colour = rng.integers(205, 256, size=3).astype(np.float32)
+        opacity = rng.uniform(0.2, 0.5)
+        weight = opacity * _gaussian_blob(u, v, cu, cv, radius / 2.0)[..., None]
+        x = (1 - weight) * x + weight * colour
+    main = np.minimum(np.float32(1.5) * _gaussian_blob(u, v, u0, v0, sigma), np.float32(1.0))[..., None]
+    flared = np.clip((1 - main) * x + main * np.float32(255.0), 0, 255).astype(np.uint8)
+    out = np.where((_lightness2(flared) > _lightness2(image))[..., None], flared, image)
+    mask_cols = np.flatnonzero((main[..., 0] > 0.8).any(axis=0))
+    sun_radius = (mask_cols[-1] - mask_cols[0] + 1) / 2.0 if mask_cols.size else 0.0
+    return out, np.array([u0, v0]), float(sun_radius)
+
+
+@register("strong_sunlight", modality="both", suites=SUITES, severities=SUN_SEVERITIES,
+          reference=f"{_REF} ImagePointAddSun (fusion) / scene_glare_noise (LiDAR only); spec §2.4")
+def strong_sunlight(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
+    """Sun glare: a flare of sigma 30 ... 70 px in the front camera, and on LiDAR the points
+    under the sun disc removed and N(0, 3^2) added to x, y, z of 0.4 ... 2.0 % of the rest.
+
+    The points removed are those whose projection into the front camera lies within the sun
+    radius of the sun centre and in front of the camera (depth >= 0). Other cameras are untouched.
+    A frame without camera or calibration gets the reference's LiDAR-only variant
+    (``scene_glare_noise``): N(0, 2^2) on x, y, z and intensity of 1 ... 5 % of the points.
+
+    Deviations: [BUG] the reference's flare raised on numpy >= 1.24 inside ``try/except: pass``,
+    leaving the image unchanged and removing no point; here the flare and the removal happen.
+    The sun's random draws come from the frame's camera stream.
+    """
+    p = SUN_SEVERITIES[severity]
+    lidar_rng, camera_rng = _split(rng)
+    points = frame.points
+    camera = front_camera(frame)
+    if camera is None or frame.calib is None:
+        rows = random_rows(lidar_rng, len(points), int(p["glare_ratio_lidar_only"] * len(points)))
+        width = min(points.shape[1], 4)
+        return with_points(frame, add_noise(points, rows, lidar_rng.normal(0.0, 2.0, size=(len(rows), width))))
+    image, centre, radius = sun_flare(frame.images[camera], p["flare_sigma_px"], camera_rng)
+    uv, depth = project(frame, camera, points)
+    under_sun = (depth >= 0) & (np.linalg.norm(uv - centre, axis=1) < radius)
+    kept = points[~under_sun]
+    rows = random_rows(lidar_rng, len(kept), int(p["point_noise_ratio"] * len(kept)))
+    kept = add_noise(kept, rows, lidar_rng.normal(0.0, p["point_noise_sigma_m"], size=(len(rows), 3)))
+    log.debug("strong_sunlight %s: %d points under the sun removed", frame.frame_id, int(under_sun.sum()))
+    return with_points(frame, kept).replace(images={**frame.images, camera: image})
