@@ -131,10 +131,42 @@ def in_box_index(points: np.ndarray, boxes) -> np.ndarray:
     is assigned to the first (the reference processes boxes one after the other and would
     corrupt such a point twice).
     """
+    out = np.full(len(points), -1, dtype=np.int64)
     if boxes is None or len(boxes) == 0 or len(points) == 0:
-        return np.full(len(points), -1, dtype=np.int64)
-    mask = points_in_boxes(points[:, :3], boxes)
-    return np.where(mask.any(axis=1), mask.argmax(axis=1), -1)
+        return out
+    rows = np.flatnonzero(_near_boxes(points, np.asarray(boxes, dtype=np.float64)))
+    mask = points_in_boxes(points[rows, :3], boxes)
+    out[rows] = np.where(mask.any(axis=1), mask.argmax(axis=1), -1)
+    return out
+
+
+#: Cell size (m) of the ground-plane occupancy grid that pre-selects points near boxes.
+_GRID_CELL = 0.5
+
+
+def _near_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(N,) bool superset of the points inside any box, in O(N) instead of O(N M): a ground-plane
+    grid marks the cells whose centre lies in some box footprint grown by half a cell diagonal
+    (tested with ``points_in_boxes`` on the cell centres), then each point looks up its cell. The
+    exact ``points_in_boxes`` then runs on these candidates only."""
+    grow = np.zeros(7)
+    grow[3:5] = _GRID_CELL * np.sqrt(2.0)
+    grown = boxes + grow
+    reach = np.hypot(grown[:, 3], grown[:, 4])[:, None] / 2.0
+    lo = np.floor((boxes[:, :2] - reach).min(axis=0))
+    first = np.floor((boxes[:, :2] - reach - lo) / _GRID_CELL).astype(np.int64)
+    last = np.floor((boxes[:, :2] + reach - lo) / _GRID_CELL).astype(np.int64)
+    grid = np.zeros(last.max(axis=0) + 1, dtype=bool)
+    for b in range(len(boxes)):  # loops over boxes on their own few grid cells, not over points
+        ii, jj = np.mgrid[first[b, 0]:last[b, 0] + 1, first[b, 1]:last[b, 1] + 1]
+        centres = np.stack([lo[0] + (ii.ravel() + 0.5) * _GRID_CELL, lo[1] + (jj.ravel() + 0.5) * _GRID_CELL,
+                            np.full(ii.size, boxes[b, 2])], axis=1)
+        grid[ii.ravel(), jj.ravel()] |= points_in_boxes(centres, grown[b:b + 1])[:, 0]
+    ij = np.floor((points[:, :2] - lo) / _GRID_CELL)
+    ok = np.all((ij >= 0) & (ij < grid.shape), axis=1)
+    near = np.zeros(len(points), dtype=bool)
+    near[ok] = grid[ij[ok, 0].astype(np.int64), ij[ok, 1].astype(np.int64)]
+    return near
 
 
 def _kitti_c_table(values) -> dict[int, float]:
@@ -180,15 +212,17 @@ def cutout(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     points = frame.points
     m = int(0.02 * len(points))
     alive = np.ones(len(points), dtype=bool)
-    xyz = points[:, :3].astype(np.float64)
-    for _ in range(CUTOUT[severity]):
-        alive_idx = np.flatnonzero(alive)
-        if m == 0 or len(alive_idx) == 0:
+    x, y, z = (np.ascontiguousarray(points[:, i], dtype=np.float64) for i in range(3))
+    for k in range(CUTOUT[severity]):
+        n_alive = len(points) - k * m
+        if m == 0 or n_alive <= 0:
             break
-        centre = xyz[alive_idx[rng.integers(len(alive_idx))]]
-        dist = np.sum((xyz[alive_idx] - centre) ** 2, axis=1)
-        k = min(m, len(alive_idx))
-        alive[alive_idx[np.argpartition(dist, k - 1)[:k]]] = False
+        centre = np.flatnonzero(alive)[rng.integers(n_alive)]
+        dist = (x - x[centre]) ** 2 + (y - y[centre]) ** 2 + (z - z[centre]) ** 2
+        # the m nearest surviving points are among the (k + 1) m nearest of all points
+        pool = np.argpartition(dist, min((k + 1) * m, len(points)) - 1)[: (k + 1) * m]
+        pool = pool[alive[pool]]
+        alive[pool[np.argsort(dist[pool], kind="stable")[:m]]] = False
     return with_points(frame, points[alive])
 
 
