@@ -1,0 +1,136 @@
+"""``bfr corrupt``: the written KITTI-C copy reads back as the registry's output, byte for byte;
+resume skips finished work; workers do not change bytes; ``bfr corrupt show`` renders a figure."""
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from bfr.cli import build_parser, main
+from bfr.corrupt import apply
+from bfr.corrupt.cli import parse_severities
+from bfr.data.kitti import KittiDataset, kittic_frame_dir
+
+
+def _run(fixture, out, *extra: str) -> int:
+    return main(["corrupt", "--data", str(fixture), "--out", str(out), "--workers", "1", *extra])
+
+
+@pytest.fixture(scope="module")
+def written(kitti_fixture_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("kittic")
+    assert _run(kitti_fixture_root, out, "--names", "gaussian_c", "density", "--severities", "1-2",
+                "--seed", "4") == 0
+    return out
+
+
+def test_parse_severities():
+    assert parse_severities("1-5") == [1, 2, 3, 4, 5]
+    assert parse_severities("1,3,5") == [1, 3, 5]
+    assert parse_severities("2") == [2]
+    assert parse_severities("1-2,5") == [1, 2, 5]
+    with pytest.raises(argparse.ArgumentTypeError, match="expected"):
+        parse_severities("one")
+
+
+def test_copy_reads_back_as_the_registry_output(written, kitti_fixture_root):
+    clean = KittiDataset(kitti_fixture_root, split="val")
+    for name, modality_part in (("gaussian_c", "image_2"), ("density", "velodyne")):
+        for s in (1, 2):
+            ds = KittiDataset(written, split="val", corruption=name, severity=s)
+            assert len(ds) == 2
+            for fid in ("000000", "000008"):
+                expect = apply(clean[fid], name, s, seed=4)
+                got = ds[fid]
+                assert np.array_equal(got.images["image_2"], expect.images["image_2"])
+                assert np.array_equal(got.points, expect.points)
+                assert (kittic_frame_dir(written, name, s) / modality_part).is_dir()
+    # a camera corruption writes only images; the LiDAR one its points and labels
+    assert not (kittic_frame_dir(written, "gaussian_c", 1) / "velodyne").exists()
+    assert not (kittic_frame_dir(written, "density", 1) / "image_2").exists()
+    labels = KittiDataset(written, split="val", corruption="density", severity=2)["000008"].labels
+    assert np.array_equal(labels["name"], clean["000008"].labels["name"])
+    manifest = json.loads((written / "kitti_c" / "manifest.json").read_text())
+    assert manifest == {"seed": 4, "split": "val", "corruptions": {"density": [1, 2], "gaussian_c": [1, 2]}}
+
+
+def test_resume_skips_finished_and_redoes_missing(written, kitti_fixture_root):
+    files = sorted(p for p in (written / "kitti_c").rglob("*") if p.is_file() and p.suffix != ".json")
+    stamps = {p: p.stat().st_mtime_ns for p in files}
+    victim = kittic_frame_dir(written, "density", 2) / "velodyne" / "000008.bin"
+    victim.unlink()  # as if the run had been killed before this file
+    assert _run(kitti_fixture_root, written, "--names", "gaussian_c", "density", "--severities", "1-2",
+                "--seed", "4") == 0
+    assert victim.is_file()
+    redone = kittic_frame_dir(written, "density", 2)
+    others = [p for p in files if not (p.is_relative_to(redone) and p.stem == "000008")]
+    assert len(others) == len(files) - 2  # velodyne + label_2 of the unfinished (frame, corruption, severity)
+    assert all(p.stat().st_mtime_ns == stamps[p] for p in others)
+    expect = apply(KittiDataset(kitti_fixture_root, split="val")["000008"], "density", 2, seed=4)
+    got = KittiDataset(written, split="val", corruption="density", severity=2)["000008"]
+    assert np.array_equal(got.points, expect.points)
+
+
+def test_another_seed_is_refused_unless_overwrite(written, kitti_fixture_root):
+    with pytest.raises(ValueError, match="seed 4"):
+        _run(kitti_fixture_root, written, "--names", "gaussian_c", "--severities", "1", "--seed", "5")
+
+
+def test_workers_give_the_same_bytes(kitti_fixture_root, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    args = ["--names", "uniform_c", "crosstalk", "--severities", "3"]
+    assert _run(kitti_fixture_root, a, *args) == 0
+    assert main(["corrupt", "--data", str(kitti_fixture_root), "--out", str(b), "--workers", "2", *args]) == 0
+    fa = sorted(p.relative_to(a) for p in (a / "kitti_c").rglob("*") if p.is_file())
+    fb = sorted(p.relative_to(b) for p in (b / "kitti_c").rglob("*") if p.is_file())
+    assert fa == fb and len(fa) >= 7
+    assert all((a / p).read_bytes() == (b / p).read_bytes() for p in fa)
+
+
+def test_moved_boxes_rewrite_the_labels(kitti_fixture_root, tmp_path):
+    assert _run(kitti_fixture_root, tmp_path, "--names", "rotation", "--severities", "5", "--frames", "000008") == 0
+    clean = KittiDataset(kitti_fixture_root, split="val")["000008"]
+    expect = apply(clean, "rotation", 5, seed=0)
+    folder = kittic_frame_dir(tmp_path, "rotation", 5) / "label_2" / "000008.txt"
+    assert folder.is_file()
+    from bfr.data.kitti import read_label
+
+    annos = read_label(folder)
+    keep = annos["name"] != "DontCare"
+    # label files keep 2 decimals: locations agree to 0.005 m, yaw to 0.005 rad
+    loc = annos["location"][keep]
+    from bfr.data.boxes import Boxes3D
+
+    back = Boxes3D.from_kitti_camera(annos["dimensions"][keep], loc, annos["rotation_y"][keep], clean.calib)
+    assert np.allclose(back.tensor[:, :3], expect.boxes.tensor[:, :3], atol=0.01)
+    assert np.array_equal(annos["bbox"][keep], clean.labels["bbox"])
+
+
+def test_unknown_frame_and_name(kitti_fixture_root, tmp_path):
+    with pytest.raises(KeyError, match="val.txt"):
+        _run(kitti_fixture_root, tmp_path, "--names", "gaussian_c", "--frames", "999999")
+    with pytest.raises(KeyError, match="unknown corruption"):
+        _run(kitti_fixture_root, tmp_path, "--names", "no_such_corruption")
+
+
+def test_show_renders_clean_beside_corrupted(kitti_fixture_root, tmp_path):
+    out = tmp_path / "show" / "density.png"
+    assert main(["corrupt", "show", "--data", str(kitti_fixture_root), "--frame", "000008",
+                 "--name", "density", "--severity", "5", "--out", str(out), "--dpi", "40"]) == 0
+    img = np.asarray(Image.open(out).convert("RGB"))
+    assert img.shape[0] > 200 and img.shape[1] > 400
+    assert img.std() > 10  # not a blank canvas
+    assert not list(out.parent.glob(".*tmp*"))  # the temporary file was renamed
+
+
+def test_every_flag_has_help():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices["corrupt"]
+    show = next(a for a in sub._actions if isinstance(a, argparse._SubParsersAction)).choices["show"]
+    for p in (sub, show):
+        for action in p._actions:
+            if action.option_strings:
+                assert action.help, f"{action.option_strings} has no help"
