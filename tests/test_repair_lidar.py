@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from bfr.config import LidarRepairConfig, RepairConfig
+from bfr.repair import candidates
 from bfr.repair.candidates import (
     BevGrid,
     RangeCandidate,
@@ -257,8 +258,11 @@ def brute_force_neighbours(indices: torch.Tensor, shape) -> list[list[int]]:
     return out
 
 
+@pytest.mark.parametrize("lookup", ["direct table", "sorted keys"])
 @pytest.mark.parametrize("dims", [2, 3])
-def test_sparse_neighbours_match_brute_force(dims):
+def test_sparse_neighbours_match_brute_force(dims, lookup, monkeypatch):
+    if lookup == "sorted keys":
+        monkeypatch.setattr(candidates, "DIRECT_TABLE_CELLS", 0)
     g = torch.Generator().manual_seed(dims)
     shape = (4, 5, 3)[:dims]
     idx = torch.unique(torch.cat([torch.randint(0, 2, (40, 1), generator=g),
@@ -270,11 +274,17 @@ def test_sparse_neighbours_match_brute_force(dims):
     assert got[centre].tolist() == list(range(len(idx)))
 
 
-def test_sparse_neighbours_do_not_wrap_across_rows():
-    # (b=0, y=0, x=3) and (b=0, y=1, x=0): linear keys 3 and 4 are adjacent, but the sites are not.
-    idx = torch.tensor([[0, 0, 3], [0, 1, 0]], dtype=torch.int32)
+@pytest.mark.parametrize("table_cells", [0, 1 << 24])
+def test_sparse_neighbours_do_not_wrap_across_rows_or_samples(table_cells, monkeypatch):
+    monkeypatch.setattr(candidates, "DIRECT_TABLE_CELLS", table_cells)
+    # (0, y=0, x=3) and (0, y=1, x=0) are adjacent in row-major order but not on the grid;
+    # (0, 1, 3) and (1, 0, 0) are adjacent in memory but belong to different samples.
+    idx = torch.tensor([[0, 0, 3], [0, 1, 0], [0, 1, 3], [1, 0, 0]], dtype=torch.int32)
     got = sparse_neighbours(idx, (2, 4))
-    assert (got[:, 0] == 1).sum() == 0 and (got[:, 1] == 0).sum() == 0
+    assert got.tolist() == brute_force_neighbours(idx, (2, 4))
+    assert not (got[:, 0] == 1).any() and not (got[:, 2] == 3).any()
+    with pytest.raises(ValueError, match="outside the spatial shape"):
+        sparse_neighbours(torch.tensor([[0, 2, 0]]), (2, 4))
 
 
 # --- the module: identity, write-back, support, gradients, degenerate inputs ----------------------

@@ -8,8 +8,9 @@ Dense BEV boundary (the MoME route), each candidate ends with :class:`BoundaryAl
     2019), a compact encoder-decoder, per-point gather, scatter-max into BEV.
 Sparse boundary (the Focals Conv-F route), candidates on the anchor's own support:
   - :class:`NeighbourCandidate`: submanifold-style depthwise aggregation over the 3^D neighbours
-    of each active site (submanifold sparse convolution, Graham et al. 2018), neighbours found by a
-    pure-torch hash of the indices (sorted linear keys + ``searchsorted``), then a feature MLP;
+    of each active site (submanifold sparse convolution, Graham et al. 2018), neighbours found by
+    hashing the indices to linear keys (a direct-address table, or sorted keys + ``searchsorted``
+    for huge grids), then a feature MLP;
   - :class:`FeatureMLPCandidate`: a per-site MLP on the features.
 
 BEV convention (OpenPCDet / mmdet3d): a map is (B, C, ny, nx), rows along y, columns along x,
@@ -308,11 +309,17 @@ def _spatial_shape(indices: torch.Tensor, spatial_shape: Sequence[int] | None) -
     return (indices[:, 1:].amax(0) + 1).tolist()
 
 
+#: Grids up to this many cells (batch x padded grid) use a direct-address table for the lookup.
+DIRECT_TABLE_CELLS = 1 << 24
+
+
 def sparse_neighbours(indices: torch.Tensor, spatial_shape: Sequence[int] | None = None) -> torch.Tensor:
     """Row of each site's neighbour at every offset in {-1, 0, 1}^D, or -1 where that site is inactive.
 
-    Sites are hashed to linear keys ((b * S_1 + c_1) * S_2 + c_2) ...; the sorted key array plays the
-    hash table and ``searchsorted`` the lookup. Offsets leaving the grid never match (no wrap-around).
+    Sites are hashed to linear keys in the grid padded by one cell on every side, so a neighbour's
+    key is the site's key plus a constant per offset and no offset can wrap into another row or
+    sample. Lookup: a direct-address table when the padded grid has at most
+    :data:`DIRECT_TABLE_CELLS` cells, else the sorted key array with ``searchsorted``.
 
     Args:
         indices: (N, 1 + D) integer [batch, *coords]; spatial_shape: (D,) grid size.
@@ -322,24 +329,30 @@ def sparse_neighbours(indices: torch.Tensor, spatial_shape: Sequence[int] | None
     """
     idx = indices.long()
     n, dims = idx.shape[0], idx.shape[1] - 1
-    shape = torch.tensor(_spatial_shape(indices, spatial_shape), dtype=torch.long, device=idx.device)
-    offsets = torch.tensor(list(itertools.product((-1, 0, 1), repeat=dims)), dtype=torch.long, device=idx.device)
-
-    def keys(b: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
-        key = b
-        for d in range(dims):
-            key = key * shape[d] + coords[..., d]
-        return key
-
-    sorted_keys, order = torch.sort(keys(idx[:, 0], idx[:, 1:]))
+    dev = idx.device
+    shape = torch.tensor(_spatial_shape(indices, spatial_shape), dtype=torch.long, device=dev)
+    offsets = torch.tensor(list(itertools.product((-1, 0, 1), repeat=dims)), dtype=torch.long, device=dev)
     if n == 0:
-        return torch.full((offsets.shape[0], 0), -1, dtype=torch.long, device=idx.device)
-    coords = idx[None, :, 1:] + offsets[:, None, :]  # (K, N, D)
-    inside = ((coords >= 0) & (coords < shape)).all(-1)
-    query = keys(idx[None, :, 0].expand(offsets.shape[0], -1), coords)
+        return torch.full((offsets.shape[0], 0), -1, dtype=torch.long, device=dev)
+    coords = idx[:, 1:]
+    if bool(((coords < 0) | (coords >= shape)).any()) or bool((idx[:, 0] < 0).any()):
+        raise ValueError(f"sparse indices: coordinates outside the spatial shape {shape.tolist()} "
+                         "(or a negative batch index)")
+    padded = shape + 2
+    strides = torch.ones(dims, dtype=torch.long, device=dev)
+    for d in range(dims - 2, -1, -1):
+        strides[d] = strides[d + 1] * padded[d + 1]
+    cells = int(torch.prod(padded))
+    key = idx[:, 0] * cells + ((coords + 1) * strides).sum(1)
+    query = key.unsqueeze(0) + (offsets * strides).sum(1, keepdim=True)  # (K, N)
+    total = (int(idx[:, 0].max()) + 1) * cells
+    if total <= DIRECT_TABLE_CELLS:
+        table = torch.full((total,), -1, dtype=torch.long, device=dev)
+        table[key] = torch.arange(n, device=dev)
+        return table[query]
+    sorted_keys, order = torch.sort(key)
     pos = torch.searchsorted(sorted_keys, query).clamp_max(n - 1)
-    found = inside & (sorted_keys[pos] == query)
-    return torch.where(found, order[pos], -1)
+    return torch.where(sorted_keys[pos] == query, order[pos], -1)
 
 
 class NeighbourCandidate(nn.Module):
@@ -363,9 +376,10 @@ class NeighbourCandidate(nn.Module):
             raise ValueError(f"NeighbourCandidate: built for {self.weight.shape[0]} offsets, the indices have "
                              f"{indices.shape[1] - 1} spatial dims ({nbr.shape[0]} offsets)")
         padded = torch.cat([features, features.new_zeros(1, features.shape[1])])
+        rows = torch.where(nbr < 0, features.shape[0], nbr)  # inactive neighbours read the zero row
         agg = self.bias.expand_as(features)
-        for k in range(nbr.shape[0]):  # one vectorized gather per offset (27 in 3D)
-            agg = agg + self.weight[k] * padded[nbr[k]]
+        for k in range(rows.shape[0]):  # one vectorized gather per offset (27 in 3D)
+            agg = torch.addcmul(agg, self.weight[k], padded.index_select(0, rows[k]))
         return self.mlp(agg)
 
 

@@ -167,7 +167,7 @@ class LidarRepair(nn.Module):
             raise ValueError(f"LidarRepair({self.cfg.boundary}): {len(points)} point clouds for a batch of {b}")
         if self.needs_points and points is None:
             raise ValueError(f"LidarRepair({self.cfg.boundary}): candidates {list(self.cfg.candidates)} read raw "
-                             f"points, but forward got points=None")
+                             f"points, but forward got points=None (attached: set LidarRepairConfig.points)")
         pts, batch = stack_points(points or [], anchor.dtype, anchor.device)
         if points is not None and self.grid is not None:
             occupancy = bev_occupancy(pts, batch, self.grid.with_shape(anchor.shape[-2:]), b)
