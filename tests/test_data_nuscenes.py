@@ -105,11 +105,41 @@ class FakeTables:
         self.sample = list(self.tables["sample"].values())
 
     def _add_sensor(self, sensor, to_ego, ego_to_global, filename, timestamp, **extra):
-        self.tables["calibrated_sensor"][f"cs_{sensor}"] = {"rotation": _wxyz(to_ego), "translation": list(to_ego[:3, 3]), **extra}
-        self.tables["ego_pose"][f"ep_{sensor}"] = {"rotation": _wxyz(ego_to_global), "translation": list(ego_to_global[:3, 3])}
+        self.tables["calibrated_sensor"][f"cs_{sensor}"] = {
+            "token": f"cs_{sensor}", "sensor_token": f"s_{sensor}", "rotation": _wxyz(to_ego),
+            "translation": list(to_ego[:3, 3]), "camera_intrinsic": [], **extra}
+        self.tables["ego_pose"][f"ep_{sensor}"] = {"token": f"ep_{sensor}", "rotation": _wxyz(ego_to_global),
+                                                   "translation": list(ego_to_global[:3, 3]), "timestamp": timestamp}
         self.tables["sample_data"][f"sd_{sensor}"] = {
             "token": f"sd_{sensor}", "calibrated_sensor_token": f"cs_{sensor}", "ego_pose_token": f"ep_{sensor}",
             "timestamp": timestamp, "filename": f"samples/{sensor}/{filename}"}
+
+    def write(self, dataroot: Path, version: str = "v1.0-mini") -> None:
+        """Dump the tables in the official layout (``dataroot/<version>/*.json``) with the fields the
+        devkit's ``NuScenes`` indexes, and link the fixture's ``samples/``."""
+        (dataroot / version).mkdir(parents=True)
+        (dataroot / "samples").symlink_to(self.root / "samples")
+        (dataroot / "maps").mkdir()
+        (dataroot / "maps" / "prior.png").write_bytes(b"")
+        (token,) = self.tables["sample"]
+        tables = {name: list(rows.values()) for name, rows in self.tables.items()}
+        for row in tables["sample"]:
+            row.update(prev="", next="", scene_token="scene0")
+        for row in tables["sample_data"]:
+            row.update(sample_token=token, is_key_frame=True, prev="", next="", fileformat="", width=0, height=0)
+        for row in tables["sample_annotation"]:
+            row.update(sample_token=token, prev="", next="", visibility_token="", attribute_tokens=[])
+        channels = [row["sensor_token"][2:] for row in tables["calibrated_sensor"]]
+        tables["sensor"] = [{"token": f"s_{c}", "channel": c, "modality": "lidar" if c == "LIDAR_TOP" else "camera"}
+                            for c in channels]
+        tables["log"] = [{"token": "log0", "logfile": "", "vehicle": "", "date_captured": "", "location": ""}]
+        tables["scene"] = [{"token": "scene0", "log_token": "log0", "nbr_samples": 1, "first_sample_token": token,
+                            "last_sample_token": token, "name": "scene-0", "description": ""}]
+        tables["map"] = [{"token": "map0", "log_tokens": ["log0"], "category": "semantic_prior",
+                          "filename": "maps/prior.png"}]
+        tables["attribute"], tables["visibility"] = [], []
+        for name, rows in tables.items():
+            (dataroot / version / f"{name}.json").write_text(json.dumps(rows))
 
     def get(self, table, token):
         return self.tables[table][token]
@@ -121,12 +151,7 @@ class FakeTables:
         return self.velocity[token]
 
 
-def test_table_layout_reader_matches_the_info_record(frame, nuscenes_fixture_root):
-    """Going through global poses and quaternions reproduces mmdet3d's lidar2cam and LiDAR-frame boxes."""
-    tables = FakeTables(nuscenes_fixture_root)
-    ds = NuScenesDataset(nuscenes_fixture_root, nusc=tables)
-    assert len(ds) == 1
-    loaded = ds[frame.frame_id]
+def assert_same_sample(loaded, frame, velocity: bool = True):
     assert np.array_equal(loaded.points, frame.points)
     for cam in CAMERAS:
         assert np.allclose(loaded.calib.cameras[cam].lidar2cam, frame.calib.cameras[cam].lidar2cam, atol=1e-6)
@@ -139,7 +164,25 @@ def test_table_layout_reader_matches_the_info_record(frame, nuscenes_fixture_roo
     assert loaded.labels["name"].tolist() == frame.labels["name"].tolist()
     expected_label = [DETECTION_CLASSES.index(n) if n != IGNORE else -1 for n in frame.labels["name"]]
     assert loaded.labels["bbox_label"].tolist() == expected_label
-    assert np.allclose(loaded.labels["velocity"], frame.labels["velocity"], atol=1e-6, equal_nan=True)
+    if velocity:
+        assert np.allclose(loaded.labels["velocity"], frame.labels["velocity"], atol=1e-6, equal_nan=True)
+
+
+def test_table_layout_reader_matches_the_info_record(frame, nuscenes_fixture_root):
+    """Going through global poses and quaternions reproduces mmdet3d's lidar2cam and LiDAR-frame boxes."""
+    ds = NuScenesDataset(nuscenes_fixture_root, nusc=FakeTables(nuscenes_fixture_root))
+    assert len(ds) == 1 and ds.frame_ids == [frame.frame_id]
+    assert_same_sample(ds[frame.frame_id], frame)
+
+
+def test_official_layout_through_the_devkit(frame, nuscenes_fixture_root, tmp_path):
+    """The real ``nuscenes.nuscenes.NuScenes`` on tables written in the official layout (when the
+    optional devkit is installed). A lone keyframe has no velocity (the devkit gives NaN)."""
+    pytest.importorskip("nuscenes.nuscenes")
+    FakeTables(nuscenes_fixture_root).write(tmp_path)
+    ds = NuScenesDataset(tmp_path, "v1.0-mini")
+    assert_same_sample(ds[0], frame, velocity=False)
+    assert np.isnan(ds[0].labels["velocity"]).all()
 
 
 def test_devkit_missing_message(nuscenes_fixture_root):

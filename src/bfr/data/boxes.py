@@ -146,30 +146,40 @@ def box_corners(boxes: np.ndarray) -> np.ndarray:
     return (np.stack([x, y, local[..., 2]], axis=-1) + boxes[:, None, :3]).astype(np.float32)
 
 
+#: Points x boxes handled per step of ``points_in_boxes``: keeps its (chunk, M) temporaries in cache.
+_CHUNK_ELEMENTS = 1 << 16
+
+
 def points_in_boxes(xyz: Any, boxes: Any) -> Any:
     """(N, M) bool: point n lies in box m (closed boundaries).
 
     ``xyz`` (N, >=3) points and ``boxes`` (M, 7) (or ``Boxes3D``), both numpy or both torch (the
-    result follows). A point is inside iff, with ``s = p - c``, ``|s_z| <= h/2``,
-    ``|s_x cos(yaw) + s_y sin(yaw)| <= l/2`` and ``|-s_x sin(yaw) + s_y cos(yaw)| <= w/2``
-    (specs/corruptions.md §2.16, geometric-centre z), vectorized over all boxes at once.
+    result follows; torch tensors may live on any device). A point is inside iff, with ``s = p - c``,
+    ``|s_z| <= h/2``, ``|s_x cos(yaw) + s_y sin(yaw)| <= l/2`` and ``|-s_x sin(yaw) + s_y cos(yaw)| <= w/2``
+    (specs/corruptions.md §2.16, geometric-centre z). Vectorized over all boxes and over blocks of
+    points (blocks of ~65k point-box pairs on the CPU, so the temporaries stay in cache).
     """
     if isinstance(boxes, Boxes3D):
         boxes = boxes.tensor
     if isinstance(xyz, torch.Tensor):
         xp = torch
-        boxes = torch.as_tensor(boxes, dtype=xyz.dtype, device=xyz.device)
+        boxes = torch.as_tensor(boxes, dtype=xyz.dtype, device=xyz.device).reshape(-1, 7)
+        out = torch.zeros((xyz.shape[0], boxes.shape[0]), dtype=torch.bool, device=xyz.device)
     else:
         xp = np
         xyz = np.asarray(xyz)
-        boxes = np.asarray(boxes, dtype=xyz.dtype if xyz.dtype.kind == "f" else np.float64)
-    boxes = boxes.reshape(-1, 7)
-    shift = xyz[:, None, :3] - boxes[None, :, :3]  # (N, M, 3)
+        boxes = np.asarray(boxes, dtype=xyz.dtype if xyz.dtype.kind == "f" else np.float64).reshape(-1, 7)
+        out = np.zeros((xyz.shape[0], boxes.shape[0]), dtype=bool)
+    n, m = out.shape
     cos, sin = xp.cos(boxes[:, 6]), xp.sin(boxes[:, 6])
-    local_x = shift[..., 0] * cos + shift[..., 1] * sin
-    local_y = shift[..., 1] * cos - shift[..., 0] * sin
-    return (
-        (xp.abs(shift[..., 2]) <= boxes[:, 5] / 2)
-        & (xp.abs(local_x) <= boxes[:, 3] / 2)
-        & (xp.abs(local_y) <= boxes[:, 4] / 2)
-    )
+    half_l, half_w, half_h = boxes[:, 3] / 2, boxes[:, 4] / 2, boxes[:, 5] / 2
+    on_cpu = xp is np or xyz.device.type == "cpu"
+    step = max(1, _CHUNK_ELEMENTS // max(m, 1)) if on_cpu else max(n, 1)
+    for start in range(0, n, step):
+        p = xyz[start:start + step]
+        inside = xp.abs(p[:, 2:3] - boxes[:, 2]) <= half_h
+        sx, sy = p[:, 0:1] - boxes[:, 0], p[:, 1:2] - boxes[:, 1]  # (chunk, M)
+        inside &= xp.abs(sx * cos + sy * sin) <= half_l
+        inside &= xp.abs(sy * cos - sx * sin) <= half_w
+        out[start:start + step] = inside
+    return out
