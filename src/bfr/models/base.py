@@ -48,7 +48,8 @@ class HostConfig:
         use_camera: False builds the LiDAR-only twin (no image branch at all).
         camera: camera name in ``Frame.images``.
         image_channels: per-stage widths of the image backbone; fpn_channels: FPN output width.
-        pillar_channels: pillar feature width; bev_channels: widths of the two BEV blocks.
+        pillar_channels: pillar feature width; bev_channels, bev_depth: widths and conv depth of the
+            two BEV blocks; head_channels: width of the head's shared conv.
         lift_heights: LiDAR-frame z samples of the camera-to-BEV lifting (BEVFusionHost).
         camera_bev_channels: width of the lifted camera BEV map (BEVFusionHost).
     """
@@ -61,8 +62,10 @@ class HostConfig:
     camera: str = "image_2"
     image_channels: tuple[int, ...] = (16, 32, 64, 96)
     fpn_channels: int = 32
-    pillar_channels: int = 64
-    bev_channels: tuple[int, int] = (64, 128)
+    pillar_channels: int = 32
+    bev_channels: tuple[int, int] = (48, 96)
+    bev_depth: int = 2
+    head_channels: int = 48
     lift_heights: tuple[float, ...] = (-1.5, -1.0, -0.5, 0.0)
     camera_bev_channels: int = 32
 
@@ -97,8 +100,10 @@ class FusionHost(nn.Module):
         self.grid = BevGrid.from_dict(config.grid)
         if self.grid.nx % 4 or self.grid.ny % 4:
             raise ValueError(f"BEV grid {self.grid.ny}x{self.grid.nx} must be divisible by 4")
-        self.bev_backbone = BEVBackbone(bev_in_channels, tuple(config.bev_channels))
-        self.head = CenterHead(self.bev_backbone.out_channels, len(config.classes))
+        self.bev_backbone = BEVBackbone(bev_in_channels, tuple(config.bev_channels), config.bev_depth,
+                                        up=config.bev_channels[0])
+        self.head = CenterHead(self.bev_backbone.out_channels, len(config.classes), hidden=config.head_channels,
+                               branch=config.head_channels // 2)
         self.register_buffer("image_mean", torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("image_std", torch.tensor(IMAGE_STD).view(1, 3, 1, 1), persistent=False)
 

@@ -5,7 +5,6 @@ import argparse
 import json
 import logging
 import shlex
-import sys
 
 from bfr.models.train import TrainConfig, train_host
 
@@ -26,6 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=d.seed, help="seed of init, frame order and augmentation")
     p.add_argument("--lidar-only", action="store_true", help="build the LiDAR-only twin (no image branch)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--stop-after-epoch", type=int, default=None,
+                   help="end this run after that many epochs of the schedule (resume later with --resume)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help=f"frames per step (default {d.batch_size})")
     p.add_argument("--lr", type=float, default=d.lr, help=f"peak AdamW learning rate (default {d.lr})")
     p.add_argument("--weight-decay", type=float, default=d.weight_decay, help="AdamW weight decay")
@@ -42,6 +43,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def command_line(cfg: TrainConfig) -> str:
+    """The ``bfr train-host`` command that reproduces ``cfg`` (flags that differ from the defaults)."""
+    default = TrainConfig(data=cfg.data)
+    flags = {"data": cfg.data, "model": cfg.model, "epochs": cfg.epochs, "out": cfg.out, "seed": cfg.seed}
+    for name in ("batch_size", "lr", "weight_decay", "warmup_steps", "max_train_frames", "val_frames",
+                 "train_split", "val_split", "threads"):
+        if getattr(cfg, name) != getattr(default, name):
+            flags[name] = getattr(cfg, name)
+    parts = ["bfr", "train-host"] + [f"--{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in flags.items()]
+    parts += ["--lidar-only"] * cfg.lidar_only + ["--no-augment"] * (not cfg.augment)
+    if cfg.host:
+        parts.append("--host-config " + shlex.quote(json.dumps(cfg.host, sort_keys=True)))
+    return " ".join(parts)
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         overrides = json.loads(args.host_config)
@@ -53,5 +69,5 @@ def run(args: argparse.Namespace) -> int:
         warmup_steps=args.warmup_steps, max_train_frames=args.max_train_frames, val_frames=args.val_frames,
         train_split=args.train_split, val_split=args.val_split, threads=args.threads,
         augment=not args.no_augment, host=overrides)
-    train_host(cfg, resume=args.resume, command="bfr " + " ".join(shlex.quote(a) for a in sys.argv[1:]))
+    train_host(cfg, resume=args.resume, command=command_line(cfg), stop_after_epoch=args.stop_after_epoch)
     return 0

@@ -170,8 +170,12 @@ def evaluate_host(host: FusionHost, frames: Sequence[Any], batch_size: int = 8,
     return evaluate(gts, [{k: v for k, v in d.items() if k != "boxes_lidar"} for d in dts], classes=classes)
 
 
-def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = None) -> FusionHost:
-    """Train (or resume) a host; returns it after the last epoch. See the module docstring."""
+def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = None,
+               stop_after_epoch: int | None = None) -> FusionHost:
+    """Train (or resume) a host; returns it after the last epoch. See the module docstring.
+
+    ``stop_after_epoch`` ends this run (after its checkpoint) once that many epochs of the
+    ``cfg.epochs`` schedule are done, as if killed there; ``resume=True`` continues it."""
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -206,7 +210,8 @@ def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = Non
 
     augment = GlobalAugment() if cfg.augment else None
     val_set = open_split(cfg.data, cfg.val_split) if cfg.val_frames else None
-    for epoch in range(start_epoch, cfg.epochs):
+    last = cfg.epochs if stop_after_epoch is None else min(cfg.epochs, stop_after_epoch)
+    for epoch in range(start_epoch, last):
         host.train()
         order = np.random.default_rng([cfg.seed, epoch]).permutation(n)
         sums: dict[str, float] = {}

@@ -1,0 +1,178 @@
+"""Recipes: where BFR attaches on each known host, as ready ``RepairConfig`` objects.
+
+A recipe names a host's camera boundary (the levels its fusion consumer reads, with their
+channels) and its LiDAR boundaries (dense BEV or sparse sites), following the paper (§3.2-3.3,
+Table 5) and ``specs/hosts.md`` §1. ``recipe(name, variant)`` returns the ``RepairConfig`` for
+``bfr.attach``; ``recipe_for_host(host, variant)`` does the same for the project's reference hosts,
+reading channels and grid geometry from the host's own config.
+
+The recipes for the real hosts (``mvxnet``, ``focalsconv``, ``mome``) were checked only against
+stand-in modules with the same attribute paths and output types (tests/test_recipes.py), not
+against mmdetection3d / OpenPCDet / MoME themselves, which cannot run on a CPU-only machine
+(hosts.md §2).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from bfr.config import CameraRepairConfig, LidarRepairConfig, RepairConfig
+
+#: The selector of the raw points in the reference hosts' batch dict (the host's first input).
+REFERENCE_POINTS = ":input[0]['points']"
+
+
+@dataclasses.dataclass(frozen=True)
+class HostRecipe:
+    """Boundaries of one host.
+
+    Attributes:
+        name: recipe name. camera: the camera repair (None: no camera boundary known).
+        lidar: the LiDAR repairs, one per boundary. caveats: what a user must know (shown by ``bfr``
+            tools and the README). verified: how the recipe was checked.
+    """
+
+    name: str
+    camera: CameraRepairConfig | None
+    lidar: tuple[LidarRepairConfig, ...] = ()
+    caveats: tuple[str, ...] = ()
+    verified: str = "stand-in modules with the host's attribute paths and output types"
+
+    def config(self, variant: str = "cl") -> RepairConfig:
+        """``RepairConfig`` for ``variant`` ``"c"`` (BFR-C), ``"l"`` (BFR-L) or ``"cl"`` (both)."""
+        if variant not in ("c", "l", "cl"):
+            raise ValueError(f"variant must be 'c', 'l' or 'cl', got {variant!r}")
+        if "c" in variant and self.camera is None:
+            raise ValueError(f"recipe {self.name!r} has no camera boundary")
+        if "l" in variant and not self.lidar:
+            raise ValueError(f"recipe {self.name!r} has no LiDAR boundary (the paper repairs only its camera)")
+        return RepairConfig(
+            camera=dataclasses.replace(self.camera) if "c" in variant else None,
+            lidar=[dataclasses.replace(c) for c in self.lidar] if "l" in variant else [],
+        )
+
+
+# ----- real hosts (hosts.md §1; paper §3.2-3.3, §4.1, Table 5) ---------------------------------
+
+#: MVX-Net (mmdet3d ``DynamicMVXFasterRCNN``): the 5 FPN levels of ``img_neck`` (256 ch) read by
+#: ``pts_voxel_encoder.fusion_layer``'s calibrated point sampling. BFR-C only, as in the paper.
+MVXNET = HostRecipe(
+    name="mvxnet",
+    camera=CameraRepairConfig(boundary="img_neck", channels=[256] * 5, bottleneck=64, lr=1e-3),
+    caveats=(
+        "img_neck returns a tuple of 5 levels (strides 4-64); its only consumer in the KITTI config is "
+        "pts_voxel_encoder.fusion_layer (PointFusion), so repairing the neck output repairs what point "
+        "sampling reads.",
+        "The paper transfers the locked BFR-C architecture with learning rate 1e-3 (§4.1).",
+        "DynamicVFE's DynamicScatter has no CPU kernel in mmcv: on CPU, replace "
+        "pts_voxel_encoder.vfe_scatter / cluster_scatter with a pure-torch scatter first.",
+        "Under (MM)DistributedDataParallel the module names gain a 'module.' prefix.",
+    ),
+)
+
+#: Focals Conv-F (OpenPCDet ``VoxelRCNN`` + ``VoxelBackBone8xFocal``): the 16-channel
+#: ``layer1_feat2d`` dict entry of ``backbone_3d.semseg`` (compact 16 -> 64 BFR-C instance) and the
+#: sparse stages ``backbone_3d.conv3`` / ``conv4``, whose outputs are ``(SparseConvTensor, batch_dict)``.
+FOCALSCONV = HostRecipe(
+    name="focalsconv",
+    camera=CameraRepairConfig(boundary="backbone_3d.semseg['layer1_feat2d']", channels=[16], bottleneck=64),
+    lidar=(
+        LidarRepairConfig(boundary="backbone_3d.conv3[0]", channels=64, kind="sparse",
+                          candidates=["neighbour", "mlp"], hidden=16),
+        LidarRepairConfig(boundary="backbone_3d.conv4[0]", channels=64, kind="sparse",
+                          candidates=["neighbour", "mlp"], hidden=16),
+    ),
+    caveats=(
+        "layer1_feat2d is an entry of the dict returned by backbone_3d.semseg; hook semseg, not "
+        "semseg.reduce_blocks.0, whose output PyramidFeat2D may detach_() in place.",
+        "conv3 / conv4 return (SparseConvTensor, batch_dict); the repair replaces element 0 with "
+        "replace_feature, which keeps indices and the cached rulebooks (indice_dict).",
+        "A repair that runs spconv SubMConv3d must use a new indice key (e.g. 'bfr_x3'); never reuse "
+        "'subm3' at x_conv3, whose active set focal3 changed after subm3.",
+        "spconv CPU builds assert on bias in eval mode: keep spconv layers of the repair bias-free.",
+        "FocalSparseConv calls .cuda() in __init__: the host cannot be built without CUDA.",
+    ),
+)
+
+#: MoME (konyul/MoME): both CPFPN levels of ``img_neck`` (256 ch, shared over the 6 views) and the
+#: BEV map entering the frozen router, i.e. positional input 0 of ``pts_bbox_head.transformer``
+#: (B, 256, 180, 180) after ``shared_conv``; dense BFR-L with adapter, point and range candidates.
+MOME = HostRecipe(
+    name="mome",
+    camera=CameraRepairConfig(boundary="img_neck", channels=[256, 256], bottleneck=64, residual_weight=1.0),
+    lidar=(
+        LidarRepairConfig(boundary="pts_bbox_head.transformer:input[0]", channels=256, kind="dense",
+                          candidates=["adapter"], grid={"range": [-54.0, -54.0, 54.0, 54.0], "cell": [0.6, 0.6]}),
+    ),
+    caveats=(
+        "Only img_neck level 0 (stride 16) reaches the head: MultiExpertDecoding zips img_feats with "
+        "the single-element pts_feats list, so a repair of level 1 after CPFPN has no effect on "
+        "predictions. Use recipe('mome', camera_boundary='img_neck[0]', camera_channels=[256]) to "
+        "repair only the level that matters, or hook before the top-down merge.",
+        "The point / range candidates need raw points; MoME receives them as the keyword argument "
+        "'points', which selectors (positional inputs only) cannot read, so the default candidates "
+        "are ['adapter']; pass points=<selector> and candidates=['adapter', 'point', 'range'] where "
+        "your call passes the points positionally.",
+        "extract_img_feat runs under auto_fp16: boundary tensors may be half precision in fp16 training.",
+        "GPU-only legacy stack (mmcv 1.x, flash-attn, hard-coded .cuda()).",
+    ),
+)
+
+REAL_HOSTS: dict[str, HostRecipe] = {r.name: r for r in (MVXNET, FOCALSCONV, MOME)}
+
+
+# ----- reference hosts (bfr.models) ------------------------------------------------------------
+
+def reference_recipe(host_config: Any, bottleneck: int = 64) -> HostRecipe:
+    """The recipe of a ``bfr.models`` host from its ``HostConfig``.
+
+    PointFusionHost: BFR-C on the ``img_neck`` tuple (every FPN level, read by the calibrated point
+    sampling in ``pillar_stage``) and sparse BFR-L on the ``pillar_stage`` SparseTensor.
+    BEVFusionHost: BFR-C on its two ``img_neck`` levels (read by ``camera_bev``) and dense BFR-L on
+    the ``lidar_bev`` map before the ``fuser``, with the point / range routes on the raw points.
+    """
+    from bfr.models.pillars import BevGrid
+
+    grid = BevGrid.from_dict(host_config.grid)
+    n_levels = 3 if host_config.model == "pointfusion" else 2
+    camera = None
+    if host_config.use_camera:
+        camera = CameraRepairConfig(boundary="img_neck", channels=[host_config.fpn_channels] * n_levels,
+                                    bottleneck=bottleneck)
+    if host_config.model == "pointfusion":
+        lidar = LidarRepairConfig(boundary="pillar_stage", channels=host_config.pillar_channels, kind="sparse",
+                                  candidates=["neighbour", "mlp"], hidden=16, sparse_dims=2)
+    elif host_config.model == "bevfusion":
+        lidar = LidarRepairConfig(
+            boundary="lidar_bev", channels=host_config.pillar_channels, kind="dense",
+            candidates=["adapter", "point", "range"], points=REFERENCE_POINTS,
+            grid={"range": [grid.x_range[0], grid.y_range[0], grid.x_range[1], grid.y_range[1]],
+                  "cell": [grid.cell, grid.cell]})
+    else:
+        raise ValueError(f"no recipe for host model {host_config.model!r}")
+    return HostRecipe(name=host_config.model, camera=camera, lidar=(lidar,),
+                      verified="the reference host itself (tests/test_recipes.py)")
+
+
+def recipe(name: str, variant: str = "cl", *, camera_boundary: str | None = None,
+           camera_channels: list[int] | None = None, **lidar_overrides: Any) -> RepairConfig:
+    """``RepairConfig`` of a real host (``mvxnet``, ``focalsconv``, ``mome``) for ``variant``.
+
+    ``camera_boundary`` / ``camera_channels`` replace the camera selector and its channels;
+    ``lidar_overrides`` (e.g. ``points=..., candidates=[...]``) replace fields of every LiDAR repair.
+    """
+    if name not in REAL_HOSTS:
+        raise ValueError(f"unknown host recipe {name!r}; known: {', '.join(REAL_HOSTS)} "
+                         "(for bfr.models hosts use recipe_for_host)")
+    base = REAL_HOSTS[name]
+    camera = base.camera
+    if camera is not None and (camera_boundary or camera_channels):
+        camera = dataclasses.replace(camera, boundary=camera_boundary or camera.boundary,
+                                     channels=list(camera_channels or camera.channels))
+    lidar = tuple(dataclasses.replace(c, **lidar_overrides) for c in base.lidar)
+    return dataclasses.replace(base, camera=camera, lidar=lidar).config(variant)
+
+
+def recipe_for_host(host: Any, variant: str = "cl", bottleneck: int = 64) -> RepairConfig:
+    """``RepairConfig`` of a ``bfr.models`` host (PointFusionHost / BEVFusionHost) for ``variant``."""
+    return reference_recipe(host.config, bottleneck).config(variant)

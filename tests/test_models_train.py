@@ -1,0 +1,64 @@
+"""``bfr train-host``: the schedule, optimizer-state round trip, atomic epoch checkpoints and a
+resumed run that continues bit for bit like an uninterrupted one."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from bfr.cli import main
+from bfr.models import load_host
+from bfr.models.train import TrainConfig, latest_checkpoint, learning_rate, train_host
+
+KITTI = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
+TINY_HOST = {"grid": {"x_range": [0.0, 25.6], "y_range": [-12.8, 12.8], "z_range": [-3.0, 1.0], "cell": 0.8},
+             "image_size": [32, 96]}
+
+
+def tiny(out: Path, **kw) -> TrainConfig:
+    return TrainConfig(data=str(KITTI), out=str(out), epochs=3, batch_size=1, train_split="val", val_frames=0,
+                       warmup_steps=2, threads=1, host=TINY_HOST, **kw)
+
+
+def test_learning_rate_schedule_hand_values():
+    assert math.isclose(learning_rate(0, 100, 1.0, 10), 0.1)
+    assert math.isclose(learning_rate(9, 100, 1.0, 10), 1.0)
+    assert math.isclose(learning_rate(10, 100, 1.0, 10), 1.0)
+    mid = 10 + 45  # half way through the cosine: 0.01 + 0.99 * 0.5
+    assert math.isclose(learning_rate(mid, 100, 1.0, 10), 0.01 + 0.99 * 0.5)
+    assert math.isclose(learning_rate(100, 100, 1.0, 10), 0.01)
+
+
+def test_resume_continues_the_same_schedule(tmp_path):
+    straight = train_host(tiny(tmp_path / "a", seed=3))
+    train_host(tiny(tmp_path / "b", seed=3), stop_after_epoch=1)
+    assert json.loads((tmp_path / "b" / "latest.json").read_text())["epoch"] == 1
+    resumed = train_host(tiny(tmp_path / "b", seed=3), resume=True)
+    a, b = straight.state_dict(), resumed.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    state = json.loads((latest_checkpoint(tmp_path / "b") / "state.json").read_text())
+    assert state["epoch"] == 3 and state["step"] == 6 and [h["epoch"] for h in state["history"]] == [1, 2, 3]
+    # only the last two epoch folders are kept; no temporary folder is left behind
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["epoch_002", "epoch_003", "latest.json"]
+    meta = json.loads((tmp_path / "b" / "epoch_003" / "host.json").read_text())
+    assert meta["seed"] == 3 and meta["epoch"] == 3 and meta["config"]["model"] == "pointfusion"
+
+
+def test_resume_refuses_a_different_config(tmp_path):
+    train_host(tiny(tmp_path, seed=0), stop_after_epoch=1)
+    with pytest.raises(ValueError, match="config differs.*lr"):
+        train_host(tiny(tmp_path, seed=0, lr=1e-4), resume=True)
+
+
+def test_cli_trains_lidar_only_bevfusion(tmp_path):
+    rc = main(["train-host", "--data", str(KITTI), "--model", "bevfusion", "--lidar-only", "--epochs", "1",
+               "--out", str(tmp_path), "--batch-size", "2", "--train-split", "val", "--val-frames", "0",
+               "--threads", "1", "--host-config", json.dumps(TINY_HOST)])
+    assert rc == 0
+    host = load_host(latest_checkpoint(tmp_path))
+    assert host.config.model == "bevfusion" and not host.config.use_camera and not hasattr(host, "camera_bev")
+    meta = json.loads((latest_checkpoint(tmp_path) / "host.json").read_text())
+    assert meta["command"].startswith("bfr train-host --data")
