@@ -33,6 +33,7 @@ from bfr.corrupt.lidar import (
     with_points,
 )
 from bfr.corrupt.registry import register
+from bfr.corrupt.weather import project
 from bfr.data.calib import NuScenesCalib
 from bfr.data.frame import Frame
 
@@ -90,13 +91,6 @@ def moving_object_points(frame: Frame, shift: float) -> Frame:
     return with_points(frame, add_noise(frame.points, rows, noise))
 
 
-def _project(calib, camera: str, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(K, 3) LiDAR points -> (uv (K, 2), depth (K,)) in ``camera`` (KITTI: image_2 via P2)."""
-    if isinstance(calib, NuScenesCalib):
-        return calib.lidar_to_img(xyz, camera)
-    return calib.lidar_to_img(xyz)
-
-
 def moving_object_images(frame: Frame, extent: float) -> dict[str, np.ndarray]:
     """Blur each camera inside the union of the boxes' projected convex hulls (corners with depth > 0).
 
@@ -111,7 +105,7 @@ def moving_object_images(frame: Frame, extent: float) -> dict[str, np.ndarray]:
     for cam, img in frame.images.items():
         if isinstance(frame.calib, NuScenesCalib) and cam not in frame.calib.cameras:
             continue
-        uv, depth = _project(frame.calib, cam, corners)
+        uv, depth = project(frame, cam, corners)
         mask = convex_hull_mask(uv.reshape(-1, 8, 2), (depth > 0).reshape(-1, 8), img.shape[:2])
         if "LEFT" in cam.upper() or "RIGHT" in cam.upper():
             images[cam] = np.where(mask[:, :, None], horizontal_motion_blur(img, int(extent * img.shape[1] / 2)), img)
