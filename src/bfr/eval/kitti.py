@@ -96,16 +96,20 @@ class _Boxes:
         fields = {}
         for key in keys[1:]:
             width = _WIDTH.get(key)
-            parts = []
-            for f, a in enumerate(annos):
-                if key not in a:
-                    raise KittiEvalInputError(f"{side} frame {f}: annos dict has no field {key!r}", side, f)
-                arr = np.asarray(a[key])
-                if len(arr) != counts[f] or (width and arr.size != counts[f] * width):
-                    raise KittiEvalInputError(f"{side} frame {f}: field {key!r} has shape {arr.shape}, "
-                                              f"expected {counts[f]} rows", side, f)
-                parts.append(arr.reshape(counts[f], width) if width else arr.reshape(counts[f]))
-            fields[key] = np.concatenate(parts) if parts else np.zeros((0, width) if width else (0,))
+            try:
+                parts = [a[key] for a in annos]
+            except KeyError:
+                f = next(i for i, a in enumerate(annos) if key not in a)
+                raise KittiEvalInputError(f"{side} frame {f}: annos dict has no field {key!r}", side, f) from None
+            rows = np.fromiter((len(p) for p in parts), dtype=np.int64, count=len(parts))
+            arr = np.concatenate(parts) if parts else np.zeros((0, width) if width else 0)
+            shape_ok = arr.ndim == (2 if width else 1) and (not width or arr.shape[1] == width)
+            if (rows != counts).any() or not shape_ok:
+                f = int(np.flatnonzero((rows != counts) | np.array(
+                    [np.shape(p)[1:] != ((width,) if width else ()) for p in parts]))[0])
+                raise KittiEvalInputError(f"{side} frame {f}: field {key!r} has shape {np.shape(parts[f])}, "
+                                          f"expected ({counts[f]}{', ' + str(width) if width else ''})", side, f)
+            fields[key] = arr
         raw = np.concatenate([np.asarray(a["name"]).astype(str) for a in annos]) if annos else np.zeros(0, str)
         start = np.concatenate([[0], np.cumsum(counts)])
         boxes = cls(np.repeat(np.arange(len(annos)), counts), np.char.lower(raw), raw, fields, start)
@@ -177,9 +181,12 @@ class ComboStats:
         for name in ("inc_frame", "inc_cutoff", "inc_tp", "inc_fp", "inc_fn", "inc_sim"):
             setattr(self, name, getattr(self, name)[order])
         self.neg_cutoff = -self.inc_cutoff
+        order = np.argsort(-self.tp_score, kind="stable")  # descending, as get_thresholds walks them
+        self.tp_frame, self.tp_score = self.tp_frame[order], self.tp_score[order]
 
     def curves(self, weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Interpolated (precision, recall, aos) ``(41,)`` each; ``weights`` (F,) frame multiplicities."""
+        """Interpolated (precision, recall, aos) ``(41,)`` each; ``weights`` (F,) integer frame
+        multiplicities (a bootstrap resample), None for every frame once."""
         if weights is None:
             scores, num_gt = self.tp_score, int(self.n_valid_gt.sum())
             w_inc = None
@@ -187,7 +194,7 @@ class ComboStats:
             scores = np.repeat(self.tp_score, weights[self.tp_frame].astype(np.int64))
             num_gt = int(np.dot(weights, self.n_valid_gt))
             w_inc = weights[self.inc_frame]
-        thresholds = get_thresholds(scores, num_gt)
+        thresholds = _thresholds_sorted(scores, num_gt)
         precision, recall, aos = (np.zeros(N_SAMPLE_PTS) for _ in range(3))
         if len(thresholds):
             n = np.searchsorted(self.neg_cutoff, -thresholds, side="right")
@@ -212,25 +219,29 @@ def get_thresholds(scores: np.ndarray, num_gt: int, num_sample_pts: int = N_SAMP
 
     Walking the scores in descending order, score i is skipped while ``r - current < current - l``
     with ``l = (i+1)/num_gt``, ``r = (i+2)/num_gt`` (the last score is always kept); each kept score
-    advances ``current`` by ``1 / (num_sample_pts - 1)``. The skip test is monotone in i, so each
-    next kept index is found with one vectorized comparison.
+    advances ``current`` by ``1 / (num_sample_pts - 1)``.
     """
-    s = np.sort(np.asarray(scores, dtype=np.float64))[::-1]
+    return _thresholds_sorted(np.sort(np.asarray(scores, dtype=np.float64))[::-1], num_gt, num_sample_pts)
+
+
+def _thresholds_sorted(s: np.ndarray, num_gt: int, num_sample_pts: int = N_SAMPLE_PTS) -> np.ndarray:
+    """``get_thresholds`` on scores already sorted descending. The keep test is monotone in i
+    (``r - current`` grows, ``current - l`` shrinks), so each next kept index is a bisection with
+    the same float64 expressions as the reference loop."""
     n = len(s)
-    if n == 0:
-        return s
-    i = np.arange(n, dtype=np.float64)
-    left = (i + 1) / num_gt
-    right = np.concatenate([(i[:-1] + 2) / num_gt, left[-1:]])
     out, current, p, step = [], 0.0, 0, 1 / (num_sample_pts - 1.0)
     while p < n:
-        keep = (right[p:] - current) >= (current - left[p:])
-        keep[-1] = True
-        k = p + int(np.argmax(keep))
-        out.append(s[k])
+        lo, hi = p, n - 1  # the last score is always kept
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if ((mid + 2) / num_gt - current) >= (current - (mid + 1) / num_gt):
+                hi = mid
+            else:
+                lo = mid + 1
+        out.append(s[lo])
         current += step
-        p = k + 1
-    return np.array(out)
+        p = lo + 1
+    return np.array(out, dtype=np.float64)
 
 
 def ap11(precision: np.ndarray) -> float:
@@ -347,6 +358,7 @@ class KittiEvaluator:
                 self.compute_aos = bool(np.asarray(a["alpha"])[0] != -10)
                 break
         self._cache: dict[tuple, ComboStats] = {}
+        self._ignored_cache: dict[tuple, tuple] = {}
         self._overlaps()
 
     # overlaps, computed once for every metric
@@ -382,6 +394,11 @@ class KittiEvaluator:
 
     def _ignored(self, c: int, difficulty: int) -> tuple[np.ndarray, np.ndarray]:
         """``clean_data``: ignored_gt (G,) and ignored_det (D,) in {-1, 0, 1} (evaluation.md §2.2)."""
+        if (c, difficulty) not in self._ignored_cache:
+            self._ignored_cache[c, difficulty] = self._clean(c, difficulty)
+        return self._ignored_cache[c, difficulty]
+
+    def _clean(self, c: int, difficulty: int) -> tuple[np.ndarray, np.ndarray]:
         gt, dt = self.gt, self.dt
         cls = CLASS_NAMES[c].lower()
         valid = np.where(gt.name == cls, 1, np.where(gt.name == NEIGHBOUR_CLASS.get(cls, "\0"), 0, -1))
