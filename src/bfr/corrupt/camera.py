@@ -25,8 +25,6 @@ from typing import Callable, Mapping
 import numpy as np
 import scipy.fft
 import scipy.ndimage as ndi
-import torch
-import torch.nn.functional as F
 from PIL import Image
 
 from bfr.corrupt.registry import register
@@ -242,30 +240,41 @@ def linear_motion_blur(image: np.ndarray, params: tuple[int, float], rng: np.ran
     return _filter_image(image, _line_kernel(radius, sigma, angle), "edge")
 
 
-def _zoom_layers(x: torch.Tensor, factors: np.ndarray) -> torch.Tensor:
-    """Sum of centre zooms of ``x`` (1, 3, H, W): per factor z, the centre crop ceil(H/z) x ceil(W/z)
-    upsampled by z with bilinear corner-aligned interpolation (= ``scipy.ndimage.zoom(order=1)``)
-    and trimmed to H x W about the centre."""
-    _, _, h, w = x.shape
-    acc = torch.zeros_like(x)
+def _zoom_sum(image: np.ndarray, factors: np.ndarray) -> np.ndarray:
+    """Sum over ``factors`` of centre zooms of ``image``, (H, W, 3) uint32.
+
+    Per factor z: the centre crop ceil(H/z) x ceil(W/z) upsampled by z with corner-aligned bilinear
+    interpolation (= ``scipy.ndimage.zoom(order=1)``, the reference) and trimmed to H x W about the
+    centre. Each layer is resampled by Pillow straight from the crop's source window (its ``box``
+    argument), so only the H x W output is computed. Deviation: Pillow resamples in 8-bit fixed
+    point and rounds each layer to uint8, so the mean of the layers differs from the float
+    reference by at most one grey level.
+    """
+    h, w = image.shape[:2]
+    pil = Image.fromarray(image)
+    acc = np.zeros(image.shape, np.uint32)
     for z in factors:
         ch, cw = int(np.ceil(h / z)), int(np.ceil(w / z))
         top, left = (h - ch) // 2, (w - cw) // 2
         oh, ow = int(round(ch * z)), int(round(cw * z))
-        up = F.interpolate(x[:, :, top:top + ch, left:left + cw], size=(oh, ow), mode="bilinear",
-                           align_corners=True)
         th, tw = (oh - h) // 2, (ow - w) // 2
-        acc += up[:, :, th:th + h, tw:tw + w]
+        sy = (ch - 1) / (oh - 1) if oh > 1 else 1.0  # source pixels per output pixel
+        sx = (cw - 1) / (ow - 1) if ow > 1 else 1.0
+        # Pillow samples output pixel i at source x0 + (i + 0.5) * sx - 0.5; the reference at
+        # left + (i + tw) * sx: solve for the window origin
+        y0 = top + th * sy + 0.5 - 0.5 * sy
+        x0 = left + tw * sx + 0.5 - 0.5 * sx
+        layer = pil.resize((w, h), Image.Resampling.BILINEAR, box=(x0, y0, x0 + w * sx, y0 + h * sy))
+        acc += np.asarray(layer)
     return acc
 
 
 def zoom_blur(image: np.ndarray, factors, rng=None) -> np.ndarray:
     """(x + sum of centre zooms by ``factors``) / (len(factors) + 1), zoom about the image centre
-    (imagecorruptions ``zoom_blur``; KITTI-C ``ImageMotionBlurFrontBack``)."""
-    x = torch.from_numpy(_unit(image)).permute(2, 0, 1)[None]
-    with torch.no_grad():
-        out = (x + _zoom_layers(x, np.asarray(factors, dtype=np.float64))) / (len(factors) + 1)
-    return _to_uint8(out[0].permute(1, 2, 0).numpy())
+    (imagecorruptions ``zoom_blur``; KITTI-C ``ImageMotionBlurFrontBack``), see :func:`_zoom_sum`."""
+    _check_image(image)
+    total = _zoom_sum(image, np.asarray(factors, dtype=np.float64)) + image
+    return (total // (len(factors) + 1)).astype(np.uint8)
 
 
 def horizontal_motion_blur(image: np.ndarray, length: int, rng=None) -> np.ndarray:
