@@ -342,13 +342,18 @@ def read_image_shape(path: str | os.PathLike) -> tuple[int, int]:
         raise DataFormatError(path, f"cannot decode image: {exc}") from exc
 
 
-def write_image(path: str | os.PathLike, image: np.ndarray) -> Path:
-    """Write an (H, W, 3) uint8 RGB image as PNG, atomically (deterministic bytes)."""
+#: zlib level of written PNGs: 3 encodes a KITTI image ~3.4x faster than Pillow's default 6 for
+#: ~11 % more bytes (1242x375 frame 000008: 70 ms / 902 kB against 237 ms / 813 kB).
+PNG_COMPRESS_LEVEL = 3
+
+
+def write_image(path: str | os.PathLike, image: np.ndarray, compress_level: int = PNG_COMPRESS_LEVEL) -> Path:
+    """Write an (H, W, 3) uint8 RGB image as PNG (lossless, deterministic bytes), atomically."""
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
     buffer = io.BytesIO()
-    Image.fromarray(image, mode="RGB").save(buffer, format="PNG")
+    Image.fromarray(image, mode="RGB").save(buffer, format="PNG", compress_level=compress_level)
     return atomic_write_bytes(path, buffer.getvalue())
 
 
