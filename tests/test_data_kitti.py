@@ -221,3 +221,14 @@ def test_imageset_id_without_files(kitti_fixture_root, tmp_path):
         kitti.KittiDataset(root, "val")
     with pytest.raises(FileNotFoundError, match=r"ImageSets/train\.txt: no ImageSets file for split 'train'"):
         kitti.KittiDataset(root, "train")
+
+
+def test_testing_split_has_no_labels(kitti_fixture_root, tmp_path):
+    """Split "test" reads ``testing/`` and needs no label_2 (the KITTI test set has none)."""
+    root = tmp_path / "kitti"
+    for part in ("velodyne", "image_2", "calib"):
+        shutil.copytree(kitti_fixture_root / "training" / part, root / "testing" / part)
+    kitti.write_imagesets(root, {"test": ["000008"]})
+    frame = kitti.KittiDataset(root, "test", load_images=False)["000008"]
+    assert frame.boxes is None and frame.labels is None and frame.images == {}
+    assert frame.meta["image_shape"] == (375, 1242) and frame.points.shape == (17238, 4)
