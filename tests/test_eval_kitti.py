@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +16,7 @@ from bfr.eval.kitti import (KittiEvalInputError, KittiEvaluator, evaluate, evalu
                             parse_key)
 
 TOL = 1e-4
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the loop-port oracle beside this file
 
 
 def read_set(root):
@@ -232,3 +235,80 @@ def test_evaluator_ap_matches_result(set_a):
     a11, a40 = ev.ap(0, 1, "3d")
     assert a40 == pytest.approx(30.659085340767657, abs=TOL)
     assert a11 == pytest.approx(31.5261, abs=1e-4)
+
+
+# ----- cross-check against a literal loop port on adversarial random frames -----------------------
+def random_frames(seed, n_frames=40):
+    """Crowded frames: overlapping GTs of all classes, duplicate / shifted / tiny detections, score
+    ties (one decimal), Van and Person_sitting neighbours, DontCare regions, truncation/occlusion
+    at the difficulty limits."""
+    rng = np.random.default_rng(seed)
+    names = np.array(["Car", "Van", "Pedestrian", "Person_sitting", "Cyclist", "Truck"])
+    dims = {"Car": (3.9, 1.5, 1.6), "Van": (5.0, 2.1, 1.9), "Pedestrian": (0.8, 1.7, 0.6),
+            "Person_sitting": (0.8, 1.2, 0.6), "Cyclist": (1.8, 1.7, 0.6), "Truck": (10.0, 3.2, 2.5)}
+
+    def rows(kind, n, centre):
+        cls = rng.choice(names, n, p=[0.45, 0.1, 0.2, 0.05, 0.15, 0.05])
+        lhw = np.array([dims[c] for c in cls]).reshape(n, 3) * rng.uniform(0.9, 1.1, (n, 3))
+        loc = centre + rng.normal(0, 1.2, (n, 3)) * [1, 0.05, 1]
+        z = np.maximum(loc[:, 2], 4.0)
+        height = 720 * lhw[:, 1] / z * rng.choice([1.0, 0.5, 0.25], n, p=[0.8, 0.1, 0.1])
+        u = 620 + 720 * loc[:, 0] / z
+        bbox = np.column_stack([u - 300 * lhw[:, 0] / z, 180 - height, u + 300 * lhw[:, 0] / z, 180 + 0 * z])
+        return {"name": cls, "truncated": rng.choice([0.0, 0.15, 0.3, 0.5, 0.7], n),
+                "occluded": rng.choice(4, n), "alpha": rng.uniform(-np.pi, np.pi, n), "bbox": bbox,
+                "dimensions": lhw, "location": np.column_stack([loc[:, 0], loc[:, 1], z]),
+                "rotation_y": rng.normal(0, 0.3, n), "score": np.round(rng.random(n), 1) if kind == "dt"
+                else np.zeros(n)}
+
+    gts, dts = [], []
+    for _ in range(n_frames):
+        centre = np.array([rng.uniform(-4, 4), 1.6, rng.uniform(8, 25)])
+        g = rows("gt", rng.integers(0, 7), centre)
+        k = len(g["name"])
+        d = {key: np.array(v, copy=True) for key, v in g.items()}
+        pick = rng.integers(0, max(k, 1), rng.integers(0, 2 * k + 1)) if k else np.zeros(0, int)
+        d = {key: v[pick] for key, v in d.items()}
+        m = len(pick)
+        d["location"] = d["location"] + rng.normal(0, 0.1, (m, 3)) * [1, 0.1, 1]
+        d["dimensions"] = d["dimensions"] * rng.uniform(0.9, 1.1, (m, 3))
+        d["rotation_y"] = d["rotation_y"] + rng.normal(0, 0.2, m)
+        d["bbox"] = d["bbox"] + rng.normal(0, 4, (m, 4))
+        d["alpha"] = d["alpha"] + rng.normal(0, 0.3, m)
+        d["name"] = np.where(rng.random(m) < 0.15, rng.choice(names, m), d["name"])
+        d["score"] = np.round(rng.random(m), 1)
+        extra = rows("dt", rng.integers(0, 4), centre)
+        d = {key: np.concatenate([d[key], extra[key]]) for key in d}
+        if rng.random() < 0.5:
+            u, v = rng.uniform(300, 900), rng.uniform(100, 200)
+            dc = {"name": np.array(["DontCare"]), "truncated": np.array([-1.0]), "occluded": np.array([-1]),
+                  "alpha": np.array([-10.0]), "bbox": np.array([[u, v, u + 150, v + 80]]),
+                  "dimensions": -np.ones((1, 3)), "location": np.full((1, 3), -1000.0),
+                  "rotation_y": np.array([-10.0]), "score": np.zeros(1)}
+            g = {key: np.concatenate([g[key], dc[key]]) for key in g}
+        gts.append(g)
+        dts.append(d)
+    return gts, dts
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_matches_literal_loop_port_on_adversarial_frames(seed):
+    from _kitti_loop_reference import loop_reference_result
+
+    classes = ("Car", "Pedestrian", "Cyclist")
+    gt, dt = random_frames(seed)
+    expected = loop_reference_result(gt, dt, classes)
+    got = evaluate_full(gt, dt, classes)
+    assert sum(len(a["name"]) for a in dt) > 80
+    for metric in ("bbox", "bev", "3d", "aos"):
+        np.testing.assert_allclose(got.ap_r40[metric], expected[metric], atol=1e-9, err_msg=metric)
+    assert (expected["3d"] > 0).sum() >= 10  # the cases exercise real matches, not only zeros
+
+
+def test_thresholds_match_literal_loop_with_ties():
+    from _kitti_loop_reference import thresholds_loop
+
+    rng = np.random.default_rng(3)
+    for n_tp, n_gt in [(5, 7), (40, 40), (77, 123), (300, 1000), (999, 1000)]:
+        scores = np.round(rng.random(n_tp), 2)
+        assert list(get_thresholds(scores, n_gt)) == thresholds_loop(list(scores), n_gt)
