@@ -152,9 +152,9 @@ def render(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
     sun = scene.sun.astype(np.float32)
     n_dot_l = n @ sun
     lit = np.flatnonzero(n_dot_l > 0)
-    blocked, _ = scene.cast(p[lit] + n[lit] * 0.02, np.broadcast_to(sun, (len(lit), 3)))
+    blocked = scene.occluded(p[lit] + n[lit] * 0.02, np.broadcast_to(sun, (len(lit), 3)))
     diffuse = np.zeros(len(hit), np.float32)
-    lit = lit[blocked < 0]
+    lit = lit[~blocked]
     diffuse[lit] = n_dot_l[lit]
     color = base * (0.42 + 0.18 * n[:, 2] + 1.05 * diffuse)[:, None]
 

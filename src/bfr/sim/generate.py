@@ -49,8 +49,7 @@ def generate_frame(seed: int, k: int) -> SimFrame:
     points, point_instance = lidar.scan(scene, lidar_rng)
     image, instance = camera.render(scene, camera_rng)
     calib = camera.kitti_calib()
-    front = points[:, 0] > 0.0
-    views = labels.object_views(scene, instance, points[front], calib)
+    views = labels.object_views(scene, instance, points, calib)
     annos, boxes, dontcare = labels.make_annos(scene, views, calib)
     frame = Frame(
         frame_id=frame_id(k), points=points, images={"image_2": image}, calib=calib, boxes=boxes, labels=annos,

@@ -24,14 +24,12 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from embreex import rtcore_scene
-from embreex.mesh_construction import TriangleMesh
 
 from bfr.data.boxes import Boxes3D, points_in_boxes
 from bfr.data.calib import KittiCalib
 from bfr.data.kitti import boxes_to_annos, empty_annos
 from bfr.sim.camera import IMAGE_SHAPE, pixel_rays
-from bfr.sim.scene import Scene
+from bfr.sim.scene import Scene, ray_arrays, ray_scene
 
 #: Occluded-fraction thresholds of occlusion levels 1, 2 and 3.
 OCCLUSION_THRESHOLDS = (0.15, 0.5, 0.9)
@@ -43,6 +41,8 @@ MIN_LABEL_HEIGHT = 10.0
 MIN_VISIBLE_PIXELS = 6
 #: How far beyond the image border the full silhouette is traced (in image widths / heights).
 CANVAS_MARGIN = 1.0
+#: Most rays traced for one silhouette (a coarser pixel grid beyond it).
+MAX_SILHOUETTE_RAYS = 60_000
 
 
 @dataclasses.dataclass
@@ -53,8 +53,8 @@ class ObjectView:
     the class, None when not in the image)."""
 
     index: int
-    full: int
-    inside: int
+    full: float
+    inside: float
     visible: int
     bbox: np.ndarray
     points: int
@@ -68,9 +68,10 @@ def occlusion_level(visible_fraction: float) -> int:
     return int(np.searchsorted(OCCLUSION_THRESHOLDS, 1.0 - visible_fraction, side="right"))
 
 
-def _silhouette(scene: Scene, index: int, calib: KittiCalib, rect_depth_min: float) -> tuple[int, int] | None:
-    """(full, inside) pixel counts of object ``index`` ray-cast alone, or None when part of it is
-    behind the image plane (``rect_depth_min``)."""
+def _silhouette(scene: Scene, index: int, calib: KittiCalib, rect_depth_min: float = 0.5) -> tuple[float, float] | None:
+    """(full, inside) silhouette areas in pixels of object ``index`` ray-cast alone, or None when
+    part of it is behind the image plane. Large silhouettes are sampled on a coarser pixel grid
+    (at most ``MAX_SILHOUETTE_RAYS`` rays) and the counts scaled by the cell area."""
     obj = scene.objects[index]
     vertices = np.concatenate([p.vertices for p in obj.parts])
     uv, depth = calib.lidar_to_img(vertices)
@@ -80,16 +81,16 @@ def _silhouette(scene: Scene, index: int, calib: KittiCalib, rect_depth_min: flo
     lo = np.maximum(np.floor(uv.min(axis=0)), [-CANVAS_MARGIN * w, -CANVAS_MARGIN * h]).astype(int)
     hi = np.minimum(np.ceil(uv.max(axis=0)), [(1 + CANVAS_MARGIN) * w, (1 + CANVAS_MARGIN) * h]).astype(int)
     if np.any(hi < lo):
-        return 0, 0
-    vv, uu = np.mgrid[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1]
+        return 0.0, 0.0
+    step = max(1, int(np.ceil(np.sqrt(np.prod(hi - lo + 1) / MAX_SILHOUETTE_RAYS))))
+    vv, uu = np.mgrid[lo[1]:hi[1] + 1:step, lo[0]:hi[0] + 1:step]
     uu, vv = uu.ravel(), vv.ravel()
     origin, dirs = pixel_rays(calib, uu.astype(np.float64), vv.astype(np.float64))
-    alone = rtcore_scene.EmbreeScene()
-    faces = np.concatenate([p.faces + o for p, o in zip(obj.parts, np.cumsum([0] + [len(p.vertices) for p in obj.parts]))])
-    TriangleMesh(scene=alone, vertices=vertices.astype(np.float32), indices=faces.astype(np.int32))
-    hit = alone.run(np.ascontiguousarray(np.broadcast_to(origin.astype(np.float32), dirs.shape)), dirs) >= 0
+    offsets = np.cumsum([0] + [len(p.vertices) for p in obj.parts])
+    alone = ray_scene(vertices, np.concatenate([p.faces + o for p, o in zip(obj.parts, offsets)]))
+    hit = alone.run(*ray_arrays(origin, dirs), query="OCCLUDED") >= 0
     inside = hit & (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
-    return int(hit.sum()), int(inside.sum())
+    return float(hit.sum() * step**2), float(inside.sum() * step**2)
 
 
 def object_views(scene: Scene, instance: np.ndarray, points: np.ndarray, calib: KittiCalib) -> list[ObjectView]:
@@ -98,9 +99,8 @@ def object_views(scene: Scene, instance: np.ndarray, points: np.ndarray, calib: 
     h, w = IMAGE_SHAPE
     n = len(scene.objects)
     flat = instance.ravel()
-    seen = flat >= 0
-    ids = flat[seen]
-    pix = np.flatnonzero(seen)
+    pix = np.flatnonzero(flat >= 0)
+    ids = flat[pix]
     counts = np.bincount(ids, minlength=n)
     u, v = pix % w, pix // w
     umin, vmin = np.full(n, w), np.full(n, h)
@@ -110,29 +110,34 @@ def object_views(scene: Scene, instance: np.ndarray, points: np.ndarray, calib: 
     np.maximum.at(umax, ids, u)
     np.maximum.at(vmax, ids, v)
 
-    labelled = [i for i, o in enumerate(scene.objects) if o.labelled]
-    boxes = np.array([scene.objects[i].box for i in labelled]).reshape(-1, 7)
-    in_box = points_in_boxes(points[:, :3], boxes).sum(axis=0) if len(labelled) else np.zeros(0, int)
     views = []
-    for j, i in enumerate(labelled):
-        obj = scene.objects[i]
+    for i, obj in enumerate(scene.objects):
+        if not obj.labelled:
+            continue
         bbox = np.array([umin[i], vmin[i], umax[i], vmax[i]], dtype=np.float64)
         visible = int(counts[i])
-        sil = _silhouette(scene, i, calib, 0.5) if visible >= MIN_VISIBLE_PIXELS else (0, 0)
-        if sil is None:  # cut by the image plane: unlabeled region
-            views.append(ObjectView(i, 0, 0, visible, bbox, int(in_box[j]), 1.0, 3, "DontCare"))
+        view = ObjectView(i, 0.0, 0.0, visible, bbox, _points_in_box(points, obj.box), 1.0, 3, None)
+        views.append(view)
+        if visible < MIN_VISIBLE_PIXELS:
             continue
-        full, inside = sil
-        if visible < MIN_VISIBLE_PIXELS or inside == 0:
-            views.append(ObjectView(i, full, inside, visible, bbox, int(in_box[j]), 1.0, 3, None))
-            continue
-        truncated = 1.0 - inside / full
-        occluded = occlusion_level(min(visible / inside, 1.0))
         far = np.hypot(obj.box[0], obj.box[1]) > MAX_LABEL_RANGE
         small = bbox[3] - bbox[1] + 1 < MIN_LABEL_HEIGHT
-        kind = "DontCare" if (far or small or in_box[j] == 0) else obj.kind
-        views.append(ObjectView(i, full, inside, visible, bbox, int(in_box[j]), truncated, occluded, kind))
+        sil = None if far or small or view.points == 0 else _silhouette(scene, i, calib)
+        if sil is None or sil[1] == 0:  # too far / small / no LiDAR points / cut by the image plane
+            view.kind = "DontCare"
+            continue
+        view.full, view.inside = sil
+        view.truncated = 1.0 - view.inside / view.full
+        view.occluded = occlusion_level(min(visible / view.inside, 1.0))
+        view.kind = obj.kind
     return views
+
+
+def _points_in_box(points: np.ndarray, box: np.ndarray) -> int:
+    """Number of LiDAR points inside one box (``points_in_boxes`` on the points near it)."""
+    r = 0.5 * np.hypot(box[3], box[4])
+    near = (np.abs(points[:, 0] - box[0]) <= r) & (np.abs(points[:, 1] - box[1]) <= r)
+    return int(points_in_boxes(points[near, :3], box[None]).sum())
 
 
 def make_annos(scene: Scene, views: list[ObjectView], calib: KittiCalib) -> tuple[dict, Boxes3D, np.ndarray]:

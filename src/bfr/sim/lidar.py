@@ -13,13 +13,15 @@ foliage) and more often for weak returns far away.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from bfr.sim.materials import LIDAR_DROP, MATERIAL_ID, RANGE_NOISE, REFLECTIVITY, lane_marking
 from bfr.sim.scene import Scene
 
 ELEVATIONS_DEG = np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.8, 32)])
-AZIMUTH_STEP_DEG = 0.1728  # 2083 firings per revolution
+AZIMUTH_STEPS = 2083  # firings per revolution: 0.1728 deg apart
 MAX_RANGE = 120.0
 RANGE_SIGMA = 0.02
 BASE_DROPOUT = 0.03
@@ -27,10 +29,11 @@ BASE_DROPOUT = 0.03
 _LASER_OFFSETS = np.random.default_rng(64).normal(0.0, 0.05, 64)
 
 
+@functools.lru_cache(maxsize=1)
 def ray_directions() -> np.ndarray:
     """(64 * A, 3) unit directions of one revolution, laser-major (A = 2083 azimuths)."""
     el = np.radians(ELEVATIONS_DEG + _LASER_OFFSETS)[:, None]
-    az = np.radians(np.arange(0.0, 360.0, AZIMUTH_STEP_DEG))[None, :]
+    az = np.radians(np.arange(AZIMUTH_STEPS) * (360.0 / AZIMUTH_STEPS))[None, :]
     d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el) * np.ones_like(az)], axis=-1)
     return d.reshape(-1, 3)
 

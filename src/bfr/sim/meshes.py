@@ -1,9 +1,9 @@
 """Procedural meshes of the synthetic world: vehicles, people, car-sized clutter and street furniture.
 
-Every model is a list of convex :class:`Part` s in the object frame (x forward along the length,
-y to the left, z up, the ground at z = 0, the footprint centred on the origin). Convexity matters:
-the label code gets an object's full (unoccluded) image silhouette as the union of the convex hulls
-of each part's projected vertices (``bfr.sim.labels``).
+Every model is a list of closed :class:`Part` s in the object frame (x forward along the length,
+y to the left, z up, the ground at z = 0, the footprint centred on the origin), inside the label
+box ``l, w, h``. Parts are built from cached primitives and explicit lofts (no per-object hull
+computation: scene building is part of the frame budget).
 
 Sizes are drawn from KITTI's label statistics (mean +- std of ``h, w, l`` over the training set, as
 commonly tabulated for KITTI, e.g. the per-class anchor sizes of OpenPCDet's KITTI configs:
@@ -54,7 +54,7 @@ _PLATE = (0.92, 0.92, 0.90)
 
 @dataclasses.dataclass
 class Part:
-    """One convex piece: ``vertices`` (V, 3) float64, ``faces`` (F, 3) int, per-face ``material``
+    """One closed piece: ``vertices`` (V, 3) float64, ``faces`` (F, 3) int, per-face ``material``
     (F,) int (``materials.MATERIAL_ID``) and ``color`` (F, 3) float albedo in [0, 1]."""
 
     vertices: np.ndarray
@@ -67,7 +67,8 @@ Mesh = tuple[np.ndarray, np.ndarray]  # (vertices (V, 3) float64, faces (F, 3) i
 
 _UNIT_BOX = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
 _UNIT_BOX = (np.asarray(_UNIT_BOX.vertices), np.asarray(_UNIT_BOX.faces, dtype=np.int64))
-_ICOSPHERES = {n: np.asarray(trimesh.creation.icosphere(subdivisions=n).vertices) for n in (1, 2)}
+_ICOSPHERES = {n: (np.asarray(m.vertices), np.asarray(m.faces, dtype=np.int64))
+               for n, m in ((n, trimesh.creation.icosphere(subdivisions=n)) for n in (1, 2))}
 
 
 def part(mesh: Mesh, material: str, color) -> Part:
@@ -102,7 +103,7 @@ def hull(points: np.ndarray) -> Mesh:
 
 def icosphere(subdivisions: int, radius: float = 1.0, center=(0.0, 0.0, 0.0)) -> Mesh:
     """An icosphere (cached unit mesh, scaled and moved)."""
-    v, f = _unit_icosphere(subdivisions)
+    v, f = _ICOSPHERES[subdivisions]
     return v * radius + np.asarray(center), f
 
 
@@ -120,11 +121,6 @@ def cylinder(center, radius: float, length: float, axis: str, sections: int = 12
 
 
 @functools.lru_cache(maxsize=None)
-def _unit_icosphere(subdivisions: int) -> Mesh:
-    return hull(_ICOSPHERES[subdivisions])
-
-
-@functools.lru_cache(maxsize=None)
 def _unit_cylinder(sections: int) -> Mesh:
     """Radius 1, length 1, along z, centred on the origin."""
     a = np.linspace(0, 2 * np.pi, sections, endpoint=False)
@@ -133,19 +129,36 @@ def _unit_cylinder(sections: int) -> Mesh:
                                 np.column_stack([ring, np.full(sections, 0.5)])]))
 
 
-def chamfered_slab(x0, x1, y_half, z0, z1, inset_top_front, inset_top_back, inset_top_side, corner):
-    """Hull of a slab from ``z0`` to ``z1`` with chamfered plan corners and an inset top face:
-    the rounded lower body of a vehicle. Returns (P, 3) points."""
-    bottom = np.array([
-        [x1, y_half - corner], [x1 - corner, y_half], [x0 + corner, y_half], [x0, y_half - corner],
+def loft(bottom: np.ndarray, top: np.ndarray) -> Mesh:
+    """Closed solid between two polygons (n, 3) with corresponding vertices (counter-clockwise
+    seen from above): bottom and top caps plus a quad strip, faces outward."""
+    n = len(bottom)
+    i = np.arange(n)
+    j = (i + 1) % n
+    fan = np.column_stack([np.zeros(n - 2, np.int64), i[1:-1], i[2:]])
+    faces = np.concatenate([
+        fan[:, ::-1], fan + n,
+        np.column_stack([i, j, j + n]), np.column_stack([i, j + n, i + n]),
     ])
-    bottom = np.concatenate([bottom, bottom * [1, -1]])
+    return np.concatenate([bottom, top]).astype(np.float64), faces
+
+
+def chamfered_slab(x0, x1, y_half, z0, z1, inset_top_front, inset_top_back, inset_top_side, corner) -> Mesh:
+    """A slab from ``z0`` to ``z1`` with chamfered plan corners and an inset top face: the
+    rounded lower body of a vehicle."""
+    bottom = np.array([
+        [x1, -(y_half - corner)], [x1, y_half - corner], [x1 - corner, y_half], [x0 + corner, y_half],
+        [x0, y_half - corner], [x0, -(y_half - corner)], [x0 + corner, -y_half], [x1 - corner, -y_half],
+    ])
     top = bottom.copy()
     top[:, 0] = np.clip(top[:, 0], x0 + inset_top_back, x1 - inset_top_front)
     top[:, 1] = np.clip(top[:, 1], -(y_half - inset_top_side), y_half - inset_top_side)
-    return np.concatenate([
-        np.column_stack([bottom, np.full(8, z0)]), np.column_stack([top, np.full(8, z1)]),
-    ])
+    return loft(np.column_stack([bottom, np.full(8, z0)]), np.column_stack([top, np.full(8, z1)]))
+
+
+def _rect(x_front, x_back, y_half, z) -> np.ndarray:
+    """(4, 3) counter-clockwise rectangle at height z."""
+    return np.array([[x_front, -y_half, z], [x_front, y_half, z], [x_back, y_half, z], [x_back, -y_half, z]])
 
 
 def _glass_by_normal(mesh: Mesh, color) -> Part:
@@ -190,13 +203,10 @@ def car(rng: np.random.Generator, l: float, w: float, h: float, color) -> list[P
     body = chamfered_slab(-l / 2, l / 2, w / 2, 0.22 * h, z_belt, 0.35, 0.22, 0.08, 0.22)
     cab_back = -l / 2 + l * rng.uniform(0.14, 0.26)  # hatchbacks have a short tail
     cab_front = l / 2 - l * rng.uniform(0.28, 0.36)
-    cabin = np.array([
-        [cab_front, w / 2 - 0.08, z_belt - 0.02], [cab_back, w / 2 - 0.08, z_belt - 0.02],
-        [cab_front - 0.5 * (h - z_belt) / 0.45 * 0.6, w / 2 - 0.22, h],
-        [cab_back + 0.25, w / 2 - 0.22, h],
-    ])
-    cabin = np.concatenate([cabin, cabin * [1, -1, 1]])
-    parts = [part(hull(body), "paint", color), _glass_by_normal(hull(cabin), color)]
+    windshield = 0.67 * (h - z_belt)  # horizontal run of the sloped windshield
+    cabin = loft(_rect(cab_front, cab_back, w / 2 - 0.08, z_belt - 0.02),
+                 _rect(cab_front - windshield, cab_back + 0.25, w / 2 - 0.22, h))
+    parts = [part(body, "paint", color), _glass_by_normal(cabin, color)]
     parts += _wheels((0.34 * l, -0.33 * l), w / 2 + 0.01, r, 0.22)
     parts += _lights(l, w, 0.45 * h, l / 2 - 0.08, -l / 2 + 0.08)
     return parts
@@ -207,17 +217,12 @@ def van(rng: np.random.Generator, l: float, w: float, h: float, color) -> list[P
     r = 0.34
     nose = rng.uniform(0.7, 1.0)
     lower = chamfered_slab(-l / 2, l / 2, w / 2, 0.22 * h, 0.5 * h, 0.25, 0.02, 0.02, 0.15)
-    upper = np.array([
-        [l / 2 - 0.2, w / 2 - 0.04, 0.49 * h], [-l / 2, w / 2 - 0.04, 0.49 * h],
-        [l / 2 - nose, w / 2 - 0.1, h], [-l / 2, w / 2 - 0.1, h],
-    ])
-    upper = np.concatenate([upper, upper * [1, -1, 1]])
-    cab = hull(upper)
+    cab = loft(_rect(l / 2 - 0.2, -l / 2, w / 2 - 0.04, 0.49 * h), _rect(l / 2 - nose, -l / 2, w / 2 - 0.1, h))
     p_upper = part(cab, "paint", color)
     front = face_normals(cab)[:, 0] > 0.3
     p_upper.material[front] = MATERIAL_ID["glass"]
     p_upper.color[front] = _GLASS
-    parts = [part(hull(lower), "paint", color), p_upper]
+    parts = [part(lower, "paint", color), p_upper]
     for s in (1, -1):  # side windows of the driver's cab
         parts.append(part(box((l / 2 - nose - 0.45, s * (w / 2 - 0.08), 0.74 * h), (0.9, 0.06, 0.34 * h)),
                           "glass", _GLASS))
@@ -230,7 +235,7 @@ def truck(rng: np.random.Generator, l: float, w: float, h: float, color) -> list
     """A box truck: driver's cab with a windshield, a cargo box, six wheels."""
     cab_l = 2.3
     cab_h = min(h, rng.uniform(2.6, 3.0))
-    cab = hull(chamfered_slab(l / 2 - cab_l, l / 2, w / 2, 0.45, cab_h, 0.35, 0.0, 0.1, 0.1))
+    cab = chamfered_slab(l / 2 - cab_l, l / 2, w / 2, 0.45, cab_h, 0.35, 0.0, 0.1, 0.1)
     p_cab = part(cab, "paint", color)
     front = face_normals(cab)[:, 0] > 0.3
     p_cab.material[front] = MATERIAL_ID["glass"]
@@ -279,16 +284,16 @@ def cyclist(rng: np.random.Generator, l: float, w: float, h: float, color) -> li
 
 
 def blob(rng: np.random.Generator, l, w, h, exponent: float, bump: float, subdivisions: int = 2) -> Mesh:
-    """Convex hull of a bumpy superellipsoid of extent ``l, w, h`` sitting on the ground.
+    """A bumpy superellipsoid of extent ``l, w, h`` sitting on the ground (flattened below).
     ``exponent`` < 1 gives a boxy shape (hedge), 1 an ellipsoid (bush), ``bump`` is the relative
     radial noise."""
-    v = _ICOSPHERES[subdivisions]
+    v, faces = _ICOSPHERES[subdivisions]
     v = np.sign(v) * np.abs(v) ** exponent
     v *= 1.0 + bump * rng.uniform(-1, 1, (len(v), 1))
     v = v / np.abs(v).max(axis=0)
     v = v * [l / 2, w / 2, h / 2] + [0, 0, h / 2]
     v[:, 2] = np.maximum(v[:, 2], 0.0)
-    return hull(v)
+    return v, faces
 
 
 def clutter(kind: str, rng: np.random.Generator, l: float, w: float, h: float) -> list[Part]:
@@ -309,7 +314,7 @@ def clutter(kind: str, rng: np.random.Generator, l: float, w: float, h: float) -
         lower = chamfered_slab(-l / 2, l / 2, w / 2, 0.3, 0.58 * h, 0.1, 0.1, 0.05, 0.08)
         top = blob(rng, 0.62 * l, w - 0.2, h - 0.5 * h, 0.6, 0.03)
         top = (top[0] + [rng.uniform(-0.1, 0.1) * l, 0, 0.5 * h], top[1])
-        parts = [part(hull(lower), "fabric", tarp), part(top, "fabric", tarp),
+        parts = [part(lower, "fabric", tarp), part(top, "fabric", tarp),
                  part(box((l / 2 + 0.5, 0, 0.4), (1.0, 0.1, 0.08)), "metal", (0.2, 0.2, 0.2))]
         return parts + _wheels((0.0,), w / 2 + 0.05, 0.3, 0.18)
     if kind == "container":
@@ -318,13 +323,11 @@ def clutter(kind: str, rng: np.random.Generator, l: float, w: float, h: float) -
         return [part(box((0, 0, h / 2), (l, w, h)), "ribbed", paint)]
     if kind == "dumpster":
         plastic = np.array([(0.1, 0.3, 0.15), (0.1, 0.2, 0.45), (0.3, 0.3, 0.32), (0.5, 0.35, 0.1)][rng.integers(4)])
-        pts = np.array([[l / 2, w / 2, 0.15], [-l / 2, w / 2, 0.15],
-                        [l / 2 + 0.2 * h, w / 2, h], [-l / 2 - 0.2 * h, w / 2, h]])
-        pts[:, 0] *= l / (l + 0.4 * h)
-        pts = np.concatenate([pts, pts * [1, -1, 1]])
+        k = l / (l + 0.4 * h)  # the lid overhangs both ends; the whole stays within l
+        bin_ = loft(_rect(k * l / 2, -k * l / 2, w / 2, 0.15), _rect(k * (l / 2 + 0.2 * h), -k * (l / 2 + 0.2 * h), w / 2, h))
         legs = [part(box((s * l * 0.35, 0, 0.075), (0.15, w * 0.8, 0.15)), "metal", (0.15, 0.15, 0.15))
                 for s in (1, -1)]
-        return [part(hull(pts), "plastic", plastic)] + legs
+        return [part(bin_, "plastic", plastic)] + legs
     raise ValueError(f"unknown clutter kind {kind!r}; expected one of {sorted(CLUTTER_SIZES)}")
 
 

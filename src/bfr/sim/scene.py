@@ -17,7 +17,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import trimesh
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
@@ -54,13 +53,15 @@ class SimObject:
 
 @dataclasses.dataclass
 class Scene:
-    """The world of one frame (LiDAR frame). ``face_*`` are per-triangle attributes of ``mesh``:
+    """The world of one frame (LiDAR frame): one triangle mesh, ``vertices`` (V, 3) float64 and
+    ``faces`` (F, 3) int64, with per-triangle attributes ``face_*``:
     material id (F,) int16, albedo (F, 3) float32, instance (F,) int32 (index into ``objects``,
     -1 for static background). ``road_from_velo`` (4, 4) maps LiDAR to road coordinates;
     ``markings`` (K, 3) are the painted lines (see ``materials.lane_marking``); ``sun`` (3,) points
     towards the sun."""
 
-    mesh: trimesh.Trimesh
+    vertices: np.ndarray
+    faces: np.ndarray
     face_material: np.ndarray
     face_color: np.ndarray
     face_instance: np.ndarray
@@ -71,18 +72,16 @@ class Scene:
 
     @property
     def ray_scene(self) -> rtcore_scene.EmbreeScene:
-        """Embree BVH of ``mesh`` (through ``embreex``), built once per scene."""
+        """Embree BVH of the mesh (``embreex``), built once per scene."""
         if not hasattr(self, "_ray_scene"):
-            self._ray_scene = rtcore_scene.EmbreeScene()
-            TriangleMesh(scene=self._ray_scene, vertices=self.mesh.vertices.astype(np.float32),
-                         indices=self.mesh.faces.astype(np.int32))
+            self._ray_scene = ray_scene(self.vertices, self.faces)
         return self._ray_scene
 
     @property
     def face_normals(self) -> np.ndarray:
-        """(F, 3) float32 unit face normals of ``mesh``."""
+        """(F, 3) float32 unit face normals."""
         if not hasattr(self, "_face_normals"):
-            self._face_normals = np.asarray(self.mesh.face_normals, dtype=np.float32)
+            self._face_normals = meshes.face_normals((self.vertices, self.faces)).astype(np.float32)
         return self._face_normals
 
     def to_road(self, points: np.ndarray) -> np.ndarray:
@@ -92,11 +91,27 @@ class Scene:
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First hits of rays: ``origins`` (3,) or (N, 3), unit ``directions`` (N, 3) ->
         (triangle (N,) int32, -1 = miss; distance (N,) float32, inf on a miss)."""
-        directions = np.ascontiguousarray(directions, dtype=np.float32)
-        origins = np.ascontiguousarray(np.broadcast_to(np.asarray(origins, dtype=np.float32), directions.shape))
-        out = self.ray_scene.run(origins, directions, output=1)
+        out = self.ray_scene.run(*ray_arrays(origins, directions), output=1)
         tri = out["primID"].astype(np.int32)
         return tri, np.where(tri >= 0, out["tfar"], np.float32(np.inf)).astype(np.float32)
+
+    def occluded(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """(N,) bool: the rays hit anything (Embree's cheaper any-hit query; shadow rays)."""
+        return self.ray_scene.run(*ray_arrays(origins, directions), query="OCCLUDED") >= 0
+
+
+def ray_scene(vertices: np.ndarray, faces: np.ndarray) -> rtcore_scene.EmbreeScene:
+    """An Embree scene (BVH) of one triangle mesh."""
+    scene = rtcore_scene.EmbreeScene()
+    TriangleMesh(scene=scene, vertices=np.asarray(vertices, dtype=np.float32),
+                 indices=np.asarray(faces, dtype=np.int32))
+    return scene
+
+
+def ray_arrays(origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Contiguous float32 (N, 3) origins and directions, as Embree takes them."""
+    directions = np.ascontiguousarray(directions, dtype=np.float32)
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(origins, np.float32), directions.shape)), directions
 
 
 def rigid(matrix: np.ndarray, points: np.ndarray, translate: bool = True) -> np.ndarray:
@@ -324,15 +339,11 @@ def build_scene(rng: np.random.Generator) -> Scene:
     instance = np.concatenate([np.full(len(p.faces), -1, np.int32) for p in static]
                               + [np.full(len(p.faces), i, np.int32) for i, o in enumerate(objects) for p in o.parts])
     offsets = np.cumsum([0] + [len(p.vertices) for p in all_parts])
-    mesh = trimesh.Trimesh(
-        vertices=np.concatenate([p.vertices for p in all_parts]),
-        faces=np.concatenate([p.faces + o for p, o in zip(all_parts, offsets)]),
-        process=False,
-    )
     sun_el, sun_az = rng.uniform(np.radians(25), np.radians(65)), rng.uniform(-np.pi, np.pi)
     sun = np.array([np.cos(sun_el) * np.cos(sun_az), np.cos(sun_el) * np.sin(sun_az), np.sin(sun_el)])
     return Scene(
-        mesh=mesh,
+        vertices=np.concatenate([p.vertices for p in all_parts]),
+        faces=np.concatenate([p.faces + o for p, o in zip(all_parts, offsets)]),
         face_material=np.concatenate([p.material for p in all_parts]),
         face_color=np.concatenate([p.color for p in all_parts]).astype(np.float32),
         face_instance=instance,

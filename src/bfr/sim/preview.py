@@ -1,0 +1,92 @@
+"""Pictures of one synthetic frame: the camera image with its 2D labels and the LiDAR bird's-eye
+view with the 3D labels and the (unlabelled) clutter outlined.
+
+``python -m bfr.sim.preview --out docs --seed 0 --index 3`` writes ``sim_frame.png`` and
+``sim_bev.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from bfr.data.boxes import box_corners  # noqa: E402
+from bfr.sim.generate import SimFrame, generate_frame  # noqa: E402
+
+log = logging.getLogger(__name__)
+_COLORS = {"Car": "lime", "Van": "cyan", "Truck": "magenta", "Pedestrian": "yellow", "Cyclist": "orange",
+           "DontCare": "white"}
+
+
+def save_frame_png(sim: SimFrame, path: Path) -> None:
+    """The rendered image with each label's 2D box (class colours; DontCare white, dashed)."""
+    image = sim.frame.images["image_2"]
+    h, w = image.shape[:2]
+    fig = plt.figure(figsize=(w / 100, h / 100), dpi=100)
+    ax = fig.add_axes([0, 0, 1, 1])
+    ax.imshow(image)
+    annos = sim.frame.labels
+    rows = [(n, b) for n, b in zip(annos["name"], annos["bbox"])]
+    rows += [("DontCare", b) for b in sim.frame.meta["dontcare_bbox"]]
+    for name, (x1, y1, x2, y2) in rows:
+        ax.add_patch(plt.Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, lw=1.0, color=_COLORS[name],
+                                   ls="--" if name == "DontCare" else "-"))
+    ax.set_axis_off()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def save_bev_png(sim: SimFrame, path: Path, x_range=(-10.0, 80.0), y_range=(-35.0, 35.0)) -> None:
+    """LiDAR points from above (colour = height), labelled boxes in class colours, clutter in red."""
+    pts = sim.frame.points
+    keep = ((pts[:, 0] > x_range[0]) & (pts[:, 0] < x_range[1]) & (pts[:, 1] > y_range[0])
+            & (pts[:, 1] < y_range[1]))
+    fig, ax = plt.subplots(figsize=(9, 9 * (x_range[1] - x_range[0]) / (y_range[1] - y_range[0])), dpi=110)
+    ax.set_facecolor("black")
+    ax.scatter(-pts[keep, 1], pts[keep, 0], s=0.4, c=pts[keep, 2], cmap="turbo", vmin=-2.0, vmax=1.0,
+               linewidths=0)
+    labelled = {sim.scene.objects[v.index].kind for v in sim.views if v.kind not in (None, "DontCare")}
+    shown = {v.index: v.kind for v in sim.views}
+    for i, obj in enumerate(sim.scene.objects):
+        corners = box_corners(obj.box[None])[0, [0, 1, 2, 3, 0]]
+        if obj.labelled:
+            kind = shown.get(i)
+            color = _COLORS.get(kind, "grey") if kind else "grey"
+        else:
+            color = "red"
+        ax.plot(-corners[:, 1], corners[:, 0], color=color, lw=0.8)
+    ax.set_xlim(-y_range[1], -y_range[0])
+    ax.set_ylim(*x_range)
+    ax.set_aspect("equal")
+    ax.set_xlabel("-y (m, left of the car is left)")
+    ax.set_ylabel("x forward (m)")
+    ax.set_title(f"frame {sim.frame.frame_id}: labelled {', '.join(sorted(labelled))} in class colours, "
+                 "car-sized clutter red, out of view grey", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Save the image and BEV pictures of one synthetic frame.")
+    parser.add_argument("--out", default="docs", help="folder for sim_frame.png and sim_bev.png (default: docs)")
+    parser.add_argument("--seed", type=int, default=0, help="world seed (default: 0)")
+    parser.add_argument("--index", type=int, default=3, help="frame index k (default: 3)")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    sim = generate_frame(args.seed, args.index)
+    save_frame_png(sim, out / "sim_frame.png")
+    save_bev_png(sim, out / "sim_bev.png")
+    log.info("wrote %s and %s", out / "sim_frame.png", out / "sim_bev.png")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

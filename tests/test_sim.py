@@ -1,0 +1,230 @@
+"""bfr.sim: the synthetic KITTI-format world (issue 7).
+
+Default tests use a 2-frame dataset written once by ``bfr sim`` (with 2 worker processes) and a
+few in-memory frames; the 200-frame difficulty split is ``@pytest.mark.slow``.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bfr.cli import main as bfr_main
+from bfr.data.boxes import Boxes3D, points_in_boxes
+from bfr.data.kitti import KittiDataset, read_calib, read_label, write_frame
+from bfr.sim import camera, lidar
+from bfr.sim.generate import generate_frame, write_dataset
+from bfr.sim.labels import OCCLUSION_THRESHOLDS
+from bfr.sim.stats import KITTI_LIKE_SHARES, difficulty_counts
+
+SHARED = Path(__file__).resolve().parents[2] / "shared"
+SEED = 7
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("sim")
+    assert bfr_main(["sim", "--out", str(root), "--train", "1", "--val", "1", "--seed", str(SEED),
+                     "--workers", "2", "--no-progress"]) == 0
+    return root
+
+
+@pytest.fixture(scope="module")
+def sims():
+    """Three in-memory frames of another seed (instance masks are not written to disk)."""
+    return [generate_frame(3, k) for k in range(3)]
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    iw = min(a[2], b[2]) - max(a[0], b[0])
+    ih = min(a[3], b[3]) - max(a[1], b[1])
+    inter = max(iw, 0) * max(ih, 0)
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+
+def test_layout_and_reader(dataset):
+    for part, ext in (("velodyne", "bin"), ("image_2", "png"), ("calib", "txt"), ("label_2", "txt")):
+        assert sorted(p.name for p in (dataset / "training" / part).iterdir()) == [f"00000{k}.{ext}" for k in (0, 1)]
+    assert (dataset / "ImageSets" / "train.txt").read_text() == "000000\n"
+    assert (dataset / "ImageSets" / "val.txt").read_text() == "000001\n"
+    frame = KittiDataset(dataset, "val")[0]
+    assert frame.frame_id == "000001"
+    assert frame.points.dtype == np.float32 and frame.points.shape[1] == 4 and len(frame.points) > 60_000
+    assert frame.images["image_2"].shape == (375, 1242, 3)
+    assert 0.0 <= frame.points[:, 3].min() and frame.points[:, 3].max() <= 1.0
+    assert len(frame.boxes) > 0
+    # the calibration is KITTI 000008's, as written in the real file
+    real = read_calib(SHARED / "fixtures/kitti/training/calib/000008.txt")
+    for key in ("P2", "R0_rect", "Tr_velo_to_cam"):
+        np.testing.assert_allclose(getattr(frame.calib, key), getattr(real, key), rtol=0, atol=1e-12)
+
+
+def test_labelled_cars_have_points_and_labels_are_kitti(dataset):
+    names_seen = set()
+    for split in ("train", "val"):
+        ds = KittiDataset(dataset, split)
+        for i in range(len(ds)):
+            frame = ds[i]
+            names = frame.labels["name"]
+            names_seen |= set(names)
+            assert set(names) <= {"Car", "Van", "Truck", "Pedestrian", "Cyclist"}
+            inside = points_in_boxes(frame.points[:, :3], frame.boxes).sum(axis=0)
+            assert np.all(inside[names == "Car"] >= 1), inside
+            assert np.all((frame.labels["truncated"] >= 0) & (frame.labels["truncated"] <= 1))
+            assert set(frame.labels["occluded"]) <= {0, 1, 2, 3}
+            # labelled objects lie within KITTI's 70 m range (+ label rounding)
+            assert np.all(np.hypot(frame.boxes.center[:, 0], frame.boxes.center[:, 1]) <= 70.05)
+    assert "Car" in names_seen
+
+
+def test_2d_boxes_agree_with_3d_projection(dataset, sims):
+    """Unoccluded, untruncated objects: the visible-mask box matches the projected 3D box."""
+    pairs = []
+    for split in ("train", "val"):
+        for frame in KittiDataset(dataset, split):
+            pairs.append((frame.labels, frame.boxes, frame.calib))
+    pairs += [(s.frame.labels, s.frame.boxes, s.frame.calib) for s in sims]
+    checked = 0
+    for annos, boxes, calib in pairs:
+        proj = boxes.project_to_image(calib, (375, 1242))
+        clear = (annos["occluded"] == 0) & (annos["truncated"] == 0) & (annos["bbox"][:, 3] - annos["bbox"][:, 1] > 20)
+        for k in np.flatnonzero(clear):
+            assert _iou(annos["bbox"][k], proj[k]) > 0.7, (annos["name"][k], annos["bbox"][k], proj[k])
+            checked += 1
+    assert checked >= 3
+
+
+def _raster_silhouette(sim, index: int, calib) -> np.ndarray:
+    """Independent full silhouette in the image: every triangle of the object's parts projected
+    with the calibration and filled at pixel centres by a 2D point-in-triangle test (no rays)."""
+    mask = np.zeros((375, 1242), bool)
+    for part in sim.scene.objects[index].parts:
+        uv, _ = calib.lidar_to_img(part.vertices)
+        for a, b, c in uv[part.faces]:
+            lo = np.maximum(np.floor(np.minimum(np.minimum(a, b), c)), 0).astype(int)
+            hi = np.minimum(np.ceil(np.maximum(np.maximum(a, b), c)), [1241, 374]).astype(int)
+            if np.any(hi < lo):
+                continue
+            y, x = np.mgrid[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1]
+
+            def edge(p, q):
+                return (q[0] - p[0]) * (y - p[1]) - (q[1] - p[1]) * (x - p[0])
+
+            e = np.stack([edge(a, b), edge(b, c), edge(c, a)])
+            inside = np.all(e >= 0, axis=0) | np.all(e <= 0, axis=0)
+            mask[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1] |= inside
+    return mask
+
+
+def test_occlusion_and_truncation_agree_with_instance_masks(sims):
+    checked = 0
+    for sim in sims:
+        annos = sim.frame.labels
+        rows = [v for v in sim.views if v.kind not in (None, "DontCare")]
+        assert len(rows) == len(annos["name"])
+        for k, view in enumerate(rows):
+            if annos["truncated"][k] > 0 or view.visible < 150:
+                continue
+            full = _raster_silhouette(sim, view.index, sim.frame.calib)
+            visible = sim.instance == view.index
+            assert (visible & ~full).sum() <= 0.01 * visible.sum()  # visible pixels lie on the silhouette
+            occluded_fraction = 1.0 - min(visible.sum() / full.sum(), 1.0)
+            expected = int(np.searchsorted(OCCLUSION_THRESHOLDS, occluded_fraction, side="right"))
+            near_edge = np.min(np.abs(np.array(OCCLUSION_THRESHOLDS) - occluded_fraction)) < 0.04
+            assert annos["occluded"][k] == expected or near_edge, (occluded_fraction, annos["occluded"][k])
+            ys, xs = np.nonzero(visible)
+            np.testing.assert_array_equal(annos["bbox"][k], [xs.min(), ys.min(), xs.max(), ys.max()])
+            checked += 1
+    assert checked >= 5
+
+
+def test_truncated_objects_extend_past_the_border(sims):
+    seen = 0
+    for sim in sims:
+        annos = sim.frame.labels
+        proj = sim.frame.boxes.project_to_image(sim.frame.calib)  # unclipped
+        for k in np.flatnonzero(annos["truncated"] > 0.05):
+            x1, y1, x2, y2 = proj[k]
+            assert x1 < 0 or y1 < 0 or x2 > 1241 or y2 > 374
+            seen += 1
+        untruncated = annos["truncated"] == 0
+        assert np.all(proj[untruncated, 0] > -5) and np.all(proj[untruncated, 2] < 1247)
+    assert seen >= 1
+
+
+def test_camera_and_lidar_see_one_world(sims):
+    """A LiDAR point on an object projects onto a pixel of the same object in the render."""
+    for sim in sims:
+        pts, inst = sim.frame.points, sim.point_instance
+        uv, depth = sim.frame.calib.lidar_to_img(pts)
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        ok = (inst >= 0) & (depth > 1) & (u >= 0) & (u < 1242) & (v >= 0) & (v < 375)
+        agree = sim.instance[v[ok], u[ok]] == inst[ok]
+        assert ok.sum() > 300 and agree.mean() > 0.8, agree.mean()
+
+
+def test_lidar_pattern_is_hdl64e_at_kitti_height(sims):
+    d = lidar.ray_directions()
+    el = np.degrees(np.arcsin(d[:, 2]))
+    assert len(d) == 64 * 2083
+    assert abs(el.max() - 2.0) < 0.3 and abs(el.min() + 24.8) < 0.3
+    pts = sims[0].frame.points
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    near_ground = pts[(r > 4) & (r < 8), 2]
+    # the road lies 1.73 m below the sensor (Velodyne frame origin)
+    assert abs(np.median(near_ground) + 1.73) < 0.03
+    assert r.max() <= 120.5
+
+
+def test_clutter_is_car_sized_and_not_labelled(sims):
+    clutter = [o for s in sims for o in s.scene.objects if not o.labelled]
+    cars = np.array([o.box[3:6] for s in sims for o in s.scene.objects if o.kind == "Car"])
+    assert {"hedge", "trailer", "dumpster"} & {o.kind for o in clutter}
+    carlike = [o for o in clutter if o.kind in ("hedge", "bush", "boulder", "trailer", "dumpster")]
+    dims = np.array([o.box[3:6] for o in carlike])
+    # median clutter footprint and height within 25 % of the cars' (KITTI Car l 3.88, w 1.63, h 1.53)
+    np.testing.assert_allclose(np.median(dims, axis=0), np.median(cars, axis=0), rtol=0.25)
+    np.testing.assert_allclose(cars.mean(axis=0), [3.88, 1.63, 1.53], rtol=0.08)
+    for sim in sims:
+        assert len(sim.frame.labels["name"]) + len(sim.frame.meta["dontcare_bbox"]) <= sum(
+            o.labelled for o in sim.scene.objects)
+
+
+def test_same_seed_same_bytes_and_resume(dataset, tmp_path):
+    # frame 1 again, in this process (the dataset was written by 2 worker processes)
+    write_frame(tmp_path, generate_frame(SEED, 1).frame)
+    for part, name in (("velodyne", "000001.bin"), ("image_2", "000001.png"), ("calib", "000001.txt"),
+                       ("label_2", "000001.txt")):
+        assert (tmp_path / "training" / part / name).read_bytes() == \
+            (dataset / "training" / part / name).read_bytes(), part
+    other = generate_frame(SEED + 1, 1).frame
+    assert not np.array_equal(other.points[:100], KittiDataset(dataset, "val")[0].points[:100])
+    # resume: finished frames are skipped; a frame without its label file is made again
+    assert write_dataset(dataset, 1, 1, seed=SEED, progress=False) == {"generated": 0, "skipped": 2}
+    before = (dataset / "training" / "velodyne" / "000000.bin").read_bytes()
+    (dataset / "training" / "label_2" / "000000.txt").unlink()
+    assert write_dataset(dataset, 1, 1, seed=SEED, progress=False) == {"generated": 1, "skipped": 1}
+    assert (dataset / "training" / "velodyne" / "000000.bin").read_bytes() == before
+    assert read_label(dataset / "training" / "label_2" / "000000.txt")["name"].size >= 0
+
+
+def test_cli_rejects_bad_counts(tmp_path):
+    with pytest.raises(SystemExit):
+        bfr_main(["sim", "--out", str(tmp_path), "--train", "-1", "--val", "1"])
+
+
+def test_difficulty_counts_small(sims):
+    counts = difficulty_counts([s.frame.labels for s in sims])
+    assert counts["easy"] <= counts["moderate"] <= counts["hard"] <= counts["labelled"]
+    assert counts["moderate"] >= 1
+
+
+@pytest.mark.slow
+def test_difficulty_split_200_frames():
+    """Car easy / moderate / hard counts of 200 frames within KITTI-like shares (printed)."""
+    counts = difficulty_counts([generate_frame(0, k).frame.labels for k in range(200)])
+    print("synthetic Car difficulty counts (200 frames):", counts)
+    for d, (low, high) in KITTI_LIKE_SHARES.items():
+        assert low <= counts[d] / counts["hard"] <= high, counts
+    assert counts["labelled"] / 200 >= 3.0  # KITTI: about 3.8 Cars per frame
