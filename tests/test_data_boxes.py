@@ -73,6 +73,10 @@ def test_from_kitti_camera_hand_computed():
     # Projected 2D box: camera x in [0, 4], y in [0, 1.5], z in [9, 11] (ry = 0: length along camera x).
     box2d = boxes.project_to_image(calib)[0]
     assert np.allclose(box2d, [50, 40, 50 + 100 * 4 / 9, 40 + 100 * 1.5 / 9], atol=1e-4)
+    # P2[2, 3] = 0.5 makes w' = z + 0.5 but leaves the 2D box unchanged: it divides by the rectified z
+    # (OpenPCDet's convention); dividing by w' would shrink it towards the principal point.
+    shifted = Boxes3D.from_kitti_camera([[4.0, 1.5, 2.0]], [[2.0, 1.5, 10.0]], [0.0], simple_calib(tz=0.5))
+    assert np.allclose(shifted.project_to_image(simple_calib(tz=0.5))[0], box2d, atol=1e-4)
 
 
 @pytest.fixture(scope="module")
