@@ -19,6 +19,7 @@ COMMAND_MODULES = [
     "bfr.models.cli",
     "bfr.sim.cli",
     "bfr.train",
+    "bfr.eval.cli",
 ]
 
 
