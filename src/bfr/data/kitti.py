@@ -212,6 +212,9 @@ def boxes_to_annos(
     ``Boxes3D.to_kitti_camera``; ``bbox`` from ``project_to_image`` (clipped to ``image_shape``) and
     ``alpha`` from ``Boxes3D.alpha`` unless passed in ``given`` (as are ``truncated`` / ``occluded``,
     default 0)."""
+    unknown = set(given) - {"truncated", "occluded", "alpha", "bbox"}
+    if unknown:
+        raise TypeError(f"boxes_to_annos: unexpected fields {sorted(unknown)}")
     dims_lhw, loc, rot_y = boxes.to_kitti_camera(calib)
     m = len(boxes)
     annos = {
@@ -224,9 +227,6 @@ def boxes_to_annos(
         "dimensions": dims_lhw, "location": loc, "rotation_y": rot_y,
         "score": np.zeros(m) if scores is None else np.asarray(scores, dtype=np.float64),
     }
-    unknown = set(given) - {"truncated", "occluded", "alpha", "bbox"}
-    if unknown:
-        raise TypeError(f"boxes_to_annos: unexpected fields {sorted(unknown)}")
     return annos
 
 
