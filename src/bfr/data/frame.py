@@ -25,6 +25,10 @@ class Frame:
         labels: per-object annotation (class names, KITTI truncation / occlusion / 2D box ...)
             aligned with ``boxes``, or None.
         meta: anything else (dataset name, forward axis, timestamps, what corrupted it ...).
+            The readers set ``dataset`` ("kitti" / "nuscenes"), ``forward_axis`` ("x" / "y") and
+            ``image_shape`` ((H, W); nuScenes: camera -> (H, W)); KITTI adds ``split``,
+            ``dontcare_bbox`` (K, 4), ``corruption``, ``severity``, ``paths``; nuScenes adds ``token``,
+            ``timestamp``, ``cameras`` (per-camera path / timestamp / token) and ``cam_instances``.
     """
 
     frame_id: str
