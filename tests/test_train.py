@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,25 +13,17 @@ from safetensors.torch import load_file
 
 import bfr
 from bfr.host.freeze import fingerprint
-from bfr.models.base import HostConfig
-from bfr.models.checkpoint import build_host, load_host, save_host
+from bfr.models.checkpoint import load_host
 from bfr.train import RepairTrainConfig, latest_checkpoint, resolve_repair_dir, train_repair
 
-TINY = dict(image_size=[32, 96], image_channels=[8, 8, 16, 16], fpn_channels=8, pillar_channels=16,
-            bev_channels=[16, 16], grid={"x_range": [0.0, 51.2], "y_range": [-25.6, 25.6],
-                                         "z_range": [-3.0, 1.0], "cell": 1.6})
+from _world import fixture_dataset, tiny_host
 
 
 @pytest.fixture(scope="module")
 def tiny_world(tmp_path_factory, kitti_fixture_root):
     """The two real KITTI fixture frames as a train split, and an untrained tiny host checkpoint."""
     root = tmp_path_factory.mktemp("kitti")
-    data = root / "data"
-    shutil.copytree(kitti_fixture_root, data)
-    (data / "ImageSets" / "train.txt").write_text("000008\n000000\n")
-    torch.manual_seed(0)
-    host_dir = save_host(build_host(HostConfig.from_dict({"model": "pointfusion", **TINY})), root / "host")
-    return data, host_dir
+    return fixture_dataset(kitti_fixture_root, root / "data"), tiny_host(root / "host")
 
 
 def config(tiny_world, out: Path, **kw) -> RepairTrainConfig:

@@ -19,6 +19,8 @@ COMMAND_MODULES = [
     "bfr.models.cli",
     "bfr.sim.cli",
     "bfr.train",
+    "bfr.bench.grid",
+    "bfr.bench.report",
     "bfr.eval.cli",
 ]
 

@@ -1,0 +1,28 @@
+"""Shared test helpers: the two real KITTI fixture frames as a dataset, and a tiny untrained host."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import torch
+
+from bfr.models.base import HostConfig
+from bfr.models.checkpoint import build_host, save_host
+
+#: A PointFusionHost small enough for CPU tests (seconds per step).
+TINY_HOST = dict(image_size=[32, 96], image_channels=[8, 8, 16, 16], fpn_channels=8, pillar_channels=16,
+                 bev_channels=[16, 16], grid={"x_range": [0.0, 51.2], "y_range": [-25.6, 25.6],
+                                              "z_range": [-3.0, 1.0], "cell": 1.6})
+
+
+def fixture_dataset(kitti_fixture_root: Path, out: Path) -> Path:
+    """Copy the fixture frames to ``out`` with both in ``train`` and ``val``."""
+    shutil.copytree(kitti_fixture_root, out)
+    (out / "ImageSets" / "train.txt").write_text("000008\n000000\n")
+    return out
+
+
+def tiny_host(out: Path, model: str = "pointfusion", seed: int = 0) -> Path:
+    """Save an untrained tiny host checkpoint to ``out``."""
+    torch.manual_seed(seed)
+    return save_host(build_host(HostConfig.from_dict({"model": model, **TINY_HOST})), out)
