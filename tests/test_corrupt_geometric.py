@@ -7,6 +7,7 @@ import pytest
 from _corrupt_frames import first_box, kitti_frame, nuscenes_frame, synthetic_frame
 
 from bfr.corrupt import apply, info, names
+from bfr.corrupt.geometric import tps_apply, tps_fit, warp_objects
 from bfr.data import points_in_boxes
 
 GEOMETRIC = ["shear", "scale", "rotation"]
@@ -23,6 +24,7 @@ def test_suite_membership():
     assert set(names("kitti-c-extra")) >= set(GEOMETRIC + ["spatial_misalignment"])
     assert not set(names("kitti-c")) & set(GEOMETRIC + ["spatial_misalignment"])
     assert info("spatial_misalignment").modality == "calibration"
+    assert all(info(n).modality == "both" for n in GEOMETRIC)
 
 
 @pytest.mark.parametrize("name", GEOMETRIC)
@@ -31,8 +33,9 @@ def test_contract(name):
     before = frame.points.copy()
     out = apply(frame, name, 5, seed=0)
     assert np.array_equal(frame.points, before)
-    assert out.images["image_2"].tobytes() == frame.images["image_2"].tobytes()
     assert apply(frame, name, 5, seed=0).points.tobytes() == out.points.tobytes()
+    # the LiDAR half draws from its own stream: the same with or without images
+    assert apply(frame.replace(images={}), name, 5, seed=0).points.tobytes() == out.points.tobytes()
     assert apply(frame, name, 5, seed=1).points.tobytes() != out.points.tobytes()
     first = first_box(frame.points, frame.boxes)
     moved = np.any(out.points != frame.points, axis=1)
@@ -99,6 +102,40 @@ def test_shear_displacement_grows_and_boxes_stay():
     assert np.all(np.diff(means) > 0)
 
 
+def test_tps_interpolates_and_reproduces_affine_maps():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(0, 1, (12, 2))
+    dst = src + rng.normal(0, 0.05, (12, 2))
+    w, a = tps_fit(src, dst)
+    np.testing.assert_allclose(tps_apply(src, w, a, src), dst, atol=1e-9)
+    affine = np.array([[1.1, 0.2], [-0.3, 0.9]])
+    w, a = tps_fit(src, src @ affine + [0.5, -2.0])
+    xy = rng.uniform(-1, 2, (50, 2))
+    np.testing.assert_allclose(tps_apply(src, w, a, xy), xy @ affine + [0.5, -2.0], atol=1e-8)
+    np.testing.assert_allclose(w, 0, atol=1e-9)
+
+
+def test_camera_warp_identity_and_locality():
+    frame = kitti_frame("000008")
+    image = frame.images["image_2"]
+    same = warp_objects(frame, np.tile(np.eye(3), (len(frame.boxes), 1, 1)))
+    assert same["image_2"].tobytes() == image.tobytes()
+    # changes stay near the objects: within each projected 2D box grown by 75 % of its size per side
+    near = np.zeros(image.shape[:2], dtype=bool)
+    for x1, y1, x2, y2 in frame.boxes.project_to_image(frame.calib, image.shape):
+        gx, gy = 0.75 * (x2 - x1), 0.75 * (y2 - y1)
+        near[max(int(y1 - gy), 0):int(y2 + gy) + 1, max(int(x1 - gx), 0):int(x2 + gx) + 1] = True
+    for name in GEOMETRIC:
+        change = []
+        for s in (1, 5):
+            outs = [apply(frame, name, s, seed=k).images["image_2"] for k in range(3)]
+            for out in outs:
+                diff = np.any(out != image, axis=2)
+                assert diff.any() and not diff[~near].any()
+            change.append(np.mean([np.abs(o.astype(int) - image).mean() for o in outs]))
+        assert change[0] < change[1], name
+
+
 def test_spatial_misalignment_kitti_perturbs_only_the_extrinsic():
     frame = kitti_frame("000008")
     ref = frame.calib.Tr_velo_to_cam
@@ -135,3 +172,10 @@ def test_spatial_misalignment_nuscenes_each_camera():
 def test_spatial_misalignment_needs_a_calibration():
     with pytest.raises(ValueError, match="KittiCalib or NuScenesCalib"):
         apply(synthetic_frame().replace(calib=None), "spatial_misalignment", 1, seed=0)
+
+
+def test_camera_warp_on_nuscenes_front_camera():
+    frame = nuscenes_frame()
+    out = apply(frame, "rotation", 3, seed=0)
+    assert np.any(out.images["CAM_FRONT"] != frame.images["CAM_FRONT"])
+    np.testing.assert_array_equal(out.points[:, 3:], frame.points[:, 3:])

@@ -11,17 +11,23 @@ objects: rotation adds its angle to the yaw, scale scales the chosen box dimensi
 centre so the bottom stays put when z is scaled), shear leaves the box as is (its final clamp puts
 the points back inside the box). Boxes are transformed whether or not they contain points.
 
-**Not implemented:** the camera half of shear / scale / rotation (``ImageBBoxOperation``, a
-thin-plate-spline warp of each object's image patch, spec §2.22), so these entries are LiDAR-only;
-the reference drew independent parameters for the two modalities anyway.
+Camera half (``ImageBBoxOperation``, spec §2.22): each object's image patch is warped with a
+thin-plate spline (Bookstein, IEEE PAMI 1989) whose control points are the box's visible vertical
+edges, projected before and after the object's 3D transform, plus the patch corners held fixed.
+As in the reference, the camera draws its own parameters (larger rotations, isotropic scales), so
+the two modalities are not geometrically consistent; the registry generator is split into a LiDAR
+and a camera stream.
 """
 from __future__ import annotations
 
 import numpy as np
 
+import scipy.ndimage as ndi
+
 from bfr.corrupt.lidar import in_box_index, with_points
 from bfr.corrupt.registry import register
-from bfr.data.boxes import Boxes3D, wrap_angle
+from bfr.corrupt.weather import _split, project
+from bfr.data.boxes import Boxes3D, box_corners, wrap_angle
 from bfr.data.calib import KittiCalib, NuScenesCalib
 from bfr.data.frame import Frame
 
@@ -71,13 +77,25 @@ def object_transform(frame: Frame, draw, c: float, rng: np.random.Generator) -> 
     return transform_objects(frame, *draw(rng, c, frame.boxes.tensor.astype(np.float64)))
 
 
-def shear_maps(rng: np.random.Generator, c: float, gt: np.ndarray):
-    """M = [[1, 0, b], [d, 1, e], [f, 0, 1]] per box, b, d, e, f ~ +-U(c - 0.05, c + 0.05); clamp; same boxes."""
-    m = len(gt)
+def shear_matrices(rng: np.random.Generator, c: float, m: int) -> np.ndarray:
+    """(m, 3, 3) M = [[1, 0, b], [d, 1, e], [f, 0, 1]], b, d, e, f ~ +-U(c - 0.05, c + 0.05) (row vectors)."""
     coef = rng.uniform(c - 0.05, c + 0.05, size=(m, 4)) * _random_sign(rng, (m, 4))
     maps = np.tile(np.eye(3), (m, 1, 1))
     maps[:, 0, 2], maps[:, 1, 0], maps[:, 1, 2], maps[:, 2, 0] = coef.T
-    return maps, np.zeros((m, 3)), True, gt
+    return maps
+
+
+def yaw_matrices(rng: np.random.Generator, c: float, half_width: float, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """-> (angles (m,) rad ~ +-U(c - hw, c + hw) deg, (m, 3, 3) row-vector maps ``R^T``: q = p R^T)."""
+    beta = np.radians(rng.uniform(c - half_width, c + half_width, size=m) * _random_sign(rng, m))
+    maps = np.tile(np.eye(3), (m, 1, 1))
+    maps[:, 0, 0], maps[:, 0, 1], maps[:, 1, 0], maps[:, 1, 1] = np.cos(beta), np.sin(beta), -np.sin(beta), np.cos(beta)
+    return beta, maps
+
+
+def shear_maps(rng: np.random.Generator, c: float, gt: np.ndarray):
+    """Shear per box; clamp; same boxes."""
+    return shear_matrices(rng, c, len(gt)), np.zeros((len(gt), 3)), True, gt
 
 
 def scale_maps(rng: np.random.Generator, c: float, gt: np.ndarray):
@@ -98,57 +116,202 @@ def scale_maps(rng: np.random.Generator, c: float, gt: np.ndarray):
 
 def rotation_maps(rng: np.random.Generator, c: float, gt: np.ndarray):
     """A yaw rotation per box by +-U(c - 1, c + 1) degrees; the box yaw turns with it."""
-    m = len(gt)
-    beta = np.radians(rng.uniform(c - 1, c + 1, size=m) * _random_sign(rng, m))
-    maps = np.tile(np.eye(3), (m, 1, 1))
-    maps[:, 0, 0], maps[:, 0, 1], maps[:, 1, 0], maps[:, 1, 1] = np.cos(beta), np.sin(beta), -np.sin(beta), np.cos(beta)
+    beta, maps = yaw_matrices(rng, c, 1.0, len(gt))
     boxes = gt.copy()
     boxes[:, 6] = wrap_angle(boxes[:, 6] + beta)
-    return maps, np.zeros((m, 3)), False, boxes  # maps = R^T: q = p R^T
+    return maps, np.zeros((len(gt), 3)), False, boxes
+
+
+# ----- camera half: thin-plate-spline warp of each object's patch ---------------------------------
+
+
+def _tps_kernel(d2: np.ndarray) -> np.ndarray:
+    """TPS radial basis ``U = r^2 log r^2`` of squared distances (U(0) = 0)."""
+    return np.where(d2 > 0, d2 * np.log(np.where(d2 > 0, d2, 1.0)), 0.0)
+
+
+def tps_fit(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Thin-plate spline f with f(src_i) = dst_i (Bookstein 1989): -> (weights (K, 2), affine (3, 2)).
+
+    ``src``, ``dst``: (K, 2), K >= 3 points not all collinear. Solves ``[[U, P], [P^T, 0]] [w; a] =
+    [dst; 0]`` with ``U_ij = U(|src_i - src_j|)``, ``P = [1, x, y]``.
+    """
+    k = len(src)
+    system = np.zeros((k + 3, k + 3))
+    system[:k, :k] = _tps_kernel(((src[:, None] - src[None]) ** 2).sum(-1))
+    system[:k, k] = 1.0
+    system[:k, k + 1:] = src
+    system[k:, :k] = system[:k, k:].T
+    rhs = np.zeros((k + 3, 2))
+    rhs[:k] = dst
+    solution = np.linalg.lstsq(system, rhs, rcond=None)[0]
+    return solution[:k], solution[k:]
+
+
+def tps_apply(src: np.ndarray, weights: np.ndarray, affine: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Evaluate the spline of ``tps_fit(src, ...)`` at ``xy`` (n, 2) -> (n, 2)."""
+    basis = _tps_kernel(((xy[:, None] - src[None]) ** 2).sum(-1))
+    return affine[0] + xy @ affine[1:] + basis @ weights
+
+
+#: Grid step (px) at which the spline is evaluated; pixels in between interpolate it bilinearly.
+_TPS_STEP = 4
+#: Fixed control points per side of a warped patch.
+_BORDER_ANCHORS = 8
+
+
+def _visible_edges(box: np.ndarray) -> np.ndarray:
+    """Bottom-corner indices (0-3) of the vertical edges facing the sensor at the origin: the 2
+    nearest when only one face is visible (the sensor lies within the box's length or width slab),
+    else the 3 nearest (two faces), spec §2.22."""
+    c, s = np.cos(box[6]), np.sin(box[6])
+    ex, ey = -(box[0] * c + box[1] * s), -(box[1] * c - box[0] * s)  # sensor in the box frame
+    one_face = abs(ex) <= box[3] / 2 or abs(ey) <= box[4] / 2
+    bottom = box_corners(box[None])[0, :4, :2]
+    return np.argsort(np.hypot(bottom[:, 0], bottom[:, 1]))[: 2 if one_face else 3]
+
+
+def warp_patch(image: np.ndarray, src_uv: np.ndarray, dst_uv: np.ndarray) -> np.ndarray:
+    """Move image content at ``src_uv`` (K, 2) to ``dst_uv`` inside a patch: the bounding rectangle of
+    both point sets grown by 50 %, whose border stays fixed (``_BORDER_ANCHORS`` points per side). Output pixels sample the input (bilinear,
+    border clamped) at the spline mapping dst -> src (backward warping)."""
+    h, w = image.shape[:2]
+    lo, hi = np.minimum(src_uv.min(0), dst_uv.min(0)), np.maximum(src_uv.max(0), dst_uv.max(0))
+    grow = 0.25 * (hi - lo)
+    u0, v0 = np.maximum(np.floor(lo - grow), 0).astype(int)
+    u1, v1 = np.minimum(np.ceil(hi + grow), [w - 1, h - 1]).astype(int)
+    if u1 - u0 < 2 or v1 - v0 < 2:
+        return image
+    t = np.linspace(0.0, 1.0, _BORDER_ANCHORS + 1)[:-1]
+    anchors = np.concatenate([  # the patch border, held fixed so the warp meets the image seamlessly
+        np.stack([u0 + t * (u1 - u0), np.full_like(t, v0)], 1), np.stack([np.full_like(t, u1), v0 + t * (v1 - v0)], 1),
+        np.stack([u1 - t * (u1 - u0), np.full_like(t, v1)], 1), np.stack([np.full_like(t, u0), v1 - t * (v1 - v0)], 1),
+    ])
+    scale = float(max(u1 - u0, v1 - v0))  # work in patch units for a well-conditioned system
+    origin = anchors[0]
+    ctrl_dst = (np.vstack([dst_uv, anchors]) - origin) / scale
+    ctrl_src = (np.vstack([src_uv, anchors]) - origin) / scale
+    weights, affine = tps_fit(ctrl_dst, ctrl_src)
+    # the spline is smooth: evaluate it every _TPS_STEP px and interpolate bilinearly in between
+    nu, nv = -(-(u1 - u0) // _TPS_STEP) + 1, -(-(v1 - v0) // _TPS_STEP) + 1
+    cv, cu = np.mgrid[0:nv, 0:nu] * _TPS_STEP
+    coarse = np.stack([cu.ravel() + u0, cv.ravel() + v0], axis=1).astype(np.float64)
+    coarse = (tps_apply(ctrl_dst, weights, affine, (coarse - origin) / scale) * scale + origin).reshape(nv, nu, 2)
+    vv, uu = np.mgrid[0:v1 - v0 + 1, 0:u1 - u0 + 1] / _TPS_STEP
+    sample = [ndi.map_coordinates(coarse[..., k], [vv, uu], order=1, mode="nearest") for k in (1, 0)]  # v, u
+    # sample the input only around where the patch reads from
+    r0, c0 = (max(int(np.floor(a.min())) - 1, 0) for a in sample)
+    r1, c1 = min(int(np.ceil(sample[0].max())) + 2, h), min(int(np.ceil(sample[1].max())) + 2, w)
+    crop = image[r0:r1, c0:c1].astype(np.float32)
+    coords = [np.clip(sample[0] - r0, 0, r1 - r0 - 1), np.clip(sample[1] - c0, 0, c1 - c0 - 1)]
+    out = image.copy()
+    for ch in range(image.shape[2]):
+        values = ndi.map_coordinates(crop[..., ch], coords, order=1, mode="nearest")
+        out[v0:v1 + 1, u0:u1 + 1, ch] = np.clip(np.rint(values), 0, 255).astype(np.uint8)
+    return out
+
+
+def warp_objects(frame: Frame, transforms: np.ndarray) -> dict[str, np.ndarray]:
+    """Every camera with each object's patch warped so that its visible vertical edges follow the 3D
+    map ``transforms`` (M, 3, 3) (row vectors, box frame, about the box centre); boxes far to near,
+    skipped unless all their control corners, before and after, lie in the image in front of the
+    camera (``ImageBBoxOperation``, spec §2.22)."""
+    images = dict(frame.images)
+    if frame.calib is None or frame.boxes is None or len(frame.boxes) == 0:
+        return images
+    gt = frame.boxes.tensor.astype(np.float64)
+    corners = box_corners(gt).astype(np.float64)  # (M, 8, 3)
+    cos, sin = np.cos(gt[:, 6])[:, None], np.sin(gt[:, 6])[:, None]
+    rel = corners - gt[:, None, :3]
+    local = np.stack([rel[..., 0] * cos + rel[..., 1] * sin, rel[..., 1] * cos - rel[..., 0] * sin, rel[..., 2]], -1)
+    moved = np.einsum("mki,mij->mkj", local, transforms)
+    target = np.stack([moved[..., 0] * cos - moved[..., 1] * sin, moved[..., 0] * sin + moved[..., 1] * cos,
+                       moved[..., 2]], -1) + gt[:, None, :3]
+    far_to_near = np.argsort(-np.hypot(gt[:, 0], gt[:, 1]), kind="stable")
+    cameras = getattr(frame.calib, "cameras", None)
+    for cam, img in frame.images.items():
+        if cameras is not None and cam not in cameras:
+            continue
+        out = img
+        for b in far_to_near:
+            edges = _visible_edges(gt[b])
+            sel = np.concatenate([edges, edges + 4])
+            uv, depth = project(frame, cam, np.vstack([corners[b, sel], target[b, sel]]))
+            h, w = img.shape[:2]
+            inside = (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+            if inside.all():
+                out = warp_patch(out, uv[: len(sel)], uv[len(sel):])
+        images[cam] = out
+    return images
 
 
 SHEAR = {s: c for s, c in enumerate([0.05, 0.10, 0.15, 0.20, 0.25], start=1)}
 SCALE = {s: c for s, c in enumerate([0.04, 0.08, 0.12, 0.16, 0.20], start=1)}
 ROTATION_DEG = {s: c for s, c in enumerate([1, 3, 5, 7, 9], start=1)}
+#: Camera-side magnitudes (MMDet3D ``test_time_aug.py``, spec §1.2 / §2.22).
+CAMERA_SCALE = {s: c for s, c in enumerate([0.1, 0.2, 0.3, 0.4, 0.5], start=1)}
+CAMERA_ROTATION_DEG = {s: c for s, c in enumerate([4, 8, 12, 16, 20], start=1)}
+
+
+def _both(frame: Frame, draw, c: float, camera_transforms, rng: np.random.Generator) -> Frame:
+    """LiDAR half (``object_transform`` with ``draw``) and camera half (``warp_objects`` with
+    ``camera_transforms(camera_rng, m) -> (m, 3, 3)``), on independent streams of ``rng``."""
+    lidar_rng, camera_rng = _split(rng)
+    out = object_transform(frame, draw, c, lidar_rng)
+    if frame.boxes is None or len(frame.boxes) == 0:
+        return out
+    return out.replace(images=warp_objects(frame, camera_transforms(camera_rng, len(frame.boxes))))
 
 
 @register(
     "shear",
-    modality="lidar",
+    modality="both",
     suites=_SUITE,
     severities={s: {"c": c, "coefficients": f"+-U({c - 0.05:.2f}, {c + 0.05:.2f})"} for s, c in SHEAR.items()},
-    reference=f"{_BBOX_UTIL}::shear via LiDAR_corruptions.py::shear_bbox (spec §2.22)",
+    reference=f"{_BBOX_UTIL}::shear via LiDAR_corruptions.py::shear_bbox + ImageBBoxOperation (spec §2.22)",
 )
 def shear(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Shear each object: ``q = p M``, M = [[1, 0, b], [d, 1, e], [f, 0, 1]], b, d, e, f each
-    ``U(c - 0.05, c + 0.05)`` with a random sign, then clamp back into the box; the box is unchanged."""
-    return object_transform(frame, shear_maps, SHEAR[severity], rng)
+    ``U(c - 0.05, c + 0.05)`` with a random sign; LiDAR: then clamped back into the box (the box is
+    unchanged); camera: the same law, drawn separately, applied to the box corners (TPS warp)."""
+    c = SHEAR[severity]
+    return _both(frame, shear_maps, c, lambda g, m: shear_matrices(g, c, m), rng)
 
 
 @register(
     "scale",
-    modality="lidar",
+    modality="both",
     suites=_SUITE,
-    severities={s: {"c": c, "factor": f"1 +- {c}", "axes": "one random axis"} for s, c in SCALE.items()},
-    reference=f"{_BBOX_UTIL}::scale via LiDAR_corruptions.py::scale_bbox (spec §2.22)",
+    severities={s: {"c": c, "factor": f"1 +- {c}", "axes": "one random axis",
+                    "camera_c": CAMERA_SCALE[s], "camera_axes": "all three"} for s, c in SCALE.items()},
+    reference=f"{_BBOX_UTIL}::scale via LiDAR_corruptions.py::scale_bbox + ImageBBoxOperation (spec §2.22)",
 )
 def scale(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
-    """Scale each object along one random box axis by ``1 +- c`` (c = 0.04 ... 0.20); scaling the
-    height keeps the bottom fixed. The box dimension (and, for height, its centre z) follows."""
-    return object_transform(frame, scale_maps, SCALE[severity], rng)
+    """LiDAR: scale each object along one random box axis by ``1 +- c`` (c = 0.04 ... 0.20); scaling the
+    height keeps the bottom fixed; the box dimension (and, for height, its centre z) follows.
+    Camera: isotropic ``1 +- c'`` (c' = 0.1 ... 0.5) about the box centre (TPS warp)."""
+    c_cam = CAMERA_SCALE[severity]
+
+    def camera(g: np.random.Generator, m: int) -> np.ndarray:
+        return (1.0 + c_cam * _random_sign(g, m))[:, None, None] * np.eye(3)
+
+    return _both(frame, scale_maps, SCALE[severity], camera, rng)
 
 
 @register(
     "rotation",
-    modality="lidar",
+    modality="both",
     suites=_SUITE,
-    severities={s: {"c_deg": c, "angle_deg": f"+-U({c - 1}, {c + 1})"} for s, c in ROTATION_DEG.items()},
-    reference=f"{_BBOX_UTIL}::rotation via LiDAR_corruptions.py::rotation_bbox (spec §2.22)",
+    severities={s: {"c_deg": c, "angle_deg": f"+-U({c - 1}, {c + 1})", "camera_c_deg": CAMERA_ROTATION_DEG[s],
+                    "camera_angle_deg": f"+-U({CAMERA_ROTATION_DEG[s] - 2}, {CAMERA_ROTATION_DEG[s] + 2})"}
+                for s, c in ROTATION_DEG.items()},
+    reference=f"{_BBOX_UTIL}::rotation via LiDAR_corruptions.py::rotation_bbox + ImageBBoxOperation (spec §2.22)",
 )
 def rotation(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
-    """Rotate each object about its vertical axis by ``+-U(c - 1, c + 1)`` degrees (c = 1 ... 9);
-    the box yaw turns by the same angle."""
-    return object_transform(frame, rotation_maps, ROTATION_DEG[severity], rng)
+    """LiDAR: rotate each object about its vertical axis by ``+-U(c - 1, c + 1)`` degrees (c = 1 ... 9);
+    the box yaw turns by the same angle. Camera: ``+-U(c' - 2, c' + 2)`` degrees, c' = 4 ... 20 (TPS warp)."""
+    c_cam = CAMERA_ROTATION_DEG[severity]
+    return _both(frame, rotation_maps, ROTATION_DEG[severity], lambda g, m: yaw_matrices(g, c_cam, 2.0, m)[1], rng)
 
 
 # ----- spatial misalignment (spec §2.23) ----------------------------------------------------------
