@@ -130,10 +130,11 @@ def test_line_kernel_weights_and_direction():
 def test_local_shuffle_is_a_local_permutation():
     h, w, d = 40, 50, 3
     idx = np.arange(h * w).reshape(h, w)
-    src = np.stack([idx, idx, idx], axis=2)
+    src = np.stack([idx % 256, idx // 256, np.full_like(idx, 7)], axis=2).astype(np.uint8)  # pixel id
     out = camera.local_shuffle(src, d, 2, _rng())
-    assert np.array_equal(np.sort(out[:, :, 0].ravel()), idx.ravel())  # permutation
-    moved_from = out[:, :, 0]
+    assert (out[:, :, 2] == 7).all()  # channels move together
+    moved_from = out[:, :, 0].astype(int) + 256 * out[:, :, 1].astype(int)
+    assert np.array_equal(np.sort(moved_from.ravel()), idx.ravel())  # permutation
     dy = np.abs(moved_from // w - np.arange(h)[:, None])
     dx = np.abs(moved_from % w - np.arange(w)[None, :])
     # one swap moves a pixel by <= d per axis; chains of later swaps carry a few pixels further

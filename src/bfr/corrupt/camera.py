@@ -103,10 +103,10 @@ def _filter_image(image: np.ndarray, kernel: np.ndarray, pad_mode: str) -> np.nd
     x = image.astype(np.float32)
     padded = np.pad(x, ((kh // 2, kh // 2), (kw // 2, kw // 2), (0, 0)), mode=pad_mode)
     flipped = kernel[::-1, ::-1].astype(np.float32)[:, :, None]
+    size = [scipy.fft.next_fast_len(n, real=True) for n in padded.shape[:2]]
     out = scipy.fft.irfftn(
-        scipy.fft.rfftn(padded, s=padded.shape[:2], axes=(0, 1))
-        * scipy.fft.rfftn(flipped, s=padded.shape[:2], axes=(0, 1)),
-        s=padded.shape[:2], axes=(0, 1))
+        scipy.fft.rfftn(padded, s=size, axes=(0, 1)) * scipy.fft.rfftn(flipped, s=size, axes=(0, 1)),
+        s=size, axes=(0, 1))
     out = out[kh - 1:kh - 1 + x.shape[0], kw - 1:kw - 1 + x.shape[1]]
     # drop the FFT round-off (~1e-4 grey levels) so flat regions stay flat under the truncation
     return np.clip(np.round(out, 2), 0, 255).astype(np.uint8)
@@ -170,14 +170,14 @@ def defocus_blur(image: np.ndarray, params: tuple[float, float], rng=None) -> np
     return _filter_image(image, kernel, "reflect")
 
 
-def _disjoint_swap_classes(height: int, width: int, max_delta: int):
-    """Pixel index classes on a lattice of step 2*max_delta+1: swaps inside one class never collide."""
+def _disjoint_swap_classes(height: int, width: int, max_delta: int) -> list[np.ndarray]:
+    """Flat pixel indices of the scan range split into lattice classes of step 2*max_delta+1:
+    the swaps of one class never touch each other (sources and targets all distinct)."""
     step = 2 * max_delta + 1
     rows = np.arange(max_delta + 1, height - max_delta + 1)  # the reference's scan range
     cols = np.arange(max_delta + 1, width - max_delta + 1)
-    for r0 in range(step):
-        for c0 in range(step):
-            yield rows[r0::step], cols[c0::step]
+    return [(rows[r0::step, None] * width + cols[None, c0::step]).ravel()
+            for r0 in range(step) for c0 in range(step) if rows[r0::step].size and cols[c0::step].size]
 
 
 def local_shuffle(x: np.ndarray, max_delta: int, iterations: int, rng: np.random.Generator) -> np.ndarray:
@@ -191,18 +191,18 @@ def local_shuffle(x: np.ndarray, max_delta: int, iterations: int, rng: np.random
     once. The result is still a permutation of local pixels with the same displacement law; only
     the visiting order (hence the realization) differs.
     """
-    x = x.copy()
     h, w = x.shape[:2]
+    # pack each pixel's channels into one uint32 (3 x uint8 + a zero byte), so a swap moves a pixel
+    packed = np.zeros((h, w, 4), np.uint8)
+    packed[:, :, :x.shape[2]] = x
+    flat = packed.view(np.uint32).reshape(-1)
     for _ in range(iterations):
-        for rows, cols in _disjoint_swap_classes(h, w, max_delta):
-            if rows.size == 0 or cols.size == 0:
-                continue
-            hh, ww = np.meshgrid(rows, cols, indexing="ij")
-            d = rng.integers(-max_delta, max_delta, size=(2,) + hh.shape)
-            h2, w2 = hh + d[0], ww + d[1]
-            a, b = x[hh, ww], x[h2, w2]  # fancy indexing copies
-            x[hh, ww], x[h2, w2] = b, a
-    return x
+        for src in _disjoint_swap_classes(h, w, max_delta):
+            d = rng.integers(-max_delta, max_delta, size=(2, src.size))
+            dst = src + d[0] * w + d[1]
+            a, b = flat[src], flat[dst]  # fancy indexing copies
+            flat[src], flat[dst] = b, a
+    return packed[:, :, :x.shape[2]].copy()
 
 
 def glass_blur(image: np.ndarray, params: tuple[float, int, int], rng: np.random.Generator) -> np.ndarray:
