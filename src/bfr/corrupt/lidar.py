@@ -210,17 +210,24 @@ def cutout(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     "cluster" depend on reflectance rather than space (spec §2.6 BFR note).
     """
     points = frame.points
-    m = int(0.02 * len(points))
-    alive = np.ones(len(points), dtype=bool)
-    x, y, z = (np.ascontiguousarray(points[:, i], dtype=np.float64) for i in range(3))
+    n, m = len(points), int(0.02 * len(points))
+    alive = np.ones(n, dtype=bool)
+    xyz = [np.ascontiguousarray(points[:, i], dtype=np.float32) for i in range(3)]
+    probe = rng.choice(n, size=min(n, 2048), replace=False) if n else np.zeros(0, dtype=np.int64)
     for k in range(CUTOUT[severity]):
-        n_alive = len(points) - k * m
-        if m == 0 or n_alive <= 0:
+        if m == 0 or not alive.any():
             break
-        centre = np.flatnonzero(alive)[rng.integers(n_alive)]
-        dist = (x - x[centre]) ** 2 + (y - y[centre]) ** 2 + (z - z[centre]) ** 2
-        # the m nearest surviving points are among the (k + 1) m nearest of all points
-        pool = np.argpartition(dist, min((k + 1) * m, len(points)) - 1)[: (k + 1) * m]
+        centre = rng.integers(n)
+        while not alive[centre]:  # rejection sampling: uniform over the surviving points
+            centre = rng.integers(n)
+        dist = (xyz[0] - xyz[0][centre]) ** 2 + (xyz[1] - xyz[1][centre]) ** 2 + (xyz[2] - xyz[2][centre]) ** 2
+        # the m nearest survivors are among the (k + 1) m nearest points; a distance threshold from a
+        # probe subset usually narrows the search to a few times that, else search everything
+        need = min((k + 1) * m, n)
+        pool = np.flatnonzero(dist <= 4.0 * np.quantile(dist[probe], min(1.0, 2.0 * need / n)))
+        if len(pool) < need:
+            pool = np.arange(n)
+        pool = pool[np.argpartition(dist[pool], need - 1)[:need]]
         pool = pool[alive[pool]]
         alive[pool[np.argsort(dist[pool], kind="stable")[:m]]] = False
     return with_points(frame, points[alive])
@@ -440,7 +447,9 @@ def keep_beams(frame: Frame, rings32: tuple[int, ...]) -> Frame:
         beam, centres = estimate_beams(elevation_deg(points), int(frame.meta.get("lidar_beams", 64)))
         targets = HDL32E_ELEVATION_DEG[list(rings32)]
         chosen = np.unique(np.abs(centres[None, :] - targets[:, None]).argmin(axis=1))
-    return with_points(frame, points[np.isin(beam, chosen)])
+    keep = np.zeros(max(int(beam.max(initial=0)), int(np.max(chosen, initial=0))) + 1, dtype=bool)
+    keep[chosen] = True
+    return with_points(frame, points[keep[np.clip(beam, 0, None)] & (beam >= 0)])
 
 
 #: BEVFusion ``reduce_LiDAR_beams`` 4-beam ids 7, 9, 11, 13 (counted from the top, spec §3.3) as
