@@ -191,6 +191,28 @@ def snow(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
 # ----- rain ---------------------------------------------------------------------------------------
 
 
+def streak_blur(plane: np.ndarray, length: int, angle_deg: float) -> np.ndarray:
+    """Mean over a one-sided line of ``length`` pixels upward from each pixel, tilted by
+    ``angle_deg`` from the vertical (imgaug ``MotionBlur(k, angle, direction=1)`` for rain).
+
+    Rows are sheared by ``round(y tan(angle))`` so that the line becomes a column, a running sum
+    over ``length`` rows is taken, and the rows are sheared back: O(H W) for any length.
+    Pixels beyond the image count as zero.
+    """
+    h, w = plane.shape
+    shift = np.round(np.arange(h) * np.tan(np.radians(angle_deg))).astype(np.intp)
+    shift -= shift.min()
+    width = w + int(shift.max())
+    # flat index of pixel (y, x) in the sheared (h + 1, width) array, whose row 0 stays zero
+    flat = ((np.arange(1, h + 1) * width + shift)[:, None] + np.arange(w)[None, :]).ravel()
+    sheared = np.zeros((h + 1) * width, dtype=np.float32)
+    sheared[flat] = plane.ravel()
+    acc = np.cumsum(sheared.reshape(h + 1, width), axis=0, dtype=np.float32)
+    lag = np.maximum(np.arange(1, h + 1) - length, 0)
+    window = (acc[1:] - acc[lag]).ravel()
+    return (window[flat - width] / np.float32(length)).reshape(h, w)
+
+
 def rain_image(image: np.ndarray, density_range: tuple[float, float], rng: np.random.Generator) -> np.ndarray:
     """One imgaug ``RainLayer`` with KITTI-C's parameters (spec §2.2).
 
@@ -199,7 +221,7 @@ def rain_image(image: np.ndarray, density_range: tuple[float, float], rng: np.ra
     Salt noise at the drop resolution ``(1 - drop_size) * (H, W)``, gated by a bicubically upsampled
     8 x 8 Beta(1, 1 - uniformity) field, upsampled bicubically, Gaussian-blurred
     (sigma = fraction * max(H, W) clipped to [0.5, 3.75]) and motion-blurred along the fall
-    direction over ``speed * max(H, W)`` pixels; the drop layer blends the image toward a drop
+    direction over ``speed * max(H, W)`` pixels (:func:`streak_blur`); the drop layer blends the image toward a drop
     gray level. [AMBIG] imgaug derives that gray level (110-240) from the noise sum; here it is
     drawn ~ U(110, 240). drop_size_uniformity ~ U(0.2, 0.5) only changes snowflakes in imgaug
     (its rain layer skips the gamma step) and is not used.
@@ -214,7 +236,8 @@ def rain_image(image: np.ndarray, density_range: tuple[float, float], rng: np.ra
     scale = 1.0 - drop_size
     hd, wd = max(int(h * scale), 1), max(int(w * scale), 1)
     salt = rng.random((hd, wd)) < density
-    noise = np.where(salt, 255.0 * (0.5 + np.abs(rng.beta(0.5, 0.5, (hd, wd)) - 0.5)), 0.0).astype(np.float32)
+    noise = np.zeros((hd, wd), dtype=np.float32)
+    noise[salt] = 255.0 * (0.5 + np.abs(rng.beta(0.5, 0.5, int(salt.sum())) - 0.5))  # bright salt
     gate = rng.beta(1.0, max(1.0 - uniformity, 1e-3), size=(8, 8)).astype(np.float32)
     noise *= np.clip(_resize(gate, (hd, wd)), 0.0, 1.0)
     noise = np.clip(_resize(noise, (h, w)), 0.0, 255.0)
@@ -222,9 +245,7 @@ def rain_image(image: np.ndarray, density_range: tuple[float, float], rng: np.ra
     noise = ndi.gaussian_filter(noise, sigma, mode="nearest")
     length = int(speed * max(h, w))
     if length > 1:
-        # streak along the fall direction: angle 0 = vertical (imgaug), _line_kernel's 0 = +u
-        kernel = _line_kernel(length // 2, 1e6, 90.0 + angle)
-        noise = _correlate(noise, kernel)
+        noise = streak_blur(noise, max(length, 3), angle)
     alpha = np.clip(noise / 255.0, 0.0, 1.0)[..., None].astype(np.float32)
     drop_gray = np.float32(rng.uniform(110.0, 240.0))
     out = (1 - alpha) * image.astype(np.float32) + alpha * drop_gray
