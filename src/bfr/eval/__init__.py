@@ -1,1 +1,9 @@
-"""bfr.eval"""
+"""bfr.eval: exact evaluators and robustness metrics.
+
+- ``bfr.eval.kitti``: the official KITTI 3D object evaluation (AP11 / AP_R40; bbox, bev, 3d, aos;
+  ``evaluate``, ``evaluate_full``, ``KittiEvaluator``); overlaps in ``bfr.eval.iou``.
+- ``bfr.eval.nuscenes``: nuScenes mAP / TP errors / NDS through the devkit on in-memory boxes.
+- ``bfr.eval.robustness``: AP_cor, RCE, severity-2 aggregates, nuScenes-R ratio, MultiCorrupt RA.
+- ``bfr.eval.bootstrap``: paired frame bootstrap of an AP difference.
+- ``bfr.eval.cli``: ``bfr eval kitti``.
+"""

@@ -20,12 +20,11 @@ def image_box_overlap(boxes: np.ndarray, qboxes: np.ndarray, criterion: int = -1
     """Axis-aligned overlap of 2D boxes ``(P, 4)`` x1 y1 x2 y2, pairwise row by row -> ``(P,)``.
 
     criterion -1: IoU, 0: intersection / area(boxes), 1: intersection / area(qboxes). No +1 pixel
-    convention; pairs that do not overlap (``iw <= 0`` or ``ih <= 0``) are 0. Arithmetic in the
-    promoted dtype of the inputs, as ``image_box_overlap`` does (evaluation.md §2.3, metric 0).
+    convention; pairs that do not overlap (``iw <= 0`` or ``ih <= 0``) are 0. Each area in its own
+    input's dtype, mixed terms promoted, as ``image_box_overlap`` does (evaluation.md §2.3, metric 0).
     """
-    dtype = np.result_type(boxes, qboxes)
-    b = np.asarray(boxes, dtype=dtype)
-    q = np.asarray(qboxes, dtype=dtype)
+    b, q = np.asarray(boxes), np.asarray(qboxes)
+    dtype = np.result_type(b, q, np.float32)  # integer pixel boxes divide in float64
     iw = np.minimum(b[:, 2], q[:, 2]) - np.maximum(b[:, 0], q[:, 0])
     ih = np.minimum(b[:, 3], q[:, 3]) - np.maximum(b[:, 1], q[:, 1])
     inter = iw * ih
@@ -173,15 +172,14 @@ def box3d_iou(boxes: np.ndarray, qboxes: np.ndarray, bev_inter: np.ndarray) -> n
 
     ``bev_inter`` is the float32-stored rotated intersection of the pairs; height overlap
     ``min(y_a, y_b) - max(y_a - h_a, y_b - h_b)`` and volumes in the inputs' dtype
-    (``d3_box_overlap_kernel``, evaluation.md §2.3 metric 2). Pairs without overlap are 0.
+    (``d3_box_overlap_kernel``, evaluation.md §2.3 metric 2); each volume in its own input's dtype,
+    mixed terms promoted as numba promotes them. Pairs without overlap are 0.
     """
-    dtype = np.result_type(boxes, qboxes)
-    b = np.asarray(boxes, dtype=dtype)
-    q = np.asarray(qboxes, dtype=dtype)
+    b, q = np.asarray(boxes), np.asarray(qboxes)
     rinc = np.asarray(bev_inter, dtype=np.float32)
     iw = np.minimum(b[:, 1], q[:, 1]) - np.maximum(b[:, 1] - b[:, 4], q[:, 1] - q[:, 4])
     hit = (rinc > 0) & (iw > 0)
-    inter = iw[hit] * rinc[hit].astype(dtype)
+    inter = iw[hit] * rinc[hit]
     vol_b = b[hit, 3] * b[hit, 4] * b[hit, 5]
     vol_q = q[hit, 3] * q[hit, 4] * q[hit, 5]
     out = np.zeros(len(b), dtype=np.float32)

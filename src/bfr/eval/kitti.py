@@ -485,7 +485,7 @@ class KittiEvaluator:
             return v - prev
 
         fp_dets = np.flatnonzero((ign_dt == 0) & ~covered)
-        zeros_lv, zeros_fp = np.zeros(n_inst), np.zeros(len(fp_dets))
+        zeros_fp = np.zeros(len(fp_dets))
         return ComboStats(
             tp_frame=tp_frame, tp_score=tp_score, n_valid_gt=n_valid_gt,
             inc_frame=np.concatenate([lv_frame, dt.frame[fp_dets]]),
