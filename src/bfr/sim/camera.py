@@ -8,7 +8,7 @@ column u) is the ray through image point (u, v) of the pinhole ``x_img = P2 [x_r
 Shading: procedural albedo textures per material (asphalt grain and lane paint, paving joints,
 facade windows, foliage, corrugated containers, tarps, rock), a sky-dome ambient term plus a sun
 with shadow rays, Blinn-Phong highlights on paint, glass and lights, distance haze, a sky
-gradient, gamma, a slight optical blur and sensor noise.
+gradient, display gamma 2, a slight optical blur and sensor noise.
 """
 from __future__ import annotations
 
@@ -63,12 +63,14 @@ def camera_rays() -> tuple[np.ndarray, np.ndarray]:
     return pixel_rays(kitti_calib(), u.ravel().astype(np.float64), v.ravel().astype(np.float64))
 
 
+HORIZON = np.array([0.88, 0.90, 0.93], np.float32)
+ZENITH = np.array([0.35, 0.52, 0.85], np.float32)
+
+
 def sky_color(d: np.ndarray) -> np.ndarray:
     """(N, 3) linear sky radiance for view directions (N, 3): pale at the horizon, blue above."""
     t = np.clip(d[:, 2:3] * 4.0, 0.0, 1.0).astype(np.float32)
-    horizon = np.array([0.88, 0.90, 0.93], np.float32)
-    zenith = np.array([0.35, 0.52, 0.85], np.float32)
-    return horizon * (1 - t) + zenith * t
+    return HORIZON * (1 - t) + ZENITH * t
 
 
 def _facade_coords(p: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -140,7 +142,9 @@ def render(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
     t = tri[hit]
     instance[hit] = scene.face_instance[t]
 
-    rgb = sky_color(dirs)
+    rgb = np.empty((h * w, 3), np.float32)
+    miss = np.flatnonzero(tri < 0)
+    rgb[miss] = sky_color(dirs[miss])
     d = dirs[hit]
     p = origin.astype(np.float32) + d * dist[hit, None]
     n = scene.face_normals[t]
@@ -156,7 +160,7 @@ def render(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
     diffuse = np.zeros(len(hit), np.float32)
     lit = lit[~blocked]
     diffuse[lit] = n_dot_l[lit]
-    color = base * (0.42 + 0.18 * n[:, 2] + 1.05 * diffuse)[:, None]
+    color = base * (0.32 + 0.14 * n[:, 2] + 1.1 * diffuse)[:, None]
 
     shiny = np.flatnonzero(SPECULAR[material] > 0)  # highlights and sky reflections
     ds, ns, ks = d[shiny], n[shiny], SPECULAR[material[shiny]]
@@ -168,10 +172,10 @@ def render(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
     reflect = ds - 2 * cos_view[:, None] * ns
     color[shiny] += spec[:, None] + fresnel[:, None] * sky_color(reflect)
 
-    haze = (1 - np.exp(-dist[hit] / np.float32(350.0)))[:, None]
-    rgb[hit] = color * (1 - haze) + rgb[hit] * haze
+    haze = (1 - np.exp(-dist[hit] / np.float32(350.0)))[:, None]  # towards the horizon's colour
+    rgb[hit] = color * (1 - haze) + HORIZON * haze
 
-    img = np.clip(rgb.reshape(h, w, 3), 0, 1) ** np.float32(1 / 2.2)
+    img = np.sqrt(np.clip(rgb.reshape(h, w, 3), 0, 1))  # display gamma 2 (cheaper than 2.2's power)
     padded = np.pad(img, ((1, 1), (1, 1), (0, 0)), mode="edge")
     img = (padded[:-2] + 2 * padded[1:-1] + padded[2:]) * np.float32(0.25)  # [1 2 1] / 4 blur: rows ...
     img = (img[:, :-2] + 2 * img[:, 1:-1] + img[:, 2:]) * np.float32(255 / 4)  # ... then columns

@@ -4,7 +4,9 @@ A material says how a surface returns a laser pulse (``reflectivity``, the chanc
 extra range scatter for leafy surfaces) and how it looks (``specular`` strength and a procedural
 texture evaluated at the hit point in road coordinates). Reflectivities are hand-set to mimic the
 spread of KITTI's reflectance channel (asphalt dark, vegetation mid, plates and lane paint bright,
-glass mostly lost); they are not measured values.
+glass often lost); they are not measured values. Car paint and the car-sized clutter (foliage,
+tarp, plastic, container steel, rock) get similar values on purpose, so that intensity alone does
+not tell a Car from clutter.
 """
 from __future__ import annotations
 
@@ -29,18 +31,18 @@ MATERIALS = (
     Material("facade", 0.30, 0.0, 0.0, 0.0),
     Material("wall", 0.28, 0.0, 0.0, 0.0),
     Material("bark", 0.30, 0.0, 0.0, 0.0),
-    Material("foliage", 0.40, 0.0, 0.08, 0.06),
+    Material("foliage", 0.34, 0.0, 0.06, 0.04),
     Material("metal", 0.45, 0.3, 0.0, 0.0),
     Material("paint", 0.30, 0.6, 0.0, 0.0),
-    Material("glass", 0.10, 1.0, 0.65, 0.0),
+    Material("glass", 0.10, 1.0, 0.45, 0.0),
     Material("tire", 0.06, 0.0, 0.05, 0.0),
     Material("light", 0.60, 0.8, 0.0, 0.0),
     Material("plate", 0.95, 0.2, 0.0, 0.0),
-    Material("plastic", 0.25, 0.15, 0.0, 0.0),
+    Material("plastic", 0.28, 0.15, 0.0, 0.0),
     Material("cloth", 0.30, 0.0, 0.0, 0.0),
     Material("skin", 0.35, 0.05, 0.0, 0.0),
-    Material("fabric", 0.32, 0.05, 0.0, 0.01),
-    Material("ribbed", 0.40, 0.25, 0.0, 0.0),
+    Material("fabric", 0.30, 0.05, 0.0, 0.01),
+    Material("ribbed", 0.32, 0.25, 0.0, 0.0),
     Material("rock", 0.30, 0.0, 0.0, 0.0),
 )
 MATERIAL_ID = {m.name: i for i, m in enumerate(MATERIALS)}

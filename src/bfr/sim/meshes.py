@@ -315,7 +315,8 @@ def clutter(kind: str, rng: np.random.Generator, l: float, w: float, h: float) -
         top = blob(rng, 0.62 * l, w - 0.2, h - 0.5 * h, 0.6, 0.03)
         top = (top[0] + [rng.uniform(-0.1, 0.1) * l, 0, 0.5 * h], top[1])
         parts = [part(lower, "fabric", tarp), part(top, "fabric", tarp),
-                 part(box((l / 2 + 0.5, 0, 0.4), (1.0, 0.1, 0.08)), "metal", (0.2, 0.2, 0.2))]
+                 part(box((l / 2 + 0.5, 0, 0.4), (1.0, 0.1, 0.08)), "metal", (0.2, 0.2, 0.2)),
+                 part(box((-l / 2 + 0.04, 0, 0.45), (0.1, 0.52, 0.11)), "plate", _PLATE)]  # trailers carry plates
         return parts + _wheels((0.0,), w / 2 + 0.05, 0.3, 0.18)
     if kind == "container":
         paint = np.array([(0.55, 0.22, 0.12), (0.15, 0.28, 0.5), (0.6, 0.5, 0.2), (0.25, 0.4, 0.25),
