@@ -161,6 +161,10 @@ def test_fog_point_rule_by_hand():
         assert o[3] == pytest.approx((fog if fog > hard else hard) / 255, rel=1e-6)
         assert np.linalg.norm(o[:3]) == pytest.approx(ref["fog_distance"][k] if fog > hard else r, rel=1e-6)
     assert fog_mask.tolist() == [False, False, True, False]
+    # an explicit beta replaces 0.046 / MOR (the reference's constant beta, MultiCorrupt's pairs)
+    assert backscatter_ratio(0.005, beta=0.046 * 0.06 / np.log(20)) == pytest.approx(backscatter_ratio(0.06))
+    out_beta, _ = simulate_fog(pts, alpha, np.random.default_rng(0), noise=0.0, beta=0.046 * alpha / np.log(20))
+    assert out_beta.tobytes() == out.tobytes()
 
 
 def test_fog_returns_move_closer_and_dim_as_alpha_grows(synthetic_frame, kitti_frame):

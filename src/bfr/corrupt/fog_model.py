@@ -18,7 +18,10 @@ CC BY-NC 4.0 tables; ``tests/test_corrupt_weather.py`` checks it against them.
 
 Constants (Hahner's ``ParameterSet`` defaults, as used by KITTI-C): ``tau_H = 20 ns``,
 ``beta = 0.046 / MOR`` with ``MOR = ln(20) / alpha``, ``beta_0 = gamma / pi`` with
-``gamma = 1e-6``.
+``gamma = 1e-6``. Note: Hahner's ``ParameterSet(alpha=a)`` computes MOR and beta from its default
+``alpha = 0.06`` *before* applying the keyword, so the reference code's beta is
+``0.046 * 0.06 / ln 20`` whatever ``alpha`` is; here beta follows ``alpha`` as the paper and
+``specs/corruptions.md`` §2.3 state (pass ``beta`` to reproduce the reference's constant).
 """
 from __future__ import annotations
 
@@ -37,10 +40,12 @@ GAMMA = 1e-6  # hard-target reflectivity of Hahner's ParameterSet (KITTI-C passe
 R0_MAX, R0_STEP = 200.0, 0.1  # lookup table range and step (m)
 
 
-def backscatter_ratio(alpha: float, gamma: float = GAMMA) -> float:
-    """``beta / beta_0``: fog backscattering (0.046 / MOR) over the hard target's (gamma / pi)."""
-    mor = np.log(20.0) / alpha
-    return (0.046 / mor) / (gamma / np.pi)
+def backscatter_ratio(alpha: float, gamma: float = GAMMA, beta: float | None = None) -> float:
+    """``beta / beta_0``: fog backscattering over the hard target's differential reflectivity
+    ``gamma / pi``; ``beta`` defaults to Hahner's ``0.046 / MOR`` with ``MOR = ln(20) / alpha``."""
+    if beta is None:
+        beta = 0.046 / (np.log(20.0) / alpha)
+    return beta / (gamma / np.pi)
 
 
 @functools.lru_cache(maxsize=16)
@@ -105,6 +110,7 @@ def simulate_fog(
     noise: float = 1.0,
     intensity_scale: float = 255.0,
     gamma: float = GAMMA,
+    beta: float | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Apply fog to a point cloud (hard-target attenuation and soft-target fog echoes).
 
@@ -124,6 +130,8 @@ def simulate_fog(
         intensity_scale: multiplier that brings the intensity to the model's 0-255 scale
             (255 for KITTI's 0-1 reflectance, 1 for nuScenes); results are divided back.
         gamma: hard-target reflectivity.
+        beta: fog backscattering coefficient (1/sr/m); default ``0.046 / MOR`` of ``alpha``
+            (MultiCorrupt passes its own, e.g. 0.008 with alpha 0.02).
 
     Returns:
         ``(points_out, fog_mask)``: (N, C) float32 and (N,) bool (which points are fog echoes).
@@ -138,7 +146,7 @@ def simulate_fog(
     _, fog_distance, fog_integral = soft_target_table(float(alpha))
     key = np.minimum(np.rint(r / R0_STEP), len(fog_integral) - 1).astype(np.int64)
     hard = np.round(np.exp(-2.0 * alpha * r) * intensity)
-    fog = np.minimum(fog_integral[key] * intensity * r * r * backscatter_ratio(alpha, gamma), 255.0)
+    fog = np.minimum(fog_integral[key] * intensity * r * r * backscatter_ratio(alpha, gamma, beta), 255.0)
     fog_mask = fog > hard
     scale = np.ones_like(r)
     rf = r[fog_mask]

@@ -178,7 +178,10 @@ def snow(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     Deviations from the reference: LISA's lost points are dropped and its label / intensity-loss
     columns are not returned (spec [BUG] (a)); the ice Mie table is computed here (the reference
     needed PyMieScatt and minutes); the Monte Carlo is vectorized (same law, tabulated);
-    randomness comes from the frame's generator, not global numpy.
+    randomness comes from the frame's generator, not global numpy. As in the reference
+    (spec §2.2 pitfall (d)), a return weaker than the detection floor ``0.9 / 120^2`` is lost even
+    at the lowest rate: every zero-reflectance point and dim far points (about 20 % of KITTI
+    000008) disappear at severity 1 already.
     """
     p = SNOW_SEVERITIES[severity]
     lidar_rng, camera_rng = _split(rng)
@@ -264,7 +267,9 @@ def rain(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     Deviations: LiDAR output is x, y, z, intensity (+ the input's extra channels) with lost points
     dropped, not LISA's N x 6 array with zero rows (spec [BUG] (a)); the Monte Carlo is
     vectorized (same law, tabulated, :mod:`bfr.corrupt.lisa`); the camera layer is a
-    re-implementation, not bit-identical to imgaug.
+    re-implementation, not bit-identical to imgaug. As in the reference (spec §2.2 pitfall (d)),
+    returns weaker than the detection floor ``0.9 / 120^2`` (every zero-reflectance point, dim far
+    points) are lost at every rate, about 20 % of KITTI 000008 at severity 1.
     """
     p = RAIN_SEVERITIES[severity]
     lidar_rng, camera_rng = _split(rng)
@@ -353,7 +358,10 @@ def fog(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     multiplied by 255 before the model and divided after; the reference passed [0, 1] and turned
     almost every point into fog); [BUG] every severity uses the soft-target table of its own alpha
     (computed here; the reference silently shared tables when some were missing); the range noise
-    draws from the frame's generator (reference: a module-level ``default_rng(42)``).
+    draws from the frame's generator (reference: a module-level ``default_rng(42)``); the fog
+    backscattering beta = 0.046 / MOR follows each severity's alpha, as the spec states (the
+    reference's ``ParameterSet`` applied the keyword alpha after deriving beta from its default
+    alpha 0.06, so its beta was that of severity 5 at every severity).
     """
     p = FOG_SEVERITIES[severity]
     lidar_rng, camera_rng = _split(rng)
