@@ -169,6 +169,25 @@ def _near_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return near
 
 
+#: Deviations shared by the KITTI-C global noise entries (appended to their docstrings).
+NOISE_DEVIATIONS = (
+    "**Deviations from the reference:** extra channels after the intensity (nuScenes ring id, sweep "
+    "time) are not jittered (the reference added noise to every column); the input is never modified "
+    "(the reference worked in place); randomness from the frame's generator."
+)
+
+
+def noted(text: str):
+    """Decorator appending ``text`` to an entry's docstring; place it below ``@register``, which
+    records the docstring as the entry's documentation."""
+
+    def deco(fn):
+        fn.__doc__ = f"{fn.__doc__}\n\n    {text}"
+        return fn
+
+    return deco
+
+
 def _kitti_c_table(values) -> dict[int, float]:
     """Severity 1..5 -> value."""
     return {s: v for s, v in enumerate(values, start=1)}
@@ -243,6 +262,7 @@ CROSSTALK = _kitti_c_table([0.004, 0.008, 0.012, 0.016, 0.020])
     severities={s: {"fraction": r, "sigma": 3.0} for s, r in CROSSTALK.items()},
     reference=f"{_KITTI_C}::lidar_crosstalk_noise (spec §2.7)",
 )
+@noted(NOISE_DEVIATIONS)
 def crosstalk(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """LiDAR crosstalk: ``int(r N)`` random points get N(0, 3^2) on x, y, z and intensity."""
     rows = random_rows(rng, len(frame.points), int(CROSSTALK[severity] * len(frame.points)))
@@ -259,6 +279,7 @@ NOISE_SCALE = _kitti_c_table([0.02, 0.04, 0.06, 0.08, 0.10])
     severities={s: {"sigma": v} for s, v in NOISE_SCALE.items()},
     reference=f"{_KITTI_C}::gaussian_noise (spec §2.8)",
 )
+@noted(NOISE_DEVIATIONS)
 def gaussian_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Gaussian (L): N(0, sigma^2) on x, y, z and intensity of every point."""
     return jitter(frame, slice(None), gaussian_noise, NOISE_SCALE[severity], rng)
@@ -271,6 +292,7 @@ def gaussian_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     severities={s: {"half_width": v} for s, v in NOISE_SCALE.items()},
     reference=f"{_KITTI_C}::uniform_noise (spec §2.9)",
 )
+@noted(NOISE_DEVIATIONS)
 def uniform_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Uniform (L): U(-c, c) on x, y, z and intensity of every point."""
     return jitter(frame, slice(None), uniform_noise, NOISE_SCALE[severity], rng)
@@ -286,6 +308,7 @@ IMPULSE_DIVISOR = _kitti_c_table([30, 25, 20, 15, 10])
     severities={s: {"count": f"N//{d}", "magnitude": 0.1} for s, d in IMPULSE_DIVISOR.items()},
     reference=f"{_KITTI_C}::impulse_noise (spec §2.10)",
 )
+@noted(NOISE_DEVIATIONS)
 def impulse_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Impulse (L): ``N // d`` random points get +-0.1 (independent sign) on x, y, z and intensity."""
     rows = random_rows(rng, len(frame.points), len(frame.points) // IMPULSE_DIVISOR[severity])
@@ -429,11 +452,17 @@ def estimate_beams(elevation: np.ndarray, num_beams: int, iterations: int = 50) 
     return beam.astype(np.int64), centres
 
 
+def lidar_beams(frame: Frame) -> int:
+    """Beam count of the frame's sensor: ``meta["lidar_beams"]``, else 32 for nuScenes (HDL-32E) and
+    64 otherwise (KITTI's HDL-64E)."""
+    return int(frame.meta.get("lidar_beams", 32 if frame.meta.get("dataset") == "nuscenes" else 64))
+
+
 def keep_beams(frame: Frame, rings32: tuple[int, ...]) -> Frame:
     """Keep the points of the beams named by HDL-32E ring ids ``rings32`` (0 = lowest).
 
     With a ring channel (nuScenes) the ids are used directly. Without one, beams are estimated with
-    ``estimate_beams`` (``meta["lidar_beams"]`` clusters, default 64 for KITTI's HDL-64E) and, for
+    ``estimate_beams`` (``lidar_beams(frame)`` clusters) and, for
     each requested ring, the estimated beam whose centre elevation is nearest to that ring's nominal
     elevation (``HDL32E_ELEVATION_DEG``) is kept, so that the kept beams look where the reference's
     kept beams look.
@@ -444,7 +473,7 @@ def keep_beams(frame: Frame, rings32: tuple[int, ...]) -> Frame:
         beam = np.round(points[:, ring_col]).astype(np.int64)
         chosen = np.asarray(rings32)
     else:
-        beam, centres = estimate_beams(elevation_deg(points), int(frame.meta.get("lidar_beams", 64)))
+        beam, centres = estimate_beams(elevation_deg(points), lidar_beams(frame))
         targets = HDL32E_ELEVATION_DEG[list(rings32)]
         chosen = np.unique(np.abs(centres[None, :] - targets[:, None]).argmin(axis=1))
     keep = np.zeros(max(int(beam.max(initial=0)), int(np.max(chosen, initial=0))) + 1, dtype=bool)

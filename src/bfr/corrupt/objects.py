@@ -29,6 +29,7 @@ from bfr.corrupt.lidar import (
     impulse_noise,
     in_box_index,
     jitter,
+    noted,
     uniform_noise,
     with_points,
 )
@@ -38,6 +39,17 @@ from bfr.data.calib import NuScenesCalib
 from bfr.data.frame import Frame
 
 _BBOX_UTIL = "thu-ml/3D_Corruptions_AD LiDAR_corruptions.py + bbox_util.py"
+
+#: Deviations from the reference shared by the object-level entries (appended to their docstrings).
+DEVIATIONS = (
+    "**Deviations from the reference** (spec §2.16): implements the intended behaviour (the reference's "
+    "dispatch passed one argument too many and silently returned the clean cloud, [BUG] arity); "
+    "geometric-centre boxes ([BUG] z-origin of the MMDet3D path); all boxes in one vectorized pass, each "
+    "point corrupted at most once (by its first box), point order preserved (the reference rebuilt the "
+    "cloud as inside + outside per box); noise on x, y, z, intensity only and cluster distances on x, y, z "
+    "only (the reference used every channel); the input is never modified."
+)
+
 _SUITES = ("kitti-c", "nuscenes-c")
 
 
@@ -121,6 +133,7 @@ def moving_object_images(frame: Frame, extent: float) -> dict[str, np.ndarray]:
     severities=MOVING,
     reference=f"{_BBOX_UTIL}::moving_noise_bbox + Camera_corruptions.py::ImageBBoxMotionBlurFrontBack (spec §2.14)",
 )
+@noted(DEVIATIONS)
 def moving_object(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Moving object: LiDAR points of every GT box smeared forward by up to c = 0.2 ... 1.0 m
     (``moving_object_points``), and the image blurred inside the boxes' projections with zoom
@@ -147,6 +160,7 @@ LOCAL_CUTOUT = {s: f for s, f in enumerate([0.3, 0.4, 0.5, 0.6, 0.7], start=1)}
     severities={s: {"removed_fraction": f} for s, f in LOCAL_DENSITY.items()},
     reference=f"{_BBOX_UTIL}::density_dec_bbox (spec §2.17)",
 )
+@noted(DEVIATIONS)
 def local_density(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Local density decrease: in each box with n points, delete ``int(n f)`` random ones (f = 10-50 %)."""
     rows, box, count = _in_box(frame)
@@ -161,6 +175,7 @@ def local_density(frame: Frame, severity: int, rng: np.random.Generator) -> Fram
     severities={s: {"removed_fraction": f} for s, f in LOCAL_CUTOUT.items()},
     reference=f"{_BBOX_UTIL}::cutout_bbox (spec §2.18)",
 )
+@noted(DEVIATIONS)
 def local_cutout(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Local cutout: in each box with n points, pick a random in-box point and delete its
     ``int(n f)`` nearest in-box points (itself included), f = 30-70 %: one hole per object."""
@@ -181,6 +196,7 @@ def local_cutout(frame: Frame, severity: int, rng: np.random.Generator) -> Frame
     severities={s: {"sigma": v} for s, v in NOISE_SCALE.items()},
     reference=f"{_BBOX_UTIL}::gaussian_noise_bbox (spec §2.19)",
 )
+@noted(DEVIATIONS)
 def local_gaussian(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Local Gaussian: N(0, sigma^2), sigma = 0.02 ... 0.10, on x, y, z, intensity of in-box points."""
     return jitter(frame, _in_box(frame)[0], gaussian_noise, NOISE_SCALE[severity], rng)
@@ -193,6 +209,7 @@ def local_gaussian(frame: Frame, severity: int, rng: np.random.Generator) -> Fra
     severities={s: {"half_width": v} for s, v in NOISE_SCALE.items()},
     reference=f"{_BBOX_UTIL}::uniform_noise_bbox (spec §2.20)",
 )
+@noted(DEVIATIONS)
 def local_uniform(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Local uniform: U(-c, c), c = 0.02 ... 0.10, on x, y, z, intensity of in-box points."""
     return jitter(frame, _in_box(frame)[0], uniform_noise, NOISE_SCALE[severity], rng)
@@ -205,6 +222,7 @@ def local_uniform(frame: Frame, severity: int, rng: np.random.Generator) -> Fram
     severities={s: {"count": f"n//{d}", "magnitude": 0.1} for s, d in IMPULSE_DIVISOR.items()},
     reference=f"{_BBOX_UTIL}::impulse_noise_bbox (spec §2.21)",
 )
+@noted(DEVIATIONS)
 def local_impulse(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Local impulse: in each box with n points, ``n // d`` random ones (d = 30 ... 10) get +-0.1
     (independent sign per channel) on x, y, z and intensity."""
