@@ -14,15 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
-import statistics
 import subprocess
 import sys
-import time
 
 import torch
 
 import bfr
+from bfr.bench.profile import median_ms, peak_rss_mb, rss_mb
 from bfr.host.toy import ToyFusionHost, toy_batch
 
 
@@ -39,24 +37,6 @@ def build(quick: bool) -> tuple[ToyFusionHost, dict, list[int]]:
 
 def repaired_of(host: ToyFusionHost, fpn: list[int]) -> bfr.RepairedHost:
     return bfr.attach(host, bfr.RepairConfig(camera=bfr.CameraRepairConfig("img_neck", fpn, bottleneck=64)))
-
-
-def median_ms(fns: list, repeats: int) -> list[float]:
-    """Median wall time of each function, calls interleaved so machine load hits all alike."""
-    for fn in fns:
-        fn()  # warm-up
-    times: list[list[float]] = [[] for _ in fns]
-    for _ in range(repeats):
-        for fn, t in zip(fns, times):
-            t0 = time.perf_counter()
-            fn()
-            t.append((time.perf_counter() - t0) * 1e3)
-    return [statistics.median(t) for t in times]
-
-
-def rss_mb() -> float:
-    with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
 
 
 def train_step(mode: str, quick: bool):
@@ -107,8 +87,7 @@ def peak_memory_child(mode: str, quick: bool, steps: int) -> dict:
     base = rss_mb()
     for _ in range(steps):
         step()
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    return {"peak_rise_mb": peak - base, "trainable": n}
+    return {"peak_rise_mb": peak_rss_mb() - base, "trainable": n}
 
 
 def main() -> int:

@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "bfr.train",
     "bfr.bench.grid",
     "bfr.bench.report",
+    "bfr.bench.profile",
     "bfr.eval.cli",
 ]
 

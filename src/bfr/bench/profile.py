@@ -1,0 +1,161 @@
+"""Efficiency of a host and its repairs (``bfr profile``), the paper's Table 5.
+
+Per model: parameters (M) and the plug-in's share, latency (median ms over repeats of
+``predict(preprocess(frames))``: pre- and post-processing included), FPS, peak memory, and GFLOPs
+counted with ``torch.utils.flop_counter.FlopCounterMode`` (plug-in GFLOPs = repaired - host).
+Timing calls are interleaved across models so machine load hits them alike. Peak memory is
+``torch.cuda.max_memory_allocated`` on CUDA; on the CPU it is the rise of the peak resident set
+size above the resident size after set-up, measured in a fresh subprocess per model.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import torch
+
+
+def median_ms(fns: Sequence[Callable[[], Any]], repeats: int) -> list[float]:
+    """Median wall time (ms) of each function over ``repeats``, calls interleaved, after a warm-up."""
+    for fn in fns:
+        fn()
+    times: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for fn, t in zip(fns, times):
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            fn()
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            t.append((time.perf_counter() - t0) * 1e3)
+    return [statistics.median(t) for t in times]
+
+
+def rss_mb() -> float:
+    """Current resident set size of this process in MiB (Linux)."""
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far in MiB (Linux ``ru_maxrss`` is in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def gflops(fn: Callable[[], Any]) -> float:
+    """GFLOPs of one call, counted by ``FlopCounterMode`` (matmuls and convolutions)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False)
+    with counter:
+        fn()
+    return counter.get_total_flops() / 1e9
+
+
+def _load(host: str, repair: str | None) -> Any:
+    import bfr
+    from bfr.models.checkpoint import load_host
+    from bfr.train import resolve_repair_dir
+
+    model = load_host(host).eval()
+    if repair:
+        model = bfr.load_repair(model, resolve_repair_dir(repair)).eval()
+    return model.to("cuda") if torch.cuda.is_available() else model
+
+
+def _frames(data: str, split: str, n: int) -> list[Any]:
+    from bfr.data.kitti import KittiDataset
+
+    ds = KittiDataset(data, split=split)
+    if len(ds) < n:
+        raise ValueError(f"{data}: split {split!r} has {len(ds)} frames, fewer than --batch {n}")
+    return [ds[i] for i in range(n)]
+
+
+def _peak_child(host: str, repair: str | None, data: str, split: str, batch: int) -> float:
+    model, frames = _load(host, repair), _frames(data, split, batch)
+    with torch.no_grad():
+        base = rss_mb()
+        for _ in range(3):
+            model.predict(model.preprocess(frames))
+    return peak_rss_mb() - base
+
+
+def profile(host: str, repairs: Sequence[str], data: str, split: str = "val", batch: int = 1,
+            repeats: int = 20) -> list[dict[str, Any]]:
+    """One row per model (the host first): params, plug-in params, latency, FPS, memory, GFLOPs."""
+    from bfr.bench.grid import model_specs
+
+    specs = model_specs(list(repairs))
+    models = [_load(host, s.repair) for s in specs]
+    frames = _frames(data, split, batch)
+    calls = [(lambda m=m: m.predict(m.preprocess(frames))) for m in models]
+    with torch.no_grad():
+        latency = median_ms(calls, repeats)
+        flops = [gflops(c) for c in calls]
+    rows = []
+    for spec, model, ms, gf in zip(specs, models, latency, flops):
+        if torch.cuda.is_available():
+            torch.cuda.reset_peak_memory_stats()
+            with torch.no_grad():
+                calls[specs.index(spec)]()
+            peak = torch.cuda.max_memory_allocated() / 2**20
+        else:
+            cmd = [sys.executable, "-m", "bfr.bench.profile", "--child", host, spec.repair or "", data, split,
+                   str(batch)]
+            peak = float(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.split()[-1])
+        plug = sum(p.numel() for p in model.trainable_parameters()) if hasattr(model, "repairs") else 0
+        total = sum(p.numel() for p in model.parameters())
+        rows.append({"model": spec.name, "params_m": total / 1e6, "plugin_params_m": plug / 1e6,
+                     "latency_ms": ms, "fps": 1e3 * batch / ms, "peak_mb": peak, "gflops": gf,
+                     "plugin_gflops": gf - flops[0], "device": "cuda" if torch.cuda.is_available() else "cpu"})
+    return rows
+
+
+def format_rows(rows: list[dict[str, Any]]) -> str:
+    head = "| model | params (M) | plug-in (M) | latency (ms) | FPS | peak mem (MB) | GFLOPs | plug-in GFLOPs |"
+    lines = [head, "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['model']} | {r['params_m']:.3f} | {r['plugin_params_m']:.3f} | {r['latency_ms']:.1f} | "
+                     f"{r['fps']:.2f} | {r['peak_mb']:.0f} | {r['gflops']:.2f} | {r['plugin_gflops']:+.3f} |")
+    return "\n".join(lines)
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser("profile", help="parameters, latency, FPS, memory and GFLOPs of a host and its repairs",
+                       description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--host", required=True, help="host checkpoint folder")
+    p.add_argument("--repair", action="append", default=[], metavar="[NAME=]DIR", help="repair folder (repeatable)")
+    p.add_argument("--data", required=True, help="KITTI-layout root whose frames are fed")
+    p.add_argument("--split", default="val", help="ImageSets split (default val)")
+    p.add_argument("--batch", type=int, default=1, help="frames per call (default 1)")
+    p.add_argument("--repeats", type=int, default=20, help="timed repeats (default 20)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    p.set_defaults(func=run)
+
+
+def run(args: Any) -> int:
+    torch.set_num_threads(args.threads)
+    rows = profile(args.host, args.repair, args.data, args.split, args.batch, args.repeats)
+    print(format_rows(rows))
+    if args.json:
+        from bfr.data._io import atomic_write_text
+
+        atomic_write_text(Path(args.json), json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":  # the per-model peak-memory child of ``profile`` on the CPU
+    if len(sys.argv) == 7 and sys.argv[1] == "--child":
+        torch.set_num_threads(2)
+        _, _, h, r, d, sp, b = sys.argv
+        print(_peak_child(h, r or None, d, sp, int(b)))
