@@ -25,6 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=d.seed, help="seed of init, frame order and augmentation")
     p.add_argument("--lidar-only", action="store_true", help="build the LiDAR-only twin (no image branch)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--resume-from", default=None, metavar="DIR",
+                   help="continue from this epoch folder (e.g. a shipped src/bfr/assets/hosts/*-wip) instead of "
+                   "the newest in --out; the training config must match the one saved there")
     p.add_argument("--stop-after-epoch", type=int, default=None,
                    help="end this run after that many epochs of the schedule (resume later with --resume)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help=f"frames per step (default {d.batch_size})")
@@ -69,5 +72,6 @@ def run(args: argparse.Namespace) -> int:
         warmup_steps=args.warmup_steps, max_train_frames=args.max_train_frames, val_frames=args.val_frames,
         train_split=args.train_split, val_split=args.val_split, threads=args.threads,
         augment=not args.no_augment, host=overrides)
-    train_host(cfg, resume=args.resume, command=command_line(cfg), stop_after_epoch=args.stop_after_epoch)
+    train_host(cfg, resume=args.resume, command=command_line(cfg), stop_after_epoch=args.stop_after_epoch,
+               resume_from=args.resume_from)
     return 0

@@ -171,11 +171,12 @@ def evaluate_host(host: FusionHost, frames: Sequence[Any], batch_size: int = 8,
 
 
 def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = None,
-               stop_after_epoch: int | None = None) -> FusionHost:
+               stop_after_epoch: int | None = None, resume_from: str | os.PathLike | None = None) -> FusionHost:
     """Train (or resume) a host; returns it after the last epoch. See the module docstring.
 
     ``stop_after_epoch`` ends this run (after its checkpoint) once that many epochs of the
-    ``cfg.epochs`` schedule are done, as if killed there; ``resume=True`` continues it."""
+    ``cfg.epochs`` schedule are done, as if killed there; ``resume=True`` continues from the newest
+    checkpoint in ``cfg.out``, ``resume_from`` from a given epoch folder (e.g. a shipped one)."""
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -191,12 +192,15 @@ def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = Non
     host = build_host(cfg.host_config())
     opt = make_optimizer(host, cfg)
     start_epoch, step, history = 0, 0, []
-    ckpt = latest_checkpoint(out) if resume else None
+    if cfg.val_frames:
+        import bfr.eval.kitti  # noqa: F401  (fail now, not after the first epoch, if it is missing)
+    ckpt = Path(resume_from) if resume_from else latest_checkpoint(out) if resume else None
     if ckpt is not None:
         state = json.loads((ckpt / "state.json").read_text())
-        if state["train_config"] != dataclasses.asdict(cfg):
-            diff = {k: (state["train_config"].get(k), v) for k, v in dataclasses.asdict(cfg).items()
-                    if state["train_config"].get(k) != v}
+        ignore = {"out", "val_frames", "threads"}  # where it writes, what it reports, how many cores
+        diff = {k: (state["train_config"].get(k), v) for k, v in dataclasses.asdict(cfg).items()
+                if k not in ignore and state["train_config"].get(k) != v}
+        if diff:
             raise ValueError(f"{ckpt}/state.json: cannot resume, the training config differs: {diff}")
         host.load_state_dict(load_host(ckpt).state_dict())
         load_optimizer(opt, load_safetensors((ckpt / "optimizer.safetensors").read_bytes()), state)

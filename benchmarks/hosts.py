@@ -1,0 +1,73 @@
+"""Reference-host throughput: training and inference frames/s of PointFusionHost, its LiDAR-only
+twin and BEVFusionHost (default configs), measured in one run with interleaved repeats so the
+ratios against the LiDAR-only baseline are comparable on a shared machine.
+
+    .venv/bin/python benchmarks/hosts.py [--data DIR --split S] [--repeats 5] [--batch 4] [--threads 2]
+
+Frames come from a KITTI-layout dataset (default: the shared fixture frame 000008, repeated).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from bfr.data.kitti import KittiDataset
+from bfr.models import HostConfig, build_host
+
+KITTI = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
+VARIANTS = {
+    "pointfusion (lidar-only twin)": HostConfig(model="pointfusion", use_camera=False),
+    "pointfusion": HostConfig(model="pointfusion"),
+    "bevfusion": HostConfig(model="bevfusion"),
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=str(KITTI), help="KITTI-layout root (default: shared fixtures)")
+    ap.add_argument("--split", default="val", help="ImageSets split to read frames from")
+    ap.add_argument("--repeats", type=int, default=5, help="timed repeats per variant (median reported)")
+    ap.add_argument("--batch", type=int, default=4, help="frames per step")
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    ds = KittiDataset(args.data, args.split)
+    frames = [ds[i % len(ds)] for i in range(args.batch)] if args.data != str(KITTI) else [ds["000008"]] * args.batch
+    torch.manual_seed(0)
+    hosts = {name: build_host(cfg) for name, cfg in VARIANTS.items()}
+    batches = {name: h.preprocess(frames) for name, h in hosts.items()}
+    opts = {name: torch.optim.AdamW(h.parameters(), lr=1e-4) for name, h in hosts.items()}
+    train_t = {n: [] for n in hosts}
+    infer_t = {n: [] for n in hosts}
+    for rep in range(args.repeats + 1):  # first round is warm-up
+        for name, host in hosts.items():
+            host.train()
+            t = time.perf_counter()
+            loss, _ = host.loss(batches[name])
+            opts[name].zero_grad()
+            loss.backward()
+            opts[name].step()
+            dt_train = time.perf_counter() - t
+            host.eval()
+            t = time.perf_counter()
+            host.predict(batches[name])
+            dt_infer = time.perf_counter() - t
+            if rep:
+                train_t[name].append(dt_train)
+                infer_t[name].append(dt_infer)
+    base = "pointfusion (lidar-only twin)"
+    print(f"| host | params | train frames/s | inference frames/s | train time vs {base} |")
+    print("|---|---|---|---|---|")
+    for name, host in hosts.items():
+        tr, inf = statistics.median(train_t[name]), statistics.median(infer_t[name])
+        ratio = tr / statistics.median(train_t[base])
+        print(f"| {name} | {sum(p.numel() for p in host.parameters()):,} | {args.batch / tr:.2f} | "
+              f"{args.batch / inf:.2f} | {ratio:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()
