@@ -15,25 +15,14 @@ sunlight entry, 10-20x slower; one thread is the honest setting.)
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import numpy as np
 
-from corruptions import scan_frame  # same folder: the shared benchmark frame
+from corruptions import median_ms, scan_frame  # same folder: the shared frame and timer
 from bfr.corrupt import weather
 from bfr.corrupt.fog_model import R0_STEP, backscatter_ratio, simulate_fog, soft_target_table
 from bfr.corrupt.lisa import MARSHALL_GUNN, MARSHALL_PALMER, lisa
-
-
-def median_ms(fn, repeats: int) -> float:
-    fn()  # warm caches (Mie and count tables, fog table) outside the timing
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
 
 
 def fog_per_point(points: np.ndarray, alpha: float) -> np.ndarray:
