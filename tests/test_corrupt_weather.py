@@ -287,6 +287,24 @@ def test_lisa_object_returns_are_attenuated_in_place():
         lisa(pts, 0.0, MARSHALL_PALMER, rng)
 
 
+def test_lisa_degenerate_points():
+    pts = np.array([[0, 0, 0, 0.5], [0, 0, 0, 0.0], [10, 0, 0, 0.0], [0.5, 0, 0, 0.2]], np.float32)
+    out, lab = lisa(pts, 7.29, MARSHALL_PALMER, np.random.default_rng(0))
+    # origin with reflectance: kept in place; zero reflectance: no echo above the floor (lost, unless a
+    # particle answers); inside r_min: no particles, the object answers
+    assert lab[0] == OBJECT and np.all(out[0, :3] == 0)
+    assert lab[1] == LOST and lab[3] == OBJECT
+    assert lab[2] in (LOST, SCATTERED)
+
+
+def test_camera_parts_reject_non_uint8_images():
+    bad = np.zeros((64, 64, 3), np.float32)
+    for fn, arg in ((weather.snow_image, weather.SNOW_LAYER[0]), (weather.rain_image, weather.RAIN_DENSITY[0]),
+                    (weather.fog_image, weather.FOG_FRACTAL[0]), (weather.sun_flare, 30)):
+        with pytest.raises(ValueError, match="uint8"):
+            fn(bad, arg, np.random.default_rng(0))
+
+
 # ----- camera parts ---------------------------------------------------------------------------------
 
 

@@ -198,8 +198,8 @@ def lisa(
     f = fresnel(model.refractive_index)
     table = _count_table(model, rate, lidar)
 
-    with np.errstate(divide="ignore"):
-        p_hard = refl * np.exp(-2.0 * alpha * r) / r**2  # inf at r = 0: the object return wins
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p_hard = refl * np.exp(-2.0 * alpha * r) / r**2  # r = 0: inf (kept) or nan (0/0: lost)
     thresh = np.maximum(p_hard, lidar.p_min)
     # LISA's particle count: expected number in the cone, probabilistically rounded
     rho = model.density(rate, lidar.d_min)

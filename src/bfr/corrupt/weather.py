@@ -146,7 +146,8 @@ def snow_image(image: np.ndarray, params: tuple, rng: np.random.Generator) -> np
 
     A normal(mean, std) layer, zoomed about its centre (drawn directly at the crop size
     ``ceil(H / zoom) x ceil(W / zoom)`` and upsampled, order 1), thresholded, clipped to [0, 1],
-    motion-blurred (one-sided line kernel, angle ~ U(-135, -45) degrees) and quantized to 8 bits;
+    motion-blurred (one-sided line kernel, angle ~ U(-135, -45) degrees, zero border) and quantized
+    to 8 bits;
     the image is whitened ``x <- b x + (1 - b) max(x, 1.5 gray + 0.5)`` and the layer plus the
     layer rotated by 180 degrees is added.
     """
@@ -250,9 +251,8 @@ def rain_image(image: np.ndarray, density_range: tuple[float, float], rng: np.ra
     if length > 1:
         noise = streak_blur(noise, max(length, 3), angle)
     alpha = np.clip(noise / 255.0, 0.0, 1.0)[..., None].astype(np.float32)
-    drop_gray = np.float32(rng.uniform(110.0, 240.0))
-    out = (1 - alpha) * image.astype(np.float32) + alpha * drop_gray
-    return np.clip(out, 0, 255).astype(np.uint8)
+    drop_gray = np.float32(rng.uniform(110.0, 240.0) / 255.0)
+    return _to_uint8((1 - alpha) * _unit(image) + alpha * drop_gray)
 
 
 @register("rain", modality="both", suites=SUITES, severities=RAIN_SEVERITIES,
@@ -424,7 +424,7 @@ def sun_flare(image: np.ndarray, sigma: float, rng: np.random.Generator) -> tupl
     u0, v0 = rng.uniform(0.25, 0.75) * w, rng.uniform(0.30, 0.45) * h
     u = np.arange(w, dtype=np.float32)
     v = np.arange(h, dtype=np.float32)
-    x = image.astype(np.float32)
+    x = _unit(image) * np.float32(255.0)
     # secondary flare on the sun -> image-centre line
     du, dv = w / 2.0 - u0, h / 2.0 - v0
     slope = dv / du if du != 0 else 0.0
