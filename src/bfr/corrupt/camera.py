@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import functools
 import io
+import os
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Mapping
 
 import numpy as np
@@ -74,8 +76,9 @@ def map_images(frame: Frame, image_fn: ImageFn, rng: np.random.Generator,
 
 
 def _register_image(name: str, severities: Mapping[int, object], reference: str,
-                    suites: tuple[str, ...] = (IMAGE_MIX,)):
-    """Register ``image_fn(image, param, rng)`` as a camera entry applying ``severities[s]``."""
+                    suites: tuple[str, ...] = (IMAGE_MIX,), deviation: str = ""):
+    """Register ``image_fn(image, param, rng)`` as a camera entry applying ``severities[s]``; its
+    docstring (plus ``deviation``, the departures from the reference) documents the entry."""
 
     def deco(image_fn: Callable[..., np.ndarray]) -> Callable[..., np.ndarray]:
         def corrupt(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
@@ -83,7 +86,7 @@ def _register_image(name: str, severities: Mapping[int, object], reference: str,
             return map_images(frame, lambda img, g: image_fn(img, param, g), rng)
 
         corrupt.__name__ = corrupt.__qualname__ = name
-        corrupt.__doc__ = image_fn.__doc__
+        corrupt.__doc__ = (image_fn.__doc__ or "") + (f"\n\n    Deviation: {deviation}" if deviation else "")
         register(name, modality="camera", suites=suites, severities=severities,
                  reference=reference)(corrupt)
         return image_fn
@@ -198,16 +201,21 @@ def local_shuffle(x: np.ndarray, max_delta: int, iterations: int, rng: np.random
     flat = packed.view(np.uint32).reshape(-1)
     for _ in range(iterations):
         for src in _disjoint_swap_classes(h, w, max_delta):
-            d = rng.integers(-max_delta, max_delta, size=(2, src.size))
-            dst = src + d[0] * w + d[1]
-            a, b = flat[src], flat[dst]  # fancy indexing copies
-            flat[src], flat[dst] = b, a
+            d = rng.integers(-max_delta, max_delta, size=(2, src.size), dtype=np.int8)
+            dst = src + d[0].astype(np.int64) * w + d[1]
+            a, b = flat.take(src), flat.take(dst)
+            flat.put(src, b)
+            flat.put(dst, a)
     return packed[:, :, :x.shape[2]].copy()
 
 
 def glass_blur(image: np.ndarray, params: tuple[float, int, int], rng: np.random.Generator) -> np.ndarray:
     """Gaussian blur (cast to uint8), :func:`local_shuffle`, Gaussian blur (imagecorruptions
-    ``glass_blur``); ``params = (sigma, max_delta, iterations)``."""
+    ``glass_blur``); ``params = (sigma, max_delta, iterations)``.
+
+    Deviation: the shuffle swaps lattice classes of pixels at once instead of one pixel at a time
+    in reverse raster order (same displacement law, another realization), see :func:`local_shuffle`.
+    """
     sigma, max_delta, iterations = params
     x = (_gaussian(_unit(image), sigma) * np.float32(255.0)).astype(np.uint8)
     x = local_shuffle(x, max_delta, iterations, rng)
@@ -238,6 +246,9 @@ def linear_motion_blur(image: np.ndarray, params: tuple[int, float], rng: np.ran
     radius, sigma = params
     angle = rng.uniform(-45.0, 45.0)
     return _filter_image(image, _line_kernel(radius, sigma, angle), "edge")
+
+
+_ZOOM_THREADS = min(2, os.cpu_count() or 1)
 
 
 def _zoom_sum(image: np.ndarray, factors: np.ndarray) -> np.ndarray:
@@ -271,9 +282,17 @@ def _zoom_sum(image: np.ndarray, factors: np.ndarray) -> np.ndarray:
 
 def zoom_blur(image: np.ndarray, factors, rng=None) -> np.ndarray:
     """(x + sum of centre zooms by ``factors``) / (len(factors) + 1), zoom about the image centre
-    (imagecorruptions ``zoom_blur``; KITTI-C ``ImageMotionBlurFrontBack``), see :func:`_zoom_sum`."""
+    (imagecorruptions ``zoom_blur``; KITTI-C ``ImageMotionBlurFrontBack``).
+
+    Deviation: layers resampled in 8-bit fixed point by Pillow (:func:`_zoom_sum`), at most one
+    grey level from the float reference."""
     _check_image(image)
-    total = _zoom_sum(image, np.asarray(factors, dtype=np.float64)) + image
+    factors = np.asarray(factors, dtype=np.float64)
+    # Pillow releases the GIL while resampling: two threads each sum every other layer (the
+    # integer sums are exact, so the result does not depend on the split)
+    chunks = [factors[i::_ZOOM_THREADS] for i in range(min(_ZOOM_THREADS, len(factors)))]
+    with ThreadPoolExecutor(max_workers=max(len(chunks), 1)) as pool:
+        total = sum(pool.map(lambda f: _zoom_sum(image, f), chunks), image.astype(np.uint32))
     return (total // (len(factors) + 1)).astype(np.uint8)
 
 
@@ -459,14 +478,16 @@ def moving_object_image(image: np.ndarray, mask: np.ndarray, extent: float) -> n
 _KITTIC_NOISE = {1: 0.08, 2: 0.12, 3: 0.18, 4: 0.26, 5: 0.38}
 
 _register_image("gaussian_c", _KITTIC_NOISE, "KITTI-C ImageAddGaussianNoise = imagecorruptions "
-                "gaussian_noise, spec §2.11", KITTI_C + (IMAGE_MIX,))(gaussian_noise)
-_register_image("uniform_c", _KITTIC_NOISE, "KITTI-C ImageAddUniformNoise, spec §2.12. Deviation: "
-                "draws from the frame's generator (the reference used global numpy and crashed "
-                "when given a seed)", KITTI_C + (IMAGE_MIX,))(uniform_noise)
+                "gaussian_noise, spec §2.11", KITTI_C + (IMAGE_MIX,),
+                deviation="noise from the frame's generator (the reference: imgaug's temporary "
+                "global numpy seed, the same realization for every image of a run)")(gaussian_noise)
+_register_image("uniform_c", _KITTIC_NOISE, "KITTI-C ImageAddUniformNoise, spec §2.12", KITTI_C + (IMAGE_MIX,),
+                deviation="noise from the frame's generator; the reference drew from the global numpy "
+                "RNG and its OpenPCDet path crashed ([BUG] TypeError on the seed argument)")(uniform_noise)
 _register_image("impulse_c", {1: 0.03, 2: 0.06, 3: 0.09, 4: 0.17, 5: 0.27},
-                "KITTI-C ImageAddImpulseNoise = imagecorruptions impulse_noise, spec §2.13. "
-                "Deviation: a fresh realization per frame (the reference OpenPCDet path reused "
-                "seed 2023 for every image)", KITTI_C + (IMAGE_MIX,))(impulse_noise)
+                "KITTI-C ImageAddImpulseNoise = imagecorruptions impulse_noise, spec §2.13", KITTI_C + (IMAGE_MIX,),
+                deviation="a fresh realization per frame from the frame's generator (the OpenPCDet "
+                "path re-seeded with 2023 for every image, so all images got the same noise)")(impulse_noise)
 
 _MOTION_EXTENT = {1: 0.02, 2: 0.04, 3: 0.06, 4: 0.08, 5: 0.10}
 
@@ -483,6 +504,7 @@ def motion_blur(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     Front / back cameras (KITTI image_2, nuScenes CAM_FRONT / CAM_BACK): zoom blur about the image
     centre, factors arange(1, 1+c, 0.005) (5/9/13/17/21 layers with the original). Side cameras
     (names with LEFT / RIGHT): horizontal line blur of k = int(c * W / 2) pixels.
+    Deviation: zoom layers in 8-bit fixed point (:func:`zoom_blur`, at most one grey level off).
     [AMBIG] resolved as the spec recommends: the MMDet3D path swapped the two classes' names and
     gave KITTI a linear blur; here KITTI's front camera gets the zoom blur, as in OpenPCDet.
     """
