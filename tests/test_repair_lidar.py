@@ -184,6 +184,10 @@ def test_zero_scale_writeback_is_bitwise_and_keeps_gamma_gradient():
     with torch.no_grad():
         gamma2.fill_(2.0)
     assert zero_scale_writeback(anchor, gamma2, finite).tolist() == [[6.0, 5.0, -4.5, -2.0]]
+    # channels whose gamma is still exactly zero stay bitwise (here -0.0 and 0.0 with nan / inf mixes)
+    partly = torch.tensor([[0.0, 2.0, 0.0, 0.0]])
+    out = zero_scale_writeback(anchor, partly, torch.tensor([[3.0, 2.0, float("nan"), float("inf")]]))
+    assert torch.equal(bits(out[:, [0, 2, 3]]), bits(anchor[:, [0, 2, 3]])) and out[0, 1].item() == 5.0
 
 
 # --- candidate geometry ---------------------------------------------------------------------------
@@ -285,6 +289,29 @@ def test_sparse_neighbours_do_not_wrap_across_rows_or_samples(table_cells, monke
     assert not (got[:, 0] == 1).any() and not (got[:, 2] == 3).any()
     with pytest.raises(ValueError, match="outside the spatial shape"):
         sparse_neighbours(torch.tensor([[0, 2, 0]]), (2, 4))
+
+
+def test_neighbour_aggregation_matches_brute_force_sum():
+    """agg_u = b + sum_k w_k * x_{u+k} over the active neighbours (inactive ones count as zero)."""
+    g = torch.Generator().manual_seed(3)
+    idx = torch.unique(torch.randint(0, 4, (30, 3), generator=g), dim=0)
+    idx[:, 0] %= 2
+    idx = torch.unique(idx, dim=0).int()
+    x = torch.randn(len(idx), 3, generator=g)
+    cand = candidates.NeighbourCandidate(3, 4, dims=2)
+    with torch.no_grad():
+        cand.bias.copy_(torch.tensor([0.5, -1.0, 2.0]))
+    table = brute_force_neighbours(idx, (4, 4))
+    w = cand.weight.detach().tolist()
+    expected = []
+    for u in range(len(idx)):
+        acc = [0.5, -1.0, 2.0]
+        for k, row in enumerate(table):
+            if row[u] >= 0:
+                acc = [a + w[k][ch] * float(x[row[u], ch]) for ch, a in enumerate(acc)]
+        expected.append(acc)
+    got = cand.aggregate(x, sparse_neighbours(idx, (4, 4)))
+    torch.testing.assert_close(got, torch.tensor(expected), rtol=1e-5, atol=1e-6)
 
 
 # --- the module: identity, write-back, support, gradients, degenerate inputs ----------------------

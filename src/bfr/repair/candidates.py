@@ -370,17 +370,24 @@ class NeighbourCandidate(nn.Module):
         self.bias = nn.Parameter(torch.zeros(channels))
         self.mlp = _site_mlp(channels, hidden)
 
+    def aggregate(self, features: torch.Tensor, nbr: torch.Tensor) -> torch.Tensor:
+        """b + sum_k w_k * x_{nbr[k]}: features (N, C), nbr (3^D, N) from :func:`sparse_neighbours`."""
+        k_idx, site = (nbr >= 0).nonzero(as_tuple=True)  # active (offset, site) pairs, offset-major
+        counts = torch.bincount(k_idx, minlength=nbr.shape[0]).tolist()
+        agg = self.bias.expand_as(features).clone()
+        # One index_add per offset: a site has at most one neighbour per offset, so no two rows of an
+        # index_add collide and the sum order is fixed (deterministic on every device).
+        for k, (i, j) in enumerate(zip(site.split(counts), nbr[k_idx, site].split(counts))):
+            if len(i):
+                agg.index_add_(0, i, self.weight[k] * features.index_select(0, j))
+        return agg
+
     def forward(self, features: torch.Tensor, indices: torch.Tensor, spatial_shape: Sequence[int] | None) -> torch.Tensor:
         nbr = sparse_neighbours(indices, spatial_shape)
         if nbr.shape[0] != self.weight.shape[0]:
             raise ValueError(f"NeighbourCandidate: built for {self.weight.shape[0]} offsets, the indices have "
                              f"{indices.shape[1] - 1} spatial dims ({nbr.shape[0]} offsets)")
-        padded = torch.cat([features, features.new_zeros(1, features.shape[1])])
-        rows = torch.where(nbr < 0, features.shape[0], nbr)  # inactive neighbours read the zero row
-        agg = self.bias.expand_as(features)
-        for k in range(rows.shape[0]):  # one vectorized gather per offset (27 in 3D)
-            agg = torch.addcmul(agg, self.weight[k], padded.index_select(0, rows[k]))
-        return self.mlp(agg)
+        return self.mlp(self.aggregate(features, nbr))
 
 
 class FeatureMLPCandidate(nn.Module):

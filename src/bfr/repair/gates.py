@@ -16,7 +16,7 @@ sites are (N, C); the router is written once for both as (N, C, *S).
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Callable, Sequence
 
 import torch
 from torch import nn
@@ -73,6 +73,8 @@ class _ZeroScaleWriteBack(torch.autograd.Function):
     @staticmethod
     def forward(ctx, anchor, gamma, mix):  # noqa: D102 (autograd signature)
         ctx.save_for_backward(gamma, mix)
+        if not bool(gamma.any()):  # the state at initialization: skip the arithmetic
+            return anchor.clone()
         return torch.where(gamma == 0, anchor, anchor + gamma * mix)
 
     @staticmethod
@@ -141,21 +143,20 @@ class InnovationRouter(nn.Module):
     def num_sources(self) -> int:
         return self.beta.shape[0]
 
-    def scores(self, sources: torch.Tensor) -> torch.Tensor:
-        """Gate scores a_e = beta_e + k(||z_e - alpha_e||_2): sources (E+1, N, C, *S) -> (E+1, N, *S)."""
-        z = torch.einsum("edc,enc...->end...", self.proj_weight, sources)
-        spatial = (1,) * (sources.dim() - 3)
-        centre = (self.proj_bias - self.alpha).view(self.num_sources, 1, self.hidden, *spatial)
-        dist = torch.linalg.vector_norm(z + centre, dim=2)
-        return self.beta.view(-1, 1, *spatial) + self.kernel(dist)
+    def score(self, e: int, x: torch.Tensor) -> torch.Tensor:
+        """Gate score of source e, a_e = beta_e + k(||W_e x + b_e - alpha_e||_2): (N, C, *S) -> (N, *S)."""
+        flat = x.reshape(x.shape[0], x.shape[1], math.prod(x.shape[2:]))  # (N, C, M), a view if contiguous
+        z = torch.matmul(self.proj_weight[e], flat) + (self.proj_bias[e] - self.alpha[e]).unsqueeze(1)
+        dist = torch.linalg.vector_norm(z, dim=1).view(x.shape[:1] + x.shape[2:])
+        return self.beta[e] + self.kernel(dist)
 
-    def forward(self, anchor: torch.Tensor, candidates: torch.Tensor,
+    def forward(self, anchor: torch.Tensor, candidates: Sequence[torch.Tensor],
                 valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """Route the candidates' innovations into the anchor.
 
         Args:
             anchor: B_0, (N, C, *S).
-            candidates: B_1..B_E stacked, (E, N, C, *S), aligned to the anchor's sites and channels.
+            candidates: B_1..B_E, each (N, C, *S), aligned to the anchor's sites and channels.
             valid: optional (E, N, *S) bool; a candidate without evidence at a site gets weight 0 there.
 
         Returns:
@@ -164,18 +165,19 @@ class InnovationRouter(nn.Module):
             mix: sum_{e>=1} w_e (B_e - B_0), (N, C, *S) (so that B' - B_0 = gamma * mix).
             rho: (N, 2, *S) = [normalized entropy of w, w_0].
         """
-        if candidates.shape[1:] != anchor.shape or candidates.shape[0] != self.num_sources - 1:
-            raise ValueError(f"InnovationRouter: candidates {tuple(candidates.shape)} do not match "
+        if len(candidates) != self.num_sources - 1 or any(c.shape != anchor.shape for c in candidates):
+            raise ValueError(f"InnovationRouter: candidates {[tuple(c.shape) for c in candidates]} do not match "
                              f"{self.num_sources - 1} x anchor {tuple(anchor.shape)}")
         if anchor.shape[1] != self.channels:
             raise ValueError(f"InnovationRouter: anchor has {anchor.shape[1]} channels, router built "
                              f"for {self.channels}")
-        a = self.scores(torch.cat([anchor.unsqueeze(0), candidates]))
+        a = torch.stack([self.score(e, x) for e, x in enumerate([anchor, *candidates])])
         if valid is not None:
             a = torch.cat([a[:1], a[1:].masked_fill(~valid, float("-inf"))])
         w = torch.softmax(a, dim=0)
-        innovation = candidates - anchor.unsqueeze(0)
-        mix = (w[1:].unsqueeze(2) * innovation).sum(0)
+        mix = torch.zeros_like(anchor)
+        for e, c in enumerate(candidates, start=1):  # E <= 3 whole-tensor steps, no (E, ...) temporaries
+            mix = mix + w[e].unsqueeze(1) * (c - anchor)  # (addcmul broadcasts w slowly on CPU)
         gamma = self.gamma.view(1, -1, *(1,) * (anchor.dim() - 2))
         out = zero_scale_writeback(anchor, gamma, mix)
         rho = torch.stack([normalized_entropy(w, 0), w[0]], dim=1)

@@ -148,13 +148,15 @@ class LidarRepair(nn.Module):
     def _route(self, anchor: torch.Tensor, candidates: list[torch.Tensor], valid: torch.Tensor | None,
                **aux: Any) -> torch.Tensor:
         """Route (N, C, *S) anchor and candidates; record rho and (training) aux."""
-        stacked = torch.stack(candidates) if candidates else anchor.new_zeros(0, *anchor.shape)
-        if valid is not None:
-            stacked = stacked * valid.unsqueeze(2)  # no evidence: the candidate is 0 there (and w_e = 0)
-        out, weights, mix, rho = self.router(anchor, stacked, valid)
+        if valid is not None:  # no evidence: the candidate is 0 there (and its weight is 0)
+            candidates = [c * v.unsqueeze(1) for c, v in zip(candidates, valid)]
+        out, weights, mix, rho = self.router(anchor, candidates, valid)
         self.rho = rho
-        self.aux = dict(weights=weights, candidates=stacked, anchor=anchor.detach(), mix=mix, valid=valid,
-                        **aux) if self.training else {}
+        if self.training:
+            stacked = torch.stack(candidates) if candidates else anchor.new_zeros(0, *anchor.shape)
+            self.aux = dict(weights=weights, candidates=stacked, anchor=anchor.detach(), mix=mix, valid=valid, **aux)
+        else:
+            self.aux = {}
         return out
 
     def _forward_dense(self, anchor: torch.Tensor, points: Sequence[torch.Tensor] | None) -> torch.Tensor:
