@@ -155,18 +155,26 @@ def main(argv: list[str] | None = None) -> int:
         "zoom_blur_s5": median_ms(lambda: zoom_blur(image, f5), repeats),
         "loop_in_box_1": median_ms(lambda: loop_in_box(frame.points, frame.boxes.tensor[0]), 1),
     }
+    yard_factors = f5[-1:]  # one reference layer (z = 1.1), re-timed before every entry
+
+    def load_now() -> float:
+        one = median_ms(lambda: scipy_zoom_blur(image, yard_factors), 2)
+        return max(1.0, one / (SCIPY_ZOOM_S5_IDLE_MS / len(f5)))
+
     load = max(1.0, base["scipy_zoom_blur_s5"] / SCIPY_ZOOM_S5_IDLE_MS)
     print(f"baselines (this run): frame copy {base['frame_copy']:.2f} ms; zoom blur s5 (21 layers): "
           f"reference scipy.ndimage.zoom {base['scipy_zoom_blur_s5']:.0f} ms vs ours {base['zoom_blur_s5']:.0f} ms "
           f"({base['scipy_zoom_blur_s5'] / base['zoom_blur_s5']:.1f}x); reference per-point in-box test: "
           f"{base['loop_in_box_1']:.0f} ms per box ({10 * base['loop_in_box_1'] / 1e3:.1f} s for 10)")
     print(f"load factor {load:.2f} (the reference zoom blur took {base['scipy_zoom_blur_s5']:.0f} ms here, "
-          f"{SCIPY_ZOOM_S5_IDLE_MS:.0f} ms on the spec's idle 2-core machine); 'idle ms' = median / load\n")
+          f"{SCIPY_ZOOM_S5_IDLE_MS:.0f} ms on the spec's idle 2-core machine); 'idle ms' = median / load, "
+          "with the load re-measured before each entry by one reference zoom layer\n")
 
     rows = []
-    print(f"| {'corruption':24s} | modality    | s | median ms | idle ms | target ms | ok | ref s  | ref / idle |\n"
-          f"|{'-' * 26}|-------------|---|-----------|---------|-----------|----|--------|------------|")
+    print(f"| {'corruption':24s} | modality    | s | median ms | load | idle ms | target ms | ok | ref s  | ref / idle |\n"
+          f"|{'-' * 26}|-------------|---|-----------|------|---------|-----------|----|--------|------------|")
     for name in args.names or names():
+        load = load_now()
         sev = sorted(info(name).severities)
         if args.quick:
             sev = sorted({sev[0], sev[-1]})
@@ -182,17 +190,17 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             idle = ms / load
             ref = row["reference_s"]
-            row.update(median_ms=round(ms, 2), idle_ms=round(idle, 2), ok=idle <= row["target_ms"],
+            row.update(median_ms=round(ms, 2), idle_ms=round(idle, 2), load=round(load, 2), ok=idle <= row["target_ms"],
                        speedup_vs_reference=None if ref is None else round(1e3 * ref / idle, 1))
             rows.append(row)
-            print(f"| {name:24s} | {row['modality']:11s} | {s} | {ms:9.1f} | {idle:7.1f} | {row['target_ms']:9.0f} | "
+            print(f"| {name:24s} | {row['modality']:11s} | {s} | {ms:9.1f} | {load:4.1f} | {idle:7.1f} | {row['target_ms']:9.0f} | "
                   f"{'ok' if row['ok'] else 'NO':2s} | {'-' if ref is None else f'{ref:.2f}':>6s} | "
                   f"{'-' if ref is None else str(row['speedup_vs_reference']) + 'x':>10s} |", flush=True)
     missed = [r for r in rows if not r["ok"]]
     print(f"\n{len(rows) - len(missed)} / {len(rows)} (entry, severity) pairs within target (idle ms)"
           + ("" if not missed else "; not: " + ", ".join(f"{r['name']} s{r['severity']}" for r in missed)))
     if args.json:
-        Path(args.json).write_text(json.dumps({"baselines_ms": base, "load_factor": load, "rows": rows}, indent=2))
+        Path(args.json).write_text(json.dumps({"baselines_ms": base, "rows": rows}, indent=2))
     return 0
 
 
