@@ -239,8 +239,8 @@ def run_show(args: argparse.Namespace) -> int:
     if cam is not None and cam not in clean.images:
         raise ValueError(f"--camera {cam!r}: frame {args.frame} has cameras {sorted(clean.images)}")
     rows = 2 if cam is not None else 1
-    fig, axes = plt.subplots(rows, 2, figsize=(14, 4.2 * rows + (2.5 if rows == 2 else 0)),
-                             squeeze=False, gridspec_kw={"height_ratios": [1, 2.2] if rows == 2 else [1]})
+    fig, axes = plt.subplots(rows, 2, figsize=(14, 8.0 if rows == 2 else 5.5), squeeze=False,
+                             gridspec_kw={"height_ratios": [1, 1.7] if rows == 2 else [1]})
     label = f"{args.name} s{args.severity}"
     if cam is not None:
         for ax, frame, title in ((axes[0, 0], clean, "clean"), (axes[0, 1], corrupted, label)):
