@@ -156,3 +156,11 @@ def test_moving_object_nuscenes_front_camera():
     assert np.any(out.images["CAM_FRONT"] != frame.images["CAM_FRONT"])
     d = out.points - frame.points
     assert np.all(d[:, [0, 2, 3, 4]] == 0) and np.any(d[:, 1] > 0)  # along +y, nuScenes forward
+
+
+@pytest.mark.parametrize("name", ["moving_object", "rotation"])
+def test_camera_half_without_calibration_is_an_error(name):
+    with pytest.raises(ValueError, match="needs frame.calib"):
+        apply(synthetic_frame().replace(calib=None), name, 1, seed=0)
+    lidar_only = synthetic_frame().replace(calib=None, images={})
+    assert apply(lidar_only, name, 1, seed=0).points.shape == lidar_only.points.shape

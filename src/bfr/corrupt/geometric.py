@@ -25,6 +25,7 @@ import numpy as np
 import scipy.ndimage as ndi
 
 from bfr.corrupt.lidar import in_box_index, with_points
+from bfr.corrupt.objects import has_objects_to_project
 from bfr.corrupt.registry import register
 from bfr.corrupt.weather import _split, project
 from bfr.data.boxes import Boxes3D, box_corners, wrap_angle
@@ -217,7 +218,7 @@ def warp_objects(frame: Frame, transforms: np.ndarray) -> dict[str, np.ndarray]:
     skipped unless all their control corners, before and after, lie in the image in front of the
     camera (``ImageBBoxOperation``, spec §2.22)."""
     images = dict(frame.images)
-    if frame.calib is None or frame.boxes is None or len(frame.boxes) == 0:
+    if not has_objects_to_project(frame, "the camera half of shear / scale / rotation"):
         return images
     gt = frame.boxes.tensor.astype(np.float64)
     corners = box_corners(gt).astype(np.float64)  # (M, 8, 3)

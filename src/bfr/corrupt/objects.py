@@ -103,6 +103,16 @@ def moving_object_points(frame: Frame, shift: float) -> Frame:
     return with_points(frame, add_noise(frame.points, rows, noise))
 
 
+def has_objects_to_project(frame: Frame, name: str) -> bool:
+    """True when ``frame`` has images and boxes; images and boxes without a calibration to project
+    the boxes are an error (the camera half would otherwise silently do nothing)."""
+    if frame.boxes is None or len(frame.boxes) == 0 or not frame.images:
+        return False
+    if frame.calib is None:
+        raise ValueError(f"frame {frame.frame_id}: {name} needs frame.calib to project the boxes into the images")
+    return True
+
+
 def moving_object_images(frame: Frame, extent: float) -> dict[str, np.ndarray]:
     """Blur each camera inside the union of the boxes' projected convex hulls (corners with depth > 0).
 
@@ -111,7 +121,7 @@ def moving_object_images(frame: Frame, extent: float) -> dict[str, np.ndarray]:
     the mask (``ImageBBoxMotionBlurLeftRight``), spec §2.14.
     """
     images = dict(frame.images)
-    if frame.calib is None or frame.boxes is None or len(frame.boxes) == 0:
+    if not has_objects_to_project(frame, "moving_object"):
         return images
     corners = frame.boxes.corners().reshape(-1, 3)
     for cam, img in frame.images.items():
