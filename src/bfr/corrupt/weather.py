@@ -20,7 +20,6 @@ import numpy as np
 import scipy.ndimage as ndi
 import torch
 from PIL import Image
-from scipy.signal import fftconvolve
 
 from bfr.corrupt.camera import _line_kernel, _to_uint8, _unit, map_images
 from bfr.corrupt.fog_model import simulate_fog
@@ -114,19 +113,14 @@ def _zoom_bilinear(plane: np.ndarray, zoom: float) -> np.ndarray:
     return t[0, 0].numpy()
 
 
-def _correlate(plane: np.ndarray, kernel: np.ndarray) -> np.ndarray:
-    """Correlate a float32 (H, W) plane with a (2k+1, 2k+1) kernel, zero border, same size.
-
-    Line kernels are sparse: up to 64 taps are summed as shifted copies, longer ones go by FFT.
-    """
-    taps = np.argwhere(kernel != 0)
-    if len(taps) > 64:
-        return fftconvolve(plane, kernel[::-1, ::-1].astype(np.float32), mode="same").astype(np.float32)
+def _line_blur(plane: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """Correlate a float32 (H, W) plane with a sparse (2k+1, 2k+1) line kernel, zero border: the
+    kernel's few taps (2 radius + 1) are summed as shifted copies of the plane."""
     k = kernel.shape[0] // 2
     h, w = plane.shape
     padded = np.pad(plane, k)
     out = np.zeros_like(plane)
-    for i, j in taps:
+    for i, j in np.argwhere(kernel != 0):
         out += np.float32(kernel[i, j]) * padded[i : i + h, j : j + w]
     return out
 
@@ -161,7 +155,7 @@ def snow_image(image: np.ndarray, params: tuple, rng: np.random.Generator) -> np
     layer = layer[top : top + h, left : left + w]
     layer = np.clip(np.where(layer < threshold, 0.0, layer), 0.0, 1.0)
     kernel = _line_kernel(int(radius), float(sigma), rng.uniform(-135.0, -45.0))
-    layer = _correlate(layer, kernel)
+    layer = _line_blur(layer, kernel)
     layer = (np.round(np.clip(layer, 0, 1) * 255.0) / 255.0).astype(np.float32)[..., None]
     gray = x @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
     x = blend * x + (1 - blend) * np.maximum(x, gray[..., None] * 1.5 + 0.5)
