@@ -10,8 +10,11 @@ $(BIN)/python:
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
 
+# nuscenes-devkit 1.2.0 pins numpy<2 but its metric code runs under numpy 2: install it without its
+# dependencies, then the modules it imports (the [nuscenes] extra), so the nuScenes tests run in CI.
 venv: $(BIN)/python
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e '.[dev,nuscenes]'
+	$(BIN)/pip install -q --no-deps nuscenes-devkit==1.2.0
 
 demo: venv
 	$(BIN)/bfr demo
