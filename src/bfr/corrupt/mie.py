@@ -13,7 +13,7 @@ the Riccati-Bessel functions ``psi_n(x)``, ``chi_n(x)`` by upward recurrence, th
 Written here rather than taken from PyPI (``miepython`` 3 needs numba, ``PyMieScatt`` is
 unmaintained since 2020 and evaluates one size at a time): the recurrences run once over ``n``
 with every particle size of the grid processed as one numpy vector, so a 2,000-size table up to
-``x = 35,000`` takes about a second and is cached per (refractive index, wavelength, grid).
+``x = 35,000`` takes about two seconds and is cached per (refractive index, wavelength, grid).
 """
 from __future__ import annotations
 
@@ -61,25 +61,28 @@ def mie_efficiencies(m: complex, x: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     ext = np.zeros(xs.size)
     sca = np.zeros(xs.size)
     back = np.zeros(xs.size, dtype=np.complex128)
-    for n in range(1, int(n_stop[-1]) + 1):
-        s = int(np.searchsorted(n_stop, n, side="left"))  # particles that still need term n
+    starts = np.searchsorted(n_stop, np.arange(1, int(n_stop[-1]) + 1), side="left")
+    for n, s in enumerate(starts.tolist(), start=1):  # particles [s:] still need term n
+        p0, p1, c0, c1 = psi_prev[s:], psi[s:], chi_prev[s:], chi[s:]
         f = (2 * n - 1) * inv_x[s:]
-        psi_n = f * psi[s:] - psi_prev[s:]
-        chi_n = f * chi[s:] - chi_prev[s:]
+        psi_n = f * p1 - p0
+        chi_n = f * c1 - c0
         xi_n = psi_n - 1j * chi_n
-        xi_prev = psi[s:] - 1j * chi[s:]
+        xi_1 = p1 - 1j * c1
         d_n = log_derivative[n]  # aligned with the suffix [s:]
         t = n * inv_x[s:]
         da = d_n / m + t
         db = d_n * m + t
-        a = (da * psi_n - psi[s:]) / (da * xi_n - xi_prev)
-        b = (db * psi_n - psi[s:]) / (db * xi_n - xi_prev)
+        a = (da * psi_n - p1) / (da * xi_n - xi_1)
+        b = (db * psi_n - p1) / (db * xi_n - xi_1)
         w = 2 * n + 1
         ext[s:] += w * (a.real + b.real)
         sca[s:] += w * (a.real**2 + a.imag**2 + b.real**2 + b.imag**2)
         back[s:] += (w if n % 2 == 0 else -w) * (a - b)
-        psi_prev[s:], psi[s:] = psi[s:], psi_n
-        chi_prev[s:], chi[s:] = chi[s:], chi_n
+        p0[:] = p1  # views: psi_{n-1} <- psi_n-1's value before psi is overwritten
+        p1[:] = psi_n
+        c0[:] = c1
+        c1[:] = chi_n
     x2 = xs * xs
     q_ext, q_sca, q_back = (np.empty(xs.size) for _ in range(3))
     q_ext[order] = 2.0 * ext / x2
@@ -101,12 +104,14 @@ def _log_derivative_down(
     current = np.zeros(z.size, dtype=np.complex128)
     out: dict[int, np.ndarray] = {}
     top = int(n_stop[-1])
-    for n in range(int(n_start[-1]), 1, -1):
-        t = int(np.searchsorted(n_start, n, side="left"))
+    n_values = np.arange(int(n_start[-1]), 1, -1)
+    active = np.searchsorted(n_start, n_values, side="left").tolist()
+    kept = np.searchsorted(n_stop, n_values - 1, side="left").tolist()
+    for n, t, k in zip(n_values.tolist(), active, kept):
         q = n * inv_z[t:]
         current[t:] = q - 1.0 / (current[t:] + q)
         if n - 1 <= top:
-            out[n - 1] = current[int(np.searchsorted(n_stop, n - 1, side="left")) :].copy()
+            out[n - 1] = current[k:].copy()
     return out
 
 
