@@ -18,7 +18,8 @@ probabilistically rounded; ``rho = N0 exp(-Lambda d_min) / Lambda``) at ranges `
 beam diameter), hard-target power ``i exp(-2 alpha r) / r^2``, detection floor
 ``p_min = 0.9 / r_max^2``. The strongest echo wins: a particle (label 2, "scattered"), the object
 (label 1, range noise ``N(0, (0.09 / sqrt(2 snr))^2)``, reflectance ``i exp(-2 alpha r)``) or
-nothing above the floor (label 0, lost).
+nothing above the floor (label 0, lost). As in LISA, ``beta`` is computed but the particle echo uses
+the Fresnel reflectance of a facing particle; the extinction ``alpha`` attenuates every echo.
 
 Vectorization (this module's own, not LISA's per-point loop): only particles brighter than the
 point's threshold ``T = max(p_hard, p_min)`` can change the outcome. Their expected number in the
