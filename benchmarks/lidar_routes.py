@@ -7,7 +7,8 @@ Two tables:
 1. Each route alone at one boundary (eval mode, ``torch.no_grad``, median of ``--reps``). Dense
    rows: a BEV map (1, C, H, W) plus one LiDAR sweep; the baseline is one host-style 3x3
    conv-BN-ReLU C -> C layer on that map (a SECOND / BEV-backbone layer). Sparse rows: N active
-   voxels of a 3D grid; the baseline is a per-site Linear-BN-ReLU C -> C layer on them.
+   voxels of a 3D grid; the baseline is one host SubM 3x3x3 conv C -> C on them, in the same pure
+   torch (spconv would be faster; the ratio compares like with like).
    ``paper`` uses the MoME BEV boundary (256 x 180 x 180 after ``shared_conv``, a ~34k-point
    nuScenes sweep, 32 x 1024 range image) and Focals Conv-F's x_conv3 (64 ch, spatial 11 x 400 x 352).
 2. The toy fusion host end to end, bare and with BFR-L attached (ratio = added latency); the dense
@@ -30,6 +31,7 @@ from torch import nn
 import bfr
 from bfr.config import LidarRepairConfig
 from bfr.host.toy import ToyFusionHost, toy_batch
+from bfr.repair.candidates import neighbour_pairs, sparse_neighbours
 from bfr.repair.lidar import build_lidar_repair
 from bfr.sparse import SparseTensor
 
@@ -83,6 +85,21 @@ def sparse_sites(n: int, shape: tuple[int, ...], channels: int, g: torch.Generat
     return SparseTensor(torch.relu(torch.randn(len(idx), channels, generator=g)), idx.int(), shape, 1)
 
 
+class SubMConvReference(nn.Module):
+    """A host sparse stage layer in pure torch: SubM 3x3x3 conv C -> C (bias-free, like spconv's host
+    convs) on the sites' own support, + ReLU. It stands in for one spconv SubMConv3d of conv3 / conv4."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.randn(27, channels, channels) / (27 * channels) ** 0.5)
+
+    def forward(self, st: SparseTensor) -> torch.Tensor:
+        out = torch.zeros_like(st.features)
+        for k, (site, other) in enumerate(neighbour_pairs(sparse_neighbours(st.indices, st.spatial_shape))):
+            out.index_add_(0, site, st.features.index_select(0, other) @ self.weight[k])
+        return torch.relu(out)
+
+
 def rows_for(boundary: str, modules: dict[str, nn.Module], calls: dict[str, Callable[[], object]],
              reps: int) -> list[dict]:
     """Time ``calls`` interleaved; the first entry is the baseline the ratios refer to."""
@@ -108,12 +125,12 @@ def boundary_table(scale: dict, reps: int) -> list[dict]:
     rows = rows_for(f"dense {c}x{h}x{w}", dense, calls, reps)
     c = scale["sparse_c"]
     st = sparse_sites(scale["sites"], scale["shape"], c, g)
-    base = "baseline: host per-site layer"
-    sparse = {base: nn.Sequential(nn.Linear(c, c, bias=False), nn.BatchNorm1d(c), nn.ReLU()).eval()}
+    base = "baseline: host SubM 3^3 conv"
+    sparse = {base: SubMConvReference(c)}
     for cands in SPARSE_ROUTES:
         cfg = LidarRepairConfig("x_conv3", c, kind="sparse", candidates=cands)
         sparse["+".join(cands) or "router only"] = build_lidar_repair(cfg).eval()
-    calls = {k: (lambda m=m: m(st.features)) if k == base else (lambda m=m: m(st)) for k, m in sparse.items()}
+    calls = {k: (lambda m=m: m(st)) for k, m in sparse.items()}
     return rows + rows_for(f"sparse {c}ch N={len(st.features)}", sparse, calls, reps)
 
 

@@ -38,6 +38,7 @@ __all__ = [
     "RangeCandidate",
     "RangeImageSpec",
     "bev_occupancy",
+    "neighbour_pairs",
     "scatter_max_bev",
     "sparse_neighbours",
     "spherical_projection",
@@ -355,6 +356,13 @@ def sparse_neighbours(indices: torch.Tensor, spatial_shape: Sequence[int] | None
     return torch.where(sorted_keys[pos] == query, order[pos], -1)
 
 
+def neighbour_pairs(nbr: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Per offset k, the (site, neighbour) rows of the active pairs in ``nbr`` (3^D, N) (-1 = inactive)."""
+    k_idx, site = (nbr >= 0).nonzero(as_tuple=True)  # offset-major
+    counts = torch.bincount(k_idx, minlength=nbr.shape[0]).tolist()
+    return list(zip(site.split(counts), nbr[k_idx, site].split(counts)))
+
+
 class NeighbourCandidate(nn.Module):
     """Sparse neighbour route: y_u = MLP(b + sum_k w_k * x_{u+k}) over the active 3^D neighbours.
 
@@ -372,14 +380,12 @@ class NeighbourCandidate(nn.Module):
 
     def aggregate(self, features: torch.Tensor, nbr: torch.Tensor) -> torch.Tensor:
         """b + sum_k w_k * x_{nbr[k]}: features (N, C), nbr (3^D, N) from :func:`sparse_neighbours`."""
-        k_idx, site = (nbr >= 0).nonzero(as_tuple=True)  # active (offset, site) pairs, offset-major
-        counts = torch.bincount(k_idx, minlength=nbr.shape[0]).tolist()
         agg = self.bias.expand_as(features).clone()
         # One index_add per offset: a site has at most one neighbour per offset, so no two rows of an
         # index_add collide and the sum order is fixed (deterministic on every device).
-        for k, (i, j) in enumerate(zip(site.split(counts), nbr[k_idx, site].split(counts))):
-            if len(i):
-                agg.index_add_(0, i, self.weight[k] * features.index_select(0, j))
+        for k, (site, other) in enumerate(neighbour_pairs(nbr)):
+            if len(site):
+                agg.index_add_(0, site, self.weight[k] * features.index_select(0, other))
         return agg
 
     def forward(self, features: torch.Tensor, indices: torch.Tensor, spatial_shape: Sequence[int] | None) -> torch.Tensor:
