@@ -60,6 +60,21 @@ def test_shot_noise_is_poisson():
     assert out.mean() == pytest.approx(lam, abs=0.005)
 
 
+def test_shot_noise_counts_follow_the_poisson_pmf():
+    """scale 3: outputs 0 / 85 / 170 / 255 are counts 0 / 1 / 2 / >=3 of Poisson(3 v / 255)."""
+    from scipy.stats import poisson
+
+    v = 100
+    out = camera.shot_noise(_gray(v, (300, 300)), 3, _rng(7))
+    lam = 3 * v / 255
+    expect = [poisson.pmf(0, lam), poisson.pmf(1, lam), poisson.pmf(2, lam), poisson.sf(2, lam)]
+    n = out.size
+    for level, p in zip((0, 85, 170, 255), expect):
+        count = (out == level).sum()
+        assert abs(count - n * p) <= 5 * np.sqrt(n * p * (1 - p)), (level, count / n, p)
+    assert np.isin(out, (0, 85, 170, 255)).all()
+
+
 # ----- blur -------------------------------------------------------------------------------------
 
 

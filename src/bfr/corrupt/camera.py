@@ -148,10 +148,42 @@ def impulse_noise(image: np.ndarray, amount: float, rng: np.random.Generator) ->
     return _to_uint8(x)
 
 
+_GUIDE_BUCKETS = 64
+
+
+@functools.lru_cache(maxsize=8)
+def _poisson_tables(scale: float) -> tuple[np.ndarray, np.ndarray]:
+    """For the 256 grey levels v, lambda_v = (v/255) * scale: the Poisson CDF over k = 0..K
+    (256, K+1), ending at exactly 1, and a guide table (256, 64): the smallest k whose CDF
+    reaches j/64 (Chen & Asau 1974 guide tables for inverse-CDF sampling)."""
+    from scipy.stats import poisson
+
+    lam = (np.arange(256, dtype=np.float32) / np.float32(255.0) * np.float32(scale)).astype(np.float64)
+    k = np.arange(int(np.ceil(lam.max() + 12 * np.sqrt(lam.max()) + 20)) + 1)
+    cdf = poisson.cdf(k[None, :], lam[:, None])
+    cdf[:, -1] = 1.0
+    levels = np.arange(_GUIDE_BUCKETS) / _GUIDE_BUCKETS
+    guide = (cdf[:, :, None] < levels[None, None, :]).sum(axis=1)
+    return cdf, guide
+
+
 def shot_noise(image: np.ndarray, scale: float, rng: np.random.Generator) -> np.ndarray:
-    """Poisson(x*scale)/scale (imagecorruptions ``shot_noise``)."""
-    x = _unit(image)
-    return _to_uint8(rng.poisson(x * np.float32(scale)).astype(np.float32) / np.float32(scale))
+    """Poisson(x*scale)/scale (imagecorruptions ``shot_noise``).
+
+    The Poisson counts are drawn by exact inverse-CDF sampling with guide tables over the 256
+    possible rates of a uint8 image (a few vectorized steps instead of numpy's per-value
+    rejection sampler; same distribution, another realization than ``Generator.poisson``).
+    """
+    _check_image(image)
+    cdf, guide = _poisson_tables(float(scale))
+    v = image.reshape(-1)
+    u = rng.random(v.size)
+    k = guide[v, (u * _GUIDE_BUCKETS).astype(np.intp)]
+    todo = np.flatnonzero(cdf[v, k] < u)
+    while todo.size:  # walk up from the guide's start to the smallest k with CDF(k) >= u
+        k[todo] += 1
+        todo = todo[cdf[v[todo], k[todo]] < u[todo]]
+    return _to_uint8((k.astype(np.float32) / np.float32(scale)).reshape(image.shape))
 
 
 # --------------------------------------------------------------------------------------------
