@@ -195,10 +195,34 @@ def test_beam_reduction_nuscenes_keeps_exactly_the_rings():
 
 def test_elevation_beam_estimate_matches_nuscenes_rings():
     frame = nuscenes_frame()
-    beam, centres = estimate_beams(elevation_deg(frame.points), 32)
     r = np.linalg.norm(frame.points[:, :3], axis=1)
+    beam, centres = estimate_beams(elevation_deg(frame.points), 32, r > 10)
     assert np.mean(beam[r > 10] == frame.points[r > 10, 4]) > 0.99
     assert np.all(np.diff(centres) > 0)
+
+
+def test_elevation_beam_estimate_on_a_synthetic_hdl64_scan():
+    """64 lasers at the HDL-64E S2 manual's elevations (lower block -24.33 .. -8.83 deg by 1/2 deg, upper
+    block -8.33 .. +2 deg by 1/3 deg), each off by a per-unit U(-0.1, 0.1) deg, 2 cm range noise, hitting
+    a ground plane 1.73 m below or a wall 20-40 m away; the beam of every point is known."""
+    g = np.random.default_rng(0)
+    el = np.concatenate([-24.33 + 0.5 * np.arange(32), -8.33 + np.arange(32) / 3]) + g.uniform(-0.1, 0.1, 64)
+    e, a = np.meshgrid(np.radians(el), np.radians(np.arange(-180, 180, 0.5)), indexing="ij")
+    r = np.where(e < -0.02, np.minimum(1.73 / np.maximum(-np.sin(e), 1e-3), 80), 30 + 10 * np.sin(3 * a))
+    xyz = np.stack([r * np.cos(e) * np.cos(a), r * np.cos(e) * np.sin(a), r * np.sin(e)], -1).reshape(-1, 3)
+    xyz += g.normal(0, 0.02, xyz.shape)
+    truth = np.repeat(np.arange(64), e.shape[1])
+    far = np.linalg.norm(xyz, axis=1) > 10
+    beam, _ = estimate_beams(elevation_deg(xyz), 64, far)
+    assert np.mean(beam[far] == truth[far]) > 0.97
+    # through the registry entry: the four kept beams are those nearest to the HDL-32E rings 18-24
+    frame = synthetic_frame(with_boxes=False).replace(points=np.c_[xyz, np.zeros(len(xyz))].astype(np.float32))
+    out = apply(frame, "beam_reduction", 1, seed=0).points
+    kept_rows = same_rows(out, frame.points)
+    targets = -30.67 + 4 / 3 * np.array([18, 20, 22, 24])
+    expected = [int(np.abs(el - t).argmin()) for t in targets]
+    assert set(np.unique(truth[kept_rows & far])) >= set(expected)
+    assert np.mean(np.isin(truth[kept_rows & far], expected)) > 0.95  # a few far points carry a neighbour's label
 
 
 def test_beam_reduction_kitti_keeps_four_estimated_beams():
@@ -206,7 +230,8 @@ def test_beam_reduction_kitti_keeps_four_estimated_beams():
     out = apply(frame, "beam_reduction", 1, seed=0).points
     assert 0 < len(out) < 0.2 * len(frame.points)
     assert same_rows(frame.points, out).all()
-    beam, centres = estimate_beams(elevation_deg(frame.points), 64)
+    far = np.linalg.norm(frame.points[:, :3], axis=1) > 10
+    beam, centres = estimate_beams(elevation_deg(frame.points), 64, far)
     kept_beams = np.unique(beam[same_rows(out, frame.points)])
     assert len(kept_beams) == 4
     # each kept beam is the estimated beam nearest to one of the HDL-32E target elevations

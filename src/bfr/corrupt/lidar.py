@@ -38,9 +38,20 @@ _KITTI_C = "thu-ml/3D_Corruptions_AD LiDAR_corruptions.py"
 #: per-ring median elevations of the nuScenes fixture).
 HDL32E_ELEVATION_DEG = -30.67 + (4.0 / 3.0) * np.arange(32)
 
-#: Nominal vertical field of view (deg, top, bottom) of sensors without a ring channel, by beam
-#: count: 64 = Velodyne HDL-64E (KITTI; datasheet +2.0 to -24.8 deg), 32 = HDL-32E.
-NOMINAL_FOV_DEG = {64: (2.0, -24.8), 32: (10.67, -30.67)}
+#: Nominal beam elevations (deg, ascending) by beam count, for clouds without a ring channel:
+#: 64 = Velodyne HDL-64E S2 (KITTI), approximately: the manual gives a +2 to -24.9 deg field of view
+#: in two blocks of 32 lasers, about 1/3 deg apart in the upper and 1/2 deg in the lower block; here
+#: -24.33 ... -8.83 deg by 1/2 deg and -8.33 ... +2.0 deg by 1/3 deg. Each unit's calibration differs
+#: by tenths of a degree, which the refinement of ``estimate_beams`` absorbs. 32 = HDL-32E.
+NOMINAL_ELEVATION_DEG = {
+    64: np.concatenate([-24.33 + 0.5 * np.arange(32), -8.33 + np.arange(32) / 3.0]),
+    32: HDL32E_ELEVATION_DEG,
+}
+
+#: Points nearer than this (m) do not steer the beam estimate: the lasers' offsets from the sensor
+#: origin distort their elevation (on the nuScenes fixture the ring / elevation agreement is 100 %
+#: beyond 10 m, 93 % beyond 5 m).
+BEAM_FIT_MIN_RANGE = 10.0
 
 
 # ----- shared primitives (also used by objects.py, geometric.py, multicorrupt.py) ---------------
@@ -418,33 +429,40 @@ def ring_channel(frame: Frame) -> int | None:
     return 4
 
 
-def estimate_beams(elevation: np.ndarray, num_beams: int, iterations: int = 50) -> tuple[np.ndarray, np.ndarray]:
+def estimate_beams(
+    elevation: np.ndarray, num_beams: int, fit: np.ndarray | None = None, iterations: int = 30
+) -> tuple[np.ndarray, np.ndarray]:
     """Beam index per point from elevation alone -> ``(beam (N,) int, centres (B,) deg ascending)``.
 
-    For clouds without a ring channel (KITTI), following the pitch-angle clustering used to label
-    KITTI beams in Wei et al., "LiDAR Distillation" (ECCV 2022): 1-D K-means (Lloyd) on the elevation
-    angles with ``num_beams`` clusters, initialised on the sensor's nominal beam grid
-    (``NOMINAL_FOV_DEG``, uniform between the 0.5 and 99.5 % elevation quantiles for unknown sensors).
-    Because the data are 1-D, each Lloyd step is exact and O(B log N): clusters are contiguous runs
-    of the sorted elevations, their means come from prefix sums. Beam 0 is the lowest (as nuScenes
-    rings). Elevations of points closer than a few metres are distorted by the lasers' offsets from
-    the sensor origin, so their beam labels are less reliable (measured on the nuScenes fixture,
-    against its ring channel: 100 % agreement beyond 10 m).
+    For clouds without a ring channel (KITTI). The beam centres start on the sensor's nominal
+    elevations (``NOMINAL_ELEVATION_DEG``; unknown beam counts: uniform between the 0.5 and 99.5 %
+    elevation quantiles) and are refined by 1-D K-means (Lloyd) on the elevations of the ``fit``
+    points (bool (N,), default all), the pitch-angle clustering with which Wei et al. ("LiDAR
+    Distillation", ECCV 2022) label KITTI beams. Each centre may move at most half the nominal
+    spacing to its neighbours, so a unit's calibration offsets are absorbed but a beam missing from a
+    cropped cloud cannot pull its neighbours out of place. In 1-D each Lloyd step is exact and
+    O(B log N): clusters are contiguous runs of the sorted elevations, means come from prefix sums.
+    Every point then gets its nearest centre; beam 0 is the lowest (as nuScenes rings).
     """
-    if len(elevation) == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(num_beams)
-    if num_beams in NOMINAL_FOV_DEG:
-        top, bottom = NOMINAL_FOV_DEG[num_beams]
+    if num_beams in NOMINAL_ELEVATION_DEG:
+        nominal = np.asarray(NOMINAL_ELEVATION_DEG[num_beams], dtype=np.float64)
+    elif len(elevation):
+        nominal = np.linspace(*np.quantile(elevation, [0.005, 0.995]), num_beams)
     else:
-        bottom, top = np.quantile(elevation, [0.005, 0.995])
-    centres = np.linspace(bottom, top, num_beams)
-    ordered = np.sort(elevation)
+        nominal = np.zeros(num_beams)
+    if len(elevation) == 0:
+        return np.zeros(0, dtype=np.int64), nominal
+    spacing = np.diff(nominal)
+    lower = nominal - np.concatenate([[spacing[0]], spacing]) / 2
+    upper = nominal + np.concatenate([spacing, [spacing[-1]]]) / 2
+    ordered = np.sort(elevation if fit is None else elevation[fit])
     prefix = np.concatenate([[0.0], np.cumsum(ordered)])
-    for _ in range(iterations):
+    centres = nominal.copy()
+    for _ in range(iterations if len(ordered) else 0):
         bounds = np.concatenate([[0], np.searchsorted(ordered, (centres[1:] + centres[:-1]) / 2), [len(ordered)]])
         count = np.diff(bounds)
-        total = prefix[bounds[1:]] - prefix[bounds[:-1]]
-        new = np.where(count > 0, total / np.maximum(count, 1), centres)
+        mean = (prefix[bounds[1:]] - prefix[bounds[:-1]]) / np.maximum(count, 1)
+        new = np.clip(np.where(count > 0, mean, centres), lower, upper)
         if np.allclose(new, centres, atol=1e-6):
             break
         centres = new
@@ -473,7 +491,8 @@ def keep_beams(frame: Frame, rings32: tuple[int, ...]) -> Frame:
         beam = np.round(points[:, ring_col]).astype(np.int64)
         chosen = np.asarray(rings32)
     else:
-        beam, centres = estimate_beams(elevation_deg(points), lidar_beams(frame))
+        far = np.linalg.norm(points[:, :3], axis=1) > BEAM_FIT_MIN_RANGE
+        beam, centres = estimate_beams(elevation_deg(points), lidar_beams(frame), far if far.sum() >= 100 else None)
         targets = HDL32E_ELEVATION_DEG[list(rings32)]
         chosen = np.unique(np.abs(centres[None, :] - targets[:, None]).argmin(axis=1))
     keep = np.zeros(max(int(beam.max(initial=0)), int(np.max(chosen, initial=0))) + 1, dtype=bool)
