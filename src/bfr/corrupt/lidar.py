@@ -480,10 +480,11 @@ def keep_beams(frame: Frame, rings32: tuple[int, ...]) -> Frame:
     """Keep the points of the beams named by HDL-32E ring ids ``rings32`` (0 = lowest).
 
     With a ring channel (nuScenes) the ids are used directly. Without one, beams are estimated with
-    ``estimate_beams`` (``lidar_beams(frame)`` clusters) and, for
-    each requested ring, the estimated beam whose centre elevation is nearest to that ring's nominal
-    elevation (``HDL32E_ELEVATION_DEG``) is kept, so that the kept beams look where the reference's
-    kept beams look.
+    ``estimate_beams`` (``lidar_beams(frame)`` beams, fitted on the points beyond
+    ``BEAM_FIT_MIN_RANGE``) and, for each requested ring, the estimated beam whose centre elevation is
+    nearest to that ring's nominal elevation (``HDL32E_ELEVATION_DEG``) is kept, so that the kept
+    beams look where the reference's kept beams look (a ring outside the sensor's field of view maps
+    to its edge beam, so the beam count is kept).
     """
     points = frame.points
     ring_col = ring_channel(frame)
