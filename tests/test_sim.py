@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from bfr.cli import main as bfr_main
-from bfr.data.boxes import Boxes3D, points_in_boxes
+from bfr.data.boxes import points_in_boxes
+from bfr.data.errors import DataFormatError
 from bfr.data.kitti import KittiDataset, read_calib, read_label, write_frame
 from bfr.sim import camera, lidar
 from bfr.sim.generate import generate_frame, write_dataset
@@ -79,7 +80,7 @@ def test_labelled_cars_have_points_and_labels_are_kitti(dataset):
 
 
 def test_2d_boxes_agree_with_3d_projection(dataset, sims):
-    """Unoccluded, untruncated objects: the visible-mask box matches the projected 3D box."""
+    """Unoccluded, untruncated vehicles: the visible-mask box matches the projected 3D box."""
     pairs = []
     for split in ("train", "val"):
         for frame in KittiDataset(dataset, split):
@@ -88,7 +89,9 @@ def test_2d_boxes_agree_with_3d_projection(dataset, sims):
     checked = 0
     for annos, boxes, calib in pairs:
         proj = boxes.project_to_image(calib, (375, 1242))
-        clear = (annos["occluded"] == 0) & (annos["truncated"] == 0) & (annos["bbox"][:, 3] - annos["bbox"][:, 1] > 20)
+        # vehicles only: a thin cyclist or pedestrian seen end-on fills little of its box's projection
+        vehicle = np.isin(annos["name"], ["Car", "Van", "Truck"])
+        clear = vehicle & (annos["occluded"] == 0) & (annos["truncated"] == 0) & (annos["bbox"][:, 3] - annos["bbox"][:, 1] > 20)
         for k in np.flatnonzero(clear):
             assert _iou(annos["bbox"][k], proj[k]) > 0.7, (annos["name"][k], annos["bbox"][k], proj[k])
             checked += 1
@@ -207,6 +210,11 @@ def test_same_seed_same_bytes_and_resume(dataset, tmp_path):
     assert write_dataset(dataset, 1, 1, seed=SEED, progress=False) == {"generated": 1, "skipped": 1}
     assert (dataset / "training" / "velodyne" / "000000.bin").read_bytes() == before
     assert read_label(dataset / "training" / "label_2" / "000000.txt")["name"].size >= 0
+
+
+def test_resume_refuses_another_seed(dataset):
+    with pytest.raises(DataFormatError, match="bfr_sim.json.*seed"):
+        write_dataset(dataset, 1, 1, seed=SEED + 1, progress=False)
 
 
 def test_cli_rejects_bad_counts(tmp_path):

@@ -9,6 +9,7 @@ label_2); a frame whose ``label_2`` file exists is complete and is skipped on re
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import multiprocessing
 import os
@@ -17,6 +18,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from bfr.data._io import atomic_write_text
+from bfr.data.errors import DataFormatError
 from bfr.data.frame import Frame
 from bfr.data.kitti import write_frame, write_imagesets
 from bfr.sim import camera, labels, lidar
@@ -73,12 +76,32 @@ def _make(job: tuple[str, int, int]) -> int:
 _ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
+#: File at the dataset root recording which world the frames come from (resume safety).
+MANIFEST = "bfr_sim.json"
+
+
+def _check_manifest(root: Path, seed: int) -> None:
+    """Refuse to resume into a folder generated with another seed (the frames would mix worlds)."""
+    path = root / MANIFEST
+    if path.is_file():
+        try:
+            recorded = json.loads(path.read_text())["seed"]
+        except (ValueError, KeyError, TypeError) as exc:
+            raise DataFormatError(path, f"not a bfr sim manifest ({exc}); remove it or choose another --out") from exc
+        if recorded != seed:
+            raise DataFormatError(path, f"field 'seed' is {recorded}, but --seed {seed} was asked for: "
+                                  "frames of two worlds would mix; use the same seed or another --out")
+    else:
+        atomic_write_text(path, json.dumps({"seed": seed, "generator": "bfr.sim"}) + "\n")
+
+
 def write_dataset(root: str | os.PathLike, n_train: int, n_val: int, seed: int = 0, workers: int = 1,
                   progress: bool = True) -> dict[str, int]:
     """Write frames ``0 .. n_train + n_val - 1`` of world ``seed`` under ``root`` in the KITTI layout
     with ``ImageSets/{train,val,trainval}.txt`` (train: the first ``n_train`` ids). Finished frames
     are skipped, so an interrupted run resumes. Returns ``{"generated": ..., "skipped": ...}``."""
     root = Path(root)
+    _check_manifest(root, seed)
     total = n_train + n_val
     todo = [k for k in range(total) if not is_done(root, k)]
     log.info("bfr sim: world seed %d -> %s: %d frames (%d train, %d val), %d already done, %d workers",

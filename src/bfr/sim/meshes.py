@@ -5,9 +5,8 @@ y to the left, z up, the ground at z = 0, the footprint centred on the origin), 
 box ``l, w, h``. Parts are built from cached primitives and explicit lofts (no per-object hull
 computation: scene building is part of the frame budget).
 
-Sizes are drawn from KITTI's label statistics (mean +- std of ``h, w, l`` over the training set, as
-commonly tabulated for KITTI, e.g. the per-class anchor sizes of OpenPCDet's KITTI configs:
-Car 3.9 x 1.6 x 1.56, Pedestrian 0.8 x 0.6 x 1.73, Cyclist 1.76 x 0.6 x 1.73): see ``SIZE_STATS``.
+Sizes are drawn around KITTI's per-class mean sizes (training-set means of ``l, w, h`` as tabulated
+by Frustum PointNets, Qi et al. CVPR 2018, ``g_type_mean_size``): see ``SIZE_STATS``.
 The clutter classes (hedges, bushes, boulders, covered trailers, containers, dumpsters) are drawn at
 car sizes on purpose, so that a Car is told apart from them by appearance (paint, windows, wheels,
 lights) rather than by its LiDAR outline (issue 7: with box-shaped clutter the camera added nothing).
@@ -23,14 +22,14 @@ from scipy.spatial import ConvexHull
 
 from bfr.sim.materials import MATERIAL_ID
 
-#: Per-class size statistics ``(mean, std)`` of ``l, w, h`` in metres. Car: KITTI training-set
-#: statistics h 1.53 +- 0.14, w 1.63 +- 0.10, l 3.88 +- 0.43 (the figures issue 7 quotes from the
-#: KITTI labels); Van / Truck / Pedestrian / Cyclist: KITTI label means (OpenPCDet / SECOND anchor
-#: sizes and dataset statistics), with spreads chosen by hand.
+#: Per-class size statistics ``(mean, std)`` of ``l, w, h`` in metres. Means: KITTI training-set
+#: class means (Frustum PointNets' ``g_type_mean_size``); Car spreads: h 1.53 +- 0.14,
+#: w 1.63 +- 0.10, l 3.88 +- 0.43 (KITTI Car label statistics quoted in issue 7); the other classes'
+#: spreads are chosen by hand.
 SIZE_STATS = {
     "Car": ((3.88, 0.43), (1.63, 0.10), (1.53, 0.14)),
-    "Van": ((5.08, 0.45), (1.90, 0.12), (2.20, 0.20)),
-    "Truck": ((10.1, 2.0), (2.59, 0.15), (3.25, 0.30)),
+    "Van": ((5.07, 0.45), (1.90, 0.12), (2.21, 0.20)),
+    "Truck": ((10.14, 2.0), (2.59, 0.15), (3.25, 0.30)),
     "Pedestrian": ((0.84, 0.15), (0.66, 0.10), (1.76, 0.11)),
     "Cyclist": ((1.76, 0.15), (0.60, 0.08), (1.74, 0.10)),
 }

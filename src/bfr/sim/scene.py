@@ -169,13 +169,14 @@ def _vehicle_kind(rng: np.random.Generator, probs: dict[str, float]) -> str:
 def _parked_row(b: _Builder, y_curb: float, side: int) -> None:
     """Vehicles and car-sized clutter parked along a curb (``side`` +1 left, -1 right)."""
     rng = b.rng
-    mix = {"Car": 0.62, "Van": 0.07, "Truck": 0.015, "trailer": 0.08, "container": 0.03,
-           "dumpster": 0.06, "empty": 0.125}
+    density = rng.uniform(0.08, 0.5)  # some streets are lined with cars, some nearly empty
+    mix = {"Car": 0.74 * density, "Van": 0.045 * density, "Truck": 0.01 * density, "trailer": 0.08 * density,
+           "container": 0.04 * density, "dumpster": 0.085 * density, "empty": 1.0 - density}
     x = X_RANGE[0] + rng.uniform(0, 6)
     while x < X_RANGE[1]:
         kind = _vehicle_kind(rng, mix)
         if kind == "empty":
-            x += rng.uniform(4, 12)
+            x += rng.uniform(3, 9)
             continue
         forward = rng.random() < 0.85
         made = b.make(kind, (0.0 if (side < 0) == forward else np.pi) + rng.normal(0, 0.03))
@@ -188,12 +189,12 @@ def _traffic(b: _Builder, lane_y: list[float], lane_dir: list[int], ego_lane: in
     """Cars, vans and trucks driving in the lanes, with a safe gap to each other and to the ego car."""
     rng = b.rng
     for i, (y, d) in enumerate(zip(lane_y, lane_dir)):
-        xs = np.sort(rng.uniform(*X_RANGE, rng.poisson(1.6)))
+        xs = np.sort(rng.uniform(*X_RANGE, rng.poisson(1.1)))
         last = -np.inf
         for x in xs:
             if x - last < 9.0 or (i == ego_lane and abs(x) < 9.0) or abs(x) < 3.0:
                 continue
-            kind = _vehicle_kind(rng, {"Car": 0.84, "Van": 0.09, "Truck": 0.07})
+            kind = _vehicle_kind(rng, {"Car": 0.88, "Van": 0.07, "Truck": 0.05})
             b.add(kind, x, y + rng.normal(0, 0.2), (0.0 if d > 0 else np.pi) + rng.normal(0, 0.025))
             last = x + (10.0 if kind == "Truck" else 0.0)
 
@@ -201,13 +202,13 @@ def _traffic(b: _Builder, lane_y: list[float], lane_dir: list[int], ego_lane: in
 def _people(b: _Builder, walk_ranges: list[tuple[float, float]], y_bike: float) -> None:
     """Pedestrians on the sidewalks (``walk_ranges`` of y) and cyclists at the right road edge."""
     rng = b.rng
-    for _ in range(rng.poisson(1.2)):
+    for _ in range(rng.poisson(0.7)):
         y0, y1 = walk_ranges[rng.integers(len(walk_ranges))]
         x = rng.uniform(3, 60)
         for j in range(1 + (rng.random() < 0.3)):  # sometimes a pair walking side by side
             b.add("Pedestrian", x + 0.9 * j, rng.uniform(y0 + 0.4, y1 - 0.4), rng.uniform(-np.pi, np.pi),
                   z0=-SENSOR_HEIGHT + 0.14)
-    for _ in range(rng.poisson(0.45)):
+    for _ in range(rng.poisson(0.3)):
         forward = rng.random() < 0.7
         b.add("Cyclist", rng.uniform(4, 60), y_bike + rng.normal(0, 0.2),
               (0.0 if forward else np.pi) + rng.normal(0, 0.05))
@@ -230,7 +231,7 @@ def _roadside(b: _Builder, y_start: float, side: int) -> None:
     z0 = -SENSOR_HEIGHT + 0.14
     x = -45.0 + rng.uniform(0, 10)
     while x < 140.0:
-        seg = _vehicle_kind(rng, {"building": 0.42, "yard": 0.22, "lot": 0.18, "wall": 0.1, "open": 0.08})
+        seg = _vehicle_kind(rng, {"building": 0.44, "yard": 0.24, "lot": 0.12, "wall": 0.11, "open": 0.09})
         length = rng.uniform(8, 24)
         if seg == "building":
             setback, depth, height = rng.uniform(0, 5), rng.uniform(8, 14), rng.uniform(5, 17)
@@ -249,8 +250,8 @@ def _roadside(b: _Builder, y_start: float, side: int) -> None:
                 _tree(b, x + rng.uniform(0, length), y_start + side * rng.uniform(5, 9), z0)
         elif seg == "lot":
             xi = x + 1.5
-            mix = {"Car": 0.6, "Van": 0.06, "container": 0.08, "dumpster": 0.07, "trailer": 0.07,
-                   "boulder": 0.04, "empty": 0.08}
+            mix = {"Car": 0.45, "Van": 0.04, "container": 0.08, "dumpster": 0.08, "trailer": 0.08,
+                   "boulder": 0.05, "empty": 0.22}
             while xi < x + length - 1.5:
                 kind = _vehicle_kind(rng, mix)
                 if kind != "empty":
@@ -288,8 +289,8 @@ def build_scene(rng: np.random.Generator) -> Scene:
     b = _Builder(rng)
     lane_w = rng.uniform(3.0, 3.7)
     n_right, n_left = int(rng.choice([1, 2], p=[0.6, 0.4])), int(rng.choice([1, 2], p=[0.7, 0.3]))
-    park_r = 2.3 if rng.random() < 0.85 else 0.0
-    park_l = 2.3 if rng.random() < 0.7 else 0.0
+    park_r = 2.3 if rng.random() < 0.75 else 0.0
+    park_l = 2.3 if rng.random() < 0.6 else 0.0
     y_right, y_left = -(n_right * lane_w + park_r), n_left * lane_w + park_l
     sidewalk = (rng.uniform(2.0, 4.0), rng.uniform(2.0, 4.0))
     lane_y = [-(i + 0.5) * lane_w for i in range(n_right)] + [(i + 0.5) * lane_w for i in range(n_left)]
