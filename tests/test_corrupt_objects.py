@@ -164,3 +164,28 @@ def test_camera_half_without_calibration_is_an_error(name):
         apply(synthetic_frame().replace(calib=None), name, 1, seed=0)
     lidar_only = synthetic_frame().replace(calib=None, images={})
     assert apply(lidar_only, name, 1, seed=0).points.shape == lidar_only.points.shape
+
+
+def test_moving_object_side_camera_blurs_horizontally_inside_boxes():
+    from _corrupt_frames import FIXTURES
+
+    from bfr.data.nuscenes import read_sample_info
+
+    full = read_sample_info(FIXTURES / "nuscenes" / "sample_info.json")
+    side = max(("CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT", "CAM_BACK_RIGHT"),
+               key=lambda cam: np.count_nonzero(full.calib.fov_mask(full.boxes.center, cam, full.images[cam].shape)))
+    frame = full.replace(images={side: full.images[side]})
+    image = frame.images[side]
+    out = apply(frame, "moving_object", 5, seed=0).images[side]
+    diff = np.any(out != image, axis=2)
+    assert diff.any()
+    # a horizontal line blur only mixes pixels of the same row: a row without changes keeps its pixels,
+    # and changed pixels are inside the projected 2D extent of some box in front of the camera
+    uv, depth = full.calib.lidar_to_img(full.boxes.corners().reshape(-1, 3), side)
+    uv, ok = uv.reshape(-1, 8, 2), (depth > 0).reshape(-1, 8)
+    rows = np.zeros(image.shape[0], dtype=bool)
+    for b in range(len(uv)):
+        if ok[b].sum() >= 3:
+            v = uv[b][ok[b], 1]
+            rows[max(int(np.floor(v.min())), 0):max(int(np.ceil(v.max())) + 1, 0)] = True
+    assert not diff[~rows].any()

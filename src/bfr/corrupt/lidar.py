@@ -354,17 +354,20 @@ def fov_lost(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     return keep_azimuth(frame, -FOV_LOST[severity], FOV_LOST[severity])
 
 
+LIMITED_FOV = {1: {"azimuth_deg": (-60.0, 60.0)}}
+
+
 @register(
     "limited_fov",
     modality="lidar",
     suites=("nuscenes-r",),
-    severities={1: {"azimuth_deg": (-60, 60)}},
+    severities=LIMITED_FOV,
     reference="Yu et al. lidar-camera-robust-benchmark, LoadPointsFromMultiSweeps point_cloud_angle_range "
     "(spec §3.1); MetaBEV Table 2 'Limited Field'",
 )
 def limited_fov(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Limited LiDAR FOV: keep azimuths in [-60, 60] deg (inclusive) around the forward axis."""
-    return keep_azimuth(frame, -60.0, 60.0)
+    return keep_azimuth(frame, *LIMITED_FOV[severity]["azimuth_deg"])
 
 
 # ----- motion compensation (spec §2.24) ------------------------------------------------------------
@@ -535,11 +538,14 @@ def lidar_drop(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     return with_points(frame, frame.points[:0])
 
 
+OBJECT_FAILURE = {1: {"rate": 0.5}}
+
+
 @register(
     "object_failure",
     modality="lidar",
     suites=("nuscenes-r",),
-    severities={1: {"rate": 0.5}},
+    severities=OBJECT_FAILURE,
     reference="Yu et al. lidar-camera-robust-benchmark Randomdropforeground (spec §3.2); MetaBEV 'Missing Objects'",
 )
 def object_failure(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
@@ -548,7 +554,7 @@ def object_failure(frame: Frame, severity: int, rng: np.random.Generator) -> Fra
     The Bernoulli draw comes from the frame's generator (the reference precomputes it with seed 0
     over the nuScenes sample order). Boxes are kept (they are still the ground truth).
     """
-    hit = rng.random() < 0.5
+    hit = rng.random() < OBJECT_FAILURE[severity]["rate"]
     if not hit or frame.boxes is None or len(frame.boxes) == 0:
         return frame.replace(points=frame.points.copy())
     return with_points(frame, frame.points[in_box_index(frame.points, frame.boxes) < 0])
