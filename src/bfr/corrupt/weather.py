@@ -190,12 +190,13 @@ def snow(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
 
 
 def streak_blur(plane: np.ndarray, length: int, angle_deg: float) -> np.ndarray:
-    """Mean over a one-sided line of ``length`` pixels upward from each pixel, tilted by
-    ``angle_deg`` from the vertical (imgaug ``MotionBlur(k, angle, direction=1)`` for rain).
+    """imgaug ``MotionBlur(k=length, angle, direction=1)`` of a float (H, W) plane: a centred line of
+    ``length`` taps tilted by ``angle_deg`` from the vertical, weights falling linearly from 1 at
+    the upper end to 0 at the lower end, normalized (sum ``length / 2``). Zero border.
 
-    Rows are sheared by ``round(y tan(angle))`` so that the line becomes a column, a running sum
-    over ``length`` rows is taken, and the rows are sheared back: O(H W) for any length.
-    Pixels beyond the image count as zero.
+    Rows are sheared by ``round(y tan(angle))`` so that the line becomes a column; the ramp-weighted
+    window sums come from two running sums (of ``s_j`` and ``j s_j``) along it; rows are sheared back.
+    O(H W) for any length.
     """
     h, w = plane.shape
     shift = np.round(np.arange(h) * np.tan(np.radians(angle_deg))).astype(np.intp)
@@ -203,26 +204,33 @@ def streak_blur(plane: np.ndarray, length: int, angle_deg: float) -> np.ndarray:
     width = w + int(shift.max())
     # flat index of pixel (y, x) in the sheared (h + 1, width) array, whose row 0 stays zero
     flat = ((np.arange(1, h + 1) * width + shift)[:, None] + np.arange(w)[None, :]).ravel()
-    sheared = np.zeros((h + 1) * width, dtype=np.float32)
+    sheared = np.zeros((h + 1) * width)
     sheared[flat] = plane.ravel()
-    acc = np.cumsum(sheared.reshape(h + 1, width), axis=0, dtype=np.float32)
-    lag = np.maximum(np.arange(1, h + 1) - length, 0)
-    window = (acc[1:] - acc[lag]).ravel()
-    return (window[flat - width] / np.float32(length)).reshape(h, w)
+    sheared = sheared.reshape(h + 1, width)
+    rows = np.arange(h + 1, dtype=np.float64)[:, None]  # row j of the plane is row j + 1 here
+    s0 = np.cumsum(sheared, axis=0)
+    s1 = np.cumsum(sheared * rows, axis=0)
+    c = length // 2
+    y = np.arange(1, h + 1)
+    lo = np.clip(y - c - 1, 0, h)  # window of taps i = 0 .. length-1 at rows y - c + i
+    hi = np.clip(y - c + length - 1, 0, h)
+    ramp = 1.0 + (y - c) / (length - 1.0)  # weight of tap i = ramp - (row of tap) / (length - 1)
+    window = ramp[:, None] * (s0[hi] - s0[lo]) - (s1[hi] - s1[lo]) / (length - 1.0)
+    return (window.ravel()[flat - width] / (length / 2.0)).astype(np.float32).reshape(h, w)
 
 
 def rain_image(image: np.ndarray, density_range: tuple[float, float], rng: np.random.Generator) -> np.ndarray:
     """One imgaug ``RainLayer`` with KITTI-C's parameters (spec §2.2).
 
     Per image: density ~ U(density_range), density uniformity ~ U(0.8, 1), drop size ~ U(0.4, 0.6),
-    angle ~ U(-15, 15) degrees from vertical, speed ~ U(0.04, 0.2), blur fraction ~ U(1e-4, 1e-3).
-    Salt noise at the drop resolution ``(1 - drop_size) * (H, W)``, gated by a bicubically upsampled
-    8 x 8 Beta(1, 1 - uniformity) field, upsampled bicubically, Gaussian-blurred
-    (sigma = fraction * max(H, W) clipped to [0.5, 3.75]) and motion-blurred along the fall
-    direction over ``speed * max(H, W)`` pixels (:func:`streak_blur`); the drop layer blends the image toward a drop
-    gray level. [AMBIG] imgaug derives that gray level (110-240) from the noise sum; here it is
-    drawn ~ U(110, 240). drop_size_uniformity ~ U(0.2, 0.5) only changes snowflakes in imgaug
-    (its rain layer skips the gamma step) and is not used.
+    angle ~ U(-15, 15) degrees from vertical, speed ~ U(0.04, 0.2). Salt noise (values 128-255) at
+    the drop resolution ``(1 - drop_size) * (H, W)``, gated by a bicubically upsampled 8 x 8
+    Beta(1, 1 - uniformity) field, upsampled bicubically and motion-blurred along the fall
+    direction over ``speed * max(H, W)`` pixels (:func:`streak_blur`); the drops blend the image
+    toward a drop gray level with weight ``min(1.3 * layer / 255, 1)``. As in imgaug's rain layer
+    there is no Gaussian blur (its blur fraction is drawn but unused, so it is not drawn here) and
+    drop_size_uniformity is unused. [AMBIG] imgaug derives the drop gray level (110-240) from the
+    noise sum; here it is drawn ~ U(110, 240).
     """
     h, w = image.shape[:2]
     density = rng.uniform(*density_range)
@@ -230,21 +238,18 @@ def rain_image(image: np.ndarray, density_range: tuple[float, float], rng: np.ra
     drop_size = rng.uniform(0.4, 0.6)
     angle = rng.uniform(-15.0, 15.0)
     speed = rng.uniform(0.04, 0.20)
-    blur_fraction = rng.uniform(1e-4, 1e-3)
     scale = 1.0 - drop_size
     hd, wd = max(int(h * scale), 1), max(int(w * scale), 1)
     salt = rng.random((hd, wd)) < density
     noise = np.zeros((hd, wd), dtype=np.float32)
     noise[salt] = 255.0 * (0.5 + np.abs(rng.beta(0.5, 0.5, int(salt.sum())) - 0.5))  # bright salt
     gate = rng.beta(1.0, max(1.0 - uniformity, 1e-3), size=(8, 8)).astype(np.float32)
-    noise *= np.clip(_resize(gate, (hd, wd)), 0.0, 1.0)
+    noise = np.floor(noise * np.clip(_resize(gate, (hd, wd)), 0.0, 1.0))  # imgaug keeps it uint8
     noise = np.clip(_resize(noise, (h, w)), 0.0, 255.0)
-    sigma = float(np.clip(max(h, w) * blur_fraction, 0.5, 3.75))
-    noise = ndi.gaussian_filter(noise, sigma, mode="nearest")
     length = int(speed * max(h, w))
     if length > 1:
         noise = streak_blur(noise, max(length, 3), angle)
-    alpha = np.clip(noise / 255.0, 0.0, 1.0)[..., None].astype(np.float32)
+    alpha = np.clip(1.3 * noise / 255.0, 0.0, 1.0)[..., None].astype(np.float32)
     drop_gray = np.float32(rng.uniform(110.0, 240.0) / 255.0)
     return _to_uint8((1 - alpha) * _unit(image) + alpha * drop_gray)
 
