@@ -1,59 +1,96 @@
-"""``bfr demo``: the smallest end-to-end run of what exists (it grows with every issue).
+"""``bfr demo``: the whole pipeline on a laptop CPU, from nothing but this package.
 
-Today it builds the embedded toy fusion host, attaches BFR-C at its FPN, prints the
-trainable-parameter line and the bitwise identity certificate, trains the repair for a few steps
-through the frozen host's loss, proves that no host byte changed, and saves / reloads the repair.
+1. attaches BFR-C to the embedded toy host and prints the trainable-parameter line and the bitwise
+   identity certificate (the attach API in thirty seconds);
+2. generates a small validation set of the embedded synthetic KITTI world (a world seed the shipped
+   host never saw);
+3. loads the shipped reference host and its shipped repairs (BFR-C, BFR-L, BFR-CL), runs the
+   severity-2 KITTI-C grid on identical corrupted frames (``--full``: severities 1-5), prints the
+   paper-style table with paired bootstrap intervals and writes the report (Markdown, LaTeX, CSV, JSON,
+   figures, HTML) under ``OUT/grid/report``.
+
+Step 3 needs the checkpoints shipped under ``bfr/assets``; when they are missing, the demo says so and
+stops after step 2.
 """
 from __future__ import annotations
 
 import argparse
+import logging
+from importlib import resources
 from pathlib import Path
 
 import torch
 
 import bfr
-from bfr.host.toy import ToyFusionHost, toy_batch
+
+log = logging.getLogger(__name__)
+
+#: The shipped reference host and its repairs (``bfr/assets``; see its README for how each was made).
+DEMO_HOST = "hosts/pointfusion"
+DEMO_REPAIRS = {"BFR-C": "repairs/pointfusion-c", "BFR-L": "repairs/pointfusion-l", "BFR-CL": "repairs/pointfusion-cl"}
+
+
+def asset(relative: str) -> Path | None:
+    """A shipped checkpoint folder of the package, or None when it is not shipped."""
+    path = Path(str(resources.files("bfr") / "assets" / relative))
+    return path if path.is_dir() and any(path.iterdir()) else None
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="run the embedded end-to-end demo",
-                       description="Attach BFR-C to the embedded toy host, certify the exact identity, "
-                       "train the repair a few steps and show that the host is untouched.")
-    p.add_argument("--out", default="runs/demo", help="output folder for the saved repair (default: runs/demo)")
-    p.add_argument("--steps", type=int, default=20, help="repair training steps (default: 20)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p = sub.add_parser("demo", help="run the embedded end-to-end demo (what `make demo` runs)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
+    p.add_argument("--frames", type=int, default=16, help="validation frames to generate and score (default 16)")
+    p.add_argument("--world-seed", type=int, default=7, help="seed of the generated world (default 7)")
+    p.add_argument("--full", action="store_true", help="run severities 1-5 instead of severity 2")
+    p.add_argument("--bootstrap", type=int, default=500, help="bootstrap resamples of the report (default 500)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    torch.manual_seed(args.seed)
+def attach_demo() -> bool:
+    """Step 1: BFR-C on the toy host; identity certificate; returns True when it holds."""
+    from bfr.host.toy import ToyFusionHost, toy_batch
+
+    torch.manual_seed(0)
     host = ToyFusionHost(width=8, fpn_channels=[16, 16, 16]).eval()
-    batch = toy_batch(host, seed=args.seed)
-    before = {k: v.clone() for k, v in host.state_dict().items()}
     config = bfr.RepairConfig(camera=bfr.CameraRepairConfig("img_neck", [16, 16, 16], bottleneck=16, groups=4))
-    print(f"host: {type(host).__name__}; repair: BFR-C at {config.camera.boundary!r}")
+    print(f"[1/3] attach: BFR-C at {config.camera.boundary!r} of {type(host).__name__}")
     repaired = bfr.attach(host, config)
     repaired.print_trainable_parameters()
-    print(repaired.verify_identity(batch))
+    report = repaired.verify_identity(toy_batch(host))
+    print(report)
+    repaired.detach()
+    return report.ok
 
-    repaired.train()
-    opt = torch.optim.AdamW(repaired.trainable_parameters(), lr=config.camera.lr)
-    for step in range(args.steps):
-        loss = repaired.loss(toy_batch(host, seed=1000 + step))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    print(f"trained the repair for {args.steps} steps (last loss {loss.item():.4f})")
-    unchanged = all(torch.equal(before[k], v) for k, v in host.state_dict().items())
-    print(f"host parameters and BatchNorm statistics byte-identical after training: {unchanged}")
-    out = repaired.save_repair(Path(args.out) / "repair")
-    repaired.eval()
-    with torch.no_grad():
-        ref = repaired(batch)
-    reloaded = bfr.load_repair(repaired.detach(), out)
-    with torch.no_grad():
-        again = reloaded(batch)
-    same = all(torch.equal(ref[k], again[k]) for k in ref)
-    size = (out / "repair.safetensors").stat().st_size
-    print(f"saved the repair to {out} ({size / 1024:.1f} KiB); reloaded outputs bitwise equal: {same}")
-    return 0 if unchanged and same else 1
+
+def run(args: argparse.Namespace) -> int:
+    from bfr.bench.grid import GridConfig, ModelSpec, run_grid
+    from bfr.bench.report import write_report
+    from bfr.sim.generate import write_dataset
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    if not attach_demo():
+        return 1
+    data = out / "data"
+    print(f"[2/3] generating {args.frames} validation frames of the synthetic KITTI world (seed {args.world_seed}) "
+          f"in {data}")
+    write_dataset(data, 0, args.frames, seed=args.world_seed)
+    host = asset(DEMO_HOST)
+    repairs = {name: asset(rel) for name, rel in DEMO_REPAIRS.items()}
+    if host is None:
+        print(f"[3/3] skipped: no shipped host checkpoint under bfr/assets/{DEMO_HOST} in this build")
+        return 0
+    models = [ModelSpec("host")] + [ModelSpec(n, str(p)) for n, p in repairs.items() if p is not None]
+    severities = (1, 2, 3, 4, 5) if args.full else (2,)
+    print(f"[3/3] KITTI-C grid, severities {list(severities)}: {', '.join(m.name for m in models)} on "
+          f"{args.frames} frames (identical corrupted inputs for every model)")
+    cfg = GridConfig(host=str(host), models=models, data=str(data), severities=severities,
+                     out=str(out / ("grid-full" if args.full else "grid")))
+    run_grid(cfg)
+    report = write_report(cfg.out, bootstrap=args.bootstrap)
+    print((report / "table.md").read_text())
+    print((report / "deltas.md").read_text())
+    print(f"report: {report / 'index.html'}")
+    return 0

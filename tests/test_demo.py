@@ -1,0 +1,48 @@
+"""`bfr demo` end to end (issue 10): a small version by default, the real one marked slow."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+import bfr
+from bfr import demo
+from bfr.cli import main
+from bfr.host.recipes import recipe_for_host
+from bfr.models.checkpoint import load_host
+
+from _world import tiny_host
+
+
+@pytest.fixture()
+def tiny_assets(tmp_path, monkeypatch):
+    """Ship a tiny untrained host and identity repairs in place of the package assets."""
+    host_dir = tiny_host(tmp_path / "assets" / "hosts" / "pointfusion")
+    host = load_host(host_dir)
+    for variant in ("c", "l", "cl"):
+        repaired = bfr.attach(load_host(host_dir), recipe_for_host(host, variant, bottleneck=8))
+        repaired.save_repair(tmp_path / "assets" / "repairs" / f"pointfusion-{variant}")
+    monkeypatch.setattr(demo, "asset", lambda rel: tmp_path / "assets" / rel)
+    return tmp_path
+
+
+def test_demo_runs_the_whole_pipeline_on_generated_frames(tiny_assets, capsys):
+    out = tiny_assets / "out"
+    assert main(["demo", "--out", str(out), "--frames", "1", "--bootstrap", "10", "--threads", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "identity certificate" in printed and "trainable params:" in printed
+    assert "Average (AP_cor)" in printed and "report:" in printed
+    report = json.loads((out / "grid" / "report" / "report.json").read_text())
+    assert set(report["summary"]) == {"host", "BFR-C", "BFR-L", "BFR-CL"}
+    # Untrained repairs are exact identities, so every delta is exactly zero.
+    assert all(d["ap_cor"] == [0.0, 0.0, 0.0] for d in report["deltas"].values())
+    assert (out / "data" / "ImageSets" / "val.txt").read_text().split() == ["000000"]
+    assert len(report["summary"]["host"]["per_corruption"]) == 20
+
+
+@pytest.mark.slow
+def test_demo_with_shipped_checkpoints(tmp_path):
+    if demo.asset(demo.DEMO_HOST) is None:
+        pytest.fail("no shipped host checkpoint: the demo would only run its first two steps")
+    assert main(["demo", "--out", str(tmp_path), "--frames", "16"]) == 0
