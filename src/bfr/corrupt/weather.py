@@ -398,10 +398,16 @@ def _gaussian_blob(u: np.ndarray, v: np.ndarray, cu: float, cv: float, sigma: fl
     return gv[:, None] * gu[None, :]
 
 
-def _lightness2(image: np.ndarray) -> np.ndarray:
-    """(H, W) int16: twice the HLS lightness ``max(R, G, B) + min(R, G, B)`` of a uint8 image."""
-    r, g, b = image[..., 0], image[..., 1], image[..., 2]
-    return np.maximum(np.maximum(r, g), b).astype(np.int16) + np.minimum(np.minimum(r, g), b)
+def _brighter(image: np.ndarray, flared: np.ndarray) -> np.ndarray:
+    """Automold's "only brighter": ``flared`` (float, 0-255) cast to uint8 where its HLS lightness
+    exceeds that of the uint8 ``image``, ``image`` elsewhere."""
+    flared = np.clip(flared, 0, 255).astype(np.uint8)
+
+    def lightness2(a: np.ndarray) -> np.ndarray:  # twice the HLS lightness, max + min
+        r, g, b = a[..., 0], a[..., 1], a[..., 2]
+        return np.maximum(np.maximum(r, g), b).astype(np.int16) + np.minimum(np.minimum(r, g), b)
+
+    return np.where((lightness2(flared) > lightness2(image))[..., None], flared, image)
 
 
 def sun_flare(image: np.ndarray, sigma: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
@@ -410,10 +416,10 @@ def sun_flare(image: np.ndarray, sigma: float, rng: np.random.Generator) -> tupl
 
     Sun centre ``(u, v) ~ (U(0.25, 0.75) W, U(0.30, 0.45) H)``. The secondary flare sits at a
     random point (10 px steps of u) of the line from the sun through the image centre: radius
-    ~ randint(1, H/15), colour ~ randint(205, 255) per channel, opacity ~ U(0.2, 0.5).
-    [AMBIG] its "Gaussian blob with finetune 4" is rendered as ``opacity * exp(-d^2 / 2 (r/2)^2)``.
-    Main flare: blend toward white with weight ``min(1.5 exp(-d^2 / 2 sigma^2), 1)``. A pixel is
-    only replaced where its HLS lightness grows.
+    ~ randint(1, H/15), colour ~ randint(205, 255) per channel, opacity ~ U(0.2, 0.5), blended
+    with weight ``opacity * min(4 exp(-d^2 / 2 r^2), 1)`` ("finetune 4"). Main flare: blend toward
+    white with weight ``min(1.5 exp(-d^2 / 2 sigma^2), 1)``. After each flare a pixel is only
+    replaced where its HLS lightness grows.
 
     Returns:
         ``(image, centre_uv (2,), sun_radius_px)``: the flared image, the sun centre and half
@@ -430,17 +436,19 @@ def sun_flare(image: np.ndarray, sigma: float, rng: np.random.Generator) -> tupl
     us = np.arange(0, w, 10, dtype=np.float64)
     vs = v0 + (us - u0) * slope
     inside = (vs >= 0) & (vs < h)
+    out = image
     if inside.any():
-        pick = rng.integers(int(inside.sum()))
+        n_line = int(inside.sum())
+        pick = rng.integers(0, n_line - 1) if n_line > 1 else 0
         cu, cv = us[inside][pick], vs[inside][pick]
-        radius = rng.integers(1, max(int(h / 15), 1) + 1)
-        colour = rng.integers(205, 256, size=3).astype(np.float32)
-        opacity = rng.uniform(0.2, 0.5)
-        weight = opacity * _gaussian_blob(u, v, cu, cv, radius / 2.0)[..., None]
-        x = (1 - weight) * x + weight * colour
+        radius = rng.integers(1, max(int(h / 15), 2))
+        colour = rng.integers(205, 255, size=3).astype(np.float32)
+        opacity = np.float32(rng.uniform(0.2, 0.5))
+        weight = opacity * np.minimum(np.float32(4.0) * _gaussian_blob(u, v, cu, cv, float(radius)), 1.0)
+        out = _brighter(out, (1 - weight[..., None]) * x + weight[..., None] * colour)
+        x = out.astype(np.float32)
     main = np.minimum(np.float32(1.5) * _gaussian_blob(u, v, u0, v0, sigma), np.float32(1.0))[..., None]
-    flared = np.clip((1 - main) * x + main * np.float32(255.0), 0, 255).astype(np.uint8)
-    out = np.where((_lightness2(flared) > _lightness2(image))[..., None], flared, image)
+    out = _brighter(out, (1 - main) * x + main * np.float32(255.0))
     mask_cols = np.flatnonzero((main[..., 0] > 0.8).any(axis=0))
     sun_radius = (mask_cols[-1] - mask_cols[0] + 1) / 2.0 if mask_cols.size else 0.0
     return out, np.array([u0, v0]), float(sun_radius)
