@@ -102,3 +102,24 @@ def test_save_load_round_trip_with_lidar(tmp_path):
         again = loaded(batch)
     assert all(torch.equal(ref[k], again[k]) for k in ref)
     assert loaded.config.lidar[1].range_image == DENSE.range_image
+
+
+@pytest.mark.parametrize("lidar", [[SPARSE], [DENSE]], ids=["sparse", "dense"])
+def test_short_training_lowers_the_detection_loss(lidar):
+    """From the exact-identity start, a few AdamW steps through the frozen host's own loss help."""
+    host = trained_looking_host()
+    batch = toy_batch(host, seed=3)
+    repaired = bfr.attach(host, bfr.RepairConfig(lidar=lidar)).train()
+    opt = torch.optim.AdamW(repaired.trainable_parameters(), lr=3e-2)
+    with torch.no_grad():
+        start = repaired.loss(batch).item()
+    for _ in range(15):
+        opt.zero_grad()
+        loss = repaired.loss(batch) + sum(lidar_losses(repaired.repairs["lidar_0"], lidar[0],
+                                                       torch.tensor([False, False])).values())
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        end = repaired.loss(batch).item()
+    assert end < start  # the toy targets are random, so the gain is small but must be there
+    assert repaired.repairs["lidar_0"].router.gamma.abs().sum() > 0
