@@ -189,3 +189,16 @@ def test_moving_object_side_camera_blurs_horizontally_inside_boxes():
             v = uv[b][ok[b], 1]
             rows[max(int(np.floor(v.min())), 0):max(int(np.ceil(v.max())) + 1, 0)] = True
     assert not diff[~rows].any()
+
+
+def test_grid_preselection_is_exact():
+    """``in_box_index`` (grid pre-selection + exact test) equals the plain all-pairs ``points_in_boxes``."""
+    from bfr.corrupt.lidar import in_box_index
+
+    g = np.random.default_rng(3)
+    points = np.c_[g.uniform(-40, 40, (20000, 2)), g.uniform(-3, 3, 20000), g.uniform(0, 1, 20000)].astype(np.float32)
+    boxes = np.c_[g.uniform(-35, 35, (30, 2)), g.uniform(-1, 1, 30), g.uniform(0.3, 12, (30, 3)),
+                  g.uniform(-np.pi, np.pi, 30)]
+    for bx in (boxes, np.vstack([boxes, [[4000.0, 4000.0, 0, 2, 2, 2, 0]]])):  # far box: grid too big, no pre-selection
+        assert np.array_equal(in_box_index(points, bx), first_box(points, bx))
+    assert (first_box(points, boxes) >= 0).sum() > 1000

@@ -16,15 +16,11 @@ given per entry) as vectorized numpy. Shared conventions:
 """
 from __future__ import annotations
 
-import logging
-
 import numpy as np
 
 from bfr.corrupt.registry import register
 from bfr.data.boxes import points_in_boxes
 from bfr.data.frame import Frame
-
-log = logging.getLogger(__name__)
 
 #: Channels the reference's "all channels" noise touches here: x, y, z, intensity.
 NOISE_CHANNELS = 4
@@ -151,8 +147,10 @@ def in_box_index(points: np.ndarray, boxes) -> np.ndarray:
     return out
 
 
-#: Cell size (m) of the ground-plane occupancy grid that pre-selects points near boxes.
+#: Cell size (m) of the ground-plane occupancy grid that pre-selects points near boxes, and the
+#: largest grid (cells) worth building.
 _GRID_CELL = 0.5
+_GRID_MAX_CELLS = 4_000_000
 
 
 def _near_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
@@ -167,6 +165,8 @@ def _near_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     lo = np.floor((boxes[:, :2] - reach).min(axis=0))
     first = np.floor((boxes[:, :2] - reach - lo) / _GRID_CELL).astype(np.int64)
     last = np.floor((boxes[:, :2] + reach - lo) / _GRID_CELL).astype(np.int64)
+    if np.prod(last.max(axis=0) + 1.0) > _GRID_MAX_CELLS:  # boxes scattered over kilometres: no pre-selection
+        return np.ones(len(points), dtype=bool)
     grid = np.zeros(last.max(axis=0) + 1, dtype=bool)
     for b in range(len(boxes)):  # loops over boxes on their own few grid cells, not over points
         ii, jj = np.mgrid[first[b, 0]:last[b, 0] + 1, first[b, 1]:last[b, 1] + 1]
