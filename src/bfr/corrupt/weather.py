@@ -114,11 +114,12 @@ def _zoom_bilinear(plane: np.ndarray, zoom: float) -> np.ndarray:
 
 
 def _line_blur(plane: np.ndarray, kernel: np.ndarray) -> np.ndarray:
-    """Correlate a float32 (H, W) plane with a sparse (2k+1, 2k+1) line kernel, zero border: the
-    kernel's few taps (2 radius + 1) are summed as shifted copies of the plane."""
+    """Correlate a float32 (H, W) plane with a sparse (2k+1, 2k+1) line kernel, replicated border
+    (as imagecorruptions' shift-and-add ``_motion_blur``): the kernel's few taps (2 radius + 1) are
+    summed as shifted copies of the plane."""
     k = kernel.shape[0] // 2
     h, w = plane.shape
-    padded = np.pad(plane, k)
+    padded = np.pad(plane, k, mode="edge")
     out = np.zeros_like(plane)
     for i, j in np.argwhere(kernel != 0):
         out += np.float32(kernel[i, j]) * padded[i : i + h, j : j + w]
@@ -140,7 +141,7 @@ def snow_image(image: np.ndarray, params: tuple, rng: np.random.Generator) -> np
 
     A normal(mean, std) layer, zoomed about its centre (drawn directly at the crop size
     ``ceil(H / zoom) x ceil(W / zoom)`` and upsampled, order 1), thresholded, clipped to [0, 1],
-    motion-blurred (one-sided line kernel, angle ~ U(-135, -45) degrees, zero border) and quantized
+    motion-blurred (one-sided line kernel, angle ~ U(-135, -45) degrees, replicated border) and quantized
     to 8 bits;
     the image is whitened ``x <- b x + (1 - b) max(x, 1.5 gray + 0.5)`` and the layer plus the
     layer rotated by 180 degrees is added.
