@@ -78,19 +78,24 @@ def test_shot_noise_counts_follow_the_poisson_pmf():
 # ----- blur -------------------------------------------------------------------------------------
 
 
-def test_zoom_blur_matches_scipy_zoom_reference():
-    """Independent reference: the spec's description with scipy.ndimage.zoom(order=1)."""
+def _zoom_source_coords(n: int, z: float) -> np.ndarray:
+    """Source index of each of n output pixels for a centre crop ceil(n/z) upsampled by z with
+    corner-aligned interpolation (scipy.ndimage.zoom's grid) and trimmed back to n (spec §2.14)."""
+    c = int(np.ceil(n / z))
+    out = int(round(c * z))
+    return (n - c) // 2 + (np.arange(n) + (out - n) // 2) * (c - 1) / (out - 1)
+
+
+def test_zoom_blur_matches_the_spec_by_explicit_coordinates():
+    """Independent reference: each layer sampled bilinearly at explicit source coordinates."""
     img = _rng(1).integers(0, 256, (37, 53, 3), dtype=np.uint8)
     factors = np.arange(1.0, 1.21, 0.02)
     x = img / 255.0
     h, w = x.shape[:2]
     acc = x.copy()
     for z in factors:
-        ch, cw = int(np.ceil(h / z)), int(np.ceil(w / z))
-        t, l = (h - ch) // 2, (w - cw) // 2
-        up = ndi.zoom(x[t:t + ch, l:l + cw], (z, z, 1), order=1)
-        th, tw = (up.shape[0] - h) // 2, (up.shape[1] - w) // 2
-        acc += up[th:th + h, tw:tw + w]
+        rr, cc = np.meshgrid(_zoom_source_coords(h, z), _zoom_source_coords(w, z), indexing="ij")
+        acc += np.stack([ndi.map_coordinates(x[:, :, k], [rr, cc], order=1) for k in range(3)], axis=2)
     ref = (np.clip(acc / (len(factors) + 1), 0, 1) * 255).astype(np.uint8)
     out = camera.zoom_blur(img, factors)
     assert np.abs(out.astype(int) - ref).max() <= 1  # Pillow's 8-bit layers: at most one grey level
