@@ -53,7 +53,7 @@ def _digest(obj) -> str:
 @pytest.fixture(scope="module")
 def synthetic(kitti_fixture_root) -> Frame:
     """A KITTI-like frame: the 000008 calibration with P2 scaled to a 125 x 414 image, a random
-    cloud in front of the car and three boxes holding 300 points each."""
+    cloud in front of the car, three boxes holding 300 points each, and a previous sample."""
     calib = read_calib(kitti_fixture_root / "training" / "calib" / "000008.txt")
     p2 = calib.P2.copy()
     p2[:2] /= 3.0
@@ -69,8 +69,12 @@ def synthetic(kitti_fixture_root) -> Frame:
     xyz = np.concatenate(parts)
     pts = np.column_stack([xyz, g.uniform(0, 1, len(xyz))]).astype(np.float32)
     image = g.integers(0, 256, (125, 414, 3), dtype=np.uint8)
+    meta = {"dataset": "kitti", "forward_axis": "x", "image_shape": (125, 414)}
+    # the previous sample of the sequence (MultiCorrupt temporal misalignment reads it)
+    prev = Frame("000041", pts[::-1] + np.float32(0.5), {"image_2": image[::-1].copy()}, calib=calib,
+                 boxes=Boxes3D(boxes), meta=dict(meta, prev_frame=None))
     return Frame("000042", pts, {"image_2": image}, calib=calib, boxes=Boxes3D(boxes),
-                 meta={"dataset": "kitti", "forward_axis": "x", "image_shape": (125, 414)})
+                 meta=dict(meta, prev_frame=prev))
 
 
 @pytest.fixture(scope="module")
