@@ -126,6 +126,17 @@ def test_show_renders_clean_beside_corrupted(kitti_fixture_root, tmp_path):
     assert not list(out.parent.glob(".*tmp*"))  # the temporary file was renamed
 
 
+def test_show_a_nuscenes_sample(nuscenes_fixture_root, tmp_path):
+    out = tmp_path / "drop.png"
+    assert main(["corrupt", "show", "--data", str(nuscenes_fixture_root), "--name", "camera_view_drop",
+                 "--severity", "1", "--out", str(out), "--dpi", "30"]) == 0
+    img = np.asarray(Image.open(out).convert("RGB"))
+    # CAM_FRONT is shown and view drop blacks it out: the right-hand image panel holds a black block
+    assert (img.max(axis=2) < 10).mean() > 0.02
+    with pytest.raises(SystemExit, match="--frame is required"):
+        main(["corrupt", "show", "--data", str(tmp_path), "--name", "density", "--out", str(out)])
+
+
 def test_every_flag_has_help():
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices["corrupt"]

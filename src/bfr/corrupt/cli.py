@@ -226,16 +226,32 @@ def _bev(ax, frame: Frame, title: str, extent: float) -> None:
     ax.set_ylabel("forward (m)")
 
 
+def _load_frame(data: Path, split: str, frame_id: str | None) -> Frame:
+    """A KITTI frame (``data`` = KITTI root, ``frame_id`` required) or the nuScenes sample of an
+    mmdet3d-style info JSON (``data`` = the JSON or a folder holding ``sample_info.json``)."""
+    from bfr.data.nuscenes import read_sample_info
+
+    info_json = data if data.suffix == ".json" else data / "sample_info.json"
+    if info_json.is_file():
+        frame = read_sample_info(info_json)
+        if frame_id is not None and frame_id != frame.frame_id:
+            raise KeyError(f"{info_json} holds sample {frame.frame_id!r}, not {frame_id!r}")
+        return frame
+    if frame_id is None:
+        raise SystemExit("bfr corrupt show: --frame is required for a KITTI root")
+    return KittiDataset(data, split=split)[frame_id]
+
+
 def run_show(args: argparse.Namespace) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ds = KittiDataset(args.data, split=args.split)
-    clean = ds[args.frame]
+    clean = _load_frame(Path(args.data), args.split, args.frame)
     corrupted = apply(clean, args.name, args.severity, seed=args.seed)
-    cam = args.camera or (sorted(clean.images)[0] if clean.images else None)
+    default_cam = "CAM_FRONT" if "CAM_FRONT" in clean.images else (sorted(clean.images) or [None])[0]
+    cam = args.camera or default_cam
     if cam is not None and cam not in clean.images:
         raise ValueError(f"--camera {cam!r}: frame {args.frame} has cameras {sorted(clean.images)}")
     rows = 2 if cam is not None else 1
@@ -249,7 +265,7 @@ def run_show(args: argparse.Namespace) -> int:
             ax.axis("off")
     for ax, frame, title in ((axes[-1, 0], clean, "clean"), (axes[-1, 1], corrupted, label)):
         _bev(ax, frame, title, args.range)
-    fig.suptitle(f"frame {args.frame}: {args.name} ({info(args.name).modality}) severity {args.severity}, "
+    fig.suptitle(f"frame {clean.frame_id}: {args.name} ({info(args.name).modality}) severity {args.severity}, "
                  f"seed {args.seed}")
     fig.tight_layout()
     out = Path(args.out)
@@ -258,7 +274,7 @@ def run_show(args: argparse.Namespace) -> int:
     fig.savefig(tmp, dpi=args.dpi)
     plt.close(fig)
     os.replace(tmp, out)
-    log.info("rendered %s severity %d of frame %s to %s", args.name, args.severity, args.frame, out)
+    log.info("rendered %s severity %d of frame %s to %s", args.name, args.severity, clean.frame_id, out)
     return 0
 
 
@@ -267,7 +283,8 @@ def run_show(args: argparse.Namespace) -> int:
 
 def _common(p: argparse.ArgumentParser, data_required: bool) -> None:
     p.add_argument("--data", required=data_required, metavar="ROOT",
-                   help="KITTI root holding ImageSets/ and training/ (the clean frames)")
+                   help="KITTI root holding ImageSets/ and training/ (the clean frames); for 'show' also "
+                   "a nuScenes sample info JSON or its folder")
     p.add_argument("--split", default="val", help="ImageSets split to read (default: val)")
     p.add_argument("--seed", type=int, default=0,
                    help="corruption seed; same seed, same bytes, in any process and frame order (default: 0)")
@@ -300,11 +317,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                            description="Render the camera image and a bird's-eye view of the points, "
                            "clean beside corrupted, for one corruption at one severity.")
     _common(s, data_required=True)
-    s.add_argument("--frame", required=True, metavar="ID", help="frame id, e.g. 000008")
+    s.add_argument("--frame", metavar="ID", help="KITTI frame id, e.g. 000008 (required for a KITTI root; "
+                   "for a nuScenes info JSON, or a folder holding sample_info.json, the sample it holds)")
     s.add_argument("--name", required=True, help="corruption name (see 'bfr corrupt --help' suites)")
     s.add_argument("--severity", type=int, default=3, help="severity (default: 3)")
     s.add_argument("--out", required=True, metavar="PNG", help="output image file, e.g. fog.png")
-    s.add_argument("--camera", help="camera to show (default: the first by name, image_2 on KITTI)")
+    s.add_argument("--camera", help="camera to show (default: CAM_FRONT on nuScenes, image_2 on KITTI)")
     s.add_argument("--range", type=float, default=40.0, help="bird's-eye half-width in metres (default: 40)")
     s.add_argument("--dpi", type=int, default=110, help="output resolution (default: 110)")
     s.set_defaults(func=run_show)
