@@ -25,9 +25,9 @@ from bfr.corrupt.camera import (
 )
 from bfr.corrupt.fog_model import GAMMA, simulate_fog
 from bfr.corrupt.lidar import drop_random, forward_axis, keep_beams, with_points
-from bfr.corrupt.lisa import LOST, MARSHALL_GUNN, lisa
+from bfr.corrupt.lisa import MARSHALL_GUNN
 from bfr.corrupt.registry import register
-from bfr.corrupt.weather import _split, intensity_max, plasma_fractal, snow_image
+from bfr.corrupt.weather import _lisa_frame, _split, intensity_max, plasma_fractal, snow_image
 from bfr.data.frame import Frame
 
 SUITE = ("multicorrupt",)
@@ -214,8 +214,7 @@ def mc_snow(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     p = SNOW[severity]
     lidar_rng, camera_rng = _split(rng)
     rate = lisa_snow_rate(p["snowfall_mm_h"], p["terminal_velocity_m_s"])
-    points, labels = lisa(frame.points, rate, MARSHALL_GUNN, lidar_rng, intensity_scale=1.0 / intensity_max(frame))
-    out = with_points(frame, points[labels != LOST])
+    out = _lisa_frame(frame, MARSHALL_GUNN, rate, lidar_rng)
     mean, zoom, threshold, radius, sigma, blend = p["image_snow"]
     params = (mean, 0.3, zoom, threshold, radius, sigma, blend)
 
