@@ -298,6 +298,10 @@ def test_camera_entry_changes_more_with_severity(name, kitti_image):
         assert diffs[-1] > diffs[0], diffs
 
 
-def test_bad_image_is_rejected():
+def test_bad_image_is_rejected_naming_frame_and_camera():
     with pytest.raises(ValueError, match="uint8"):
         camera.gaussian_noise(np.zeros((4, 4, 3), np.float32), 0.1, _rng())
+    frame = Frame("000123", np.zeros((0, 4), np.float32), {"image_2": np.zeros((4, 4), np.uint8)})
+    for name in ("gaussian_c", "motion_blur", "occlusion"):
+        with pytest.raises(ValueError, match=r"frame 000123, camera 'image_2'.*\(4, 4\)"):
+            apply(frame, name, 1)

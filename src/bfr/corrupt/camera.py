@@ -49,10 +49,10 @@ VIEW_DROP_ORDER = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK_L
 # helpers
 
 
-def _check_image(image: np.ndarray) -> None:
-    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"camera corruption expects an (H, W, 3) uint8 image, got "
-                         f"{image.dtype} array of shape {image.shape}")
+def _check_image(image: np.ndarray, where: str = "") -> None:
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        got = f"{image.dtype} array of shape {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
+        raise ValueError(f"{where}camera corruption expects an (H, W, 3) uint8 image, got {got}")
 
 
 def _unit(image: np.ndarray) -> np.ndarray:
@@ -71,6 +71,7 @@ def map_images(frame: Frame, image_fn: ImageFn, rng: np.random.Generator,
     """Apply ``image_fn(image, rng)`` to each camera (sorted names, or ``cameras``) of ``frame``."""
     images = dict(frame.images)
     for cam in sorted(images) if cameras is None else cameras:
+        _check_image(images[cam], f"frame {frame.frame_id}, camera {cam!r}: ")
         images[cam] = image_fn(images[cam], rng)
     return frame.replace(images=images)
 
@@ -543,6 +544,7 @@ def motion_blur(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     c = _MOTION_EXTENT[severity]
 
     def blur(img: np.ndarray, cam: str) -> np.ndarray:
+        _check_image(img, f"frame {frame.frame_id}, camera {cam!r}: ")
         if _side_camera(cam):
             return horizontal_motion_blur(img, int(c * img.shape[1] / 2))
         return zoom_blur(img, kittic_zoom_factors(c))
