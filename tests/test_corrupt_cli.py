@@ -109,6 +109,15 @@ def test_moved_boxes_rewrite_the_labels(kitti_fixture_root, tmp_path):
     assert np.array_equal(annos["bbox"][keep], clean.labels["bbox"])
 
 
+def test_a_failing_corruption_names_frame_and_entry(kitti_fixture_root, tmp_path):
+    # MultiCorrupt temporal misalignment needs the previous sample, which KITTI frames do not carry
+    with pytest.raises(RuntimeError, match=r"frame 00000[08], mc_temporal_misalignment severity 1: ValueError"):
+        _run(kitti_fixture_root, tmp_path, "--names", "mc_temporal_misalignment", "--severities", "1")
+    # the manifest was written before any frame: a resume with another seed is refused
+    with pytest.raises(ValueError, match="seed 0"):
+        _run(kitti_fixture_root, tmp_path, "--names", "gaussian_c", "--severities", "1", "--seed", "2")
+
+
 def test_unknown_frame_and_name(kitti_fixture_root, tmp_path):
     with pytest.raises(KeyError, match="val.txt"):
         _run(kitti_fixture_root, tmp_path, "--names", "gaussian_c", "--frames", "999999")

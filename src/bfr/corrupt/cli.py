@@ -10,7 +10,8 @@ when a corruption moved them). When ``OUT`` is not the source root, ``OUT`` also
 
 Every file is written atomically; a (frame, corruption, severity) whose files all exist is
 skipped, so an interrupted run resumes where it stopped. ``OUT/kitti_c/manifest.json`` records the
-seed and what was written; resuming with another seed is refused (``--overwrite`` rewrites).
+seed and what the runs were asked to write (written before any frame, so an interrupted run can only
+be resumed with the same seed; ``--overwrite`` rewrites).
 """
 from __future__ import annotations
 
@@ -130,11 +131,14 @@ def _corrupt_frame(fid: str) -> tuple[str, int, int]:
         return fid, 0, len(w["jobs"])
     frame = ds[fid]
     for name, severity in pending:
-        corrupted = apply(frame, name, severity, seed=w["seed"])
-        parts = MODALITY_PARTS[info(name).modality]
-        if "label_2" in parts:
-            corrupted = corrupted.replace(labels=_labels_for(frame, corrupted))
-        write_kittic_frame(out, name, severity, corrupted, parts=parts)
+        try:
+            corrupted = apply(frame, name, severity, seed=w["seed"])
+            parts = MODALITY_PARTS[info(name).modality]
+            if "label_2" in parts:
+                corrupted = corrupted.replace(labels=_labels_for(frame, corrupted))
+            write_kittic_frame(out, name, severity, corrupted, parts=parts)
+        except Exception as err:
+            raise RuntimeError(f"frame {fid}, {name} severity {severity}: {type(err).__name__}: {err}") from err
     return fid, len(pending), len(w["jobs"]) - len(pending)
 
 
@@ -172,6 +176,8 @@ def run_corrupt(args: argparse.Namespace) -> int:
     for fid in fids:
         ds.paths(fid)  # unknown ids fail here, naming the ImageSets file
     manifest_path, manifest = _check_manifest(out, args.seed, args.split, jobs, args.overwrite)
+    # written first, so that an interrupted run is resumed only with the same seed
+    atomic_write_text(manifest_path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     if out.resolve() != data.resolve():
         write_imagesets(out, {args.split: ds.frame_ids})
     log.info("corrupting %d frames of %s split %r: %d corruptions x severities -> %d jobs per frame, "
@@ -196,7 +202,6 @@ def run_corrupt(args: argparse.Namespace) -> int:
         if pool is not None:
             pool.close()
             pool.join()
-    atomic_write_text(manifest_path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     log.info("wrote %d (frame, corruption, severity) outputs, skipped %d already present", written, skipped)
     return 0
 
