@@ -7,7 +7,9 @@ per core and does not count other jobs on a shared machine) and wall seconds, th
 per core against the issue's target (>= 2), and a baseline measured in the same run: the same
 camera rays cast through trimesh's ``RayMeshIntersector.intersects_first`` (its Embree wrapper)
 versus this package's direct ``embreex`` call. ``--difficulty N`` also prints the Car easy /
-moderate / hard counts of frames 0..N-1 of seed 0.
+moderate / hard counts of frames 0..N-1 of seed 0; ``--separability N`` fits logistic regressions
+that tell Cars from car-sized clutter with simple LiDAR-only, camera-only and joint per-object
+features (a proxy for whether the camera is needed, not a detector).
 """
 from __future__ import annotations
 
@@ -98,14 +100,80 @@ def difficulty(n_frames: int) -> None:
                       for d, (lo, hi) in KITTI_LIKE_SHARES.items()))
 
 
+CARLIKE_CLUTTER = ("trailer", "hedge", "bush", "boulder", "dumpster", "container")
+
+
+def _object_features(sim, i: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """(LiDAR features, camera features) of object ``i``, or None when it is barely observed.
+    LiDAR: box size, point height quantiles, the height profile along the length (the cabin step),
+    fraction of high points, intensity mean / spread. Camera: colour mean / spread, dark and bright
+    pixel fractions, saturation."""
+    obj = sim.scene.objects[i]
+    pts = sim.frame.points[sim.point_instance == i]
+    visible = sim.frame.images["image_2"][sim.instance == i].astype(np.float64) / 255
+    if len(pts) < 40 or len(visible) < 300:
+        return None
+    x, y, z0, l, w, h, yaw = obj.box
+    local_x = (pts[:, 0] - x) * np.cos(yaw) + (pts[:, 1] - y) * np.sin(yaw)
+    height = pts[:, 2] - (z0 - h / 2)
+    bins = np.minimum((np.abs(local_x) / (l / 2) * 3).astype(int), 2)
+    profile = [height[bins == b].max() if np.any(bins == b) else 0.0 for b in range(3)]
+    lidar_f = np.r_[l, w, h, np.quantile(height, [0.1, 0.5, 0.9]), height.max(), profile,
+                    np.mean(height > 0.7 * h), pts[:, 3].mean(), pts[:, 3].std()]
+    sat = visible.max(axis=1) - visible.min(axis=1)
+    camera_f = np.r_[visible.mean(axis=0), visible.std(axis=0), np.mean(visible.max(axis=1) < 0.2),
+                     np.mean(visible.min(axis=1) > 0.8), sat.mean(), sat.std()]
+    return lidar_f, camera_f
+
+
+def _logistic_accuracy(x_train, y_train, x_test, y_test, steps: int = 3000, l2: float = 1e-3) -> float:
+    """Test accuracy of an L2-regularized logistic regression (full-batch gradient descent)."""
+    mu, sd = x_train.mean(axis=0), x_train.std(axis=0) + 1e-9
+    a, b = (x_train - mu) / sd, (x_test - mu) / sd
+    a, b = np.c_[a, np.ones(len(a))], np.c_[b, np.ones(len(b))]
+    wts = np.zeros(a.shape[1])
+    for _ in range(steps):
+        p = 1 / (1 + np.exp(-a @ wts))
+        wts -= 0.5 * (a.T @ (p - y_train) / len(a) + l2 * wts)
+    return float(np.mean(((b @ wts) > 0) == y_test))
+
+
+def separability(n_frames: int) -> None:
+    """How well simple per-object LiDAR vs camera features tell Cars from car-sized clutter."""
+    rows = []
+    for k in range(n_frames):
+        sim = generate_frame(0, k)
+        for i, obj in enumerate(sim.scene.objects):
+            if obj.kind in ("Car",) + CARLIKE_CLUTTER and 3 < obj.box[0] < 45:
+                f = _object_features(sim, i)
+                if f is not None:
+                    rows.append((k, obj.kind == "Car", *f))
+    frame = np.array([r[0] for r in rows])
+    y = np.array([r[1] for r in rows], dtype=float)
+    lid = np.array([r[2] for r in rows])
+    cam = np.array([r[3] for r in rows])
+    train, test = frame % 2 == 0, frame % 2 == 1
+    print(f"Car vs car-sized clutter, frames 0..{n_frames - 1} (even frames train, odd test): "
+          f"{int(y.sum())} cars, {int((1 - y).sum())} clutter objects")
+    print(f"majority class {max(y[test].mean(), 1 - y[test].mean()):.3f}")
+    for name, x in (("lidar", lid), ("camera", cam), ("both", np.c_[lid, cam])):
+        print(f"{name:<7} logistic-regression test accuracy "
+              f"{_logistic_accuracy(x[train], y[train], x[test], y[test]):.3f}")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=8, help="frames to time (default: 8)")
+    parser.add_argument("--frames", type=int, default=8, help="frames to time (default: 8; 0 skips)")
     parser.add_argument("--difficulty", type=int, default=0, help="also count Car difficulties over N frames")
+    parser.add_argument("--separability", type=int, default=0,
+                        help="also fit Car-vs-clutter classifiers on LiDAR / camera features of N frames")
     args = parser.parse_args(argv)
-    speed(args.frames)
+    if args.frames:
+        speed(args.frames)
     if args.difficulty:
         difficulty(args.difficulty)
+    if args.separability:
+        separability(args.separability)
     return 0
 
 

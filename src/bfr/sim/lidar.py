@@ -7,7 +7,7 @@ at about 1/3 deg spacing (+2 to -8.33 deg) and the lower block at about 1/2 deg 
 The sensor is the origin of the Velodyne frame, 1.73 m above the ground (``scene.SENSOR_HEIGHT``).
 
 Intensity follows a simple reflectance model: material reflectivity times a Lambertian-like
-incidence factor, attenuated with range, plus noise, clipped to [0, 1] and quantized to 0.01 like
+incidence factor, attenuated with range, times log-normal speckle plus noise, clipped to [0, 1] and quantized to 0.01 like
 KITTI's reflectance channel. Returns are dropped at random (a base rate, most of the glass, some
 foliage) and more often for weak returns far away.
 """
@@ -17,7 +17,7 @@ import functools
 
 import numpy as np
 
-from bfr.sim.materials import LIDAR_DROP, MATERIAL_ID, RANGE_NOISE, REFLECTIVITY, lane_marking
+from bfr.sim.materials import LIDAR_DROP, MATERIAL_ID, MATERIALS, RANGE_NOISE, REFLECTIVITY, lane_marking
 from bfr.sim.scene import Scene
 
 ELEVATIONS_DEG = np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.8, 32)])
@@ -25,6 +25,8 @@ AZIMUTH_STEPS = 2083  # firings per revolution: 0.1728 deg apart
 MAX_RANGE = 120.0
 RANGE_SIGMA = 0.02
 BASE_DROPOUT = 0.03
+#: Log-normal intensity speckle per material: 0.3, leaves 0.5 (their returns scatter most).
+SPECKLE_SIGMA = np.where(np.arange(len(MATERIALS)) == MATERIAL_ID["foliage"], 0.5, 0.3)
 #: Fixed per-laser elevation offsets (deg), as a real unit's calibration table has; drawn once.
 _LASER_OFFSETS = np.random.default_rng(64).normal(0.0, 0.05, 64)
 
@@ -52,7 +54,8 @@ def scan(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray
     refl = REFLECTIVITY[material].copy()
     road = material == MATERIAL_ID["road"]
     refl[road] = np.where(lane_marking(scene.to_road(points[road]), scene.markings), 0.75, refl[road])
-    intensity = refl * (0.6 + 0.4 * cos_inc) * np.exp(-dist / 200.0) + rng.normal(0, 0.02, len(dist))
+    speckle = rng.lognormal(0.0, SPECKLE_SIGMA[material])  # return-to-return intensity scatter
+    intensity = refl * (0.6 + 0.4 * cos_inc) * np.exp(-dist / 200.0) * speckle + rng.normal(0, 0.02, len(dist))
     intensity = np.clip(np.round(intensity, 2), 0.0, 0.99)
 
     noisy = dist + rng.normal(0, 1, len(dist)) * (RANGE_SIGMA + RANGE_NOISE[material])

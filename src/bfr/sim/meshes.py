@@ -297,21 +297,26 @@ def blob(rng: np.random.Generator, l, w, h, exponent: float, bump: float, subdiv
 
 def clutter(kind: str, rng: np.random.Generator, l: float, w: float, h: float) -> list[Part]:
     """Car-sized background objects whose LiDAR outline resembles a car's (not labelled)."""
-    if kind == "hedge":
-        green = np.array([0.12, 0.30, 0.08]) * rng.uniform(0.7, 1.3)
-        return [part(blob(rng, l, w, h, 0.35, 0.04), "foliage", green)]
-    if kind == "bush":
-        green = np.array([0.16, 0.33, 0.10]) * rng.uniform(0.7, 1.3)
-        return [part(blob(rng, l, w, h, 0.8, 0.12), "foliage", green)]
-    if kind == "boulder":
-        grey = np.full(3, rng.uniform(0.35, 0.6)) * [1.0, 0.97, 0.92]
-        return [part(blob(rng, l, w, h, 0.9, 0.22, 1), "rock", grey)]
+    if kind in ("hedge", "bush", "boulder"):
+        # two rounded tiers, a full-length base and a shorter, narrower top: the body-and-cabin
+        # outline of a car in foliage or rock
+        exponent, bump, material, color = {
+            "hedge": (0.4, 0.04, "foliage", np.array([0.12, 0.30, 0.08]) * rng.uniform(0.7, 1.3)),
+            "bush": (0.7, 0.1, "foliage", np.array([0.16, 0.33, 0.10]) * rng.uniform(0.7, 1.3)),
+            "boulder": (0.8, 0.15, "rock", np.full(3, rng.uniform(0.35, 0.6)) * [1.0, 0.97, 0.92]),
+        }[kind]
+        base_h = h * rng.uniform(0.5, 0.68)
+        top_l, top_w = l * rng.uniform(0.45, 0.7), w * rng.uniform(0.7, 0.9)
+        top = blob(rng, top_l, top_w, h - 0.35 * base_h, exponent, bump, 1)
+        shift = rng.uniform(-1, 1) * (l - top_l) / 2 * 0.6
+        top = (top[0] + [shift, 0, 0.35 * base_h], top[1])
+        return [part(blob(rng, l, w, base_h, exponent, bump), material, color), part(top, material, color)]
     if kind == "trailer":
         # a tarp-covered trailer: a car-like hump (high middle, lower ends) on two central wheels
         tarp = np.array([(0.25, 0.3, 0.45), (0.3, 0.3, 0.3), (0.2, 0.3, 0.18), (0.5, 0.45, 0.3),
                          (0.55, 0.55, 0.55)][rng.integers(5)])
-        lower = chamfered_slab(-l / 2, l / 2, w / 2, 0.3, 0.58 * h, 0.1, 0.1, 0.05, 0.08)
-        top = blob(rng, 0.62 * l, w - 0.2, h - 0.5 * h, 0.6, 0.03)
+        lower = chamfered_slab(-l / 2, l / 2, w / 2, 0.3, 0.56 * h, 0.1, 0.1, 0.05, 0.08)
+        top = blob(rng, 0.5 * l, w - 0.25, h - 0.5 * h, 0.6, 0.03)
         top = (top[0] + [rng.uniform(-0.1, 0.1) * l, 0, 0.5 * h], top[1])
         parts = [part(lower, "fabric", tarp), part(top, "fabric", tarp),
                  part(box((l / 2 + 0.5, 0, 0.4), (1.0, 0.1, 0.08)), "metal", (0.2, 0.2, 0.2)),

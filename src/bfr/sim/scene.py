@@ -170,8 +170,8 @@ def _parked_row(b: _Builder, y_curb: float, side: int) -> None:
     """Vehicles and car-sized clutter parked along a curb (``side`` +1 left, -1 right)."""
     rng = b.rng
     density = rng.uniform(0.08, 0.5)  # some streets are lined with cars, some nearly empty
-    mix = {"Car": 0.74 * density, "Van": 0.045 * density, "Truck": 0.01 * density, "trailer": 0.08 * density,
-           "container": 0.04 * density, "dumpster": 0.085 * density, "empty": 1.0 - density}
+    mix = {"Car": 0.74 * density, "Van": 0.045 * density, "Truck": 0.01 * density, "trailer": 0.1 * density,
+           "container": 0.02 * density, "dumpster": 0.085 * density, "empty": 1.0 - density}
     x = X_RANGE[0] + rng.uniform(0, 6)
     while x < X_RANGE[1]:
         kind = _vehicle_kind(rng, mix)
