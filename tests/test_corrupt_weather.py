@@ -322,10 +322,13 @@ def test_fog_image_bounds_by_hand():
     rng = np.random.default_rng(0)
     assert not weather.fog_image(np.zeros((64, 96, 3), np.uint8), (2.0, 2.0), rng).any()  # max(x) = 0
     x, c = 100 / 255, 2.0
-    out = weather.fog_image(np.full((64, 96, 3), 100, np.uint8), (c, 2.0), rng)
-    # fractal in [0, 1] with both ends attained: (x + c F) x / (x + c) spans [x^2/(x+c), x]
+    out = weather.fog_image(np.full((64, 64, 3), 100, np.uint8), (c, 2.0), rng)
+    # a square power-of-two image is the whole map, so the fractal spans exactly [0, 1]:
+    # (x + c F) x / (x + c) spans [x^2 / (x + c), x]
     assert abs(int(out.min()) - int(255 * x * x / (x + c))) <= 1
     assert abs(int(out.max()) - 100) <= 1
+    big = weather.fog_image(np.full((375, 1242, 3), 100, np.uint8), (c, 2.0), rng)
+    assert int(big.min()) >= int(255 * x * x / (x + c)) - 1 and int(big.max()) <= 100
 
 
 def test_plasma_fractal_level_by_hand_and_range():
@@ -336,7 +339,9 @@ def test_plasma_fractal_level_by_hand_and_range():
     assert a[0, 1] == pytest.approx((1 + 2 + a[1, 1] + a[3, 1]) / 4)  # corners left/right, centres up/down
     assert a[1, 0] == pytest.approx((1 + 3 + a[1, 1] + a[1, 3]) / 4)
     f = weather.plasma_fractal((375, 1242), 1.7, np.random.default_rng(1))
-    assert f.shape == (375, 1242) and f.min() == 0.0 and f.max() == 1.0 and f.std() > 0.05
+    assert f.shape == (375, 1242) and f.min() >= 0.0 and f.max() <= 1.0 and f.std() > 0.05
+    whole = weather.plasma_fractal((128, 128), 1.7, np.random.default_rng(1))  # the map itself
+    assert whole.min() == 0.0 and whole.max() == 1.0
 
 
 def test_sun_flare_disc_and_brightening():
@@ -360,8 +365,17 @@ def test_rain_image_blends_toward_drops_only():
 # ----- registry entries -----------------------------------------------------------------------------
 
 
-def _pixel_change(a: Frame, b: Frame) -> float:
-    return float(np.mean([np.abs(a.images[k].astype(int) - b.images[k]).mean() for k in a.images]))
+def _checkerboard(shape=(375, 1242), lo=60, hi=190) -> np.ndarray:
+    v, u = np.mgrid[0 : shape[0], 0 : shape[1]]
+    return np.where((u + v) % 2 == 0, lo, hi).astype(np.uint8)[..., None].repeat(3, 2)
+
+
+def _contrast_lost(clean: np.ndarray, out: np.ndarray) -> float:
+    """1 - the regression slope of the output on a checkerboard input: smooth layers (fog
+    fractal, flare, rain streaks) do not correlate with the 1-px pattern, so this measures how
+    much of the image content the corruption washed out."""
+    x, y = clean.astype(np.float64).ravel(), out.astype(np.float64).ravel()
+    return 1.0 - np.cov(y, x)[0, 1] / x.var()
 
 
 def _lidar_change(name: str, clean: Frame, out: Frame) -> float:
@@ -381,18 +395,29 @@ def test_entry_registered_in_suites(name):
 
 @pytest.mark.parametrize("name", WEATHER)
 def test_entry_changes_both_modalities_growing_with_severity(name, kitti_frame, wall_frame):
-    frame = wall_frame if name == "strong_sunlight" else kitti_frame
-    before = (frame.points.tobytes(), {k: v.tobytes() for k, v in frame.images.items()})
+    frame = (wall_frame if name == "strong_sunlight" else kitti_frame).replace(images={"image_2": _checkerboard()})
+    before = (frame.points.tobytes(), frame.images["image_2"].tobytes())
     outs = {s: corrupt.apply(frame, name, s, seed=3) for s in (1, 3, 5)}
-    pixels = [_pixel_change(frame, outs[s]) for s in (1, 3, 5)]
+    camera = [_contrast_lost(frame.images["image_2"], outs[s].images["image_2"]) for s in (1, 3, 5)]
     lidar = [_lidar_change(name, frame, outs[s]) for s in (1, 3, 5)]
-    assert pixels[0] > 0.5 and np.all(np.diff(pixels) > 0), pixels
+    assert camera[0] > 0.01 and np.all(np.diff(camera) > 0), camera
     assert lidar[0] > 0 and np.all(np.diff(lidar) > 0), lidar
     for out in outs.values():
         assert out.calib is frame.calib and out.boxes is frame.boxes and out.labels is frame.labels
         assert out.meta == frame.meta and out.points.dtype == np.float32
         assert out.points.shape[1] == frame.points.shape[1]
-    assert (frame.points.tobytes(), {k: v.tobytes() for k, v in frame.images.items()}) == before
+    assert (frame.points.tobytes(), frame.images["image_2"].tobytes()) == before
+
+
+def test_fog_camera_keeps_the_predicted_contrast():
+    """imagecorruptions fog + KITTI-C gray: the image term is scaled by (1 - g) m / (m + c)."""
+    image = _checkerboard((256, 256))
+    m = 190 / 255
+    for s in range(1, 6):
+        c, _ = weather.FOG_FRACTAL[s - 1]
+        g = weather.FOG_GRAY[s - 1]
+        out = weather.kittic_tone(weather.fog_image(image, weather.FOG_FRACTAL[s - 1], np.random.default_rng(s)), g, None)
+        assert 1 - _contrast_lost(image, out) == pytest.approx((1 - g) * m / (m + c), abs=0.01)
 
 
 @pytest.mark.parametrize("name", WEATHER)

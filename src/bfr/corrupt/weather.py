@@ -289,32 +289,38 @@ def plasma_fractal(shape: tuple[int, int], decay: float, rng: np.random.Generato
     """Diamond-square plasma fractal (Fournier, Fussell & Carpenter, CACM 1982) as imagecorruptions
     draws it: a periodic map of side ``2^k >= max(shape)``, corner value 0, each new point the
     mean of its 4 neighbours plus ``wibble * U(-wibble, wibble)``, ``wibble = 100`` divided by
-    ``decay`` per level; normalized to [0, 1] and cropped to ``shape`` (H, W).
+    ``decay`` per level; normalized by the map's minimum and maximum and cropped to ``shape``.
 
     Levels of step > 32 are drawn on the whole map, the finer ones only on the crop plus a 64 px
-    margin (exact there: the levels of step 32 ... 2 reach 62 px in all). Deviation: the result is
-    normalized over that window rather than over the whole map, and the random stream differs.
+    margin (exact there: the levels of step 32 ... 2 reach 62 px in all). The normalization uses
+    the extremes of the whole map's points on the 32 px grid and of the finished window; the
+    pixels not drawn could exceed them only by the fine levels' noise (about 1 % of the range for
+    decay 1.4, less for larger decays), so the result is clipped to [0, 1]. Deviation: that
+    approximation of the whole-map extremes, and a different random stream.
     """
     h, w = shape
     size = 1 << int(np.ceil(np.log2(max(h, w, 2))))
     a = np.zeros((size, size), dtype=np.float64)
     wibble, step = 100.0, size
+    m = 0
+    lo, hi = np.inf, -np.inf
     if size > 4 * _FRACTAL_MARGIN:
         while step > _FINE_STEP:
             _diamond_square_level(a, step, wibble, rng)
             step, wibble = step // 2, wibble / decay
+        grid = a[::step, ::step]  # every point drawn so far
+        lo, hi = grid.min(), grid.max()
         m = _FRACTAL_MARGIN
         n_rows, n_cols = (-(-(n + 2 * m) // _FINE_STEP) * _FINE_STEP for n in (h, w))
         a = a[np.ix_(np.arange(-m, n_rows - m) % size, np.arange(-m, n_cols - m) % size)]
-    else:
-        m = 0
     while step >= 2:
         _diamond_square_level(a, step, wibble, rng)
         step, wibble = step // 2, wibble / decay
+    lo, hi = min(lo, a.min()), max(hi, a.max())
     out = a[m : m + h, m : m + w]
-    out = out - out.min()
-    peak = out.max()
-    return (out / peak if peak > 0 else out).astype(np.float32)
+    if hi <= lo:
+        return np.zeros((h, w), dtype=np.float32)
+    return np.clip((out - lo) / (hi - lo), 0.0, 1.0).astype(np.float32)
 
 
 def _diamond_square_level(a: np.ndarray, step: int, wibble: float, rng: np.random.Generator) -> None:
