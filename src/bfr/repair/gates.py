@@ -175,9 +175,10 @@ class InnovationRouter(nn.Module):
         if valid is not None:
             a = torch.cat([a[:1], a[1:].masked_fill(~valid, float("-inf"))])
         w = torch.softmax(a, dim=0)
-        mix = torch.zeros_like(anchor)
+        mix = torch.zeros_like(anchor) if len(candidates) == 0 else None
         for e, c in enumerate(candidates, start=1):  # E <= 3 whole-tensor steps, no (E, ...) temporaries
-            mix = mix + w[e].unsqueeze(1) * (c - anchor)  # (addcmul broadcasts w slowly on CPU)
+            term = w[e].unsqueeze(1) * (c - anchor)  # (addcmul broadcasts w slowly on CPU)
+            mix = term if mix is None else mix + term
         gamma = self.gamma.view(1, -1, *(1,) * (anchor.dim() - 2))
         out = zero_scale_writeback(anchor, gamma, mix)
         rho = torch.stack([normalized_entropy(w, 0), w[0]], dim=1)

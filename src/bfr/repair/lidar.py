@@ -147,13 +147,17 @@ class LidarRepair(nn.Module):
 
     def _route(self, anchor: torch.Tensor, candidates: list[torch.Tensor], valid: torch.Tensor | None,
                **aux: Any) -> torch.Tensor:
-        """Route (N, C, *S) anchor and candidates; record rho and (training) aux."""
-        if valid is not None:  # no evidence: the candidate is 0 there (and its weight is 0)
-            candidates = [c * v.unsqueeze(1) for c, v in zip(candidates, valid)]
+        """Route (N, C, *S) anchor and candidates; record rho and (training) aux.
+
+        Where ``valid`` is False a candidate gets weight 0, so its (finite) value there cannot reach
+        the output; the recorded candidates are zeroed there as well.
+        """
         out, weights, mix, rho = self.router(anchor, candidates, valid)
         self.rho = rho
         if self.training:
             stacked = torch.stack(candidates) if candidates else anchor.new_zeros(0, *anchor.shape)
+            if valid is not None:
+                stacked = stacked * valid.unsqueeze(2)
             self.aux = dict(weights=weights, candidates=stacked, anchor=anchor.detach(), mix=mix, valid=valid, **aux)
         else:
             self.aux = {}
