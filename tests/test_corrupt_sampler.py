@@ -128,6 +128,16 @@ def test_same_bytes_in_another_process(kitti_fixture_root):
     assert there == here
 
 
+def test_paper_recipes():
+    kitti, nus = CorruptionSampler.paper("kitti", seed=1), CorruptionSampler.paper("nuscenes", seed=1)
+    assert (kitti.camera_p, kitti.compose_p, kitti.lidar_p, kitti.severities) == (0.8, 0.3, 0.5, (1, 2, 3))
+    assert (nus.camera_p, nus.lidar_p, nus.severities) == (0.3, 0.3, (1, 2, 3))
+    assert {"fov_lost", "motion_compensation"} <= set(nus.lidar_names)  # nuScenes-C LiDAR rows
+    assert "fov_lost" not in kitti.lidar_names
+    with pytest.raises(ValueError, match="known: kitti, nuscenes"):
+        CorruptionSampler.paper("waymo")
+
+
 def test_bad_configuration_is_rejected():
     with pytest.raises(ValueError, match="modality 'lidar'"):
         CorruptionSampler(camera_names=["gaussian_l", "gaussian_c"])

@@ -126,6 +126,18 @@ class CorruptionSampler:
         if self.compose_p > 0 and len(self.camera_names) < 2:
             raise ValueError("compose_p > 0 needs at least two camera corruptions")
 
+    @classmethod
+    def paper(cls, dataset: str, seed: int = 0) -> "CorruptionSampler":
+        """The paper's recipe (§4.1): ``"kitti"`` camera 0.8 (two composed with 0.3), LiDAR 0.5 over the
+        ``kitti-c`` LiDAR entries; ``"nuscenes"`` camera and LiDAR 0.3 each (the inherited recipe
+        otherwise) over the ``nuscenes-c`` LiDAR entries; severities 1-3 for both."""
+        suites = {"kitti": ("kitti-c", 0.8, 0.5), "nuscenes": ("nuscenes-c", 0.3, 0.3)}
+        if dataset not in suites:
+            raise ValueError(f"no paper recipe for dataset {dataset!r}; known: {', '.join(suites)}")
+        suite, camera_p, lidar_p = suites[dataset]
+        lidar = [n for n in names(suite) if info(n).modality == "lidar"]
+        return cls(seed, camera_p=camera_p, compose_p=0.3, lidar_p=lidar_p, lidar_names=lidar)
+
     def _pick(self, rng: np.random.Generator, pool: tuple[str, ...], k: int) -> tuple[Applied, ...]:
         chosen = rng.choice(len(pool), size=k, replace=False)
         return tuple(
