@@ -28,7 +28,8 @@ tabulated once per (model, rate) on a grid of ``(log T, r)``. The count above ``
 drawn exactly as LISA's: ``Binomial(Nt, Lambda_T / (rho V))`` with ``Nt`` rounded like LISA's, and
 only those few particles are sampled (range from the tabulated conditional CDF, diameter from
 the exponential tail above ``d_0``, a rejection step against the exact threshold). The outcome
-has LISA's distribution up to the table resolution (0.05 m in range, 0.5% in threshold).
+has LISA's distribution up to the table resolution (0.1 m in range, 1.6 % in threshold; a table
+is 2.8 MB of float32 per (model, rate)).
 """
 from __future__ import annotations
 
@@ -123,7 +124,7 @@ class _Table:
     cum: np.ndarray  # (nT, nR) expected particles brighter than T within [r_min, r]
 
 
-_N_T, _R_STEP = 512, 0.05
+_N_T, _R_STEP = 384, 0.1
 
 
 @functools.lru_cache(maxsize=32)
@@ -145,7 +146,7 @@ def _count_table(model: ParticleModel, rate: float, lidar: LidarParams) -> _Tabl
         [np.zeros((_N_T, 1)), np.cumsum(0.5 * (integrand[:, 1:] + integrand[:, :-1]) * _R_STEP, axis=1)], axis=1
     )
     log.debug("LISA %s count table at %g mm/h: alpha=%.3g/m", model.name, rate, alpha)
-    return _Table(log_t, r, cum)
+    return _Table(log_t, r, cum.astype(np.float32))
 
 
 def _interp_rows(table: _Table, log_t: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -261,7 +262,7 @@ def _bright_particles(
     rp = np.empty(len(owner))
     pp = np.empty(len(owner))
     todo = np.arange(len(owner))
-    for _ in range(64):  # acceptance is high (rows are 0.5% apart); bounded for safety
+    for _ in range(64):  # acceptance is high (rows are 1.6 % apart); bounded for safety
         o = owner[todo]
         rows, r_o = row[o], r[o]
         target = rng.random(todo.size) * _interp_r(table, rows, r_o)
