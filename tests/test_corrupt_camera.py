@@ -166,8 +166,8 @@ def test_local_shuffle_is_a_local_permutation():
 
 
 def test_glass_blur_flat_image_unchanged_and_edges_blurred():
-    assert (camera.glass_blur(_gray(77), (0.7, 1, 2), _rng()) == 76).all() or \
-        (camera.glass_blur(_gray(77), (0.7, 1, 2), _rng()) == 77).all()
+    for v in (0, 77, 255):  # blur of a flat image is flat, and shuffling it changes nothing
+        assert (camera.glass_blur(_gray(v), (0.7, 1, 2), _rng()) == v).all()
     img = np.zeros((40, 40, 3), np.uint8)
     img[:, 20:] = 255
     out = camera.glass_blur(img, (1.5, 4, 2), _rng())
