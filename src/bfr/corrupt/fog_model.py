@@ -126,7 +126,9 @@ def simulate_fog(
         points: (N, C>=4) x, y, z, intensity (in ``[0, 255 / intensity_scale]``), extras.
         alpha: attenuation coefficient (1/m).
         rng: random generator for the range noise.
-        noise: half-width of the range noise (m); KITTI-C uses 1, MultiCorrupt 10.
+        noise: half-width of the range noise (m); KITTI-C uses 1, MultiCorrupt 10. As in the
+            reference, a fog echo of a target nearer than ``noise`` can get ``d' <= 0`` and is
+            then scaled by a negative or very large factor.
         intensity_scale: multiplier that brings the intensity to the model's 0-255 scale
             (255 for KITTI's 0-1 reflectance, 1 for nuScenes); results are divided back.
         gamma: hard-target reflectivity.
