@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from bfr.corrupt import apply, info
+from bfr.corrupt import apply, info, names
 from bfr.corrupt.sampler import TRAINING_IMAGE_MIX, CorruptionSampler
 from bfr.data import Frame
 from bfr.data.kitti import KittiDataset
@@ -37,6 +37,7 @@ def _frame(fid: str = "000123") -> Frame:
 def test_mix_is_twelve_camera_families():
     assert len(TRAINING_IMAGE_MIX) == 12 == len(set(TRAINING_IMAGE_MIX))
     assert all(info(n).modality == "camera" for n in TRAINING_IMAGE_MIX)
+    assert set(names("image-mix")) == set(TRAINING_IMAGE_MIX)  # the registry suite of the mix
 
 
 def test_default_lidar_pool_is_the_kittic_lidar_rows():
