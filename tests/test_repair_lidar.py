@@ -600,3 +600,14 @@ def test_lidar_losses_training_only_and_weighted():
     m(anchor, [cloud(200), cloud(50, 1)])
     assert m.aux == {} and lidar_losses(m, cfg, torch.tensor([True, False])) == {}
     assert m.rho is not None
+
+
+def test_teacher_sites_without_points_are_the_active_anchor_cells():
+    m = build_lidar_repair(dense_cfg(candidates=["adapter"], grid=None)).train()
+    anchor = torch.zeros(1, 8, 4, 4)
+    anchor[0, 3, 1, 2] = 1.0
+    anchor[0, 0, 3, 0] = -2.0
+    m(anchor)
+    occ = m.aux["occupancy"][0, 0]
+    assert occ.nonzero().tolist() == [[1, 2], [3, 0]]
+    assert "lidar_teacher" in lidar_losses(m, m.cfg, torch.tensor([True]))

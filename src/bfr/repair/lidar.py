@@ -181,7 +181,7 @@ class LidarRepair(nn.Module):
         if self.needs_points:
             valid = torch.stack([occupancy[:, 0] if m.needs_points else torch.ones_like(occupancy[:, 0])
                                  for m in self.candidates.values()])
-        if occupancy is None:  # no point evidence: the anchor's active cells are the occupied ones
+        if occupancy is None and self.training:  # for the teacher: no points, so the anchor's active cells
             occupancy = (anchor != 0).any(1, keepdim=True)
         return self._route(anchor, feats, valid, occupancy=occupancy, batch=None, batch_size=b)
 
