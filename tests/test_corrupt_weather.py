@@ -448,6 +448,10 @@ def test_entry_empty_cloud_and_no_camera(name, synthetic_frame):
     lidar_only = synthetic_frame.replace(images={}, calib=None)
     out = corrupt.apply(lidar_only, name, 3, seed=0)
     assert out.images == {} and out.points.tobytes() != lidar_only.points.tobytes()
+    uncalibrated = synthetic_frame.replace(calib=None)
+    out = corrupt.apply(uncalibrated, name, 3, seed=0)
+    assert out.points.tobytes() != uncalibrated.points.tobytes()
+    assert out.images["image_2"].tobytes() != uncalibrated.images["image_2"].tobytes()
 
 
 def test_sunlight_removes_exactly_the_points_under_the_disc(wall_frame):

@@ -469,8 +469,9 @@ def strong_sunlight(frame: Frame, severity: int, rng: np.random.Generator) -> Fr
 
     The points removed are those whose projection into the front camera lies within the sun
     radius of the sun centre and in front of the camera (depth >= 0). Other cameras are untouched.
-    A frame without camera or calibration gets the reference's LiDAR-only variant
-    (``scene_glare_noise``): N(0, 2^2) on x, y, z and intensity of 1 ... 5 % of the points.
+    Points of a frame without camera or without calibration get the reference's LiDAR-only
+    variant (``scene_glare_noise``): N(0, 2^2) on x, y, z and intensity of 1 ... 5 % of the points
+    (the camera, if any, still gets the flare).
 
     Deviations: [BUG] the reference's flare raised on numpy >= 1.24 inside ``try/except: pass``,
     leaving the image unchanged and removing no point; here the flare and the removal happen.
@@ -480,15 +481,23 @@ def strong_sunlight(frame: Frame, severity: int, rng: np.random.Generator) -> Fr
     lidar_rng, camera_rng = _split(rng)
     points = frame.points
     camera = front_camera(frame)
-    if camera is None or frame.calib is None:
-        rows = random_rows(lidar_rng, len(points), int(p["glare_ratio_lidar_only"] * len(points)))
-        width = min(points.shape[1], 4)
-        return with_points(frame, add_noise(points, rows, lidar_rng.normal(0.0, 2.0, size=(len(rows), width))))
+    if camera is None:
+        return with_points(frame, _glare_lidar_only(points, p["glare_ratio_lidar_only"], lidar_rng))
     image, centre, radius = sun_flare(frame.images[camera], p["flare_sigma_px"], camera_rng)
+    out = frame.replace(images={**frame.images, camera: image})
+    if frame.calib is None:  # the sun cannot be placed in the point cloud
+        return with_points(out, _glare_lidar_only(points, p["glare_ratio_lidar_only"], lidar_rng))
     uv, depth = project(frame, camera, points)
     under_sun = (depth >= 0) & (np.linalg.norm(uv - centre, axis=1) < radius)
     kept = points[~under_sun]
     rows = random_rows(lidar_rng, len(kept), int(p["point_noise_ratio"] * len(kept)))
     kept = add_noise(kept, rows, lidar_rng.normal(0.0, p["point_noise_sigma_m"], size=(len(rows), 3)))
     log.debug("strong_sunlight %s: %d points under the sun removed", frame.frame_id, int(under_sun.sum()))
-    return with_points(frame, kept).replace(images={**frame.images, camera: image})
+    return with_points(out, kept)
+
+
+def _glare_lidar_only(points: np.ndarray, ratio: float, rng: np.random.Generator) -> np.ndarray:
+    """KITTI-C ``scene_glare_noise``: N(0, 2^2) on x, y, z and intensity of ``ratio`` of the points."""
+    rows = random_rows(rng, len(points), int(ratio * len(points)))
+    width = min(points.shape[1], 4)
+    return add_noise(points, rows, rng.normal(0.0, 2.0, size=(len(rows), width)))
