@@ -468,6 +468,15 @@ def test_sunlight_removes_exactly_the_points_under_the_disc(wall_frame):
     assert np.all(out.points[:, 3] == wall_frame.points[~under][:, 3])  # xyz only
 
 
+def test_sunlight_lidar_only_variant_touches_the_stated_share(synthetic_frame):
+    frame = synthetic_frame.replace(images={}, calib=None)
+    for severity, ratio in zip(range(1, 6), weather.GLARE_RATIO):
+        out = corrupt.apply(frame, "strong_sunlight", severity, seed=1)
+        changed = np.any(out.points != frame.points, axis=1)
+        assert changed.sum() == int(ratio * len(frame.points))
+        assert np.all(np.any(out.points[changed, :4] != frame.points[changed, :4], axis=1))
+
+
 def test_nuscenes_frame_intensity_scale_and_front_camera():
     frame = read_sample_info(SHARED / "fixtures" / "nuscenes" / "sample_info.json", load_images=True)
     frame = frame.replace(images={k: frame.images[k] for k in ("CAM_FRONT", "CAM_BACK")})
