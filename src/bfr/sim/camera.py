@@ -166,9 +166,9 @@ def render(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
     ds, ns, ks = d[shiny], n[shiny], SPECULAR[material[shiny]]
     half = sun - ds
     half /= np.linalg.norm(half, axis=1, keepdims=True)
-    spec = ks * (diffuse[shiny] > 0) * np.clip(_dot(ns, half), 0, 1) ** 40
+    spec = 0.6 * ks * (diffuse[shiny] > 0) * np.clip(_dot(ns, half), 0, 1) ** 120
     cos_view = _dot(ds, ns)
-    fresnel = ks * (0.04 + 0.5 * (1 + cos_view) ** 5)
+    fresnel = ks * (0.04 + 0.2 * (1 + cos_view) ** 5)
     reflect = ds - 2 * cos_view[:, None] * ns
     color[shiny] += spec[:, None] + fresnel[:, None] * sky_color(reflect)
 
