@@ -14,15 +14,15 @@ import sys
 #: Modules that contribute sub-commands, in the order ``bfr --help`` lists them.
 COMMAND_MODULES = [
     "bfr.demo",
-    "bfr.corrupt.cli",
-    "bfr.data.cli",
-    "bfr.models.cli",
     "bfr.sim.cli",
+    "bfr.data.cli",
+    "bfr.corrupt.cli",
+    "bfr.eval.cli",
+    "bfr.models.cli",
     "bfr.train",
     "bfr.bench.grid",
     "bfr.bench.report",
     "bfr.bench.profile",
-    "bfr.eval.cli",
 ]
 
 
