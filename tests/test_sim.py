@@ -167,6 +167,18 @@ def test_camera_and_lidar_see_one_world(sims):
         assert ok.sum() > 300 and agree.mean() > 0.8, agree.mean()
 
 
+def test_objects_do_not_interpenetrate(sims):
+    """No labelled box holds LiDAR points of another object (vehicles, people or clutter)."""
+    for sim in sims:
+        labelled = [i for i, o in enumerate(sim.scene.objects) if o.labelled]
+        boxes = np.array([sim.scene.objects[i].box for i in labelled])
+        inside = points_in_boxes(sim.frame.points[:, :3], boxes)  # (N, M)
+        owner = sim.point_instance[:, None]
+        foreign = inside & (owner >= 0) & (owner != np.array(labelled)[None, :])
+        assert foreign.sum(axis=0).max() <= 2, [sim.scene.objects[labelled[j]].kind
+                                                  for j in np.flatnonzero(foreign.sum(axis=0) > 2)]
+
+
 def test_lidar_pattern_is_hdl64e_at_kitti_height(sims):
     d = lidar.ray_directions()
     el = np.degrees(np.arcsin(d[:, 2]))

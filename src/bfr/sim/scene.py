@@ -20,6 +20,7 @@ import numpy as np
 from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
+from bfr.data.boxes import wrap_angle
 from bfr.sim import meshes
 from bfr.sim.materials import MATERIAL_ID
 from bfr.sim.meshes import Part, box, cylinder, part
@@ -156,11 +157,18 @@ class _Builder:
         """Place an object of ``kind`` with its footprint centre at road (x, y)."""
         self.put(self.make(kind, yaw, z0), x, y)
 
+    def is_free(self, x: float, y: float, radius: float) -> bool:
+        """No object's footprint circle comes within ``radius`` of road (x, y)."""
+        return all(np.hypot(bx[0] - x, bx[1] - y) > radius + 0.5 * np.hypot(bx[3], bx[4])
+                   for _, bx, _ in self.objects)
+
     def add_static(self, mesh: meshes.Mesh, material: str, color) -> None:
+        """Background geometry (no instance)."""
         self.static.append(part(mesh, material, np.clip(color, 0, 1)))
 
 
-def _vehicle_kind(rng: np.random.Generator, probs: dict[str, float]) -> str:
+def _pick(rng: np.random.Generator, probs: dict[str, float]) -> str:
+    """One key of ``probs`` drawn with its (unnormalized) probability."""
     kinds = list(probs)
     p = np.array([probs[k] for k in kinds])
     return kinds[rng.choice(len(kinds), p=p / p.sum())]
@@ -174,7 +182,7 @@ def _parked_row(b: _Builder, y_curb: float, side: int) -> None:
            "container": 0.02 * density, "dumpster": 0.085 * density, "empty": 1.0 - density}
     x = X_RANGE[0] + rng.uniform(0, 6)
     while x < X_RANGE[1]:
-        kind = _vehicle_kind(rng, mix)
+        kind = _pick(rng, mix)
         if kind == "empty":
             x += rng.uniform(3, 9)
             continue
@@ -194,24 +202,26 @@ def _traffic(b: _Builder, lane_y: list[float], lane_dir: list[int], ego_lane: in
         for x in xs:
             if x - last < 9.0 or (i == ego_lane and abs(x) < 9.0) or abs(x) < 3.0:
                 continue
-            kind = _vehicle_kind(rng, {"Car": 0.88, "Van": 0.07, "Truck": 0.05})
+            kind = _pick(rng, {"Car": 0.88, "Van": 0.07, "Truck": 0.05})
             b.add(kind, x, y + rng.normal(0, 0.2), (0.0 if d > 0 else np.pi) + rng.normal(0, 0.025))
             last = x + (10.0 if kind == "Truck" else 0.0)
 
 
 def _people(b: _Builder, walk_ranges: list[tuple[float, float]], y_bike: float) -> None:
-    """Pedestrians on the sidewalks (``walk_ranges`` of y) and cyclists at the right road edge."""
+    """Pedestrians on the sidewalks (``walk_ranges``: y intervals of their centres, clear of the
+    street trees and poles) and cyclists at the right road edge, never inside another object."""
     rng = b.rng
     for _ in range(rng.poisson(0.7)):
         y0, y1 = walk_ranges[rng.integers(len(walk_ranges))]
         x = rng.uniform(3, 60)
         for j in range(1 + (rng.random() < 0.3)):  # sometimes a pair walking side by side
-            b.add("Pedestrian", x + 0.9 * j, rng.uniform(y0 + 0.4, y1 - 0.4), rng.uniform(-np.pi, np.pi),
-                  z0=-SENSOR_HEIGHT + 0.14)
+            y = rng.uniform(y0, y1)
+            if b.is_free(x + 0.9 * j, y, 0.6):
+                b.add("Pedestrian", x + 0.9 * j, y, rng.uniform(-np.pi, np.pi), z0=-SENSOR_HEIGHT + 0.14)
     for _ in range(rng.poisson(0.3)):
-        forward = rng.random() < 0.7
-        b.add("Cyclist", rng.uniform(4, 60), y_bike + rng.normal(0, 0.2),
-              (0.0 if forward else np.pi) + rng.normal(0, 0.05))
+        x, y = rng.uniform(4, 60), y_bike + rng.normal(0, 0.2)
+        if b.is_free(x, y, 1.2):
+            b.add("Cyclist", x, y, (0.0 if rng.random() < 0.7 else np.pi) + rng.normal(0, 0.05))
 
 
 def _tree(b: _Builder, x: float, y: float, z0: float) -> None:
@@ -231,7 +241,7 @@ def _roadside(b: _Builder, y_start: float, side: int) -> None:
     z0 = -SENSOR_HEIGHT + 0.14
     x = -45.0 + rng.uniform(0, 10)
     while x < 140.0:
-        seg = _vehicle_kind(rng, {"building": 0.44, "yard": 0.24, "lot": 0.12, "wall": 0.11, "open": 0.09})
+        seg = _pick(rng, {"building": 0.44, "yard": 0.24, "lot": 0.12, "wall": 0.11, "open": 0.09})
         length = rng.uniform(8, 24)
         if seg == "building":
             setback, depth, height = rng.uniform(0, 5), rng.uniform(8, 14), rng.uniform(5, 17)
@@ -241,7 +251,7 @@ def _roadside(b: _Builder, y_start: float, side: int) -> None:
         elif seg == "yard":
             xi = x + rng.uniform(0.5, 2.5)
             while xi < x + length - 2.5:
-                kind = _vehicle_kind(rng, {"hedge": 0.45, "bush": 0.35, "boulder": 0.2})
+                kind = _pick(rng, {"hedge": 0.45, "bush": 0.35, "boulder": 0.2})
                 made = b.make(kind, rng.normal(0, 0.15) + (np.pi / 2 if rng.random() < 0.15 else 0.0), z0)
                 bx = made[1]
                 b.put(made, xi + bx[3] / 2, y_start + side * (bx[4] / 2 + rng.uniform(0.3, 3.0)))
@@ -253,7 +263,7 @@ def _roadside(b: _Builder, y_start: float, side: int) -> None:
             mix = {"Car": 0.45, "Van": 0.04, "container": 0.08, "dumpster": 0.08, "trailer": 0.08,
                    "boulder": 0.05, "empty": 0.22}
             while xi < x + length - 1.5:
-                kind = _vehicle_kind(rng, mix)
+                kind = _pick(rng, mix)
                 if kind != "empty":
                     nose_in = rng.random() < 0.5
                     made = b.make(kind, side * np.pi / 2 * (1 if nose_in else -1) + rng.normal(0, 0.06), z0)
@@ -317,7 +327,8 @@ def build_scene(rng: np.random.Generator) -> Scene:
                              (0.45, 0.45, 0.47))
             x += rng.uniform(9, 25)
     _traffic(b, lane_y, lane_dir, ego_lane)
-    walk_ranges = [(y_right - sidewalk[0], y_right - 1.0), (y_left + 1.0, y_left + sidewalk[1])]
+    # pedestrian centres: 1.4 m in from the outer sidewalk edge (trees, poles), 0.4 m from the curb
+    walk_ranges = [(y_right - sidewalk[0] + 1.4, y_right - 0.4), (y_left + 0.4, y_left + sidewalk[1] - 1.4)]
     _people(b, walk_ranges, -n_right * lane_w + 0.75)
 
     # road frame -> LiDAR frame: the ego drives in its lane, yawed slightly against the road
@@ -332,7 +343,7 @@ def build_scene(rng: np.random.Generator) -> Scene:
     for kind, bx, parts in b.objects:
         vbox = bx.copy()
         vbox[:3] = rot @ bx[:3] + trans
-        vbox[6] = (bx[6] + theta + np.pi) % (2 * np.pi) - np.pi
+        vbox[6] = wrap_angle(bx[6] + theta)
         objects.append(SimObject(kind, vbox, [dataclasses.replace(p, vertices=p.vertices @ rot.T + trans)
                                               for p in parts]))
     static = [dataclasses.replace(p, vertices=p.vertices @ rot.T + trans) for p in b.static]
