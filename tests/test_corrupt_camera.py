@@ -136,13 +136,13 @@ def test_defocus_spreads_an_edge_over_the_disk_diameter():
 
 
 def test_line_kernel_weights_and_direction():
-    k = camera._line_kernel(10, 3, 0.0)
+    k = camera.line_kernel(10, 3, 0.0)
     taps = np.exp(-np.arange(21) ** 2 / 18.0)
     assert k.sum() == pytest.approx(1.0)
     centre = k.shape[0] // 2
     assert np.count_nonzero(k) == 21 and np.count_nonzero(k[centre]) == 21  # one horizontal row
     assert np.allclose(np.sort(k[centre][k[centre] > 0])[::-1], taps / taps.sum())
-    diag = camera._line_kernel(10, 3, 45.0)
+    diag = camera.line_kernel(10, 3, 45.0)
     ys, xs = np.nonzero(diag)
     assert np.array_equal(ys, xs) or np.array_equal(ys, xs[::-1])  # taps on a diagonal
 

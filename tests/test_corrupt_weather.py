@@ -457,7 +457,7 @@ def test_entry_empty_cloud_and_no_camera(name, synthetic_frame):
 def test_sunlight_removes_exactly_the_points_under_the_disc(wall_frame):
     out = corrupt.apply(wall_frame, "strong_sunlight", 5, seed=2)
     # re-derive the sun from the same camera stream and check the removed set
-    _, camera_rng = weather._split(corrupt.rng_for(2, "wall", "strong_sunlight", 5, "both"))
+    _, camera_rng = weather.split_rng(corrupt.rng_for(2, "wall", "strong_sunlight", 5, "both"))
     _, centre, radius = weather.sun_flare(wall_frame.images["image_2"], 70, camera_rng)
     uv, depth = wall_frame.calib.lidar_to_img(wall_frame.points)
     under = (depth >= 0) & (np.linalg.norm(uv - centre, axis=1) < radius)

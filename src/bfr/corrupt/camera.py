@@ -55,13 +55,13 @@ def _check_image(image: np.ndarray, where: str = "") -> None:
         raise ValueError(f"{where}camera corruption expects an (H, W, 3) uint8 image, got {got}")
 
 
-def _unit(image: np.ndarray) -> np.ndarray:
+def to_unit(image: np.ndarray) -> np.ndarray:
     """uint8 (H, W, 3) -> float32 in [0, 1]."""
     _check_image(image)
     return image.astype(np.float32) / np.float32(255.0)
 
 
-def _to_uint8(x: np.ndarray) -> np.ndarray:
+def to_uint8(x: np.ndarray) -> np.ndarray:
     """float in [0, 1] (any range: clipped) -> uint8 by truncation of x*255, as imagecorruptions."""
     return (np.clip(x, 0.0, 1.0) * np.float32(255.0)).astype(np.uint8)
 
@@ -127,26 +127,26 @@ def _gaussian(x: np.ndarray, sigma: float) -> np.ndarray:
 
 def gaussian_noise(image: np.ndarray, sigma: float, rng: np.random.Generator) -> np.ndarray:
     """x/255 + N(0, sigma^2), clipped (imagecorruptions ``gaussian_noise``; KITTI-C Gaussian (C))."""
-    x = _unit(image)
-    return _to_uint8(x + rng.standard_normal(x.shape, dtype=np.float32) * np.float32(sigma))
+    x = to_unit(image)
+    return to_uint8(x + rng.standard_normal(x.shape, dtype=np.float32) * np.float32(sigma))
 
 
 def uniform_noise(image: np.ndarray, half_width: float, rng: np.random.Generator) -> np.ndarray:
     """x/255 + U(-c, c), clipped (KITTI-C ``ImageAddUniformNoise``, spec §2.12)."""
-    x = _unit(image)
+    x = to_unit(image)
     noise = rng.random(x.shape, dtype=np.float32) * np.float32(2 * half_width) - np.float32(half_width)
-    return _to_uint8(x + noise)
+    return to_uint8(x + noise)
 
 
 def impulse_noise(image: np.ndarray, amount: float, rng: np.random.Generator) -> np.ndarray:
     """Salt and pepper on each channel value independently: a fraction ``amount`` of the values
     becomes 0 or 1 with equal odds (scikit-image ``random_noise(mode='s&p')`` as used by
     imagecorruptions ``impulse_noise``)."""
-    x = _unit(image)
+    x = to_unit(image)
     flip = rng.random(x.shape, dtype=np.float32) < amount
     salt = rng.random(x.shape, dtype=np.float32) < 0.5
     x[flip] = salt[flip].astype(np.float32)
-    return _to_uint8(x)
+    return to_uint8(x)
 
 
 _GUIDE_BUCKETS = 64
@@ -184,7 +184,7 @@ def shot_noise(image: np.ndarray, scale: float, rng: np.random.Generator) -> np.
     while todo.size:  # walk up from the guide's start to the smallest k with CDF(k) >= u
         k[todo] += 1
         todo = todo[cdf[v[todo], k[todo]] < u[todo]]
-    return _to_uint8((k.astype(np.float32) / np.float32(scale)).reshape(image.shape))
+    return to_uint8((k.astype(np.float32) / np.float32(scale)).reshape(image.shape))
 
 
 # --------------------------------------------------------------------------------------------
@@ -250,12 +250,12 @@ def glass_blur(image: np.ndarray, params: tuple[float, int, int], rng: np.random
     in reverse raster order (same displacement law, another realization), see :func:`local_shuffle`.
     """
     sigma, max_delta, iterations = params
-    x = (_gaussian(_unit(image), sigma) * np.float32(255.0)).astype(np.uint8)
+    x = (_gaussian(to_unit(image), sigma) * np.float32(255.0)).astype(np.uint8)
     x = local_shuffle(x, max_delta, iterations, rng)
-    return _to_uint8(_gaussian(x.astype(np.float32) / np.float32(255.0), sigma))
+    return to_uint8(_gaussian(x.astype(np.float32) / np.float32(255.0), sigma))
 
 
-def _line_kernel(radius: int, sigma: float, angle_deg: float) -> np.ndarray:
+def line_kernel(radius: int, sigma: float, angle_deg: float) -> np.ndarray:
     """One-sided motion kernel: 2*radius+1 taps with Gaussian weights exp(-i^2 / 2 sigma^2),
     tap i at offset round(i*(cos a, sin a)) behind the pixel (ImageMagick-style motion blur used
     by imagecorruptions master). Returns a square (2k+1, 2k+1) correlation kernel."""
@@ -278,7 +278,7 @@ def linear_motion_blur(image: np.ndarray, params: tuple[int, float], rng: np.ran
     replicated border (imagecorruptions ``motion_blur``)."""
     radius, sigma = params
     angle = rng.uniform(-45.0, 45.0)
-    return _filter_image(image, _line_kernel(radius, sigma, angle), "edge")
+    return _filter_image(image, line_kernel(radius, sigma, angle), "edge")
 
 
 _ZOOM_THREADS = min(2, os.cpu_count() or 1)
@@ -332,8 +332,8 @@ def zoom_blur(image: np.ndarray, factors, rng=None) -> np.ndarray:
 def horizontal_motion_blur(image: np.ndarray, length: int, rng=None) -> np.ndarray:
     """Mean over a centred horizontal line of ``length`` pixels, reflect-101 border (imgaug
     ``MotionBlur(k=length, angle=90)``, KITTI-C ``ImageMotionBlurLeftRight``)."""
-    x = ndi.uniform_filter1d(_unit(image), size=max(int(length), 1), axis=1, mode="mirror")
-    return _to_uint8(x)
+    x = ndi.uniform_filter1d(to_unit(image), size=max(int(length), 1), axis=1, mode="mirror")
+    return to_uint8(x)
 
 
 def kittic_zoom_factors(extent: float, layers: int | None = None) -> np.ndarray:
@@ -352,19 +352,19 @@ def brightness(image: np.ndarray, delta: float, rng=None) -> np.ndarray:
 
     Hue and saturation are unchanged, and RGB is proportional to V at fixed (H, S), so the RGB
     triple is scaled by V'/V; black pixels (V = 0, S = 0 in scikit-image) become gray V'."""
-    x = _unit(image)
+    x = to_unit(image)
     v = x.max(axis=2, keepdims=True)
     v_new = np.clip(v + np.float32(delta), 0.0, 1.0)
     scale = np.divide(v_new, v, out=np.zeros_like(v), where=v > 0)
     out = np.where(v > 0, x * scale, v_new)
-    return _to_uint8(out)
+    return to_uint8(out)
 
 
 def contrast(image: np.ndarray, factor: float, rng=None) -> np.ndarray:
     """(x - channel mean) * factor + channel mean (imagecorruptions ``contrast``)."""
-    x = _unit(image)
+    x = to_unit(image)
     mean = x.mean(axis=(0, 1), keepdims=True, dtype=np.float64).astype(np.float32)
-    return _to_uint8((x - mean) * np.float32(factor) + mean)
+    return to_uint8((x - mean) * np.float32(factor) + mean)
 
 
 def pixelate(image: np.ndarray, factor: float, rng=None) -> np.ndarray:

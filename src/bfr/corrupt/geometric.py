@@ -27,7 +27,7 @@ import scipy.ndimage as ndi
 from bfr.corrupt.lidar import in_box_index, with_points
 from bfr.corrupt.objects import has_objects_to_project
 from bfr.corrupt.registry import register
-from bfr.corrupt.weather import _split, project
+from bfr.corrupt.weather import split_rng, project
 from bfr.data.boxes import Boxes3D, box_corners, wrap_angle
 from bfr.data.calib import KittiCalib, NuScenesCalib
 from bfr.data.frame import Frame
@@ -257,7 +257,7 @@ CAMERA_ROTATION_DEG = {s: c for s, c in enumerate([4, 8, 12, 16, 20], start=1)}
 def _both(frame: Frame, draw, c: float, camera_transforms, rng: np.random.Generator) -> Frame:
     """LiDAR half (``object_transform`` with ``draw``) and camera half (``warp_objects`` with
     ``camera_transforms(camera_rng, m) -> (m, 3, 3)``), on independent streams of ``rng``."""
-    lidar_rng, camera_rng = _split(rng)
+    lidar_rng, camera_rng = split_rng(rng)
     out = object_transform(frame, draw, c, lidar_rng)
     if frame.boxes is None or len(frame.boxes) == 0:
         return out

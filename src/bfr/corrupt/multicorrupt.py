@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 
 from bfr.corrupt.camera import (
-    _to_uint8,
-    _unit,
+    to_uint8,
+    to_unit,
     brightness,
     gaussian_noise,
     linear_motion_blur,
@@ -27,7 +27,7 @@ from bfr.corrupt.fog_model import GAMMA, simulate_fog
 from bfr.corrupt.lidar import drop_random, forward_axis, keep_beams, with_points
 from bfr.corrupt.lisa import MARSHALL_GUNN
 from bfr.corrupt.registry import register
-from bfr.corrupt.weather import _lisa_frame, _split, intensity_max, plasma_fractal, snow_image
+from bfr.corrupt.weather import lisa_frame, split_rng, intensity_max, plasma_fractal, snow_image
 from bfr.data.frame import Frame
 
 SUITE = ("multicorrupt",)
@@ -127,10 +127,10 @@ def low_light(image: np.ndarray, params: tuple[float, float, float], rng: np.ran
     most 1/255 per step.
     """
     top, peak, sigma = params
-    x = _unit(image)
+    x = to_unit(image)
     lo, hi = float(x.min()), float(x.max())
     x = ((x - lo) / (hi - lo)) ** 2 * np.float32(top) if hi > lo else np.zeros_like(x)
-    return gaussian_noise(shot_noise(_to_uint8(x), peak, rng), sigma, rng)
+    return gaussian_noise(shot_noise(to_uint8(x), peak, rng), sigma, rng)
 
 
 @register("mc_dark", modality="camera", suites=SUITE,
@@ -179,7 +179,7 @@ def mc_motion_blur(frame: Frame, severity: int, rng: np.random.Generator) -> Fra
     of radius 15 px and Gaussian tap weights of sigma 100 s px at an angle ~ U(-45, 45) deg
     (``camera.linear_motion_blur``, the same kernel as the reference's ``imgmb``)."""
     s = MOTION[severity]
-    lidar_rng, camera_rng = _split(rng)
+    lidar_rng, camera_rng = split_rng(rng)
     out = with_points(frame, motion_points(frame.points, s, lidar_rng))
     return map_images(out, lambda img, g: linear_motion_blur(img, (15, 100.0 * s), g), camera_rng)
 
@@ -212,9 +212,9 @@ def mc_snow(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     0.01 of full scale).
     """
     p = SNOW[severity]
-    lidar_rng, camera_rng = _split(rng)
+    lidar_rng, camera_rng = split_rng(rng)
     rate = lisa_snow_rate(p["snowfall_mm_h"], p["terminal_velocity_m_s"])
-    out = _lisa_frame(frame, MARSHALL_GUNN, rate, lidar_rng)
+    out = lisa_frame(frame, MARSHALL_GUNN, rate, lidar_rng)
     mean, zoom, threshold, radius, sigma, blend = p["image_snow"]
     params = (mean, 0.3, zoom, threshold, radius, sigma, blend)
 
@@ -240,7 +240,7 @@ def fog_image(image: np.ndarray, strength: float, haze_beta: float, rng: np.rand
     ``x t + 0.5 (1 - t)``, ``t = exp(-beta d)``, ``d = 2 d_rect (1 + U(0, 1) / 4) + sqrt(max(H, W))``
     with d_rect each pixel's distance to the rectangle rows [0.65 H, 0.99 H], columns [0.1 W, 0.85 W]
     (the reference's per-pixel Python loop, vectorized)."""
-    x = _unit(image)
+    x = to_unit(image)
     h, w = x.shape[:2]
     peak = float(x.max())
     layer = plasma_fractal((h, w), FOG_DECAY, rng)
@@ -253,7 +253,7 @@ def fog_image(image: np.ndarray, strength: float, haze_beta: float, rng: np.rand
     dx = np.maximum(0, np.maximum(cols - x2, x1 - cols))[None, :]
     d = 2.0 * np.sqrt(dy**2 + dx**2) * (1 + rng.random((h, w)) / 4) + np.sqrt(max(h, w))
     t = np.exp(-haze_beta * d).astype(np.float32)[..., None]
-    return _to_uint8(x * t + np.float32(FOG_AIRLIGHT) * (1 - t))
+    return to_uint8(x * t + np.float32(FOG_AIRLIGHT) * (1 - t))
 
 
 @register("mc_fog", modality="both", suites=SUITE, severities=FOG,
@@ -268,7 +268,7 @@ def mc_fog(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     0-255 inside the model and back (KITTI reflectance).
     """
     p = FOG[severity]
-    lidar_rng, camera_rng = _split(rng)
+    lidar_rng, camera_rng = split_rng(rng)
     mor = np.log(20.0) / p["alpha"]
     gamma = GAMMA * (0.046 / mor) / p["beta"]
     points, _ = simulate_fog(frame.points, p["alpha"], lidar_rng, noise=p["noise_m"],
@@ -298,7 +298,7 @@ def mc_temporal_misalignment(frame: Frame, severity: int, rng: np.random.Generat
         )
     prev = frame.meta["prev_frame"]
     p = TEMPORAL[severity]
-    lidar_rng, camera_rng = _split(rng)
+    lidar_rng, camera_rng = split_rng(rng)
     stale_lidar = lidar_rng.random() < p
     if prev is None:
         return with_points(frame, frame.points)

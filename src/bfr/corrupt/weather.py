@@ -21,7 +21,7 @@ import scipy.ndimage as ndi
 import torch
 from PIL import Image
 
-from bfr.corrupt.camera import _line_kernel, _to_uint8, _unit, map_images
+from bfr.corrupt.camera import line_kernel, to_uint8, to_unit, map_images
 from bfr.corrupt.fog_model import simulate_fog
 from bfr.corrupt.lidar import add_noise, random_rows, with_points
 from bfr.corrupt.lisa import LOST, MARSHALL_GUNN, MARSHALL_PALMER, ParticleModel, lisa
@@ -91,7 +91,7 @@ def kittic_tone(image: np.ndarray, gray: float, value: float | None) -> np.ndarr
     return np.clip(x.astype(np.float32) * np.float32(256.0 * value / v_max), 0, 255).astype(np.uint8)
 
 
-def _split(rng: np.random.Generator) -> tuple[np.random.Generator, np.random.Generator]:
+def split_rng(rng: np.random.Generator) -> tuple[np.random.Generator, np.random.Generator]:
     """(lidar_rng, camera_rng): independent child streams of the entry's generator."""
     lidar_rng, camera_rng = rng.spawn(2)
     return lidar_rng, camera_rng
@@ -126,7 +126,7 @@ def _line_blur(plane: np.ndarray, kernel: np.ndarray) -> np.ndarray:
     return out
 
 
-def _lisa_frame(frame: Frame, model: ParticleModel, rate: float, rng: np.random.Generator) -> Frame:
+def lisa_frame(frame: Frame, model: ParticleModel, rate: float, rng: np.random.Generator) -> Frame:
     """``frame`` with LISA applied to its points; lost points are dropped (spec §2.2 [BUG] (a))."""
     scale = intensity_max(frame)
     points, labels = lisa(frame.points, rate, model, rng, intensity_scale=1.0 / scale)
@@ -147,7 +147,7 @@ def snow_image(image: np.ndarray, params: tuple, rng: np.random.Generator) -> np
     layer rotated by 180 degrees is added.
     """
     mean, std, zoom, threshold, radius, sigma, blend = params
-    x = _unit(image)
+    x = to_unit(image)
     h, w = x.shape[:2]
     ch, cw = int(np.ceil(h / zoom)), int(np.ceil(w / zoom))
     layer = rng.normal(mean, std, size=(ch, cw)).astype(np.float32)
@@ -155,12 +155,12 @@ def snow_image(image: np.ndarray, params: tuple, rng: np.random.Generator) -> np
     top, left = (layer.shape[0] - h) // 2, (layer.shape[1] - w) // 2
     layer = layer[top : top + h, left : left + w]
     layer = np.clip(np.where(layer < threshold, 0.0, layer), 0.0, 1.0)
-    kernel = _line_kernel(int(radius), float(sigma), rng.uniform(-135.0, -45.0))
+    kernel = line_kernel(int(radius), float(sigma), rng.uniform(-135.0, -45.0))
     layer = _line_blur(layer, kernel)
     layer = (np.round(np.clip(layer, 0, 1) * 255.0) / 255.0).astype(np.float32)[..., None]
     gray = x @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
     x = blend * x + (1 - blend) * np.maximum(x, gray[..., None] * 1.5 + 0.5)
-    return _to_uint8(x + layer + layer[::-1, ::-1])
+    return to_uint8(x + layer + layer[::-1, ::-1])
 
 
 @register("snow", modality="both", suites=SUITES, severities=SNOW_SEVERITIES,
@@ -180,8 +180,8 @@ def snow(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     000008) disappear at severity 1 already.
     """
     p = SNOW_SEVERITIES[severity]
-    lidar_rng, camera_rng = _split(rng)
-    out = _lisa_frame(frame, MARSHALL_GUNN, p["rate_mm_h"], lidar_rng)
+    lidar_rng, camera_rng = split_rng(rng)
+    out = lisa_frame(frame, MARSHALL_GUNN, p["rate_mm_h"], lidar_rng)
     return map_images(
         out, lambda img, r: kittic_tone(snow_image(img, p["image_snow"], r), p["gray"], p["value"]), camera_rng
     )
@@ -252,7 +252,7 @@ def rain_image(image: np.ndarray, density_range: tuple[float, float], rng: np.ra
         noise = streak_blur(noise, max(length, 3), angle)
     alpha = np.clip(1.3 * noise / 255.0, 0.0, 1.0)[..., None].astype(np.float32)
     drop_gray = np.float32(rng.uniform(110.0, 240.0) / 255.0)
-    return _to_uint8((1 - alpha) * _unit(image) + alpha * drop_gray)
+    return to_uint8((1 - alpha) * to_unit(image) + alpha * drop_gray)
 
 
 @register("rain", modality="both", suites=SUITES, severities=RAIN_SEVERITIES,
@@ -272,8 +272,8 @@ def rain(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     points) are lost at every rate, about 20 % of KITTI 000008 at severity 1.
     """
     p = RAIN_SEVERITIES[severity]
-    lidar_rng, camera_rng = _split(rng)
-    out = _lisa_frame(frame, MARSHALL_PALMER, p["rate_mm_h"], lidar_rng)
+    lidar_rng, camera_rng = split_rng(rng)
+    out = lisa_frame(frame, MARSHALL_PALMER, p["rate_mm_h"], lidar_rng)
     return map_images(
         out, lambda img, r: kittic_tone(rain_image(img, p["rain_density"], r), p["gray"], p["value"]), camera_rng
     )
@@ -345,10 +345,10 @@ def fog_image(image: np.ndarray, params: tuple[float, float], rng: np.random.Gen
     """imagecorruptions ``fog``: ``clip((x + c0 * fractal) * max(x) / (max(x) + c0))`` with
     ``params = (c0, wibble decay)``, ``x`` in [0, 1]."""
     strength, decay = params
-    x = _unit(image)
+    x = to_unit(image)
     peak = float(x.max())
     x = x + np.float32(strength) * plasma_fractal(x.shape[:2], decay, rng)[..., None]
-    return _to_uint8(x * np.float32(peak / (peak + strength)))
+    return to_uint8(x * np.float32(peak / (peak + strength)))
 
 
 @register("fog", modality="both", suites=SUITES, severities=FOG_SEVERITIES,
@@ -370,7 +370,7 @@ def fog(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     alpha 0.06, so its beta was that of severity 5 at every severity).
     """
     p = FOG_SEVERITIES[severity]
-    lidar_rng, camera_rng = _split(rng)
+    lidar_rng, camera_rng = split_rng(rng)
     scale = intensity_max(frame)
     points, _ = simulate_fog(frame.points, p["alpha"], lidar_rng, noise=p["noise_m"],
                              intensity_scale=255.0 / scale, gamma=p["gamma"])
@@ -436,7 +436,7 @@ def sun_flare(image: np.ndarray, sigma: float, rng: np.random.Generator) -> tupl
     u0, v0 = rng.uniform(0.25, 0.75) * w, rng.uniform(0.30, 0.45) * h
     u = np.arange(w, dtype=np.float32)
     v = np.arange(h, dtype=np.float32)
-    x = _unit(image) * np.float32(255.0)
+    x = to_unit(image) * np.float32(255.0)
     # secondary flare on the sun -> image-centre line
     du, dv = w / 2.0 - u0, h / 2.0 - v0
     slope = dv / du if du != 0 else 0.0
@@ -478,7 +478,7 @@ def strong_sunlight(frame: Frame, severity: int, rng: np.random.Generator) -> Fr
     The sun's random draws come from the frame's camera stream.
     """
     p = SUN_SEVERITIES[severity]
-    lidar_rng, camera_rng = _split(rng)
+    lidar_rng, camera_rng = split_rng(rng)
     points = frame.points
     camera = front_camera(frame)
     if camera is None:
