@@ -50,7 +50,8 @@ def test_pointfusion_shapes_and_boundaries(frames):
     pillars = seen["pillars"]
     assert isinstance(pillars, SparseTensor) and pillars.spatial_shape == (160, 128)
     idx = pillars.indices.long()
-    assert pillars.indices.dtype == torch.int32 and pillars.features.shape == (idx.shape[0], 64)
+    assert pillars.indices.dtype == torch.int32
+    assert pillars.features.shape == (idx.shape[0], host.config.pillar_channels)
     # Every occupied pillar really holds a point of that sample: recompute occupancy by hand.
     for b, pts in enumerate(batch["points"]):
         p = pts.numpy()
@@ -69,7 +70,7 @@ def test_bevfusion_lidar_bev_is_dense_before_fusion(frames):
     host.lidar_bev.register_forward_hook(lambda m, a, o: seen.__setitem__("bev", o))
     host.img_neck.register_forward_hook(lambda m, a, o: seen.__setitem__("neck", o))
     out = host(host.preprocess(frames[:1]))
-    assert seen["bev"].shape == (1, 64, 160, 128)
+    assert seen["bev"].shape == (1, host.config.pillar_channels, 160, 128)
     assert len(seen["neck"]) == 2
     assert out["heatmap"].shape == (1, 1, 80, 64)
 
@@ -180,13 +181,13 @@ def _overfit(host, frames, steps):
     return batch, losses
 
 
-@pytest.mark.parametrize("model", ["pointfusion", "bevfusion"])
-def test_loss_decreases_and_predict_returns_valid_annos(frames, model):
+@pytest.mark.parametrize("model,steps,ratio", [("pointfusion", 25, 0.5), ("bevfusion", 25, 0.5)])
+def test_loss_decreases_and_predict_returns_valid_annos(frames, model, steps, ratio):
     torch.manual_seed(0)
     cls = PointFusionHost if model == "pointfusion" else BEVFusionHost
     host = cls(small_config(model))
-    batch, losses = _overfit(host, frames[:1], 30)
-    assert losses[-1] < 0.5 * losses[0], losses[::8]
+    batch, losses = _overfit(host, frames[:1], steps)
+    assert losses[-1] < ratio * losses[0], losses[::5]
     host.eval()
     annos = host.predict(batch)[0]
     keys = set(read_label(KITTI / "training" / "label_2" / "000008.txt")) | {"boxes_lidar"}

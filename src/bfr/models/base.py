@@ -3,7 +3,8 @@
 
 The batch is a plain dict (the host interface ``bfr.attach`` and the repair trainer rely on):
 
-* ``"points"``: list of B (N_i, 4) float32 tensors (x, y, z, intensity), LiDAR frame;
+* ``"points"``: list of B (N_i, 4) float32 tensors (x, y, z, intensity), LiDAR frame (only those
+  in the camera's view when ``fov_only``);
 * ``"images"``: (B, 3, H, W) float, resized to the host's ``image_size`` and normalized;
 * ``"lidar2img"``: (B, 3, 4) projection from the (possibly augmented) LiDAR frame to the resized
   image, i.e. ``S @ P2 @ R0_rect @ Tr_velo_to_cam @ A^-1`` with ``S`` the resize and ``A`` the
@@ -28,6 +29,7 @@ from bfr.data.kitti import boxes_to_annos, select_annos
 from bfr.models.heads import CenterHead, build_targets, decode, head_loss
 from bfr.models.layers import BEVBackbone
 from bfr.models.pillars import BevGrid
+from bfr.models.projection import in_view
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +54,8 @@ class HostConfig:
             two BEV blocks; head_channels: width of the head's shared conv.
         lift_heights: LiDAR-frame z samples of the camera-to-BEV lifting (BEVFusionHost).
         camera_bev_channels: width of the lifted camera BEV map (BEVFusionHost).
+        fov_only: keep only the points that project into the camera image (OpenPCDet's KITTI
+            ``FOV_POINTS_ONLY``; the labels only cover that view).
     """
 
     model: str = "pointfusion"
@@ -68,6 +72,7 @@ class HostConfig:
     head_channels: int = 48
     lift_heights: tuple[float, ...] = (-1.5, -1.0, -0.5, 0.0)
     camera_bev_channels: int = 32
+    fov_only: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -134,8 +139,11 @@ class FusionHost(nn.Module):
             images.append(F.interpolate(t, size=(h, w), mode="bilinear", align_corners=False, antialias=True))
             lidar2img.append(self.projection(f, img.shape[:2]))
         imgs = (torch.cat(images) - self.image_mean) / self.image_std
+        points = [torch.from_numpy(np.ascontiguousarray(f.points[:, :4], dtype=np.float32)) for f in frames]
+        if self.config.fov_only:
+            points = [p[in_view(p[:, :3], m, (h, w))] for p, m in zip(points, lidar2img)]
         batch: dict[str, Any] = {
-            "points": [torch.from_numpy(np.ascontiguousarray(f.points[:, :4], dtype=np.float32)) for f in frames],
+            "points": points,
             "images": imgs,
             "lidar2img": torch.stack(lidar2img),
             "image_shape": torch.tensor(shapes, dtype=torch.long),

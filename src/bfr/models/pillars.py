@@ -134,7 +134,9 @@ class PillarStage(nn.Module):
         if self.use_image:
             if img_feats is None or lidar2img is None or image_size is None:
                 raise ValueError("PillarStage built with image_channels > 0 needs img_feats, lidar2img, image_size")
-            sampled = sample_levels(img_feats, xyz, bidx, lidar2img, image_size)
+            # points stay in sample order (concatenated per sample, masked in place)
+            per_sample = xyz.split(torch.bincount(bidx, minlength=len(points)).tolist())
+            sampled = sample_levels(img_feats, list(per_sample), lidar2img, image_size)
             feats = torch.cat([feats, self.image_mlp(sampled)], dim=1)
         feats = self.fuse(feats)
 

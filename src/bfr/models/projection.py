@@ -43,22 +43,29 @@ def sample_at(feature: torch.Tensor, uv: torch.Tensor, image_size: tuple[int, in
     return out[0, :, 0].T
 
 
-def sample_levels(levels: tuple[torch.Tensor, ...], xyz: torch.Tensor, batch_idx: torch.Tensor,
-                  lidar2img: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+def sample_levels(levels: tuple[torch.Tensor, ...], xyz: list[torch.Tensor], lidar2img: torch.Tensor,
+                  image_size: tuple[int, int]) -> torch.Tensor:
     """Image features of every level at each point's calibrated projection, concatenated.
 
     Args:
-        levels: tuple of (B, C_l, h_l, w_l) maps. xyz: (N, 3). batch_idx: (N,) long.
+        levels: tuple of (B, C_l, h_l, w_l) maps. xyz: B tensors (N_b, 3), sample by sample.
         lidar2img: (B, 3, 4). image_size: (H, W) of the input image.
     Returns:
-        (N, sum C_l); rows of points behind the camera or outside the image are zero.
+        (sum N_b, sum C_l) in the order of ``xyz``; rows of points behind the camera or outside the
+        image are zero.
     """
-    out = xyz.new_zeros((xyz.shape[0], sum(f.shape[1] for f in levels)))
-    for b in range(lidar2img.shape[0]):
-        sel = (batch_idx == b).nonzero(as_tuple=True)[0]
-        if sel.numel() == 0:
-            continue
-        uv, depth = project(xyz[sel], lidar2img[b])
+    out = []
+    for b, pts in enumerate(xyz):
+        uv, depth = project(pts, lidar2img[b])
         feats = torch.cat([sample_at(f[b], uv, image_size) for f in levels], dim=1)
-        out = out.index_copy(0, sel, feats * (depth > MIN_DEPTH).unsqueeze(1).to(feats.dtype))
-    return out
+        out.append(feats * (depth > MIN_DEPTH).unsqueeze(1).to(feats.dtype))
+    return torch.cat(out)
+
+
+def in_view(xyz: torch.Tensor, lidar2img: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+    """(N,) bool: points in front of the camera that project inside the (H, W) image (OpenPCDet's
+    ``get_fov_flag`` on the network's input image)."""
+    uv, depth = project(xyz, lidar2img)
+    h, w = image_size
+    return ((depth > MIN_DEPTH) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5)
+            & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5))
