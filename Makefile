@@ -19,8 +19,9 @@ venv: $(BIN)/python
 demo: venv
 	$(BIN)/bfr demo
 
+# Two test processes (pytest-xdist) fill the two cores of CI; each runs torch with one thread.
 test: venv
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n 2
 
 bench: venv
 	$(BIN)/python benchmarks/run_all.py

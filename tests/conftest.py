@@ -4,6 +4,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
+
+# One intra-op thread per test process: the suite's tensors are small, and two OpenMP threads fighting
+# over the same two cores made ops 3-5x slower; the Makefile runs two test processes instead (xdist).
+torch.set_num_threads(1)
 
 #: ``/work/shared`` seen from the repository: ``tests/conftest.py`` -> parents[2].
 SHARED_DIR = Path(__file__).resolve().parents[2] / "shared"

@@ -16,13 +16,15 @@ from bfr.attach import (  # noqa: E402
 )
 from bfr.config import CameraRepairConfig, LidarRepairConfig, RepairConfig  # noqa: E402
 from bfr.host.selectors import Selector, SelectorError  # noqa: E402
-from bfr.repair.camera import CameraRepair  # noqa: E402
+from bfr.repair import CameraRepair, InnovationRouter, LidarRepair  # noqa: E402
 
 __all__ = [
     "CameraRepair",
     "CameraRepairConfig",
     "IdentityError",
     "IdentityReport",
+    "InnovationRouter",
+    "LidarRepair",
     "LidarRepairConfig",
     "RepairCheckpointError",
     "RepairConfig",
