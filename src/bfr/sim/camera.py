@@ -80,55 +80,73 @@ def _facade_coords(p: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 def albedo(scene: Scene, material: np.ndarray, color: np.ndarray, p: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """(N, 3) textured albedo at road-frame hit points ``p`` (N, 3) with normals ``n`` (N, 3)."""
-    out = color.copy()
-    m = MATERIAL_ID
+    """(N, 3) textured albedo at road-frame hit points ``p`` (N, 3) with normals ``n`` (N, 3).
+    The points are sorted by material once, so each texture works on a contiguous slice."""
+    order = np.argsort(material, kind="stable")
+    bounds = np.searchsorted(material[order], np.arange(len(MATERIAL_ID) + 1))
+    out, ps, ns = color[order], p[order], n[order]
 
-    def sel(name):
-        return material == m[name]
+    def span(name):
+        i = MATERIAL_ID[name]
+        return slice(bounds[i], bounds[i + 1])
 
-    def scale(mask, factor):
-        out[mask] *= np.asarray(factor, np.float32).reshape(-1, 1)
+    def scale(sl, factor):
+        out[sl] *= np.asarray(factor, np.float32)[:, None]
 
-    k = sel("road")
-    if k.any():
-        q = p[k]
-        scale(k, (0.8 + 0.35 * value_noise(q, 0.04)) * (0.92 + 0.16 * value_noise(q, 1.7, 3.0)))
-        out[np.flatnonzero(k)[lane_marking(q, scene.markings)]] = 0.82
-    k = sel("sidewalk")
-    if k.any():
-        q = p[k]
-        joint = (np.mod(q[:, 0], 0.6) < 0.03) | (np.mod(q[:, 1], 0.6) < 0.03)
-        scale(k, (0.9 + 0.2 * value_noise(q, 0.05)) * np.where(joint, 0.7, 1.0))
+    sl = span("road")
+    q = ps[sl]
+    scale(sl, (0.8 + 0.35 * value_noise(q, 0.04)) * (0.92 + 0.16 * value_noise(q, 1.7, 3)))
+    out[sl][lane_marking(q, scene.markings)] = 0.82
+    sl = span("sidewalk")
+    q = ps[sl]
+    joint = (np.mod(q[:, 0], 0.6) < 0.03) | (np.mod(q[:, 1], 0.6) < 0.03)
+    scale(sl, (0.9 + 0.2 * value_noise(q, 0.05)) * np.where(joint, 0.7, 1.0))
     for name, cell, amount in (("grass", 0.08, 0.6), ("foliage", 0.12, 1.0), ("rock", 0.12, 0.5),
                                ("bark", 0.05, 0.4), ("fabric", 0.35, 0.25), ("cloth", 0.2, 0.15)):
-        k = sel(name)
-        if k.any():
-            q = p[k]
-            scale(k, (1 - amount / 2 + amount * value_noise(q, cell, 1.0)) * (0.85 + 0.3 * value_noise(q, 4 * cell, 2.0)))
-    k = sel("facade")
-    if k.any():
-        along, height = _facade_coords(p[k], n[k])
-        win = ((np.mod(along, 3.2) > 0.9) & (np.mod(along, 3.2) < 2.3) & (np.mod(height, 3.0) > 1.0)
-               & (np.mod(height, 3.0) < 2.4) & (height > 0.9) & (np.abs(n[k, 2]) < 0.5))
-        idx = np.flatnonzero(k)
-        out[idx[win]] = np.array([0.10, 0.12, 0.15], np.float32) * (0.6 + 0.8 * value_noise(p[idx[win]], 1.0, 5.0))[:, None]
-        scale(idx[~win], 0.93 + 0.1 * value_noise(p[idx[~win]], 0.3, 6.0))
-    k = sel("wall")
-    if k.any():
-        along, height = _facade_coords(p[k], n[k])
-        mortar = (np.mod(height, 0.25) < 0.025) | (np.mod(along + 0.2 * (np.mod(height, 0.5) < 0.25), 0.4) < 0.025)
-        scale(k, np.where(mortar, 0.75, 0.9 + 0.2 * value_noise(p[k], 0.25, 7.0)))
-    k = sel("ribbed")
-    if k.any():
-        along, _ = _facade_coords(p[k], n[k])
-        rib = np.where(np.abs(n[k, 2]) > 0.5, 1.0, 0.78 + 0.3 * (np.mod(along, 0.3) < 0.15))
-        scale(k, rib * (0.85 + 0.25 * value_noise(p[k], 0.5, 8.0)))
-    return out
+        sl = span(name)
+        q = ps[sl]
+        scale(sl, (1 - amount / 2 + amount * value_noise(q, cell, 1)) * (0.85 + 0.3 * value_noise(q, 4 * cell, 2)))
+    sl = span("facade")
+    q, facade = ps[sl], out[sl]
+    along, height = _facade_coords(q, ns[sl])
+    win = ((np.mod(along, 3.2) > 0.9) & (np.mod(along, 3.2) < 2.3) & (np.mod(height, 3.0) > 1.0)
+           & (np.mod(height, 3.0) < 2.4) & (height > 0.9) & (np.abs(ns[sl, 2]) < 0.5))
+    facade[win] = np.array([0.10, 0.12, 0.15], np.float32) * (0.6 + 0.8 * value_noise(q[win], 1.0, 5))[:, None]
+    facade[~win] *= (0.93 + 0.1 * value_noise(q[~win], 0.3, 6))[:, None]
+    sl = span("wall")
+    along, height = _facade_coords(ps[sl], ns[sl])
+    mortar = (np.mod(height, 0.25) < 0.025) | (np.mod(along + 0.2 * (np.mod(height, 0.5) < 0.25), 0.4) < 0.025)
+    scale(sl, np.where(mortar, 0.75, 0.9 + 0.2 * value_noise(ps[sl], 0.25, 7)))
+    sl = span("ribbed")
+    along, _ = _facade_coords(ps[sl], ns[sl])
+    rib = np.where(np.abs(ns[sl, 2]) > 0.5, 1.0, 0.78 + 0.3 * (np.mod(along, 0.3) < 0.15))
+    scale(sl, rib * (0.85 + 0.25 * value_noise(ps[sl], 0.5, 8)))
+    result = np.empty_like(out)
+    result[order] = out
+    return result
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", a, b)
+
+
+def _sunlit(scene: Scene, tri: np.ndarray, hit: np.ndarray, p: np.ndarray, n: np.ndarray,
+            facing: np.ndarray) -> np.ndarray:
+    """(len(hit),) bool: hit pixels (flat indices ``hit``, points ``p``, normals ``n``) that face
+    the sun and see it. Shadow rays are cast from the first pixel of each 2x2 block and from
+    every pixel whose triangle differs from that pixel's; the others reuse its answer (a shadow
+    edge crossing one triangle is resolved to 2 px, then softened by the blur)."""
+    w = IMAGE_SHAPE[1]
+    slot = np.full(len(tri), -1)
+    slot[hit] = np.arange(len(hit))
+    leader_pixel = (hit // w & ~1) * w + (hit % w & ~1)
+    leader = slot[leader_pixel]
+    reuse = (leader_pixel != hit) & (leader >= 0) & (tri[leader_pixel] == tri[hit])
+    cast = np.flatnonzero(facing & ~reuse)
+    visible = np.zeros(len(hit), bool)
+    visible[cast] = ~scene.occluded(p[cast] + n[cast] * 0.02, np.broadcast_to(scene.sun, (len(cast), 3)))
+    visible[reuse] = visible[leader[reuse]]  # same triangle: the leader faces the sun iff this pixel does
+    return visible & facing
 
 
 def render(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -155,11 +173,7 @@ def render(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
 
     sun = scene.sun.astype(np.float32)
     n_dot_l = n @ sun
-    lit = np.flatnonzero(n_dot_l > 0)
-    blocked = scene.occluded(p[lit] + n[lit] * 0.02, np.broadcast_to(sun, (len(lit), 3)))
-    diffuse = np.zeros(len(hit), np.float32)
-    lit = lit[~blocked]
-    diffuse[lit] = n_dot_l[lit]
+    diffuse = np.where(_sunlit(scene, tri, hit, p, n, n_dot_l > 0), n_dot_l, np.float32(0))
     color = base * (0.32 + 0.14 * n[:, 2] + 1.1 * diffuse)[:, None]
 
     shiny = np.flatnonzero(SPECULAR[material] > 0)  # highlights and sky reflections

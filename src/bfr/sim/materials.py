@@ -52,17 +52,20 @@ LIDAR_DROP = np.array([m.lidar_drop for m in MATERIALS], dtype=np.float32)
 RANGE_NOISE = np.array([m.range_noise for m in MATERIALS], dtype=np.float32)
 
 
-def hash_noise(cells: np.ndarray, salt: float = 0.0) -> np.ndarray:
-    """Deterministic white noise in [0, 1) per integer lattice cell: (N, 3) ints -> (N,) float32
-    (the classic ``fract(sin(dot(c, k)) * 43758.5453)`` shader hash)."""
-    c = cells.astype(np.float64)
-    dot = c[:, 0] * 12.9898 + c[:, 1] * 78.233 + c[:, 2] * 37.719 + salt
-    return np.modf(np.abs(np.sin(dot) * 43758.5453))[0].astype(np.float32)
+def hash_noise(cells: np.ndarray, salt: int = 0) -> np.ndarray:
+    """Deterministic white noise in [0, 1) per integer lattice cell: (N, 3) ints -> (N,) float32.
+    Spatial hashing with the large primes of Teschner et al. (2003) and a MurmurHash2-style
+    final mix."""
+    c = cells.astype(np.int64)
+    h = (c[:, 0] * 73856093) ^ (c[:, 1] * 19349663) ^ (c[:, 2] * 83492791) ^ (salt * 2654435761)
+    h = ((h ^ (h >> 13)) * 0x5BD1E995) & 0xFFFFFFFF
+    h ^= h >> 15
+    return (h & 0xFFFFFF).astype(np.float32) * np.float32(1.0 / 2**24)
 
 
-def value_noise(p: np.ndarray, scale: float, salt: float = 0.0) -> np.ndarray:
+def value_noise(p: np.ndarray, scale: float, salt: int = 0) -> np.ndarray:
     """Blocky value noise of cell size ``scale`` metres at points (N, 3) -> (N,) in [0, 1)."""
-    return hash_noise(np.floor(p / scale), salt)
+    return hash_noise(np.floor(p * np.float32(1.0 / scale)), salt)
 
 
 def lane_marking(p_road: np.ndarray, markings: np.ndarray) -> np.ndarray:
