@@ -62,3 +62,21 @@ def test_cli_trains_lidar_only_bevfusion(tmp_path):
     assert host.config.model == "bevfusion" and not host.config.use_camera and not hasattr(host, "camera_bev")
     meta = json.loads((latest_checkpoint(tmp_path) / "host.json").read_text())
     assert meta["command"].startswith("bfr train-host --data")
+
+
+def test_eval_host_reports_clean_and_camera_zeroed(tmp_path):
+    from bfr.data.kitti import KittiDataset
+    from bfr.models.train import zero_camera
+
+    frame = KittiDataset(KITTI, "val")["000008"]
+    off = zero_camera(frame)
+    assert not off.images["image_2"].any() and frame.images["image_2"].any()
+    assert off.points is frame.points
+    train_host(tiny(tmp_path / "run", epochs=1))
+    out = tmp_path / "metrics.json"
+    rc = main(["eval-host", "--host", str(latest_checkpoint(tmp_path / "run")), "--data", str(KITTI),
+               "--threads", "1", "--out", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert res["frames"] == 2 and {"clean", "camera_zeroed"} <= set(res)
+    assert all(0 <= res[k]["Car_3d/moderate_R40"] <= 100 for k in ("clean", "camera_zeroed"))

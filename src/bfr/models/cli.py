@@ -45,6 +45,44 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help='JSON object of HostConfig overrides, e.g. \'{"image_size": [96, 320]}\'')
     p.set_defaults(func=run)
 
+    e = sub.add_parser(
+        "eval-host", help="KITTI Car AP_R40 of a host checkpoint, clean and with the camera zeroed",
+        description="Evaluate a host checkpoint (host.safetensors + host.json) on a KITTI-layout split with "
+        "the official KITTI protocol (bfr.eval.kitti): clean, and with every camera image black (the camera "
+        "ablation). Prints the moderate 3D / BEV AP and writes all metrics as JSON.")
+    e.add_argument("--host", required=True, help="host checkpoint folder")
+    e.add_argument("--data", required=True, help="KITTI-layout dataset root")
+    e.add_argument("--split", default="val", help="ImageSets split (default val)")
+    e.add_argument("--frames", type=int, default=0, help="use only the first N frames (0: all)")
+    e.add_argument("--no-camera-ablation", action="store_true", help="skip the camera-zeroed evaluation")
+    e.add_argument("--out", default=None, help="write the metrics JSON here (default: print only)")
+    e.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    e.set_defaults(func=run_eval)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    import torch
+
+    from bfr.data._io import atomic_write_text
+    from bfr.models.checkpoint import load_host
+    from bfr.models.train import evaluate_host, open_split
+
+    torch.set_num_threads(args.threads)
+    host = load_host(args.host)
+    ds = open_split(args.data, args.split)
+    frames = [ds[i] for i in range(len(ds) if not args.frames else min(args.frames, len(ds)))]
+    classes = tuple(host.config.classes)
+    results = {"clean": evaluate_host(host, frames, classes=classes)}
+    if host.config.use_camera and not args.no_camera_ablation:
+        results["camera_zeroed"] = evaluate_host(host, frames, classes=classes, camera_off=True)
+    for name, metrics in results.items():
+        print(f"{name:14s} " + "  ".join(f"{k} {metrics[f'{c}_{k}/moderate_R40']:.2f}"
+                                          for c in classes for k in ("3d", "bev")))
+    if args.out:
+        atomic_write_text(args.out, json.dumps({"host": args.host, "data": args.data, "split": args.split,
+                                                "frames": len(frames), **results}, indent=2) + "\n")
+    return 0
+
 
 def command_line(cfg: TrainConfig) -> str:
     """The ``bfr train-host`` command that reproduces ``cfg`` (flags that differ from the defaults)."""

@@ -156,16 +156,24 @@ def gt_annos(frame: Any) -> dict[str, np.ndarray]:
     return concat_annos(frame.labels, dontcare_annos(frame.meta.get("dontcare_bbox", np.zeros((0, 4)))))
 
 
+def zero_camera(frame: Any) -> Any:
+    """The frame with every camera image black (the camera-ablation input of issue 8)."""
+    return frame.replace(images={k: np.zeros_like(v) for k, v in frame.images.items()})
+
+
 def evaluate_host(host: FusionHost, frames: Sequence[Any], batch_size: int = 8,
-                  classes: tuple[str, ...] = ("Car",), progress: bool = True) -> dict[str, float]:
-    """KITTI metrics (``bfr.eval.kitti.evaluate``) of ``host`` on ``frames``."""
+                  classes: tuple[str, ...] = ("Car",), progress: bool = True,
+                  camera_off: bool = False) -> dict[str, float]:
+    """KITTI metrics (``bfr.eval.kitti.evaluate``) of ``host`` on ``frames`` (with black camera
+    images when ``camera_off``)."""
     from bfr.eval.kitti import evaluate
 
     host.eval()
     dts, gts = [], []
     for i in tqdm(range(0, len(frames), batch_size), desc="eval", disable=not progress, leave=False):
         chunk = [frames[j] for j in range(i, min(i + batch_size, len(frames)))]
-        dts += host.predict(host.preprocess(chunk))
+        inputs = [zero_camera(f) for f in chunk] if camera_off else chunk
+        dts += host.predict(host.preprocess(inputs))
         gts += [gt_annos(f) for f in chunk]
     return evaluate(gts, [{k: v for k, v in d.items() if k != "boxes_lidar"} for d in dts], classes=classes)
 
