@@ -19,7 +19,8 @@ TINY_HOST = {"grid": {"x_range": [0.0, 25.6], "y_range": [-12.8, 12.8], "z_range
 
 
 def tiny(out: Path, **kw) -> TrainConfig:
-    return TrainConfig(data=str(KITTI), out=str(out), epochs=3, batch_size=1, train_split="val", val_frames=0,
+    kw = {"epochs": 3, **kw}
+    return TrainConfig(data=str(KITTI), out=str(out), batch_size=1, train_split="val", val_frames=0,
                        warmup_steps=2, threads=1, host=TINY_HOST, **kw)
 
 
