@@ -193,5 +193,5 @@ def render(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
     padded = np.pad(img, ((1, 1), (1, 1), (0, 0)), mode="edge")
     img = (padded[:-2] + 2 * padded[1:-1] + padded[2:]) * np.float32(0.25)  # [1 2 1] / 4 blur: rows ...
     img = (img[:, :-2] + 2 * img[:, 1:-1] + img[:, 2:]) * np.float32(255 / 4)  # ... then columns
-    img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(1.5)
-    return np.clip(np.round(img), 0, 255).astype(np.uint8), instance.reshape(h, w)
+    img += rng.standard_normal((h, w, 1), dtype=np.float32) * np.float32(1.5) + np.float32(0.5)  # luma noise
+    return np.clip(img, 0, 255, out=img).astype(np.uint8), instance.reshape(h, w)  # +0.5, truncate: round

@@ -27,7 +27,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from bfr.sim.generate import write_dataset  # heavy imports (embreex, trimesh) only when used
+    try:
+        from bfr.sim.generate import write_dataset  # heavy imports (embreex, trimesh) only when used
+    except ImportError as exc:
+        raise SystemExit(f"bfr sim needs the 'sim' extra (trimesh, embreex): pip install 'bfr[sim]' ({exc})") from exc
 
     if args.train < 0 or args.val < 0 or args.workers < 1:
         raise SystemExit("bfr sim: --train and --val must be >= 0 and --workers >= 1")
