@@ -13,7 +13,7 @@ import pytest
 from bfr.cli import main as bfr_main
 from bfr.data.boxes import points_in_boxes
 from bfr.data.errors import DataFormatError
-from bfr.data.kitti import KittiDataset, read_calib, read_label, write_frame
+from bfr.data.kitti import KittiDataset, read_calib, read_label, read_points, write_frame
 from bfr.sim import camera, lidar
 from bfr.sim.generate import generate_frame, write_dataset
 from bfr.sim.labels import OCCLUSION_THRESHOLDS
@@ -190,6 +190,18 @@ def test_lidar_pattern_is_hdl64e_at_kitti_height(sims):
     # the road lies 1.73 m below the sensor (Velodyne frame origin)
     assert abs(np.median(near_ground) + 1.73) < 0.03
     assert r.max() <= 120.5
+
+
+def test_scan_resembles_kitti_000008(sims):
+    """Points in the camera's field of view and their median reflectance, against the real frame."""
+    real = read_points(SHARED / "fixtures/kitti/training/velodyne/000008.bin")  # already FOV-cropped
+    counts, medians = [], []
+    for sim in sims:
+        fov = sim.frame.calib.fov_mask(sim.frame.points, (375, 1242))
+        counts.append(fov.sum())
+        medians.append(np.median(sim.frame.points[fov, 3]))
+    assert 0.7 * len(real) < np.mean(counts) < 1.3 * len(real), (np.mean(counts), len(real))
+    assert abs(np.mean(medians) - np.median(real[:, 3])) < 0.06
 
 
 def test_clutter_is_car_sized_and_not_labelled(sims):

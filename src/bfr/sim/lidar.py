@@ -25,6 +25,9 @@ AZIMUTH_STEPS = 2083  # firings per revolution: 0.1728 deg apart
 MAX_RANGE = 120.0
 RANGE_SIGMA = 0.02
 BASE_DROPOUT = 0.03
+#: Overall intensity scale, set so that the median reflectance of the points in the camera's field
+#: of view is close to KITTI frame 000008's (0.29, ``shared/fixtures``).
+INTENSITY_GAIN = 1.5
 #: Log-normal intensity speckle per material: 0.3, leaves 0.5 (their returns scatter most).
 SPECKLE_SIGMA = np.where(np.arange(len(MATERIALS)) == MATERIAL_ID["foliage"], 0.5, 0.3)
 #: Fixed per-laser elevation offsets (deg), as a real unit's calibration table has; drawn once.
@@ -55,7 +58,8 @@ def scan(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray
     road = material == MATERIAL_ID["road"]
     refl[road] = np.where(lane_marking(scene.to_road(points[road]), scene.markings), 0.75, refl[road])
     speckle = rng.lognormal(0.0, SPECKLE_SIGMA[material])  # return-to-return intensity scatter
-    intensity = refl * (0.6 + 0.4 * cos_inc) * np.exp(-dist / 200.0) * speckle + rng.normal(0, 0.02, len(dist))
+    intensity = (INTENSITY_GAIN * refl * (0.6 + 0.4 * cos_inc) * np.exp(-dist / 200.0) * speckle
+                 + rng.normal(0, 0.02, len(dist)))
     intensity = np.clip(np.round(intensity, 2), 0.0, 0.99)
 
     noisy = dist + rng.normal(0, 1, len(dist)) * (RANGE_SIGMA + RANGE_NOISE[material])
