@@ -5,6 +5,7 @@ ratios against the LiDAR-only baseline are comparable on a shared machine.
     .venv/bin/python benchmarks/hosts.py [--data DIR --split S] [--repeats 5] [--batch 4] [--threads 2]
 
 Frames come from a KITTI-layout dataset (default: the shared fixture frame 000008, repeated).
+"train CPU s/frame" is process CPU time (all threads), which a busy shared machine does not inflate.
 """
 from __future__ import annotations
 
@@ -43,29 +44,33 @@ def main() -> None:
     opts = {name: torch.optim.AdamW(h.parameters(), lr=1e-4) for name, h in hosts.items()}
     train_t = {n: [] for n in hosts}
     infer_t = {n: [] for n in hosts}
+    train_cpu = {n: [] for n in hosts}
     for rep in range(args.repeats + 1):  # first round is warm-up
         for name, host in hosts.items():
             host.train()
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             loss, _ = host.loss(batches[name])
             opts[name].zero_grad()
             loss.backward()
             opts[name].step()
             dt_train = time.perf_counter() - t
+            cpu_train = time.process_time() - c
             host.eval()
             t = time.perf_counter()
             host.predict(batches[name])
             dt_infer = time.perf_counter() - t
             if rep:
                 train_t[name].append(dt_train)
+                train_cpu[name].append(cpu_train)
                 infer_t[name].append(dt_infer)
     base = "pointfusion (lidar-only twin)"
-    print(f"| host | params | train frames/s | inference frames/s | train time vs {base} |")
-    print("|---|---|---|---|---|")
+    print(f"| host | params | train frames/s | train CPU s/frame | inference frames/s | train time vs {base} |")
+    print("|---|---|---|---|---|---|")
     for name, host in hosts.items():
         tr, inf = statistics.median(train_t[name]), statistics.median(infer_t[name])
         ratio = tr / statistics.median(train_t[base])
-        print(f"| {name} | {sum(p.numel() for p in host.parameters()):,} | {args.batch / tr:.2f} | "
+        cpu = statistics.median(train_cpu[name]) / args.batch
+        print(f"| {name} | {sum(p.numel() for p in host.parameters()):,} | {args.batch / tr:.2f} | {cpu:.3f} | "
               f"{args.batch / inf:.2f} | {ratio:.2f}x |")
 
 

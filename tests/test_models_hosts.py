@@ -232,3 +232,19 @@ def test_save_load_round_trip_is_bitwise(frames, tmp_path):
     weights.write_bytes(weights.read_bytes()[:1000])
     with pytest.raises(ValueError, match="host.safetensors"):
         load_host(tmp_path / "ckpt")
+
+
+@pytest.mark.parametrize("cls,model", [(PointFusionHost, "pointfusion"), (BEVFusionHost, "bevfusion")])
+def test_empty_point_cloud_does_not_crash(frames, cls, model):
+    """A LiDAR-drop frame (no points at all) runs through predict and loss beside a normal one."""
+    host = cls(small_config(model)).eval()
+    empty = frames[0].replace(points=np.zeros((0, 4), np.float32))
+    batch = host.preprocess([empty, frames[0]])
+    assert batch["points"][0].shape == (0, 4)
+    annos = host.predict(batch)
+    assert len(annos) == 2 and all(set(a) >= {"name", "bbox", "score"} for a in annos)
+    host.train()
+    loss, _ = host.loss(batch)
+    assert torch.isfinite(loss)
+    alone = host.eval().predict(host.preprocess([empty]))[0]
+    assert all(len(v) == len(alone["name"]) for v in alone.values())
