@@ -1,7 +1,7 @@
 """Pictures of one synthetic frame: the camera image with its 2D labels and the LiDAR bird's-eye
 view with the 3D labels and the (unlabelled) clutter outlined.
 
-``python -m bfr.sim.preview --out docs --seed 0 --index 3`` writes ``sim_frame.png`` and
+``python -m bfr.sim.preview --out docs --seed 0 --index 14`` (the defaults) writes ``sim_frame.png`` and
 ``sim_bev.png``.
 """
 from __future__ import annotations
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Save the image and BEV pictures of one synthetic frame.")
     parser.add_argument("--out", default="docs", help="folder for sim_frame.png and sim_bev.png (default: docs)")
     parser.add_argument("--seed", type=int, default=0, help="world seed (default: 0)")
-    parser.add_argument("--index", type=int, default=3, help="frame index k (default: 3)")
+    parser.add_argument("--index", type=int, default=14, help="frame index k (default: 14)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
