@@ -16,7 +16,6 @@ The batch is a plain dict (the host interface ``bfr.attach`` and the repair trai
 from __future__ import annotations
 
 import dataclasses
-import logging
 from typing import Any
 
 import numpy as np
@@ -31,7 +30,6 @@ from bfr.models.layers import BEVBackbone
 from bfr.models.pillars import BevGrid
 from bfr.models.projection import in_view
 
-log = logging.getLogger(__name__)
 
 #: ImageNet channel statistics (the usual normalization of torchvision / mmdet image backbones).
 IMAGE_MEAN = (0.485, 0.456, 0.406)

@@ -4,11 +4,11 @@ metrics). No pickle anywhere."""
 from __future__ import annotations
 
 import json
+import logging
 import os
 from pathlib import Path
 from typing import Any
 
-import torch
 from safetensors.torch import load as load_safetensors, save as save_safetensors
 from torch import nn
 
@@ -16,6 +16,8 @@ from bfr.data._io import atomic_write_bytes, atomic_write_text
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.bevfusion import BEVFusionHost
 from bfr.models.pointfusion import PointFusionHost
+
+log = logging.getLogger(__name__)
 
 #: Model name (``HostConfig.model``) -> host class.
 HOSTS: dict[str, type[FusionHost]] = {"pointfusion": PointFusionHost, "bevfusion": BEVFusionHost}
@@ -42,6 +44,7 @@ def save_host(host: FusionHost, directory: str | os.PathLike, **provenance: Any)
     atomic_write_bytes(directory / WEIGHTS, tensors_bytes(host))
     meta = {"config": host.config.to_dict(), **provenance}
     atomic_write_text(directory / CONFIG, json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    log.debug("saved %s host to %s", host.config.model, directory)
     return directory
 
 
@@ -74,4 +77,6 @@ def load_host(directory: str | os.PathLike) -> FusionHost:
     if missing or unexpected:
         raise ValueError(f"{path}: weights do not match the config in {CONFIG}: "
                          f"missing {missing[:5]}, unexpected {unexpected[:5]}")
+    log.info("loaded %s host (%d parameters) from %s", host.config.model,
+             sum(p.numel() for p in host.parameters()), directory)
     return host.eval()

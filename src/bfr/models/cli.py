@@ -1,14 +1,12 @@
-"""``bfr train-host``: train a reference fusion host on a KITTI-layout dataset (see ``bfr.models.train``)."""
+"""``bfr train-host`` (train a reference fusion host on a KITTI-layout dataset, see ``bfr.models.train``)
+and ``bfr eval-host`` (its KITTI AP, clean and with the camera zeroed)."""
 from __future__ import annotations
 
 import argparse
 import json
-import logging
 import shlex
 
 from bfr.models.train import TrainConfig, train_host
-
-log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
