@@ -24,25 +24,24 @@ import dataclasses
 import json
 import logging
 import os
-import shutil
 import sys
 from pathlib import Path
 from typing import Any, Sequence
 
 import torch
 import torch.distributed as dist
-from safetensors.torch import load as load_safetensors, load_file, save as save_safetensors
+from safetensors.torch import load_file, save as save_safetensors
 from torch import nn
 from tqdm import tqdm
 
 import bfr
+from bfr.checkpoints import LATEST, latest_checkpoint, read_checkpoint, save_checkpoint
 from bfr.corrupt.registry import parse_severities
-from bfr.data._io import atomic_write_bytes, atomic_write_text
+from bfr.data._io import atomic_write_text
 from bfr.repair.losses import camera_residual_loss, lidar_losses
 
 log = logging.getLogger(__name__)
 
-LATEST = "latest.json"
 VARIANTS = ("c", "l", "cl")
 
 
@@ -161,14 +160,6 @@ def distributed_context() -> tuple[int, int, torch.device]:
     return rank, world, torch.device("cpu")
 
 
-def latest_checkpoint(out: str | os.PathLike) -> Path | None:
-    """The newest complete epoch folder of a run, or None."""
-    pointer = Path(out) / LATEST
-    if not pointer.is_file():
-        return None
-    return Path(out) / json.loads(pointer.read_text())["dir"]
-
-
 def resolve_repair_dir(path: str | os.PathLike) -> Path:
     """A repair folder, or a training run's folder (its latest epoch)."""
     p = Path(path)
@@ -191,36 +182,12 @@ def build_optimizer(repaired: bfr.RepairedHost, cfg: RepairTrainConfig) -> torch
     return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
 
 
-def save_checkpoint(out: Path, repaired: bfr.RepairedHost, opt: torch.optim.Optimizer,
-                    state: dict[str, Any], keep: int = 2) -> Path:
-    """Write ``epoch_XXX/`` (repair, optimizer, state) then atomically point ``latest.json`` at it."""
-    from bfr.models.train import optimizer_tensors
-
-    name = f"epoch_{state['epoch']:03d}"
-    tmp = out / f".{name}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    repaired.save_repair(tmp)
-    tensors, groups = optimizer_tensors(opt)
-    atomic_write_bytes(tmp / "optimizer.safetensors", save_safetensors(tensors))
-    atomic_write_text(tmp / "state.json", json.dumps({**state, **groups}, indent=2, sort_keys=True) + "\n")
-    final = out / name
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    atomic_write_text(out / LATEST, json.dumps({"epoch": state["epoch"], "dir": name}) + "\n")
-    for old in sorted(out.glob("epoch_*"))[:-keep]:
-        shutil.rmtree(old)
-    return final
-
-
 def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | None = None) -> bfr.RepairedHost:
     """Train (or resume) a repair on a frozen host; returns the repaired host after the last epoch."""
     from bfr.corrupt.sampler import CorruptionSampler
     from bfr.data.kitti import KittiDataset
     from bfr.host.recipes import recipe_for_host
     from bfr.models.checkpoint import load_host
-    from bfr.models.train import load_optimizer
 
     torch.set_num_threads(cfg.threads)
     rank, world, device = distributed_context()
@@ -239,8 +206,7 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
     last = latest_checkpoint(out) if resume else None
     if last is not None:
         repaired.repairs.load_state_dict(load_file(str(last / "repair.safetensors")))
-        saved = json.loads((last / "state.json").read_text())
-        load_optimizer(opt, load_safetensors((last / "optimizer.safetensors").read_bytes()), saved)
+        saved = read_checkpoint(last, opt)
         state.update({k: saved[k] for k in ("epoch", "step", "history")})
         if rank == 0:
             log.info("resuming %s from %s (epoch %d, step %d)", cfg.variant, last, state["epoch"], state["step"])
@@ -306,7 +272,7 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
         state["history"].append({"epoch": epoch + 1, "steps": steps, **means})
         if rank == 0:
             log.info("epoch %d: %s", epoch + 1, ", ".join(f"{k} {v:.4f}" for k, v in sorted(means.items())))
-            save_checkpoint(out, repaired, opt, state)
+            save_checkpoint(out, state, repaired.save_repair, opt)
         if world > 1:
             dist.barrier()
     if world > 1:

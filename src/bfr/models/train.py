@@ -21,7 +21,6 @@ import json
 import logging
 import math
 import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -29,10 +28,9 @@ from typing import Any, Sequence
 
 import numpy as np
 import torch
-from safetensors.torch import load as load_safetensors, save as save_safetensors
 from tqdm import tqdm
 
-from bfr.data._io import atomic_write_bytes, atomic_write_text
+from bfr.checkpoints import STATE, latest_checkpoint, read_checkpoint, save_checkpoint
 from bfr.data.kitti import concat_annos, dontcare_annos
 from bfr.models.augment import GlobalAugment
 from bfr.models.base import FusionHost, HostConfig
@@ -40,7 +38,6 @@ from bfr.models.checkpoint import build_host, load_host, save_host
 
 log = logging.getLogger(__name__)
 
-LATEST = "latest.json"
 
 
 @dataclasses.dataclass
@@ -90,23 +87,6 @@ def learning_rate(step: int, total: int, base: float, warmup: int) -> float:
     return base * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
 
 
-def optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """AdamW state as flat safetensors-ready tensors ``"<param index>.<name>"`` + JSON-able groups."""
-    sd = opt.state_dict()
-    tensors = {f"{i}.{k}": torch.as_tensor(v).detach().clone().contiguous()
-               for i, st in sd["state"].items() for k, v in st.items()}
-    return tensors, {"param_groups": sd["param_groups"]}
-
-
-def load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> None:
-    """Inverse of :func:`optimizer_tensors`."""
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for key, value in tensors.items():
-        i, name = key.split(".", 1)
-        state.setdefault(int(i), {})[name] = value
-    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
-
-
 def make_optimizer(host: FusionHost, cfg: TrainConfig) -> torch.optim.AdamW:
     """AdamW; no weight decay on biases and normalization parameters (1-D tensors)."""
     decay = [p for p in host.parameters() if p.ndim > 1]
@@ -119,35 +99,6 @@ def open_split(root: str, split: str) -> Any:
     """The ``bfr.data.kitti.KittiDataset`` of ``split`` under ``root``."""
     from bfr.data.kitti import KittiDataset
     return KittiDataset(root, split=split)
-
-
-def latest_checkpoint(out: str | os.PathLike) -> Path | None:
-    """The newest complete epoch folder of a training run, or None."""
-    pointer = Path(out) / LATEST
-    if not pointer.is_file():
-        return None
-    return Path(out) / json.loads(pointer.read_text())["dir"]
-
-
-def save_checkpoint(out: Path, host: FusionHost, opt: torch.optim.Optimizer, state: dict[str, Any],
-                    provenance: dict[str, Any], keep: int = 2) -> Path:
-    """Write ``epoch_XXX/`` (host, optimizer, state) then atomically move ``latest.json`` to it."""
-    name = f"epoch_{state['epoch']:03d}"
-    tmp = out / f".{name}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    save_host(host, tmp, **provenance)
-    tensors, groups = optimizer_tensors(opt)
-    atomic_write_bytes(tmp / "optimizer.safetensors", save_safetensors(tensors))
-    atomic_write_text(tmp / "state.json", json.dumps({**state, **groups}, indent=2, sort_keys=True) + "\n")
-    final = out / name
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    atomic_write_text(out / LATEST, json.dumps({"epoch": state["epoch"], "dir": name}) + "\n")
-    for old in sorted(out.glob("epoch_*"))[:-keep]:
-        shutil.rmtree(old)
-    return final
 
 
 def gt_annos(frame: Any) -> dict[str, np.ndarray]:
@@ -204,14 +155,14 @@ def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = Non
         import bfr.eval.kitti  # noqa: F401  (fail now, not after the first epoch, if it is missing)
     ckpt = Path(resume_from) if resume_from else latest_checkpoint(out) if resume else None
     if ckpt is not None:
-        state = json.loads((ckpt / "state.json").read_text())
+        state = json.loads((ckpt / STATE).read_text())
         ignore = {"out", "val_frames", "threads"}  # where it writes, what it reports, how many cores
         diff = {k: (state["train_config"].get(k), v) for k, v in dataclasses.asdict(cfg).items()
                 if k not in ignore and state["train_config"].get(k) != v}
         if diff:
             raise ValueError(f"{ckpt}/state.json: cannot resume, the training config differs: {diff}")
         host.load_state_dict(load_host(ckpt).state_dict())
-        load_optimizer(opt, load_safetensors((ckpt / "optimizer.safetensors").read_bytes()), state)
+        read_checkpoint(ckpt, opt)
         start_epoch, step, history = state["epoch"], state["step"], state["history"]
         log.info("resumed %s from %s (epoch %d, step %d)", cfg.model, ckpt, start_epoch, step)
     elif resume:
@@ -257,6 +208,6 @@ def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = Non
         history.append(record)
         log.info("epoch %d: %s", epoch + 1, json.dumps(record))
         state = {"epoch": epoch + 1, "step": step, "history": history, "train_config": dataclasses.asdict(cfg)}
-        save_checkpoint(out, host, opt, state, {"seed": cfg.seed, "command": command, "epoch": epoch + 1,
-                                                "history": history})
+        provenance = {"seed": cfg.seed, "command": command, "epoch": epoch + 1, "history": history}
+        save_checkpoint(out, state, lambda d: save_host(host, d, **provenance), opt)
     return host.eval()
