@@ -338,7 +338,8 @@ def figure_diagnostics(run: Run, path: Path) -> Path | None:
             ax.set_title(f"{m}: BFR-C residual amplitude")
             ax.legend()
         else:
-            cells = [k for k in diag if f"{kind}_weights" in diag[k]]
+            order = [CLEAN] + [c for names in grouped_corruptions(run.corruptions()).values() for c in names]
+            cells = sorted((k for k in diag if f"{kind}_weights" in diag[k]), key=lambda k: (order.index(k[0]), k[1]))
             w = np.array([diag[k][f"{kind}_weights"] for k in cells])
             bottom = np.zeros(len(cells))
             for e in range(w.shape[1]):
