@@ -1,1 +1,4 @@
-"""bfr.sim"""
+"""The embedded synthetic KITTI-format world (``bfr sim``): procedural street scenes (``scene``,
+``meshes``, ``materials``), an HDL-64E-like Embree LiDAR (``lidar``), a ray-cast KITTI camera
+(``camera``), KITTI labels from instance masks (``labels``), the dataset writer (``generate``),
+difficulty statistics (``stats``) and the docs pictures (``preview``)."""
