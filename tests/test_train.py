@@ -53,10 +53,16 @@ def test_training_updates_only_the_repair_and_resumes(tiny_world, tmp_path):
     saved = load_file(str(last / "repair.safetensors"))
     assert all(torch.equal(saved[k], v) for k, v in loaded.repairs.state_dict().items())
     # Resume: a second epoch starts from the saved state, not from scratch.
-    again = train_repair(config(tiny_world, tmp_path / "run", epochs=2), resume=True)
+    again = train_repair(config(tiny_world, tmp_path / "run", camera_p=1.0, lidar_p=1.0, epochs=2), resume=True)
     state2 = json.loads((latest_checkpoint(tmp_path / "run") / "state.json").read_text())
     assert state2["epoch"] == 2 and state2["step"] == 2 and len(state2["history"]) == 2
     assert fingerprint(again.host) == reference
+
+
+def test_resume_refuses_another_configuration(tiny_world, tmp_path):
+    train_repair(config(tiny_world, tmp_path / "run", variant="c", max_steps=1), resume=False)
+    with pytest.raises(ValueError, match="cannot resume.*variant"):
+        train_repair(config(tiny_world, tmp_path / "run", variant="l", epochs=2), resume=True)
 
 
 def test_bad_variant_and_empty_split(tiny_world, tmp_path):

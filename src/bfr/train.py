@@ -30,7 +30,7 @@ from typing import Any, Sequence
 
 import torch
 import torch.distributed as dist
-from safetensors.torch import load_file, save as save_safetensors
+from safetensors.torch import save as save_safetensors
 from torch import nn
 from tqdm import tqdm
 
@@ -182,6 +182,20 @@ def build_optimizer(repaired: bfr.RepairedHost, cfg: RepairTrainConfig) -> torch
     return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
 
 
+#: Fields a resumed run may change: where it writes, how long it runs, how many cores it uses.
+RESUME_MAY_CHANGE = {"out", "epochs", "max_steps", "threads", "workers"}
+
+
+def check_resumable(folder: Path, cfg: RepairTrainConfig) -> None:
+    """Refuse to resume a checkpoint whose run had another configuration (host, data, variant, ...)."""
+    saved = json.loads((folder / "state.json").read_text())["config"]
+    diff = {k: (saved.get(k), v) for k, v in dataclasses.asdict(cfg).items()
+            if k not in RESUME_MAY_CHANGE and saved.get(k) != (list(v) if isinstance(v, tuple) else v)}
+    if diff:
+        raise ValueError(f"{folder}/state.json: cannot resume, the run's configuration differs "
+                         f"(saved, now): {diff}; use --no-resume or another --out")
+
+
 def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | None = None) -> bfr.RepairedHost:
     """Train (or resume) a repair on a frozen host; returns the repaired host after the last epoch."""
     from bfr.corrupt.sampler import CorruptionSampler
@@ -205,7 +219,9 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
                              "command": command or " ".join(sys.argv)}
     last = latest_checkpoint(out) if resume else None
     if last is not None:
-        repaired.repairs.load_state_dict(load_file(str(last / "repair.safetensors")))
+        check_resumable(last, cfg)
+        loaded = bfr.load_repair(load_host(cfg.host).to(device), last)  # refuses another host
+        repaired.repairs.load_state_dict(loaded.repairs.state_dict())
         saved = read_checkpoint(last, opt)
         state.update({k: saved[k] for k in ("epoch", "step", "history")})
         if rank == 0:
