@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import scipy.ndimage as ndi
 
+from bfr.bench.profile import median_ms as shared_median_ms
 from bfr.corrupt import apply, info, names
 from bfr.data import Frame
 from bfr.data.boxes import Boxes3D
@@ -100,13 +99,8 @@ def scan_frame(seed: int = 0) -> Frame:
 
 
 def median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up (caches, lazy imports)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(times)
+    """Median ms of ``fn`` after a warm-up (the shared timer of ``bfr.bench.profile``)."""
+    return shared_median_ms([fn], repeats)[0]
 
 
 def scipy_zoom_blur(image: np.ndarray, factors) -> np.ndarray:
