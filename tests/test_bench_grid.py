@@ -1,6 +1,7 @@
 """The grid runner and the report (issue 10) on the real fixture frames with a tiny host."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -141,3 +142,15 @@ def test_table_numbers_and_marks_from_known_cells(tmp_path):
     assert "\\textbf{40.00}" in tex and "Weather" in tex
     csv = render_table(run, table_rows(run, stats), "csv").splitlines()
     assert csv[0] == "Group,Corruption,host,A,B" and np.isclose(float(csv[1].split(",")[2]), 80.0)
+
+
+def test_holdout_scores_only_the_frames_repair_training_left_out(world, kitti_fixture_root):
+    from bfr.bench.grid import _frames_of
+    from bfr.data.kitti import KittiDataset
+
+    train = KittiDataset(kitti_fixture_root, split="val").frame_ids
+    cfg = grid_config(world, "unused", split="val", data=str(kitti_fixture_root))
+    ids = lambda c: [f.frame_id for f in _frames_of(c, CLEAN, 0)]  # noqa: E731
+    assert ids(cfg) == list(train)
+    assert ids(dataclasses.replace(cfg, holdout=1)) == list(train[-1:])
+    assert ids(dataclasses.replace(cfg, holdout=1, max_frames=5)) == list(train[-1:])

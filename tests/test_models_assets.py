@@ -37,3 +37,49 @@ def test_shipped_checkpoint_loads_and_records_its_provenance(ckpt):
         assert cfg.host_config() == host.config
     out = host(host.preprocess([KittiDataset(KITTI, "val")["000008"]]))
     assert all(torch.isfinite(v).all() for v in out.values())
+
+
+#: A finished (shipped) host records its clean and camera-zeroed AP on a small generated world
+#: (``bfr eval-host --out <ckpt>/reference.json`` on ``bfr sim --train 0 --val N --seed S``).
+REFERENCE = "reference.json"
+FINISHED = [p for p in SHIPPED if not (p / "state.json").is_file()]
+METRICS = ("Car_3d/moderate_R40", "Car_bev/moderate_R40")
+
+
+def test_every_finished_checkpoint_records_a_reference_ap():
+    assert FINISHED, f"no finished (non work-in-progress) host checkpoint under {ASSETS}"
+    missing = [p.name for p in FINISHED if not (p / REFERENCE).is_file()]
+    assert not missing, f"finished checkpoints without {REFERENCE}: {missing}"
+
+
+@pytest.fixture(scope="module")
+def reference_world(tmp_path_factory):
+    """``world(seed, n)``: the val frames of a generated world of ``n`` frames (made once per module)."""
+    from bfr.sim.generate import write_dataset
+
+    made: dict[tuple[int, int], list] = {}
+
+    def world(seed: int, n: int) -> list:
+        if (seed, n) not in made:
+            root = tmp_path_factory.mktemp(f"world{seed}_{n}")
+            write_dataset(root, 0, n, seed=seed, progress=False)
+            ds = KittiDataset(root, "val")
+            made[seed, n] = [ds[i] for i in range(len(ds))]
+        return made[seed, n]
+
+    return world
+
+
+@pytest.mark.parametrize("ckpt", FINISHED, ids=lambda p: p.name)
+def test_shipped_checkpoint_reproduces_its_recorded_ap(ckpt, reference_world):
+    from bfr.models.train import evaluate_host
+
+    ref = json.loads((ckpt / REFERENCE).read_text())
+    frames = reference_world(ref["world_seed"], ref["frames"])
+    host = load_host(ckpt)
+    runs = {"clean": False, "camera_zeroed": True} if host.config.use_camera else {"clean": False}
+    assert set(runs) <= set(ref), f"{REFERENCE} lacks {set(runs) - set(ref)}"
+    for name, camera_off in runs.items():
+        got = evaluate_host(host, frames, classes=tuple(host.config.classes), progress=False, camera_off=camera_off)
+        for key in METRICS:
+            assert abs(got[key] - ref[name][key]) <= 0.5, (name, key, got[key], ref[name][key])

@@ -55,6 +55,8 @@ class GridConfig:
         suite: corruption suite (``bfr.corrupt.names``). severities: severities to run.
         out: run folder. split: ImageSets split. kittic: read corrupted frames from this KITTI-C
         root instead of corrupting on the fly. max_frames: first N frames only (0: all).
+        holdout: score only the last N frames of the split, the ones ``bfr repair --holdout N`` left
+        out of training for model selection (0: all).
         batch_size: frames per forward. seed: corruption seed. classes: evaluated classes.
         corruptions: only these corruptions of the suite (None: all).
     """
@@ -68,6 +70,7 @@ class GridConfig:
     split: str = "val"
     kittic: str | None = None
     max_frames: int = 0
+    holdout: int = 0
     batch_size: int = 8
     seed: int = 0
     classes: tuple[str, ...] = ("Car",)
@@ -206,8 +209,9 @@ def _frames_of(cfg: GridConfig, corruption: str, severity: int) -> Iterable[Any]
         ds = KittiDataset(cfg.kittic, split=cfg.split, corruption=corruption, severity=severity)
     else:
         ds = KittiDataset(cfg.data, split=cfg.split)
-    n = len(ds) if not cfg.max_frames else min(cfg.max_frames, len(ds))
-    for i in range(n):
+    first = max(len(ds) - cfg.holdout, 0) if cfg.holdout else 0
+    n = len(ds) - first if not cfg.max_frames else min(cfg.max_frames, len(ds) - first)
+    for i in range(first, first + n):
         frame = ds[i]
         if corruption != CLEAN and not cfg.kittic:
             frame = apply(frame, corruption, severity, seed=cfg.seed)
@@ -303,6 +307,9 @@ def register(sub: Any) -> None:
     p.add_argument("--split", default="val", help="ImageSets split (default val)")
     p.add_argument("--kittic", default=None, help="read corrupted frames from this KITTI-C root")
     p.add_argument("--max-frames", type=int, default=0, help="first N frames only (default: all)")
+    p.add_argument("--holdout", type=int, default=0,
+                   help="score only the last N frames of --split: the frames `bfr repair --holdout N` left out "
+                   "(model selection on the training side; default 0: all)")
     p.add_argument("--batch-size", type=int, default=8, help="frames per forward (default 8)")
     p.add_argument("--seed", type=int, default=0, help="corruption seed (default 0)")
     p.add_argument("--classes", default="Car", help="evaluated classes, comma separated (default Car)")
@@ -315,7 +322,7 @@ def run(args: Any) -> int:
     torch.set_num_threads(args.threads)
     cfg = GridConfig(host=args.host, models=model_specs(args.repair), data=args.data, suite=args.suite,
                      severities=parse_severities(args.severities), out=args.out, split=args.split,
-                     kittic=args.kittic, max_frames=args.max_frames, batch_size=args.batch_size,
+                     kittic=args.kittic, max_frames=args.max_frames, holdout=args.holdout, batch_size=args.batch_size,
                      seed=args.seed, classes=tuple(args.classes.split(",")),
                      corruptions=args.names.split(",") if args.names else None)
     run_grid(cfg, parse_shard(args.shard))

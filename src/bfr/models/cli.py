@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+from pathlib import Path
 
 from bfr.models.train import TrainConfig, train_host
 
@@ -64,6 +65,7 @@ def run_eval(args: argparse.Namespace) -> int:
     from bfr.data._io import atomic_write_text
     from bfr.models.checkpoint import load_host
     from bfr.models.train import evaluate_host, open_split
+    from bfr.sim import MANIFEST
 
     torch.set_num_threads(args.threads)
     host = load_host(args.host)
@@ -77,8 +79,11 @@ def run_eval(args: argparse.Namespace) -> int:
         print(f"{name:14s} " + "  ".join(f"{k} {metrics[f'{c}_{k}/moderate_R40']:.2f}"
                                           for c in classes for k in ("3d", "bev")))
     if args.out:
-        atomic_write_text(args.out, json.dumps({"host": args.host, "data": args.data, "split": args.split,
-                                                "frames": len(frames), **results}, indent=2) + "\n")
+        record = {"host": args.host, "data": args.data, "split": args.split, "frames": len(frames)}
+        manifest = Path(args.data) / MANIFEST
+        if manifest.is_file():  # a generated world: record its seed so the frames can be regenerated
+            record["world_seed"] = json.loads(manifest.read_text())["seed"]
+        atomic_write_text(args.out, json.dumps({**record, **results}, indent=2) + "\n")
     return 0
 
 

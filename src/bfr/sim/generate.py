@@ -22,7 +22,7 @@ from bfr.data._io import atomic_write_text
 from bfr.data.errors import DataFormatError
 from bfr.data.frame import Frame
 from bfr.data.kitti import write_frame, write_imagesets
-from bfr.sim import camera, labels, lidar
+from bfr.sim import MANIFEST, camera, labels, lidar
 from bfr.sim.scene import Scene, build_scene
 
 log = logging.getLogger(__name__)
@@ -74,10 +74,6 @@ def _make(job: tuple[str, int, int]) -> int:
 
 
 _ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-
-
-#: File at the dataset root recording which world the frames come from (resume safety).
-MANIFEST = "bfr_sim.json"
 
 
 def _check_manifest(root: Path, seed: int) -> None:
