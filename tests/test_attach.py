@@ -270,3 +270,37 @@ def test_save_load_reproduces_outputs_and_refuses_bad_checkpoints(tmp_path):
     (broken / "repair.safetensors").write_bytes(data)
     with pytest.raises(SelectorError, match="no module 'img_head'"):
         bfr.load_repair(make_host(), broken)
+
+
+def test_camera_repair_recomputes_in_training_with_the_same_gradients():
+    """Training-mode BFR-C recomputes eq. 3 in backward (activation checkpointing): same outputs and
+    gradients as the plain forward, and only its inputs are saved for backward."""
+    from bfr.repair.camera import CameraRepair
+
+    torch.manual_seed(0)
+    repair = CameraRepair([8, 4], bottleneck=8, groups=2)
+    with torch.no_grad():
+        for g in repair.gammas:
+            g.normal_()
+    levels = [torch.randn(2, 8, 6, 10), torch.randn(2, 4, 3, 5)]
+
+    def run(training: bool) -> tuple[list[torch.Tensor], list[torch.Tensor], int]:
+        repair.train(training)
+        repair.zero_grad()
+        saved = []
+        with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.shape) or t, lambda t: t):
+            out = repair(levels)
+        sum((o ** 2).sum() for o in out).backward()
+        return out, [p.grad.clone() for p in repair.parameters()], saved
+
+    out_plain, grads_plain, saved_plain = run(False)
+    out_ckpt, grads_ckpt, saved_ckpt = run(True)
+    for a, b in zip(out_plain, out_ckpt):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    for a, b in zip(grads_plain, grads_ckpt):
+        torch.testing.assert_close(a, b)
+    # plain: 3 convs, 2 GN, 2 ReLU and the gamma product per level; recomputed: only each level's inputs
+    assert len(saved_plain) > 10
+    assert saved_ckpt == [levels[0].shape, repair.gammas[0].shape, levels[1].shape, repair.gammas[1].shape]
+    # eq. 3: the deltas are C' - C = gamma * R(C)
+    torch.testing.assert_close(repair.deltas[1], repair.gammas[1].view(1, -1, 1, 1) * repair.residuals[1](levels[1]))

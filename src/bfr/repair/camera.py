@@ -7,11 +7,18 @@ For every camera level l the host consumes, an independent project-spatial-resto
 is added through a per-channel, zero-initialized scale: ``C'_l = C_l + gamma_l * R_l(C_l)``. Because
 every gamma_l starts at exactly zero, the repaired pyramid equals the host's bit for bit before
 training. Inputs are (B * N_views, C, H, W), so one module serves every camera view.
+
+While training, each level's C_l + gamma_l * R_l(C_l) is recomputed in the backward pass instead of being kept
+(activation checkpointing, Chen et al., "Training Deep Nets with Sublinear Memory Cost", 2016): BFR-C
+reads the levels at full resolution, so its two bottleneck maps per level would otherwise be a large
+share of what repair training holds, while recomputing them costs one extra repair forward (a few
+per cent of the host's). The values and gradients are the same either way.
 """
 from __future__ import annotations
 
 import torch
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from bfr.config import CameraRepairConfig
 
@@ -39,7 +46,7 @@ class CameraResidual(nn.Module):
 class CameraRepair(nn.Module):
     """BFR-C over L camera levels (channels may differ per level).
 
-    After a forward, ``self.deltas`` holds delta_l = gamma_l * R_l(C_l) for each level, (N, C_l, H_l, W_l),
+    After a forward, ``self.deltas`` holds delta_l = C'_l - C_l for each level, (N, C_l, H_l, W_l),
     which :func:`bfr.repair.losses.camera_residual_loss` turns into the clean-camera term of eq. 8.
     """
 
@@ -63,12 +70,19 @@ class CameraRepair(nn.Module):
                 f"{[int(x.shape[1]) for x in levels]}"
             )
         out, self.deltas = [], []
+        recompute = torch.is_grad_enabled() and self.training
         for l, (x, residual, gamma) in enumerate(zip(levels, self.residuals, self.gammas)):
             if x.dim() != 4 or x.shape[1] != gamma.numel():
                 raise ValueError(
                     f"CameraRepair level {l}: expected (N, {gamma.numel()}, H, W), got {tuple(x.shape)}"
                 )
-            delta = gamma.view(1, -1, 1, 1) * residual(x)
-            self.deltas.append(delta)
-            out.append(x + delta)
+            repaired = (checkpoint(_add_residual, x, residual, gamma, use_reentrant=False) if recompute
+                        else _add_residual(x, residual, gamma))
+            self.deltas.append(repaired - x)
+            out.append(repaired)
         return out
+
+
+def _add_residual(x: torch.Tensor, residual: CameraResidual, gamma: torch.Tensor) -> torch.Tensor:
+    """Eq. 3 for one level: C_l + gamma_l * R_l(C_l), (N, C, H, W)."""
+    return x + gamma.view(1, -1, 1, 1) * residual(x)
