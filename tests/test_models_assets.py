@@ -83,3 +83,28 @@ def test_shipped_checkpoint_reproduces_its_recorded_ap(ckpt, reference_world):
         got = evaluate_host(host, frames, classes=tuple(host.config.classes), progress=False, camera_off=camera_off)
         for key in METRICS:
             assert abs(got[key] - ref[name][key]) <= 0.5, (name, key, got[key], ref[name][key])
+
+
+REPAIRS = Path(bfr.__file__).resolve().parent / "assets" / "repairs"
+SHIPPED_REPAIRS = sorted(p for p in REPAIRS.glob("*") if (p / "repair.json").is_file())
+
+
+def test_the_demo_repairs_are_shipped():
+    from bfr import demo
+
+    assert {p.name for p in SHIPPED_REPAIRS} >= {Path(rel).name for rel in demo.DEMO_REPAIRS.values()}
+
+
+@pytest.mark.parametrize("ckpt", SHIPPED_REPAIRS, ids=lambda p: p.name)
+def test_shipped_repair_loads_strictly_on_its_shipped_host_and_records_its_provenance(ckpt):
+    prov = json.loads((ckpt / "provenance.json").read_text())
+    assert {"host", "command", "seed", "train_config"} <= set(prov)
+    assert prov["command"].startswith("bfr repair ") and f"--seed {prov['seed']}" in prov["command"]
+    assert (ckpt / "repair.safetensors").stat().st_size < 2 ** 20
+    host_dir = ASSETS.parent / prov["host"]
+    repaired = bfr.load_repair(load_host(host_dir), ckpt)  # strict: refuses a host with other weights
+    assert repaired.config.variant == prov["train_config"]["variant"]
+    frame = KittiDataset(KITTI, "val")["000008"]
+    with torch.no_grad():
+        out = repaired(repaired.preprocess([frame]))
+    assert all(torch.isfinite(v).all() for v in out.values())
