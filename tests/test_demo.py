@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -46,3 +47,27 @@ def test_demo_with_shipped_checkpoints(tmp_path):
     if demo.asset(demo.DEMO_HOST) is None:
         pytest.fail("no shipped host checkpoint: the demo would only run its first two steps")
     assert main(["demo", "--out", str(tmp_path), "--frames", "16"]) == 0
+
+
+def test_demo_full_runs_the_five_severity_grid(tiny_assets, monkeypatch):
+    """``--full`` asks the grid for severities 1-5 of every corruption, in its own run folder."""
+    from bfr.bench import grid, report
+
+    seen = {}
+
+    def fake_grid(cfg, *a, **k):
+        seen["cfg"] = cfg
+
+    def fake_report(out, bootstrap):
+        (Path(out) / "report").mkdir(parents=True, exist_ok=True)
+        for name in ("table.md", "deltas.md"):
+            (Path(out) / "report" / name).write_text("")
+        return Path(out) / "report"
+
+    monkeypatch.setattr(grid, "run_grid", fake_grid)
+    monkeypatch.setattr(report, "write_report", fake_report)
+    out = tiny_assets / "full"
+    assert main(["demo", "--out", str(out), "--frames", "1", "--full", "--threads", "1"]) == 0
+    cfg = seen["cfg"]
+    assert cfg.severities == (1, 2, 3, 4, 5) and Path(cfg.out) == out / "grid-full"
+    assert len(cfg.cells()) == 1 + 20 * 5
