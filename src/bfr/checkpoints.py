@@ -10,6 +10,7 @@ An epoch folder is written under a temporary name and renamed into place, and on
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -49,6 +50,17 @@ def latest_checkpoint(out: str | os.PathLike) -> Path | None:
     if not pointer.is_file():
         return None
     return Path(out) / json.loads(pointer.read_text())["dir"]
+
+
+def check_resumable(folder: Path, key: str, config: Any, may_change: set[str]) -> None:
+    """Refuse to resume from ``folder`` when its ``state.json[key]`` differs from the dataclass ``config``
+    in any field outside ``may_change`` (where the run writes, how long it runs, how many cores)."""
+    saved = json.loads((folder / STATE).read_text())[key]
+    diff = {k: (saved.get(k), v) for k, v in dataclasses.asdict(config).items()
+            if k not in may_change and saved.get(k) != (list(v) if isinstance(v, tuple) else v)}
+    if diff:
+        raise ValueError(f"{folder}/{STATE}: cannot resume, the run's config differs "
+                         f"(saved, now): {diff}; use another --out or start over")
 
 
 def read_checkpoint(folder: Path, opt: torch.optim.Optimizer) -> dict[str, Any]:

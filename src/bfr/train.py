@@ -35,7 +35,7 @@ from torch import nn
 from tqdm import tqdm
 
 import bfr
-from bfr.checkpoints import LATEST, latest_checkpoint, read_checkpoint, save_checkpoint
+from bfr.checkpoints import LATEST, check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
 from bfr.corrupt.registry import parse_severities
 from bfr.data._io import atomic_write_text
 from bfr.repair.losses import camera_residual_loss, lidar_losses
@@ -186,16 +186,6 @@ def build_optimizer(repaired: bfr.RepairedHost, cfg: RepairTrainConfig) -> torch
 RESUME_MAY_CHANGE = {"out", "epochs", "max_steps", "threads", "workers"}
 
 
-def check_resumable(folder: Path, cfg: RepairTrainConfig) -> None:
-    """Refuse to resume a checkpoint whose run had another configuration (host, data, variant, ...)."""
-    saved = json.loads((folder / "state.json").read_text())["config"]
-    diff = {k: (saved.get(k), v) for k, v in dataclasses.asdict(cfg).items()
-            if k not in RESUME_MAY_CHANGE and saved.get(k) != (list(v) if isinstance(v, tuple) else v)}
-    if diff:
-        raise ValueError(f"{folder}/state.json: cannot resume, the run's configuration differs "
-                         f"(saved, now): {diff}; use --no-resume or another --out")
-
-
 def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | None = None) -> bfr.RepairedHost:
     """Train (or resume) a repair on a frozen host; returns the repaired host after the last epoch."""
     from bfr.corrupt.sampler import CorruptionSampler
@@ -219,7 +209,7 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
                              "command": command or " ".join(sys.argv)}
     last = latest_checkpoint(out) if resume else None
     if last is not None:
-        check_resumable(last, cfg)
+        check_resumable(last, "config", cfg, RESUME_MAY_CHANGE)  # --no-resume starts over
         loaded = bfr.load_repair(load_host(cfg.host).to(device), last)  # refuses another host
         repaired.repairs.load_state_dict(loaded.repairs.state_dict())
         saved = read_checkpoint(last, opt)

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from bfr.checkpoints import STATE, latest_checkpoint, read_checkpoint, save_checkpoint
+from bfr.checkpoints import check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
 from bfr.data.kitti import concat_annos, dontcare_annos
 from bfr.models.augment import GlobalAugment
 from bfr.models.base import FusionHost, HostConfig
@@ -155,14 +155,10 @@ def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = Non
         import bfr.eval.kitti  # noqa: F401  (fail now, not after the first epoch, if it is missing)
     ckpt = Path(resume_from) if resume_from else latest_checkpoint(out) if resume else None
     if ckpt is not None:
-        state = json.loads((ckpt / STATE).read_text())
-        ignore = {"out", "val_frames", "threads"}  # where it writes, what it reports, how many cores
-        diff = {k: (state["train_config"].get(k), v) for k, v in dataclasses.asdict(cfg).items()
-                if k not in ignore and state["train_config"].get(k) != v}
-        if diff:
-            raise ValueError(f"{ckpt}/state.json: cannot resume, the training config differs: {diff}")
+        # a resumed run may change where it writes, what it reports and how many cores it uses
+        check_resumable(ckpt, "train_config", cfg, {"out", "val_frames", "threads"})
         host.load_state_dict(load_host(ckpt).state_dict())
-        read_checkpoint(ckpt, opt)
+        state = read_checkpoint(ckpt, opt)
         start_epoch, step, history = state["epoch"], state["step"], state["history"]
         log.info("resumed %s from %s (epoch %d, step %d)", cfg.model, ckpt, start_epoch, step)
     elif resume:
