@@ -100,7 +100,7 @@ def difficulty(n_frames: int) -> None:
                       for d, (lo, hi) in KITTI_LIKE_SHARES.items()))
 
 
-CARLIKE_CLUTTER = ("trailer", "hedge", "bush", "boulder", "dumpster", "container")
+CARLIKE_CLUTTER = ("decoy", "trailer", "hedge", "bush", "boulder", "dumpster", "container")
 
 
 def _object_features(sim, i: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -147,18 +147,21 @@ def separability(n_frames: int) -> None:
             if obj.kind in ("Car",) + CARLIKE_CLUTTER and 3 < obj.box[0] < 45:
                 f = _object_features(sim, i)
                 if f is not None:
-                    rows.append((k, obj.kind == "Car", *f))
+                    rows.append((k, obj.kind, *f))
     frame = np.array([r[0] for r in rows])
-    y = np.array([r[1] for r in rows], dtype=float)
+    kind = np.array([r[1] for r in rows])
     lid = np.array([r[2] for r in rows])
     cam = np.array([r[3] for r in rows])
-    train, test = frame % 2 == 0, frame % 2 == 1
-    print(f"Car vs car-sized clutter, frames 0..{n_frames - 1} (even frames train, odd test): "
-          f"{int(y.sum())} cars, {int((1 - y).sum())} clutter objects")
-    print(f"majority class {max(y[test].mean(), 1 - y[test].mean()):.3f}")
-    for name, x in (("lidar", lid), ("camera", cam), ("both", np.c_[lid, cam])):
-        print(f"{name:<7} logistic-regression test accuracy "
-              f"{_logistic_accuracy(x[train], y[train], x[test], y[test]):.3f}")
+    print(f"Car vs car-sized clutter, frames 0..{n_frames - 1} (even frames train, odd test)")
+    for group, negatives in (("all car-sized clutter", CARLIKE_CLUTTER), ("decoys only", ("decoy",))):
+        keep = np.isin(kind, ("Car",) + negatives)
+        y = (kind[keep] == "Car").astype(float)
+        train, test = frame[keep] % 2 == 0, frame[keep] % 2 == 1
+        print(f"{group}: {int(y.sum())} cars, {int((1 - y).sum())} others; "
+              f"majority class {max(y[test].mean(), 1 - y[test].mean()):.3f}")
+        for name, x in (("lidar", lid[keep]), ("camera", cam[keep]), ("both", np.c_[lid, cam][keep])):
+            print(f"  {name:<7} logistic-regression test accuracy "
+                  f"{_logistic_accuracy(x[train], y[train], x[test], y[test]):.3f}")
 
 
 def main(argv=None) -> int:

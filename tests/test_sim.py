@@ -14,9 +14,10 @@ from bfr.cli import main as bfr_main
 from bfr.data.boxes import points_in_boxes
 from bfr.data.errors import DataFormatError
 from bfr.data.kitti import KittiDataset, read_calib, read_label, read_points, write_frame
-from bfr.sim import camera, lidar
+from bfr.sim import camera, lidar, meshes
 from bfr.sim.generate import generate_frame, write_dataset
 from bfr.sim.labels import OCCLUSION_THRESHOLDS
+from bfr.sim.scene import CAR_PAINTS
 from bfr.sim.stats import KITTI_LIKE_SHARES, difficulty_counts
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
@@ -216,6 +217,27 @@ def test_clutter_is_car_sized_and_not_labelled(sims):
     for sim in sims:
         assert len(sim.frame.labels["name"]) + len(sim.frame.meta["dontcare_bbox"]) <= sum(
             o.labelled for o in sim.scene.objects)
+
+
+def test_decoys_are_a_cars_lidar_twin_that_only_the_camera_tells_apart(sims):
+    size = (3.9, 1.6, 1.5)
+    car = meshes.car(np.random.default_rng(5), *size, (0.60, 0.06, 0.05))
+    decoy = meshes.decoy(np.random.default_rng(5), *size)
+    # the same triangles and per-face materials: the LiDAR (geometry, reflectivity, glass dropouts) sees a Car
+    assert len(car) == len(decoy)
+    for c, d in zip(car, decoy):
+        np.testing.assert_array_equal(c.vertices, d.vertices)
+        np.testing.assert_array_equal(c.faces, d.faces)
+        np.testing.assert_array_equal(c.material, d.material)
+    # the camera sees one flat wrap (no dark windows or tyres), >= 0.2 off every car paint in some channel
+    wrap = np.concatenate([d.color for d in decoy])
+    assert np.all(wrap == wrap[0])
+    assert np.abs(wrap[0] - np.concatenate([c.color for c in car])).max() > 0.5
+    for paint in CAR_PAINTS:
+        for brightness in (0.85, 1.1):  # the range scene.make draws a Car's paint brightness from
+            assert np.abs(wrap[0] - np.clip(paint * brightness, 0, 1)).max() >= 0.2
+    decoys = [o for s in sims for o in s.scene.objects if o.kind == "decoy"]
+    assert decoys and not any(o.labelled for o in decoys)
 
 
 def test_same_seed_same_bytes_and_resume(dataset, tmp_path):

@@ -10,6 +10,9 @@ by Frustum PointNets, Qi et al. CVPR 2018, ``g_type_mean_size``): see ``SIZE_STA
 The clutter classes (hedges, bushes, boulders, covered trailers, containers, dumpsters) are drawn at
 car sizes on purpose, so that a Car is told apart from them by appearance (paint, windows, wheels,
 lights) rather than by its LiDAR outline (issue 7: with box-shaped clutter the camera added nothing).
+They still differ from a Car in LiDAR detail, and a LiDAR-only detector learned to tell them apart
+(issue 8), so the world also has :func:`decoy` s: a Car's exact mesh and materials under a flat wrap,
+which only the camera can tell from a Car.
 """
 from __future__ import annotations
 
@@ -43,6 +46,11 @@ CLUTTER_SIZES = {
     "container": ((3.0, 6.0), (2.0, 2.4), (1.4, 2.5)),
     "dumpster": ((1.9, 4.6), (1.3, 1.9), (1.2, 1.7)),
 }
+
+#: Flat wrap colours of the decoys: saturated hues that no car paint of the world has
+#: (``scene.CAR_PAINTS``), so the camera tells a decoy from a Car at a glance.
+DECOY_WRAPS = ((0.95, 0.78, 0.05), (0.95, 0.42, 0.05), (0.40, 0.80, 0.10), (0.80, 0.15, 0.65),
+               (0.05, 0.70, 0.75))
 
 _TIRE = (0.05, 0.05, 0.05)
 _GLASS = (0.07, 0.09, 0.11)
@@ -334,6 +342,18 @@ def clutter(kind: str, rng: np.random.Generator, l: float, w: float, h: float) -
                 for s in (1, -1)]
         return [part(bin_, "plastic", plastic)] + legs
     raise ValueError(f"unknown clutter kind {kind!r}; expected one of {sorted(CLUTTER_SIZES)}")
+
+
+def decoy(rng: np.random.Generator, l: float, w: float, h: float) -> list[Part]:
+    """A LiDAR twin of a Car (not labelled): :func:`car`'s mesh and per-face materials, hence a Car's
+    LiDAR outline, reflectance and glass dropouts, under one flat, saturated wrap colour that hides
+    the windows, tyres and lights from the camera. It stands for what a LiDAR cannot tell from a car
+    (wrapped or covered cars, car-shaped displays) and is what makes the camera necessary."""
+    parts = car(rng, l, w, h, (0.0, 0.0, 0.0))
+    wrap = np.clip(np.asarray(DECOY_WRAPS[rng.integers(len(DECOY_WRAPS))]) * rng.uniform(0.85, 1.05), 0, 1)
+    for p in parts:
+        p.color[:] = wrap
+    return parts
 
 
 VEHICLE_BUILDERS = {"Car": car, "Van": van, "Truck": truck, "Pedestrian": pedestrian, "Cyclist": cyclist}

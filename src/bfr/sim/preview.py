@@ -1,8 +1,8 @@
 """Pictures of one synthetic frame: the camera image with its 2D labels and the LiDAR bird's-eye
 view with the 3D labels and the (unlabelled) clutter outlined.
 
-``python -m bfr.sim.preview --out docs --seed 0 --index 14`` (the defaults) writes ``sim_frame.png`` and
-``sim_bev.png``.
+``python -m bfr.sim.preview --out docs --seed 0 --index 7`` (the defaults: a street with two decoys
+on the right) writes ``sim_frame.png`` and ``sim_bev.png``.
 """
 from __future__ import annotations
 
@@ -43,7 +43,8 @@ def save_frame_png(sim: SimFrame, path: Path) -> None:
 
 
 def save_bev_png(sim: SimFrame, path: Path, x_range=(-10.0, 80.0), y_range=(-35.0, 35.0)) -> None:
-    """LiDAR points from above (colour = height), labelled boxes in class colours, clutter in red."""
+    """LiDAR points from above (colour = height), labelled boxes in class colours, clutter in red,
+    decoys in magenta."""
     pts = sim.frame.points
     keep = ((pts[:, 0] > x_range[0]) & (pts[:, 0] < x_range[1]) & (pts[:, 1] > y_range[0])
             & (pts[:, 1] < y_range[1]))
@@ -59,7 +60,7 @@ def save_bev_png(sim: SimFrame, path: Path, x_range=(-10.0, 80.0), y_range=(-35.
             kind = shown.get(i)
             color = _COLORS.get(kind, "grey") if kind else "grey"
         else:
-            color = "red"
+            color = "magenta" if obj.kind == "decoy" else "red"
         ax.plot(-corners[:, 1], corners[:, 0], color=color, lw=0.8)
     ax.set_xlim(-y_range[1], -y_range[0])
     ax.set_ylim(*x_range)
@@ -67,7 +68,7 @@ def save_bev_png(sim: SimFrame, path: Path, x_range=(-10.0, 80.0), y_range=(-35.
     ax.set_xlabel("-y (m, left of the car is left)")
     ax.set_ylabel("x forward (m)")
     ax.set_title(f"frame {sim.frame.frame_id}: labelled {', '.join(sorted(labelled))} in class colours, "
-                 "car-sized clutter red, out of view grey", fontsize=8)
+                 "car-sized clutter red, decoys magenta, out of view grey", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
@@ -77,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Save the image and BEV pictures of one synthetic frame.")
     parser.add_argument("--out", default="docs", help="folder for sim_frame.png and sim_bev.png (default: docs)")
     parser.add_argument("--seed", type=int, default=0, help="world seed (default: 0)")
-    parser.add_argument("--index", type=int, default=14, help="frame index k (default: 14)")
+    parser.add_argument("--index", type=int, default=7, help="frame index k (default: 7)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -32,7 +32,8 @@ LABELLED_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
 #: Road-frame x extent in which objects are placed (beyond 70 m they become DontCare or unseen).
 X_RANGE = (-30.0, 95.0)
 
-_PAINT = np.array([  # common car colours: white, black, silver, grey, blue, red, dark green, beige
+#: Car paint albedos (scaled by 0.85-1.1 per car): white, black, silver, grey, blue, red, dark green, beige
+CAR_PAINTS = np.array([
     (0.85, 0.85, 0.85), (0.05, 0.05, 0.06), (0.62, 0.63, 0.65), (0.35, 0.36, 0.38), (0.10, 0.18, 0.45),
     (0.60, 0.06, 0.05), (0.10, 0.25, 0.15), (0.70, 0.62, 0.45), (0.45, 0.05, 0.10), (0.15, 0.35, 0.60),
 ])
@@ -131,12 +132,19 @@ class _Builder:
         self.static: list[Part] = []
         self.objects: list[tuple[str, np.ndarray, list[Part]]] = []
 
+    def _size(self, cls: str) -> list[float]:
+        """``l, w, h`` drawn from the class's size statistics (``meshes.SIZE_STATS``)."""
+        return [max(m + s * self.rng.standard_normal(), 0.6 * m) for m, s in meshes.SIZE_STATS[cls]]
+
     def make(self, kind: str, yaw: float, z0: float = -SENSOR_HEIGHT) -> tuple[str, np.ndarray, list[Part]]:
         """A new object of ``kind`` at the road-frame origin on ground ``z0``: (kind, box (7,), parts)."""
         rng = self.rng
-        if kind in meshes.VEHICLE_BUILDERS:
-            size = [max(m + s * rng.standard_normal(), 0.6 * m) for m, s in meshes.SIZE_STATS[kind]]
-            color = _PAINT[rng.integers(len(_PAINT))] * rng.uniform(0.85, 1.1)
+        if kind == "decoy":  # a Car's size distribution and mesh (meshes.decoy)
+            size = self._size("Car")
+            parts = meshes.decoy(rng, *size)
+        elif kind in meshes.VEHICLE_BUILDERS:
+            size = self._size(kind)
+            color = CAR_PAINTS[rng.integers(len(CAR_PAINTS))] * rng.uniform(0.85, 1.1)
             if kind in ("Pedestrian", "Cyclist"):
                 color = rng.uniform(0.05, 0.8, 3)
             parts = meshes.VEHICLE_BUILDERS[kind](rng, *size, np.clip(color, 0, 1))
@@ -179,7 +187,8 @@ def _parked_row(b: _Builder, y_curb: float, side: int) -> None:
     rng = b.rng
     density = rng.uniform(0.08, 0.5)  # some streets are lined with cars, some nearly empty
     mix = {"Car": 0.74 * density, "Van": 0.045 * density, "Truck": 0.01 * density, "trailer": 0.1 * density,
-           "container": 0.02 * density, "dumpster": 0.085 * density, "empty": 1.0 - density}
+           "container": 0.02 * density, "dumpster": 0.085 * density, "decoy": 0.25 * density,
+           "empty": 1.0 - density}
     x = X_RANGE[0] + rng.uniform(0, 6)
     while x < X_RANGE[1]:
         kind = _pick(rng, mix)
