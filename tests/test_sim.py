@@ -14,10 +14,10 @@ from bfr.cli import main as bfr_main
 from bfr.data.boxes import points_in_boxes
 from bfr.data.errors import DataFormatError
 from bfr.data.kitti import KittiDataset, read_calib, read_label, read_points, write_frame
-from bfr.sim import camera, lidar, meshes
+from bfr.sim import lidar, meshes
 from bfr.sim.generate import generate_frame, write_dataset
 from bfr.sim.labels import OCCLUSION_THRESHOLDS
-from bfr.sim.scene import CAR_PAINTS
+from bfr.sim.scene import CAR_PAINTS, PAINT_BRIGHTNESS
 from bfr.sim.stats import KITTI_LIKE_SHARES, difficulty_counts
 
 SHARED = Path(__file__).resolve().parents[2] / "shared"
@@ -234,7 +234,7 @@ def test_decoys_are_a_cars_lidar_twin_that_only_the_camera_tells_apart(sims):
     assert np.all(wrap == wrap[0])
     assert np.abs(wrap[0] - np.concatenate([c.color for c in car])).max() > 0.5
     for paint in CAR_PAINTS:
-        for brightness in (0.85, 1.1):  # the range scene.make draws a Car's paint brightness from
+        for brightness in PAINT_BRIGHTNESS:  # the ends of the range a Car's paint brightness is drawn from
             assert np.abs(wrap[0] - np.clip(paint * brightness, 0, 1)).max() >= 0.2
     decoys = [o for s in sims for o in s.scene.objects if o.kind == "decoy"]
     assert decoys and not any(o.labelled for o in decoys)

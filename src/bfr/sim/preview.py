@@ -14,7 +14,6 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
 
 from bfr.data.boxes import box_corners  # noqa: E402
 from bfr.sim.generate import SimFrame, generate_frame  # noqa: E402

@@ -22,7 +22,6 @@ from embreex.mesh_construction import TriangleMesh
 
 from bfr.data.boxes import wrap_angle
 from bfr.sim import meshes
-from bfr.sim.materials import MATERIAL_ID
 from bfr.sim.meshes import Part, box, cylinder, part
 
 #: Height of the Velodyne above the ground in KITTI's recording car (Geiger et al., IJRR 2013, Fig. 3).
@@ -32,11 +31,13 @@ LABELLED_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
 #: Road-frame x extent in which objects are placed (beyond 70 m they become DontCare or unseen).
 X_RANGE = (-30.0, 95.0)
 
-#: Car paint albedos (scaled by 0.85-1.1 per car): white, black, silver, grey, blue, red, dark green, beige
+#: Car paint albedos (scaled by a brightness drawn from ``PAINT_BRIGHTNESS`` per car): white, black,
+#: silver, grey, blue, red, dark green, beige
 CAR_PAINTS = np.array([
     (0.85, 0.85, 0.85), (0.05, 0.05, 0.06), (0.62, 0.63, 0.65), (0.35, 0.36, 0.38), (0.10, 0.18, 0.45),
     (0.60, 0.06, 0.05), (0.10, 0.25, 0.15), (0.70, 0.62, 0.45), (0.45, 0.05, 0.10), (0.15, 0.35, 0.60),
 ])
+PAINT_BRIGHTNESS = (0.85, 1.1)
 
 
 @dataclasses.dataclass
@@ -144,7 +145,7 @@ class _Builder:
             parts = meshes.decoy(rng, *size)
         elif kind in meshes.VEHICLE_BUILDERS:
             size = self._size(kind)
-            color = CAR_PAINTS[rng.integers(len(CAR_PAINTS))] * rng.uniform(0.85, 1.1)
+            color = CAR_PAINTS[rng.integers(len(CAR_PAINTS))] * rng.uniform(*PAINT_BRIGHTNESS)
             if kind in ("Pedestrian", "Cyclist"):
                 color = rng.uniform(0.05, 0.8, 3)
             parts = meshes.VEHICLE_BUILDERS[kind](rng, *size, np.clip(color, 0, 1))
