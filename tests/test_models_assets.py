@@ -74,7 +74,12 @@ def reference_world(tmp_path_factory):
 def test_shipped_checkpoint_reproduces_its_recorded_ap(ckpt, reference_world):
     from bfr.models.train import evaluate_host
 
+    from bfr.sim.generate import WORLD_VERSION
+
     ref = json.loads((ckpt / REFERENCE).read_text())
+    if ref.get("world", 3) != WORLD_VERSION:
+        pytest.skip(f"{ckpt.name} was scored on world v{ref.get('world', 3)}, which this bfr no longer generates "
+                    f"(v{WORLD_VERSION}); it is retrained on the current world or retired")
     frames = reference_world(ref["world_seed"], ref["frames"])
     host = load_host(ckpt)
     runs = {"clean": False, "camera_zeroed": True} if host.config.use_camera else {"clean": False}

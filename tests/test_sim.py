@@ -1,4 +1,4 @@
-"""bfr.sim: the synthetic KITTI-format world (issue 7).
+"""bfr.sim: the synthetic KITTI-format world.
 
 Default tests use a 2-frame dataset written once by ``bfr sim`` (with 2 worker processes) and a
 few in-memory frames; the 200-frame difficulty split is ``@pytest.mark.slow``.
@@ -15,7 +15,7 @@ from bfr.data.boxes import points_in_boxes
 from bfr.data.errors import DataFormatError
 from bfr.data.kitti import KittiDataset, read_calib, read_label, read_points, write_frame
 from bfr.sim import lidar, meshes
-from bfr.sim.generate import generate_frame, write_dataset
+from bfr.sim.generate import SPLIT_STREAMS, STREAM_SIZE, generate_frame, stream_frames, write_dataset
 from bfr.sim.labels import OCCLUSION_THRESHOLDS
 from bfr.sim.scene import CAR_PAINTS, PAINT_BRIGHTNESS
 from bfr.sim.stats import KITTI_LIKE_SHARES, difficulty_counts
@@ -27,15 +27,15 @@ SEED = 7
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("sim")
-    assert bfr_main(["sim", "--out", str(root), "--train", "1", "--val", "1", "--seed", str(SEED),
+    assert bfr_main(["sim", "--out", str(root), "--train", "1", "--val", "1", "--dev", "1", "--seed", str(SEED),
                      "--workers", "2", "--no-progress"]) == 0
     return root
 
 
 @pytest.fixture(scope="module")
 def sims():
-    """Three in-memory frames of another seed (instance masks are not written to disk)."""
-    return [generate_frame(3, k) for k in range(3)]
+    """Five in-memory frames of another seed (instance masks are not written to disk)."""
+    return [generate_frame(3, k) for k in range(5)]
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -47,11 +47,14 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
 
 def test_layout_and_reader(dataset):
     for part, ext in (("velodyne", "bin"), ("image_2", "png"), ("calib", "txt"), ("label_2", "txt")):
-        assert sorted(p.name for p in (dataset / "training" / part).iterdir()) == [f"00000{k}.{ext}" for k in (0, 1)]
+        assert sorted(p.name for p in (dataset / "training" / part).iterdir()) == [
+            f"{k}.{ext}" for k in ("000000", "100000", "200000")]
     assert (dataset / "ImageSets" / "train.txt").read_text() == "000000\n"
-    assert (dataset / "ImageSets" / "val.txt").read_text() == "000001\n"
+    assert (dataset / "ImageSets" / "dev.txt").read_text() == "100000\n"
+    assert (dataset / "ImageSets" / "val.txt").read_text() == "200000\n"
+    assert (dataset / "ImageSets" / "trainval.txt").read_text() == "000000\n200000\n"
     frame = KittiDataset(dataset, "val")[0]
-    assert frame.frame_id == "000001"
+    assert frame.frame_id == "200000"
     assert frame.points.dtype == np.float32 and frame.points.shape[1] == 4 and len(frame.points) > 60_000
     assert frame.images["image_2"].shape == (375, 1242, 3)
     assert 0.0 <= frame.points[:, 3].min() and frame.points[:, 3].max() <= 1.0
@@ -241,19 +244,19 @@ def test_decoys_are_a_cars_lidar_twin_that_only_the_camera_tells_apart(sims):
 
 
 def test_same_seed_same_bytes_and_resume(dataset, tmp_path):
-    # frame 1 again, in this process (the dataset was written by 2 worker processes)
-    write_frame(tmp_path, generate_frame(SEED, 1).frame)
-    for part, name in (("velodyne", "000001.bin"), ("image_2", "000001.png"), ("calib", "000001.txt"),
-                       ("label_2", "000001.txt")):
+    # val frame 0 again, in this process (the dataset was written by 2 worker processes)
+    write_frame(tmp_path, generate_frame(SEED, 200_000).frame)
+    for part, name in (("velodyne", "200000.bin"), ("image_2", "200000.png"), ("calib", "200000.txt"),
+                       ("label_2", "200000.txt")):
         assert (tmp_path / "training" / part / name).read_bytes() == \
             (dataset / "training" / part / name).read_bytes(), part
-    other = generate_frame(SEED + 1, 1).frame
+    other = generate_frame(SEED + 1, 200_000).frame
     assert not np.array_equal(other.points[:100], KittiDataset(dataset, "val")[0].points[:100])
     # resume: finished frames are skipped; a frame without its label file is made again
-    assert write_dataset(dataset, 1, 1, seed=SEED, progress=False) == {"generated": 0, "skipped": 2}
+    assert write_dataset(dataset, 1, 1, seed=SEED, progress=False, n_dev=1) == {"generated": 0, "skipped": 3}
     before = (dataset / "training" / "velodyne" / "000000.bin").read_bytes()
     (dataset / "training" / "label_2" / "000000.txt").unlink()
-    assert write_dataset(dataset, 1, 1, seed=SEED, progress=False) == {"generated": 1, "skipped": 1}
+    assert write_dataset(dataset, 1, 1, seed=SEED, progress=False, n_dev=1) == {"generated": 1, "skipped": 2}
     assert (dataset / "training" / "velodyne" / "000000.bin").read_bytes() == before
     assert read_label(dataset / "training" / "label_2" / "000000.txt")["name"].size >= 0
 
@@ -261,6 +264,34 @@ def test_same_seed_same_bytes_and_resume(dataset, tmp_path):
 def test_resume_refuses_another_seed(dataset):
     with pytest.raises(DataFormatError, match="bfr_sim.json.*seed"):
         write_dataset(dataset, 1, 1, seed=SEED + 1, progress=False)
+
+
+def test_resume_refuses_a_folder_of_another_world_version(tmp_path):
+    (tmp_path / "bfr_sim.json").write_text('{"seed": 0, "generator": "bfr.sim"}\n')  # a world-v3 manifest
+    with pytest.raises(DataFormatError, match="bfr_sim.json.*'world' is 3"):
+        write_dataset(tmp_path, 1, 0, seed=0, progress=False)
+
+
+def test_splits_are_disjoint_frame_streams(tmp_path):
+    """No dev or val frame of any size is a training frame of any size: disjoint ids, and the frames
+    of one index in two streams are different worlds."""
+    big = {split: set(stream_frames(split, STREAM_SIZE)) for split in SPLIT_STREAMS}
+    assert not big["train"] & big["dev"] and not big["train"] & big["val"] and not big["dev"] & big["val"]
+    # the first val frames are the same whatever the split sizes are
+    assert stream_frames("val", 3) == stream_frames("val", 500)[:3] == [200_000, 200_001, 200_002]
+    write_dataset(tmp_path / "a", 2, 1, seed=SEED, progress=False)
+    write_dataset(tmp_path / "b", 1, 2, seed=SEED, progress=False, n_dev=1)
+    sets = {root: {s: set((tmp_path / root / "ImageSets" / f"{s}.txt").read_text().split())
+                   for s in ("train", "dev", "val")} for root in ("a", "b")}
+    for x in ("a", "b"):
+        for y in ("a", "b"):
+            assert not sets[x]["train"] & (sets[y]["val"] | sets[y]["dev"]), (x, y)
+    assert (tmp_path / "a/training/velodyne/200000.bin").read_bytes() == \
+        (tmp_path / "b/training/velodyne/200000.bin").read_bytes()
+    assert (tmp_path / "a/training/velodyne/000000.bin").read_bytes() != \
+        (tmp_path / "b/training/velodyne/200000.bin").read_bytes()
+    with pytest.raises(ValueError, match="split"):
+        stream_frames("test", 1)
 
 
 def test_cli_rejects_bad_counts(tmp_path):

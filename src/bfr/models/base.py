@@ -54,6 +54,8 @@ class HostConfig:
         camera_bev_channels: width of the lifted camera BEV map (BEVFusionHost).
         fov_only: keep only the points that project into the camera image (OpenPCDet's KITTI
             ``FOV_POINTS_ONLY``; the labels only cover that view).
+        point_intensity: how the pillar stage reads the intensity channel (``pillars.POINT_INTENSITY``:
+            ``"tanh"`` bounds it, ``"raw"`` was the world-v3 hosts' encoding).
     """
 
     model: str = "pointfusion"
@@ -71,6 +73,7 @@ class HostConfig:
     lift_heights: tuple[float, ...] = (-1.5, -1.0, -0.5, 0.0)
     camera_bev_channels: int = 32
     fov_only: bool = True
+    point_intensity: str = "tanh"
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}

@@ -24,9 +24,9 @@ from bfr.models.projection import MIN_DEPTH, project, sample_at
 class LidarBEV(nn.Module):
     """``forward(points: list of (N_i, 4)) -> (B, C, ny, nx)``: LiDAR-only pillars, scattered dense."""
 
-    def __init__(self, grid: BevGrid, channels: int):
+    def __init__(self, grid: BevGrid, channels: int, point_intensity: str = "tanh"):
         super().__init__()
-        self.pillar_stage = PillarStage(grid, channels)
+        self.pillar_stage = PillarStage(grid, channels, point_intensity=point_intensity)
 
     def forward(self, points: list[torch.Tensor]) -> torch.Tensor:
         return self.pillar_stage(points).dense()
@@ -69,7 +69,7 @@ class BEVFusionHost(FusionHost):
         config = config or HostConfig(model="bevfusion")
         fused = config.pillar_channels
         super().__init__(config, fused)
-        self.lidar_bev = LidarBEV(self.grid, config.pillar_channels)
+        self.lidar_bev = LidarBEV(self.grid, config.pillar_channels, config.point_intensity)
         in_fuser = config.pillar_channels
         if config.use_camera:
             self.img_backbone = ImageBackbone(tuple(config.image_channels), out_stages=(2, 3))

@@ -81,8 +81,9 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.out:
         record = {"host": args.host, "data": args.data, "split": args.split, "frames": len(frames)}
         manifest = Path(args.data) / MANIFEST
-        if manifest.is_file():  # a generated world: record its seed so the frames can be regenerated
-            record["world_seed"] = json.loads(manifest.read_text())["seed"]
+        if manifest.is_file():  # a generated world: record its seed and version so the frames can be regenerated
+            world = json.loads(manifest.read_text())
+            record["world_seed"], record["world"] = world["seed"], world.get("world", 3)
         atomic_write_text(args.out, json.dumps({**record, **results}, indent=2) + "\n")
     return 0
 

@@ -78,6 +78,11 @@ def linear_bn_relu(c_in: int, c_out: int) -> nn.Sequential:
 #: Decorated point features: x, y, z, intensity, offset to the pillar's point mean (3), offset to
 #: the pillar centre (2) (PointPillars §2.1).
 POINT_FEATURES = 9
+#: How the stage reads the intensity channel: ``"raw"`` as stored, or ``"tanh"``, bounded to (-1, 1)
+#: as OpenPCDet's Waymo loader does (``WaymoDataset.get_lidar``). In [0, 1] tanh is nearly the
+#: identity; a corrupted return with intensity 9 (Crosstalk adds N(0, 3^2) to every channel) cannot
+#: dominate its pillar's max-pool. The x, y, z features are bounded by the grid's range filter.
+POINT_INTENSITY = ("raw", "tanh")
 
 
 class PillarStage(nn.Module):
@@ -92,12 +97,16 @@ class PillarStage(nn.Module):
         img_feats: tuple of (B, C_l, h_l, w_l) camera levels (the BFR-C boundary), or None for a
             LiDAR-only stage.
         lidar2img: (B, 3, 4) projection to the input image. image_size: (H, W) of that image.
+        point_intensity: how the intensity channel is read (``POINT_INTENSITY``).
     """
 
     def __init__(self, grid: BevGrid, out_channels: int = 64, point_channels: int = 32,
-                 image_channels: int = 0, fused_image_channels: int = 32):
+                 image_channels: int = 0, fused_image_channels: int = 32, point_intensity: str = "tanh"):
         super().__init__()
+        if point_intensity not in POINT_INTENSITY:
+            raise ValueError(f"point_intensity {point_intensity!r}: expected one of {POINT_INTENSITY}")
         self.grid = grid
+        self.point_intensity = point_intensity
         self.out_channels = out_channels
         self.point_mlp = linear_bn_relu(POINT_FEATURES, point_channels)
         self.use_image = image_channels > 0
@@ -118,6 +127,8 @@ class PillarStage(nn.Module):
                               ) if points else torch.zeros(0, dtype=torch.long)
         keep = grid.in_range(xyz_all)
         xyz, inten, bidx = xyz_all[keep], inten_all[keep], batch_all[keep]
+        if self.point_intensity == "tanh":
+            inten = torch.tanh(inten)
         cell = grid.cell_of(xyz)
         flat = (bidx * grid.ny + cell[:, 0]) * grid.nx + cell[:, 1]
         uniq, inverse = torch.unique(flat, return_inverse=True)

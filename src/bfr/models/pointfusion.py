@@ -38,7 +38,8 @@ class PointFusionHost(FusionHost):
             self.img_backbone = ImageBackbone(tuple(config.image_channels))
             self.img_neck = FPN(self.img_backbone.out_channels, config.fpn_channels)
             image_channels = config.fpn_channels * len(self.img_backbone.out_channels)
-        self.pillar_stage = PillarStage(self.grid, config.pillar_channels, image_channels=image_channels)
+        self.pillar_stage = PillarStage(self.grid, config.pillar_channels, image_channels=image_channels,
+                                        point_intensity=config.point_intensity)
         self.bev_scatter = BEVScatter()
 
     def bev_features(self, batch: dict[str, Any]) -> torch.Tensor:

@@ -2,9 +2,13 @@
 
 Frame ``k`` of seed ``S`` depends only on ``numpy.random.default_rng([S, k])``: the scene, the
 LiDAR noise and the camera noise draw from independent child generators spawned from it, so a
-frame is identical whichever worker makes it and in whatever order. Frames are written with the
-data layer's atomic writers (``bfr.data.kitti.write_frame``: velodyne, image_2, calib, then
-label_2); a frame whose ``label_2`` file exists is complete and is skipped on resume.
+frame is identical whichever worker makes it and in whatever order. Every split has its own frame
+stream: frame ``index`` of split ``split`` is ``k = SPLIT_STREAMS[split] * STREAM_SIZE + index`` and
+its KITTI id is ``k`` in six digits (train 000000-099999, dev 100000-199999, val 200000-299999),
+so no dev or val frame of any dataset size is ever a training frame of any other size.
+Frames are written with the data layer's atomic writers (``bfr.data.kitti.write_frame``: velodyne,
+image_2, calib, then label_2); a frame whose ``label_2`` file exists is complete and is skipped on
+resume.
 """
 from __future__ import annotations
 
@@ -41,8 +45,26 @@ class SimFrame:
     views: list[labels.ObjectView]
 
 
+#: Version of the world's models (scene, sensors, split streams) recorded in the manifest; frames of
+#: two versions never mix in one folder. v4: reflectance anchored on real KITTI, split streams.
+WORLD_VERSION = 4
+#: Frame stream of each split, and the number of frames a stream holds.
+SPLIT_STREAMS = {"train": 0, "dev": 1, "val": 2}
+STREAM_SIZE = 100_000
+
+
 def frame_id(k: int) -> str:
     return f"{k:06d}"
+
+
+def stream_frames(split: str, n: int) -> list[int]:
+    """The frame numbers ``k`` of the first ``n`` frames of ``split``'s stream."""
+    if split not in SPLIT_STREAMS:
+        raise ValueError(f"unknown split {split!r}; expected one of {', '.join(SPLIT_STREAMS)}")
+    if not 0 <= n <= STREAM_SIZE:
+        raise ValueError(f"{split}: {n} frames asked for, a split holds 0 .. {STREAM_SIZE}")
+    start = SPLIT_STREAMS[split] * STREAM_SIZE
+    return list(range(start, start + n))
 
 
 def generate_frame(seed: int, k: int) -> SimFrame:
@@ -77,31 +99,39 @@ _ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THR
 
 
 def _check_manifest(root: Path, seed: int) -> None:
-    """Refuse to resume into a folder generated with another seed (the frames would mix worlds)."""
+    """Refuse to resume into a folder generated with another seed or world version (the frames
+    would mix worlds)."""
     path = root / MANIFEST
+    wanted = {"seed": seed, "world": WORLD_VERSION}
     if path.is_file():
         try:
-            recorded = json.loads(path.read_text())["seed"]
-        except (ValueError, KeyError, TypeError) as exc:
+            recorded = json.loads(path.read_text())
+            recorded = {key: recorded.get(key, 3 if key == "world" else None) for key in wanted}
+        except (ValueError, AttributeError) as exc:
             raise DataFormatError(path, f"not a bfr sim manifest ({exc}); remove it or choose another --out") from exc
-        if recorded != seed:
-            raise DataFormatError(path, f"field 'seed' is {recorded}, but --seed {seed} was asked for: "
-                                  "frames of two worlds would mix; use the same seed or another --out")
+        for key, value in wanted.items():
+            if recorded[key] != value:
+                flag = "--seed" if key == "seed" else "this bfr's world version"
+                raise DataFormatError(path, f"field {key!r} is {recorded[key]}, but {flag} is {value}: "
+                                      "frames of two worlds would mix; choose another --out")
     else:
-        atomic_write_text(path, json.dumps({"seed": seed, "generator": "bfr.sim"}) + "\n")
+        atomic_write_text(path, json.dumps({**wanted, "generator": "bfr.sim"}) + "\n")
 
 
 def write_dataset(root: str | os.PathLike, n_train: int, n_val: int, seed: int = 0, workers: int = 1,
-                  progress: bool = True) -> dict[str, int]:
-    """Write frames ``0 .. n_train + n_val - 1`` of world ``seed`` under ``root`` in the KITTI layout
-    with ``ImageSets/{train,val,trainval}.txt`` (train: the first ``n_train`` ids). Finished frames
-    are skipped, so an interrupted run resumes. Returns ``{"generated": ..., "skipped": ...}``."""
+                  progress: bool = True, n_dev: int = 0) -> dict[str, int]:
+    """Write the first ``n_train`` / ``n_dev`` / ``n_val`` frames of the train / dev / val streams of
+    world ``seed`` under ``root`` in the KITTI layout with ``ImageSets/{train,dev,val,trainval}.txt``
+    (trainval = train + val, as in KITTI; dev is for model selection and is in neither). Finished
+    frames are skipped, so an interrupted run resumes. Returns ``{"generated": ..., "skipped": ...}``."""
     root = Path(root)
     _check_manifest(root, seed)
-    total = n_train + n_val
-    todo = [k for k in range(total) if not is_done(root, k)]
-    log.info("bfr sim: world seed %d -> %s: %d frames (%d train, %d val), %d already done, %d workers",
-             seed, root, total, n_train, n_val, total - len(todo), workers)
+    splits = {"train": stream_frames("train", n_train), "dev": stream_frames("dev", n_dev),
+              "val": stream_frames("val", n_val)}
+    frames = [k for ks in splits.values() for k in ks]
+    todo = [k for k in frames if not is_done(root, k)]
+    log.info("bfr sim: world v%d seed %d -> %s: %d frames (%d train, %d dev, %d val), %d already done, %d workers",
+             WORLD_VERSION, seed, root, len(frames), n_train, n_dev, n_val, len(frames) - len(todo), workers)
     jobs = [(str(root), seed, k) for k in todo]
     bar = tqdm(total=len(todo), desc="bfr sim", unit="frame", disable=not progress)
     if workers <= 1 or len(jobs) <= 1:
@@ -124,6 +154,6 @@ def write_dataset(root: str | os.PathLike, n_train: int, n_val: int, seed: int =
             for _ in pool.imap_unordered(_make, jobs):
                 bar.update()
     bar.close()
-    ids = [frame_id(k) for k in range(total)]
-    write_imagesets(root, {"train": ids[:n_train], "val": ids[n_train:], "trainval": ids})
-    return {"generated": len(todo), "skipped": total - len(todo)}
+    ids = {split: [frame_id(k) for k in ks] for split, ks in splits.items()}
+    write_imagesets(root, {**ids, "trainval": ids["train"] + ids["val"]})
+    return {"generated": len(todo), "skipped": len(frames) - len(todo)}

@@ -6,9 +6,15 @@ at about 1/3 deg spacing (+2 to -8.33 deg) and the lower block at about 1/2 deg 
 -24.8 deg); about 0.17 deg azimuth steps at 10 Hz; 120 m range; range accuracy < 2 cm (1 sigma).
 The sensor is the origin of the Velodyne frame, 1.73 m above the ground (``scene.SENSOR_HEIGHT``).
 
-Intensity follows a simple reflectance model: material reflectivity times a Lambertian-like
-incidence factor, attenuated with range, times log-normal speckle plus noise, clipped to [0, 1] and quantized to 0.01 like
-KITTI's reflectance channel. Returns are dropped at random (a base rate, most of the glass, some
+Intensity (KITTI's reflectance channel, anchored on real frame 000008 with
+``bfr.sim.stats.reflectance_profile``): the face's reflectivity (``materials``: per material, and one
+paint value per vehicle) times its incidence factor (rough surfaces almost flat in angle; glossy
+paint, glass and metal Lambertian plus a narrow mirror lobe), times a range fall-off and log-normal
+speckle. A return weaker than the unit's detection floor keeps its range but reads exactly 0 (KITTI
+has ~20 % such returns, and almost no values between 0 and 0.04: the floor); the others get a little
+read-out noise and are quantized to 0.01 in [0.01, 0.99]. The fall-off is flat to ~25 m and steep
+beyond (the HDL-64E's gain compensation stops): on 000008, 3 % of the returns at 10-20 m read 0
+and 70 % of those at 40-80 m. Returns are dropped at random (a base rate, most of the glass, some
 foliage) and more often for weak returns far away.
 """
 from __future__ import annotations
@@ -17,7 +23,7 @@ import functools
 
 import numpy as np
 
-from bfr.sim.materials import LIDAR_DROP, MATERIAL_ID, MATERIALS, RANGE_NOISE, REFLECTIVITY, lane_marking
+from bfr.sim.materials import LIDAR_DROP, MATERIAL_ID, MATERIALS, RANGE_NOISE, incidence_factor, lane_marking
 from bfr.sim.scene import Scene
 
 ELEVATIONS_DEG = np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.8, 32)])
@@ -27,7 +33,11 @@ RANGE_SIGMA = 0.02
 BASE_DROPOUT = 0.03
 #: Overall intensity scale, set so that the median reflectance of the points in the camera's field
 #: of view is close to KITTI frame 000008's (0.29, ``shared/fixtures``).
-INTENSITY_GAIN = 1.5
+INTENSITY_GAIN = 1.65
+#: Returns weaker than this read 0 (000008: 3,416 zeros, then 1, 9, 35, 45 points at 0.01 .. 0.04).
+DETECTION_FLOOR = 0.045
+#: Range fall-off ``1 / (1 + (d / FALLOFF_RANGE) ** FALLOFF_POWER)``: half strength at 32 m.
+FALLOFF_RANGE, FALLOFF_POWER = 32.0, 5.0
 #: Log-normal intensity speckle per material: 0.3, leaves 0.5 (their returns scatter most).
 SPECKLE_SIGMA = np.where(np.arange(len(MATERIALS)) == MATERIAL_ID["foliage"], 0.5, 0.3)
 #: Fixed per-laser elevation offsets (deg), as a real unit's calibration table has; drawn once.
@@ -54,16 +64,17 @@ def scan(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray
     points = dirs * dist[:, None]
 
     cos_inc = np.abs(np.einsum("ij,ij->i", scene.face_normals[tri], dirs))
-    refl = REFLECTIVITY[material].copy()
+    refl = scene.face_reflectivity[tri].copy()
     road = material == MATERIAL_ID["road"]
     refl[road] = np.where(lane_marking(scene.to_road(points[road]), scene.markings), 0.75, refl[road])
     speckle = rng.lognormal(0.0, SPECKLE_SIGMA[material])  # return-to-return intensity scatter
-    intensity = (INTENSITY_GAIN * refl * (0.6 + 0.4 * cos_inc) * np.exp(-dist / 200.0) * speckle
-                 + rng.normal(0, 0.02, len(dist)))
-    intensity = np.clip(np.round(intensity, 2), 0.0, 0.99)
+    falloff = 1.0 / (1.0 + (dist / FALLOFF_RANGE) ** FALLOFF_POWER)
+    strength = INTENSITY_GAIN * refl * incidence_factor(material, cos_inc) * falloff * speckle
+    detected = strength >= DETECTION_FLOOR
+    intensity = np.where(detected, np.clip(np.round(strength + rng.normal(0, 0.02, len(dist)), 2), 0.01, 0.99), 0.0)
 
     noisy = dist + rng.normal(0, 1, len(dist)) * (RANGE_SIGMA + RANGE_NOISE[material])
-    drop_p = BASE_DROPOUT + LIDAR_DROP[material] + 0.25 * (intensity < 0.03) * (dist / MAX_RANGE)
+    drop_p = BASE_DROPOUT + LIDAR_DROP[material] + 0.25 * ~detected * (dist / MAX_RANGE)
     keep = rng.random(len(dist)) >= drop_p
     xyz = dirs[keep] * noisy[keep, None]
     points = np.column_stack([xyz, intensity[keep]]).astype(np.float32)

@@ -1,12 +1,21 @@
 """Surface materials of the synthetic world, shared by the LiDAR and the camera.
 
-A material says how a surface returns a laser pulse (``reflectivity``, the chance a return is lost,
-extra range scatter for leafy surfaces) and how it looks (``specular`` strength and a procedural
-texture evaluated at the hit point in road coordinates). Reflectivities are hand-set to mimic the
-spread of KITTI's reflectance channel (asphalt dark, vegetation mid, plates and lane paint bright,
-glass often lost); they are not measured values. Car paint and the car-sized clutter (foliage,
-tarp, plastic, container steel, rock) get similar values on purpose, so that intensity alone does
-not tell a Car from clutter.
+A material says how a surface returns a laser pulse and how it looks. LiDAR: ``reflectivity`` at
+normal incidence (905 nm), how the diffuse return falls with the incidence angle
+(``incidence_exponent``: ~0.2 for rough surfaces that scatter back almost isotropically, as asphalt,
+grass and masonry do; 1 for a Lambertian base under a smooth coat), ``gloss`` (the share of the
+return in a mirror lobe around normal incidence: clear-coated paint, glass, metal), the chance a
+return is lost (glass lets most pulses through) and extra range scatter for leafy surfaces. Camera:
+``specular`` strength and a procedural texture evaluated at the hit point in road coordinates.
+
+The LiDAR values are anchored on KITTI's reflectance channel (``shared/fixtures/kitti`` frame 000008,
+measured with ``bfr.sim.stats.reflectance_profile``): near-range asphalt and grass read ~0.3 whatever
+the incidence, while a car's points read exactly 0 on about half of its returns (per car 19-71 %,
+median 0.05), because glossy paint sends the pulse away except where a panel faces the sensor and many
+paints are dark at 905 nm; tyres (carbon-black rubber) and glass read ~0. Vehicle paint gets one
+reflectivity per vehicle (``paint_reflectivity``), not the ``paint`` row's value. Car paint and the
+car-sized clutter (foliage, tarp, plastic, container steel, rock) overlap on purpose, so that
+intensity alone does not tell a Car from clutter.
 """
 from __future__ import annotations
 
@@ -18,10 +27,12 @@ import numpy as np
 @dataclasses.dataclass(frozen=True)
 class Material:
     name: str
-    reflectivity: float   # LiDAR return strength at normal incidence, 0..1
-    specular: float       # Blinn-Phong highlight weight in the camera
-    lidar_drop: float     # probability that a return is lost (glass lets most pulses through)
-    range_noise: float    # extra range scatter in metres (foliage)
+    reflectivity: float        # LiDAR return strength at normal incidence, 0..1
+    specular: float            # Blinn-Phong highlight weight in the camera
+    lidar_drop: float          # probability that a return is lost (glass lets most pulses through)
+    range_noise: float         # extra range scatter in metres (foliage)
+    incidence_exponent: float = 0.2  # diffuse return ~ cos(incidence) ** exponent
+    gloss: float = 0.0         # share of the return in the mirror lobe around normal incidence
 
 
 MATERIALS = (
@@ -32,17 +43,17 @@ MATERIALS = (
     Material("wall", 0.28, 0.0, 0.0, 0.0),
     Material("bark", 0.30, 0.0, 0.0, 0.0),
     Material("foliage", 0.28, 0.0, 0.06, 0.04),
-    Material("metal", 0.45, 0.3, 0.0, 0.0),
-    Material("paint", 0.30, 0.6, 0.0, 0.0),
-    Material("glass", 0.15, 1.0, 0.45, 0.0),
-    Material("tire", 0.10, 0.0, 0.05, 0.0),
+    Material("metal", 0.45, 0.3, 0.0, 0.0, 1.0, 0.5),
+    Material("paint", 0.30, 0.6, 0.0, 0.0, 1.0, 0.45),
+    Material("glass", 0.10, 1.0, 0.45, 0.0, 1.0, 0.9),
+    Material("tire", 0.03, 0.0, 0.05, 0.0, 1.0, 0.0),
     Material("light", 0.45, 0.8, 0.0, 0.0),
     Material("plate", 0.60, 0.2, 0.0, 0.0),
-    Material("plastic", 0.28, 0.15, 0.0, 0.0),
+    Material("plastic", 0.28, 0.15, 0.0, 0.0, 1.0, 0.3),
     Material("cloth", 0.30, 0.0, 0.0, 0.0),
     Material("skin", 0.35, 0.05, 0.0, 0.0),
     Material("fabric", 0.30, 0.05, 0.0, 0.01),
-    Material("ribbed", 0.32, 0.25, 0.0, 0.0),
+    Material("ribbed", 0.32, 0.25, 0.0, 0.0, 1.0, 0.3),
     Material("rock", 0.27, 0.0, 0.0, 0.0),
 )
 MATERIAL_ID = {m.name: i for i, m in enumerate(MATERIALS)}
@@ -50,6 +61,28 @@ REFLECTIVITY = np.array([m.reflectivity for m in MATERIALS], dtype=np.float32)
 SPECULAR = np.array([m.specular for m in MATERIALS], dtype=np.float32)
 LIDAR_DROP = np.array([m.lidar_drop for m in MATERIALS], dtype=np.float32)
 RANGE_NOISE = np.array([m.range_noise for m in MATERIALS], dtype=np.float32)
+INCIDENCE_EXPONENT = np.array([m.incidence_exponent for m in MATERIALS], dtype=np.float32)
+GLOSS = np.array([m.gloss for m in MATERIALS], dtype=np.float32)
+#: Sharpness of the gloss lobe: cos(incidence) ** 32 is half its peak at 12 degrees off normal.
+GLOSS_EXPONENT = 32.0
+#: Range of a vehicle's paint reflectivity at 905 nm (log-uniform between the bounds): from dark
+#: carbon-black paints, which return almost nothing, to white and metallic ones.
+PAINT_REFLECTIVITY = (0.05, 0.6)
+
+
+def paint_reflectivity(rng: np.random.Generator) -> float:
+    """One vehicle's paint reflectivity, log-uniform in ``PAINT_REFLECTIVITY``. Drawn independently
+    of the visible colour, for Cars and decoys alike, so intensity does not tell them apart."""
+    lo, hi = np.log(PAINT_REFLECTIVITY)
+    return float(np.exp(rng.uniform(lo, hi)))
+
+
+def incidence_factor(material: np.ndarray, cos_inc: np.ndarray) -> np.ndarray:
+    """(N,) share of a normal-incidence return seen at incidence cosine ``cos_inc`` (N,) on
+    ``material`` (N,) ids: ``(1 - gloss) cos^k + gloss cos^GLOSS_EXPONENT``."""
+    g = GLOSS[material]
+    c = np.clip(cos_inc, 1e-6, 1.0)
+    return (1.0 - g) * c ** INCIDENCE_EXPONENT[material] + g * c ** GLOSS_EXPONENT
 
 
 def hash_noise(cells: np.ndarray, salt: int = 0) -> np.ndarray:

@@ -1,8 +1,10 @@
-"""Pictures of one synthetic frame: the camera image with its 2D labels and the LiDAR bird's-eye
-view with the 3D labels and the (unlabelled) clutter outlined.
+"""Pictures of the synthetic world: one frame's camera image with its 2D labels and its LiDAR
+bird's-eye view with the 3D labels and the (unlabelled) clutter outlined, and the world's LiDAR
+reflectance statistics against the real KITTI frame 000008.
 
 ``python -m bfr.sim.preview --out docs --seed 0 --index 7`` (the defaults: a street with two decoys
-on the right) writes ``sim_frame.png`` and ``sim_bev.png``.
+on the right) writes ``sim_frame.png`` and ``sim_bev.png``; ``--reflectance 20 --kitti
+../shared/fixtures/kitti`` also writes ``sim_reflectance.png`` from 20 val-stream frames.
 """
 from __future__ import annotations
 
@@ -15,8 +17,11 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+import numpy as np  # noqa: E402
+
 from bfr.data.boxes import box_corners  # noqa: E402
-from bfr.sim.generate import SimFrame, generate_frame  # noqa: E402
+from bfr.sim.generate import SimFrame, generate_frame, stream_frames  # noqa: E402
+from bfr.sim.stats import RANGE_BINS, reflectance_profile  # noqa: E402
 
 log = logging.getLogger(__name__)
 _COLORS = {"Car": "lime", "Van": "cyan", "Truck": "magenta", "Pedestrian": "yellow", "Cyclist": "orange",
@@ -73,11 +78,48 @@ def save_bev_png(sim: SimFrame, path: Path, x_range=(-10.0, 80.0), y_range=(-35.
     plt.close(fig)
 
 
+def save_reflectance_png(real: list, sim: list, path: Path) -> None:
+    """Reflectance of the points in the camera's view, real KITTI frames ``real`` against world
+    frames ``sim`` (``Frame`` lists): histograms on the 0.01 grid, and the share of returns that read
+    exactly 0 overall, inside Car boxes, outside every box and per range bin."""
+    profiles = {"KITTI (real)": reflectance_profile(real), "bfr sim": reflectance_profile(sim)}
+    values = {"KITTI (real)": np.concatenate([f.points[f.calib.fov_mask(f.points, f.meta["image_shape"]), 3]
+                                              for f in real]),
+              "bfr sim": np.concatenate([f.points[f.calib.fov_mask(f.points, f.meta["image_shape"]), 3]
+                                         for f in sim])}
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(7.0, 2.8), dpi=300)
+    bins = np.arange(-0.005, 1.0, 0.01)
+    for (name, v), color in zip(values.items(), ("black", "tab:orange")):
+        ax0.hist(v, bins=bins, density=True, histtype="step", color=color, label=f"{name} (n={len(v):,})")
+    ax0.set_yscale("log")
+    ax0.set_xlabel("reflectance")
+    ax0.set_ylabel("density (log)")
+    ax0.set_title("(a) reflectance of in-view returns", fontsize=9)
+    ax0.legend(fontsize=6, loc="upper right")
+    keys = ["all", "in Car", "off box"] + [f"{lo:.0f}-{hi:.0f} m" for lo, hi in RANGE_BINS]
+    width = 0.38
+    for j, ((name, p), color) in enumerate(zip(profiles.items(), ("black", "tab:orange"))):
+        shares = [p["zero"], p["zero_in_car"], p["zero_off_box"], *p["zero_by_range"].values()]
+        ax1.bar(np.arange(len(keys)) + (j - 0.5) * width, np.array(shares) * 100, width, color=color, label=name)
+    ax1.set_xticks(np.arange(len(keys)), keys, rotation=35, ha="right", fontsize=7)
+    ax1.set_ylabel("returns at exactly 0 (%)")
+    ax1.set_title("(b) zero-reflectance share", fontsize=9)
+    ax1.legend(fontsize=6, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Save the image and BEV pictures of one synthetic frame.")
     parser.add_argument("--out", default="docs", help="folder for sim_frame.png and sim_bev.png (default: docs)")
     parser.add_argument("--seed", type=int, default=0, help="world seed (default: 0)")
     parser.add_argument("--index", type=int, default=7, help="frame index k (default: 7)")
+    parser.add_argument("--reflectance", type=int, default=0,
+                        help="also write sim_reflectance.png from this many val-stream frames (default: 0, no)")
+    parser.add_argument("--kitti", default="../shared/fixtures/kitti",
+                        help="KITTI root whose val frames are the real side of sim_reflectance.png "
+                        "(default: ../shared/fixtures/kitti)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -85,6 +127,13 @@ def main(argv: list[str] | None = None) -> int:
     save_frame_png(sim, out / "sim_frame.png")
     save_bev_png(sim, out / "sim_bev.png")
     log.info("wrote %s and %s", out / "sim_frame.png", out / "sim_bev.png")
+    if args.reflectance:
+        from bfr.data.kitti import KittiDataset
+
+        real = list(KittiDataset(args.kitti, "val", load_images=False))
+        sim_frames = [generate_frame(args.seed, k).frame for k in stream_frames("val", args.reflectance)]
+        save_reflectance_png(real, sim_frames, out / "sim_reflectance.png")
+        log.info("wrote %s", out / "sim_reflectance.png")
     return 0
 
 

@@ -22,6 +22,7 @@ from embreex.mesh_construction import TriangleMesh
 
 from bfr.data.boxes import wrap_angle
 from bfr.sim import meshes
+from bfr.sim.materials import MATERIAL_ID, REFLECTIVITY, paint_reflectivity
 from bfr.sim.meshes import Part, box, cylinder, part
 
 #: Height of the Velodyne above the ground in KITTI's recording car (Geiger et al., IJRR 2013, Fig. 3).
@@ -58,7 +59,7 @@ class SimObject:
 class Scene:
     """The world of one frame (LiDAR frame): one triangle mesh, ``vertices`` (V, 3) float64 and
     ``faces`` (F, 3) int64, with per-triangle attributes ``face_*``:
-    material id (F,) int16, albedo (F, 3) float32, instance (F,) int32 (index into ``objects``,
+    material id (F,) int16, LiDAR reflectivity at normal incidence (F,) float32, albedo (F, 3) float32, instance (F,) int32 (index into ``objects``,
     -1 for static background). ``road_from_velo`` (4, 4) maps LiDAR to road coordinates;
     ``markings`` (K, 3) are the painted lines (see ``materials.lane_marking``); ``sun`` (3,) points
     towards the sun."""
@@ -66,6 +67,7 @@ class Scene:
     vertices: np.ndarray
     faces: np.ndarray
     face_material: np.ndarray
+    face_reflectivity: np.ndarray
     face_color: np.ndarray
     face_instance: np.ndarray
     objects: list[SimObject]
@@ -152,6 +154,9 @@ class _Builder:
         else:
             size = [rng.uniform(*r) for r in meshes.CLUTTER_SIZES[kind]]
             parts = meshes.clutter(kind, rng, *size)
+        if kind == "decoy" or kind in ("Car", "Van", "Truck"):
+            nir = paint_reflectivity(rng)
+            parts = [dataclasses.replace(p, paint_reflectivity=nir) for p in parts]
         l, w, h = size
         return kind, np.array([0.0, 0.0, z0 + h / 2, l, w, h, yaw]), meshes.transform(parts, yaw, (0, 0, z0))
 
@@ -174,6 +179,15 @@ class _Builder:
     def add_static(self, mesh: meshes.Mesh, material: str, color) -> None:
         """Background geometry (no instance)."""
         self.static.append(part(mesh, material, np.clip(color, 0, 1)))
+
+
+def face_reflectivity(p: Part) -> np.ndarray:
+    """(F,) float32 LiDAR reflectivity of a part's faces: the material's, or the vehicle's own paint
+    reflectivity on its ``paint`` faces."""
+    refl = REFLECTIVITY[p.material]
+    if np.isfinite(p.paint_reflectivity):
+        refl = np.where(p.material == MATERIAL_ID["paint"], np.float32(p.paint_reflectivity), refl)
+    return refl.astype(np.float32)
 
 
 def _pick(rng: np.random.Generator, probs: dict[str, float]) -> str:
@@ -367,6 +381,7 @@ def build_scene(rng: np.random.Generator) -> Scene:
         vertices=np.concatenate([p.vertices for p in all_parts]),
         faces=np.concatenate([p.faces + o for p, o in zip(all_parts, offsets)]),
         face_material=np.concatenate([p.material for p in all_parts]),
+        face_reflectivity=np.concatenate([face_reflectivity(p) for p in all_parts]),
         face_color=np.concatenate([p.color for p in all_parts]).astype(np.float32),
         face_instance=instance,
         objects=objects,

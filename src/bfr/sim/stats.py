@@ -5,10 +5,11 @@ occlusion <= 0 / 1 / 2, truncation <= 0.15 / 0.3 / 0.5; cumulative), applied unc
 """
 from __future__ import annotations
 
-from typing import Iterable, Mapping
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 
+from bfr.data.boxes import points_in_boxes
 from bfr.eval.kitti import DIFFICULTIES, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
 
 #: Plausible shares of the Easy and Moderate sets within the Hard set (cumulative) for KITTI-like
@@ -30,3 +31,42 @@ def difficulty_counts(annos_list: Iterable[Mapping[str, np.ndarray]], name: str 
             ok = (height > MIN_HEIGHT[d]) & (occ <= MAX_OCCLUSION[d]) & (trunc <= MAX_TRUNCATION[d])
             counts[key] += int(ok.sum())
     return counts
+
+
+#: Range bins (m, horizontal distance from the sensor) of ``reflectance_profile``.
+RANGE_BINS = ((0.0, 10.0), (10.0, 20.0), (20.0, 40.0), (40.0, 80.0))
+
+
+def reflectance_profile(frames: Iterable[Any]) -> dict[str, Any]:
+    """The LiDAR reflectance statistics that LISA rain / snow, fog and sunlight key on, over the points
+    of ``frames`` (``Frame`` objects) inside the front camera's field of view (KITTI's benchmark crop):
+
+    ``n``, ``zero`` (share of returns at exactly 0), ``grid`` (share on the 0.01 grid), ``q10`` /
+    ``q50`` / ``q90``, ``zero_in_car`` / ``zero_off_box`` (inside any Car box / outside every labelled
+    box), ``median_in_car``, ``zero_by_range`` ({"0-10": share, ...} over ``RANGE_BINS``), and
+    ``zero_per_car`` (one share per Car box with >= 20 points). Shares are fractions in [0, 1].
+    """
+    refl, dist, in_car, off_box, per_car = [], [], [], [], []
+    for f in frames:
+        p = f.points[f.calib.fov_mask(f.points, f.meta["image_shape"])]
+        inside = points_in_boxes(p[:, :3], np.asarray(f.boxes))
+        car = np.asarray(f.labels["name"])[: inside.shape[1]] == "Car"
+        refl.append(p[:, 3])
+        dist.append(np.hypot(p[:, 0], p[:, 1]))
+        in_car.append(inside[:, car].any(axis=1))
+        off_box.append(~inside.any(axis=1))
+        per_car += [float(np.mean(p[m, 3] == 0)) for m in inside[:, car].T if m.sum() >= 20]
+    r, d = np.concatenate(refl), np.concatenate(dist)
+    car_m, off_m = np.concatenate(in_car), np.concatenate(off_box)
+    zero = r == 0
+    share = lambda m: float(zero[m].mean()) if m.any() else float("nan")  # noqa: E731
+    q10, q50, q90 = np.quantile(r, [0.1, 0.5, 0.9])
+    return {
+        "n": int(len(r)), "zero": float(zero.mean()),
+        "grid": float(np.mean(np.abs(r * 100 - np.round(r * 100)) < 1e-3)),
+        "q10": float(q10), "q50": float(q50), "q90": float(q90),
+        "zero_in_car": share(car_m), "zero_off_box": share(off_m),
+        "median_in_car": float(np.median(r[car_m])) if car_m.any() else float("nan"),
+        "zero_by_range": {f"{lo:.0f}-{hi:.0f}": share((d >= lo) & (d < hi)) for lo, hi in RANGE_BINS},
+        "zero_per_car": per_car,
+    }

@@ -1,0 +1,103 @@
+"""The synthetic world's LiDAR against real KITTI: the reflectance statistics that the weather
+corruptions key on (LISA rain / snow drop returns below a reflectance floor), measured on the real
+fixture frame 000008 and on generated frames with the same function."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bfr.corrupt import apply
+from bfr.data.boxes import points_in_boxes
+from bfr.data.kitti import KittiDataset
+from bfr.sim import materials, meshes
+from bfr.sim.generate import generate_frame
+from bfr.sim.stats import reflectance_profile
+
+
+@pytest.fixture(scope="module")
+def real(kitti_fixture_root):
+    return KittiDataset(kitti_fixture_root, "val")["000008"]
+
+
+@pytest.fixture(scope="module")
+def sim_frames():
+    """Five val-stream frames of world seed 11, cropped to the camera's view like 000008."""
+    frames = []
+    for k in range(200_000, 200_005):
+        f = generate_frame(11, k).frame
+        frames.append(f.replace(points=f.points[f.calib.fov_mask(f.points, f.meta["image_shape"])]))
+    return frames
+
+
+def test_profile_of_000008_matches_an_independent_measurement(real):
+    """The figures the benchmark audit measured on 000008 with its own script (issue text)."""
+    p = reflectance_profile([real])
+    assert p["zero"] == pytest.approx(0.198, abs=0.002)
+    assert p["zero_in_car"] == pytest.approx(0.483, abs=0.002)
+    assert p["zero_off_box"] == pytest.approx(0.082, abs=0.002)
+    assert (p["q10"], p["q50"], p["q90"]) == pytest.approx((0.0, 0.29, 0.45), abs=1e-6)
+    assert p["grid"] == 1.0
+    for key, share in {"0-10": 0.325, "10-20": 0.033, "20-40": 0.113, "40-80": 0.698}.items():
+        assert p["zero_by_range"][key] == pytest.approx(share, abs=0.005), key
+    assert min(p["zero_per_car"]) == pytest.approx(0.19, abs=0.01)
+    assert max(p["zero_per_car"]) == pytest.approx(0.71, abs=0.01)
+
+
+def test_sim_reflectance_resembles_kitti_000008(real, sim_frames):
+    r, s = reflectance_profile([real]), reflectance_profile(sim_frames)
+    print("real", {k: v for k, v in r.items() if k != "zero_per_car"})
+    print("sim ", {k: v for k, v in s.items() if k != "zero_per_car"})
+    assert s["grid"] == 1.0
+    assert abs(s["q50"] - r["q50"]) <= 0.04 and abs(s["q90"] - r["q90"]) <= 0.08 and s["q10"] <= 0.02
+    # about half of a car's returns read exactly 0; few returns elsewhere do
+    assert abs(s["zero_in_car"] - r["zero_in_car"]) <= 0.12
+    assert abs(s["zero_off_box"] - r["zero_off_box"]) <= 0.05
+    assert s["median_in_car"] <= 0.12
+    # dark and bright cars: per-car zero shares spread like 000008's six cars (0.19 .. 0.71)
+    assert min(s["zero_per_car"]) <= 0.3 and max(s["zero_per_car"]) >= 0.7
+    # the detection floor: almost nothing between 0 and 0.04 (000008: 90 of 17,238 returns)
+    values = np.concatenate([f.points[:, 3] for f in sim_frames])
+    assert np.mean((values > 0) & (values < 0.045)) < 0.02
+    # range fall-off: near returns rarely zero, far ones mostly
+    assert s["zero_by_range"]["10-20"] <= 0.12 and s["zero_by_range"]["40-80"] >= 0.45
+
+
+@pytest.mark.parametrize("name", ["rain", "snow"])
+def test_lisa_strips_cars_like_on_real_kitti(real, sim_frames, name):
+    """LISA at severity 2 removes about half of a real car's returns (the weak ones): the world must
+    lose a similar share, or weather cannot hurt a host the way it does on KITTI-C."""
+    def kept(frames):
+        before = after = 0
+        for f in frames:
+            boxes = np.asarray(f.boxes)[np.asarray(f.labels["name"]) == "Car"]
+            before += points_in_boxes(f.points[:, :3], boxes).any(1).sum()
+            after += points_in_boxes(apply(f, name, 2, seed=0).points[:, :3], boxes).any(1).sum()
+        return after / before
+    k_real, k_sim = kept([real]), kept(sim_frames)
+    assert k_real < 0.6  # what the real frame shows
+    assert abs(k_sim - k_real) <= 0.12, (k_sim, k_real)
+
+
+def test_cars_and_decoys_share_the_paint_reflectivity_law():
+    """Vehicle paint reflectivity is one log-uniform draw per vehicle, independent of its colour, for
+    Cars and decoys alike; tyres and glass return almost nothing."""
+    lo, hi = materials.PAINT_REFLECTIVITY
+    draws = np.array([materials.paint_reflectivity(np.random.default_rng(i)) for i in range(2000)])
+    assert lo <= draws.min() and draws.max() <= hi
+    # log-uniform: the median is the geometric mean of the bounds
+    assert np.median(draws) == pytest.approx(np.sqrt(lo * hi), rel=0.08)
+    scene = generate_frame(3, 4).scene
+    paint = materials.MATERIAL_ID["paint"]
+    per_object = {}
+    for i, obj in enumerate(scene.objects):
+        mask = (scene.face_instance == i) & (scene.face_material == paint)
+        if obj.kind in ("Car", "decoy") and mask.any():
+            values = np.unique(scene.face_reflectivity[mask])
+            assert len(values) == 1 and lo <= values[0] <= hi
+            per_object.setdefault(obj.kind, []).append(values[0])
+    assert len(set(per_object.get("Car", []))) >= 2
+    for name in ("tire", "glass"):
+        m = materials.MATERIALS[materials.MATERIAL_ID[name]]
+        assert m.reflectivity * materials.incidence_factor(np.array([materials.MATERIAL_ID[name]]),
+                                                           np.array([0.7]))[0] < 0.05
+    assert np.isnan(meshes.car(np.random.default_rng(0), 3.9, 1.6, 1.5, (0.5, 0.5, 0.5))[0].paint_reflectivity)
