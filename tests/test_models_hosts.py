@@ -248,3 +248,28 @@ def test_empty_point_cloud_does_not_crash(frames, cls, model):
     assert torch.isfinite(loss)
     alone = host.eval().predict(host.preprocess([empty]))[0]
     assert all(len(v) == len(alone["name"]) for v in alone.values())
+
+
+def test_pillar_stage_reads_intensity_through_tanh():
+    """The default host encoder bounds intensity with tanh (OpenPCDet's Waymo loader): a return with a
+    crosstalk-sized intensity (9) is read as tanh(9) < 1, and the raw encoder is kept for old checkpoints."""
+    from bfr.models.pillars import PillarStage
+
+    grid = BevGrid.from_dict(SMALL_GRID)
+    torch.manual_seed(0)
+    bounded, raw = PillarStage(grid, 16).eval(), PillarStage(grid, 16, point_intensity="raw").eval()
+    raw.load_state_dict(bounded.state_dict())
+    pts = torch.tensor([[5.0, 1.0, -1.0, 0.3], [5.1, 1.1, -0.5, 9.0], [12.0, -3.0, -1.2, 0.0]])
+    squashed = pts.clone()
+    squashed[:, 3] = torch.tanh(squashed[:, 3])
+    with torch.no_grad():
+        a, b = bounded([pts]), raw([squashed])
+        huge = pts.clone()
+        huge[1, 3] = 1e4
+        c = bounded([huge])
+    torch.testing.assert_close(a.features, b.features)
+    torch.testing.assert_close(a.features, c.features, atol=1e-5, rtol=0)  # tanh(9) ~ tanh(1e4) ~ 1
+    assert not torch.allclose(raw([pts]).features, a.features)
+    assert HostConfig().point_intensity == "tanh"
+    with pytest.raises(ValueError, match="point_intensity"):
+        PillarStage(grid, 16, point_intensity="log")
