@@ -1,0 +1,66 @@
+"""The paper's reported numbers the embedded benchmark is compared with, and the comparison.
+
+``KITTI_C_TABLE1``: Car 3D AP_R40 (moderate) of the paper's two reproduced frozen hosts on KITTI-C
+(``shared/paper/bfr-paper.tex``, Table 1, columns "MVX-Net (repro.)" and "Focals Conv-F (repro.)"),
+keyed by this project's corruption names; ``"clean"`` is the None row. ``difficulty_profile`` puts
+a host's per-corruption drop (clean AP minus corrupted AP) beside theirs with Spearman's rank
+correlation: whether the corruptions that hurt real hosts most also hurt ours most.
+"""
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+from scipy.stats import spearmanr
+
+#: name -> (MVX-Net repro., Focals Conv-F repro.), Table 1 of the paper.
+KITTI_C_TABLE1: dict[str, tuple[float, float]] = {
+    "clean": (78.59, 85.92),
+    "snow": (27.29, 34.56), "rain": (43.85, 41.99), "fog": (63.03, 45.08), "strong_sunlight": (73.80, 80.04),
+    "density": (77.08, 84.96), "cutout": (72.80, 80.46), "crosstalk": (77.46, 85.83),
+    "gaussian_l": (72.20, 81.45), "uniform_l": (77.37, 85.21), "impulse_l": (78.32, 85.98),
+    "gaussian_c": (70.48, 81.37), "uniform_c": (75.60, 83.00), "impulse_c": (70.65, 80.59),
+    "moving_object": (25.08, 28.20), "motion_blur": (74.95, 81.12),
+    "local_density": (75.68, 83.39), "local_cutout": (63.21, 76.70), "local_gaussian": (75.35, 82.15),
+    "local_uniform": (78.12, 85.03), "local_impulse": (78.35, 85.81),
+}
+#: The paper's hosts, in the column order of ``KITTI_C_TABLE1``.
+PAPER_HOSTS = ("MVX-Net", "Focals Conv-F")
+
+
+def paper_drops(host: str) -> dict[str, float]:
+    """Corruption name -> clean AP minus corrupted AP of one of ``PAPER_HOSTS`` (Table 1)."""
+    j = PAPER_HOSTS.index(host)
+    clean = KITTI_C_TABLE1["clean"][j]
+    return {name: round(clean - aps[j], 2) for name, aps in KITTI_C_TABLE1.items() if name != "clean"}
+
+
+def difficulty_profile(clean: float, corrupted: Mapping[str, float]) -> dict:
+    """A host's drop per corruption beside the paper's hosts'.
+
+    Args:
+        clean: the host's clean AP. corrupted: corruption name -> AP (names of ``KITTI_C_TABLE1``).
+    Returns:
+        ``{"rows": [{"name", "drop", "MVX-Net", "Focals Conv-F"}, ...], "spearman": {host: rho}}``,
+        rho over the corruptions present in ``corrupted`` (NaN with fewer than 3).
+    """
+    unknown = sorted(set(corrupted) - set(KITTI_C_TABLE1) - {"clean"})
+    if unknown:
+        raise ValueError(f"corruptions {unknown} are not in the paper's Table 1")
+    names = [n for n in KITTI_C_TABLE1 if n in corrupted]
+    drops = {n: clean - corrupted[n] for n in names}
+    paper = {h: paper_drops(h) for h in PAPER_HOSTS}
+    rows = [{"name": n, "drop": drops[n], **{h: paper[h][n] for h in PAPER_HOSTS}} for n in names]
+    rho = {h: (float(spearmanr([drops[n] for n in names], [paper[h][n] for n in names]).statistic)
+               if len(names) >= 3 else float("nan")) for h in PAPER_HOSTS}
+    return {"rows": rows, "spearman": rho}
+
+
+def format_profile(profile: dict) -> str:
+    """A Markdown table of ``difficulty_profile``: the host's drop and the paper's per corruption."""
+    lines = ["| corruption | this host: drop | MVX-Net (paper) | Focals Conv-F (paper) |", "|---|---|---|---|"]
+    for r in profile["rows"]:
+        lines.append(f"| {r['name']} | {r['drop']:.2f} | {r['MVX-Net']:.2f} | {r['Focals Conv-F']:.2f} |")
+    rho = profile["spearman"]
+    lines.append(f"| Spearman rho vs the host | | {rho['MVX-Net']:.3f} | {rho['Focals Conv-F']:.3f} |")
+    return "\n".join(lines)
