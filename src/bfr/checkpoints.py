@@ -7,6 +7,8 @@ A run folder holds complete epoch folders and an atomic pointer to the newest on
 
 An epoch folder is written under a temporary name and renamed into place, and only then is
 ``latest.json`` replaced, so a run killed at any moment resumes from its last complete epoch.
+A run writes only into a folder that is empty or already a run folder (:func:`check_run_folder`),
+and prunes only epoch folders older than the one it just wrote.
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ from typing import Any, Callable
 import torch
 from safetensors.torch import load as load_safetensors, save as save_safetensors
 
-from bfr.data._io import atomic_write_bytes, atomic_write_text
+from bfr.data._io import atomic_write_bytes, atomic_write_text, check_output_folder
 
 LATEST = "latest.json"
 OPTIMIZER = "optimizer.safetensors"
@@ -52,6 +54,26 @@ def latest_checkpoint(out: str | os.PathLike) -> Path | None:
     return Path(out) / json.loads(pointer.read_text())["dir"]
 
 
+def check_run_folder(out: str | os.PathLike) -> Path:
+    """``out`` if a training run may write there: missing, empty, or a run folder (``latest.json``);
+    otherwise :class:`~bfr.data._io.OutputFolderError` (its files would be overwritten or pruned)."""
+    return check_output_folder(out, [LATEST], "a bfr training run")
+
+
+class NonFiniteLossError(RuntimeError):
+    """Training produced a NaN / inf loss; it stopped before the optimizer step."""
+
+
+def check_finite_loss(loss: torch.Tensor, step: int, out: str | os.PathLike) -> None:
+    """Raise :class:`NonFiniteLossError` if ``loss`` is NaN or inf (call before ``backward``, so the
+    weights and the checkpoints on disk stay those of the last good step)."""
+    if not bool(torch.isfinite(loss.detach()).all()):
+        last = latest_checkpoint(out)
+        kept = f"the last good checkpoint is {last}" if last is not None else "no checkpoint was written yet"
+        raise NonFiniteLossError(f"loss is {float(loss.detach())} at step {step + 1}: training stopped, {kept}; "
+                                 "lower the learning rate or check the data")
+
+
 def check_resumable(folder: Path, key: str, config: Any, may_change: set[str]) -> None:
     """Refuse to resume from ``folder`` when its ``state.json[key]`` differs from the dataclass ``config``
     in any field outside ``may_change`` (where the run writes, how long it runs, how many cores)."""
@@ -74,7 +96,8 @@ def save_checkpoint(out: Path, state: dict[str, Any], write_model: Callable[[Pat
                     opt: torch.optim.Optimizer, keep: int = 2) -> Path:
     """Write ``epoch_XXX/`` (``write_model(folder)``, optimizer, ``state``), then point ``latest.json`` at it.
 
-    ``state["epoch"]`` names the folder; only the ``keep`` newest epoch folders are kept.
+    ``state["epoch"]`` names the folder; of the run's epoch folders (``epoch_NNN`` with a
+    ``state.json``) up to this one, the ``keep`` newest are kept; later ones are never touched.
     """
     name = f"epoch_{state['epoch']:03d}"
     tmp = out / f".{name}.tmp"
@@ -90,6 +113,8 @@ def save_checkpoint(out: Path, state: dict[str, Any], write_model: Callable[[Pat
         shutil.rmtree(final)
     os.replace(tmp, final)
     atomic_write_text(out / LATEST, json.dumps({"epoch": state["epoch"], "dir": name}) + "\n")
-    for old in sorted(out.glob("epoch_*"))[:-keep]:
+    ours = sorted((int(p.name[6:]), p) for p in out.glob("epoch_*")
+                  if p.name[6:].isdigit() and int(p.name[6:]) <= state["epoch"] and (p / STATE).is_file())
+    for _, old in ours[:-keep]:
         shutil.rmtree(old)
     return final

@@ -35,7 +35,9 @@ from torch import nn
 from tqdm import tqdm
 
 import bfr
-from bfr.checkpoints import LATEST, check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
+from bfr.checkpoints import (
+    LATEST, check_finite_loss, check_resumable, check_run_folder, latest_checkpoint, read_checkpoint, save_checkpoint,
+)
 from bfr.corrupt.registry import parse_severities
 from bfr.data._io import atomic_write_text
 from bfr.repair.losses import camera_residual_loss, lidar_losses
@@ -196,7 +198,7 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
     torch.set_num_threads(cfg.threads)
     rank, world, device = distributed_context()
     torch.manual_seed(cfg.seed)
-    out = Path(cfg.out)
+    out = check_run_folder(cfg.out)
     host = load_host(cfg.host).to(device)
     config = recipe_for_host(host, cfg.variant, bottleneck=cfg.bottleneck)
     if config.camera is not None:
@@ -260,6 +262,7 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
             camera_clean = torch.tensor([r.camera_clean for _, r in items], device=device)
             lidar_clean = torch.tensor([r.lidar_clean for _, r in items], device=device)
             total, terms = objective(batch, camera_clean, lidar_clean)
+            check_finite_loss(total, state["step"], out)
             opt.zero_grad(set_to_none=True)
             total.backward()
             if cfg.grad_clip:

@@ -30,7 +30,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from bfr.checkpoints import check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
+from bfr.checkpoints import (
+    check_finite_loss, check_resumable, check_run_folder, latest_checkpoint, read_checkpoint, save_checkpoint,
+)
 from bfr.data.kitti import concat_annos, dontcare_annos
 from bfr.models.augment import GlobalAugment
 from bfr.models.base import FusionHost, HostConfig
@@ -137,7 +139,7 @@ def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = Non
     ``cfg.epochs`` schedule are done, as if killed there; ``resume=True`` continues from the newest
     checkpoint in ``cfg.out``, ``resume_from`` from a given epoch folder (e.g. a shipped one)."""
     torch.set_num_threads(cfg.threads)
-    out = Path(cfg.out)
+    out = check_run_folder(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     train_set = open_split(cfg.data, cfg.train_split)
     n = len(train_set) if not cfg.max_train_frames else min(cfg.max_train_frames, len(train_set))
@@ -185,6 +187,7 @@ def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = Non
             for g in opt.param_groups:
                 g["lr"] = lr
             loss, terms = host.loss(host.preprocess(frames))
+            check_finite_loss(loss, step, out)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(host.parameters(), cfg.grad_clip)
