@@ -3,6 +3,10 @@
 Each sub-command lives beside the code it drives and exposes ``register(subparsers)``, which adds
 its parser and sets ``func`` (called with the parsed namespace, returns an exit code). This file
 only lists those modules, so adding a command is one line here.
+
+Errors a user can fix (a bad file, flag, name or folder: :data:`USER_ERRORS`) end the command here
+with one ``error: ...`` line on stderr and exit status 2; ``--debug`` shows the traceback instead.
+Ctrl-C ends it with status 130 and one line.
 """
 from __future__ import annotations
 
@@ -10,6 +14,10 @@ import argparse
 import importlib
 import logging
 import sys
+
+#: Exceptions that report a user mistake (malformed input, bad flag or name, unusable folder); their
+#: message names the file, line, key or flag. Anything else is a bug and keeps its traceback.
+USER_ERRORS = (ValueError, KeyError, OSError)
 
 #: Modules that contribute sub-commands, in the order ``bfr --help`` lists them.
 COMMAND_MODULES = [
@@ -33,13 +41,32 @@ def build_parser() -> argparse.ArgumentParser:
         "to corrupted sensors without retraining it.",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    parser.add_argument("--debug", action="store_true",
+                        help="show the full traceback of an error instead of its one-line message")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
+    _accept_debug_everywhere(sub)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def _accept_debug_everywhere(sub: argparse._SubParsersAction) -> None:
+    """Let ``--debug`` also follow a sub-command (``bfr grid ... --debug``), at any depth."""
+    for parser in sub.choices.values():
+        parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                            help="show the full traceback of an error")
+        for action in parser._subparsers._group_actions if parser._subparsers else []:
+            if isinstance(action, argparse._SubParsersAction):
+                _accept_debug_everywhere(action)
+
+
+def main(argv: list[str] | None = None, report_errors: bool | None = None) -> int:
+    """Run the ``bfr`` command line ``argv`` (default ``sys.argv[1:]``); returns the exit status.
+
+    With ``report_errors`` (the default when ``argv`` is None, i.e. when run as the ``bfr`` command), a
+    user error prints one ``error: ...`` line and returns 2, Ctrl-C one line and 130; otherwise
+    (a Python caller passing ``argv``) the exception propagates, as it does with ``--debug``.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
@@ -49,7 +76,26 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    return int(args.func(args) or 0)
+    if report_errors is None:
+        report_errors = argv is None
+    try:
+        return int(args.func(args) or 0)
+    except USER_ERRORS as exc:
+        if args.debug or not report_errors:
+            raise
+        print(f"error: {error_message(exc)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt as exc:
+        if args.debug or not report_errors:
+            raise
+        print(f"interrupted: {exc.args[0] if exc.args else 'rerun the same command to resume'}", file=sys.stderr)
+        return 130
+
+
+def error_message(exc: BaseException) -> str:
+    """The one-line message of a user error (a ``KeyError`` without its quotes)."""
+    text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
+    return " ".join(str(text).split()) or type(exc).__name__
 
 
 if __name__ == "__main__":

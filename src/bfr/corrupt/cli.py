@@ -27,7 +27,7 @@ import numpy as np
 
 from bfr.corrupt.registry import apply, info, names
 from bfr.data import Frame
-from bfr.data._io import atomic_write_bytes, atomic_write_text
+from bfr.data._io import atomic_write_bytes, atomic_write_text, check_output_folder
 from bfr.data.kitti import (
     KITTIC_DIRNAME, PARTS, KittiDataset, boxes_to_annos, kittic_frame_dir, write_imagesets, write_kittic_frame,
 )
@@ -145,10 +145,16 @@ def _corrupt_frame(fid: str) -> tuple[str, int, int]:
 # ----- manifest -----------------------------------------------------------------------------------
 
 
-def _check_manifest(out: Path, seed: int, split: str, jobs: list[tuple[str, int]],
+def _check_manifest(out: Path, data: Path, seed: int, split: str, jobs: list[tuple[str, int]],
                     overwrite: bool) -> tuple[Path, dict]:
-    """The manifest path and its updated content; refuses to mix seeds or splits in one copy."""
+    """The manifest path and its updated content. Refuses to mix seeds or splits in one copy, and to
+    write into a folder this tool did not write: ``OUT`` (or ``OUT/kitti_c`` when ``OUT`` is the
+    source root) must be new, empty, or hold the manifest of an earlier run."""
     path = out / KITTIC_DIRNAME / "manifest.json"
+    if out.resolve() == data.resolve():
+        check_output_folder(out / KITTIC_DIRNAME, ["manifest.json"], "bfr corrupt")
+    else:
+        check_output_folder(out, [f"{KITTIC_DIRNAME}/manifest.json"], "bfr corrupt")
     entries: dict[str, list[int]] = {}
     if path.is_file():
         try:
@@ -175,7 +181,7 @@ def run_corrupt(args: argparse.Namespace) -> int:
     fids = list(args.frames) if args.frames else list(ds.frame_ids)
     for fid in fids:
         ds.paths(fid)  # unknown ids fail here, naming the ImageSets file
-    manifest_path, manifest = _check_manifest(out, args.seed, args.split, jobs, args.overwrite)
+    manifest_path, manifest = _check_manifest(out, data, args.seed, args.split, jobs, args.overwrite)
     # written first, so that an interrupted run is resumed only with the same seed
     atomic_write_text(manifest_path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     if out.resolve() != data.resolve():
@@ -243,7 +249,7 @@ def _load_frame(data: Path, split: str, frame_id: str | None) -> Frame:
             raise KeyError(f"{info_json} holds sample {frame.frame_id!r}, not {frame_id!r}")
         return frame
     if frame_id is None:
-        raise SystemExit("bfr corrupt show: --frame is required for a KITTI root")
+        raise SystemExit("error: bfr corrupt show: --frame is required for a KITTI root")
     return KittiDataset(data, split=split)[frame_id]
 
 
@@ -336,8 +342,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """``bfr corrupt`` (the writer); ``bfr corrupt show`` dispatches to :func:`run_show`."""
     if args.data is None or args.out is None:
-        raise SystemExit("bfr corrupt: --data and --out are required (or use 'bfr corrupt show ...')")
+        raise SystemExit("error: bfr corrupt: --data and --out are required (or use 'bfr corrupt show ...')")
     if args.workers < 1:
-        raise SystemExit(f"bfr corrupt: --workers must be >= 1, got {args.workers}")
+        raise SystemExit(f"error: bfr corrupt: --workers must be >= 1, got {args.workers}")
     return run_corrupt(args)
 
