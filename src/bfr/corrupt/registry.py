@@ -10,6 +10,7 @@ order of frames.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import hashlib
 from typing import Any, Callable, Mapping
 
@@ -73,12 +74,25 @@ def names(suite: str | None = None) -> list[str]:
 
 
 def info(name: str) -> CorruptionInfo:
-    """The registry entry of ``name``; an unknown name lists the known ones."""
+    """The registry entry of ``name``; an unknown name is answered with the closest known ones."""
     _load_all()
     try:
         return _REGISTRY[name]
     except KeyError:
-        raise KeyError(f"unknown corruption {name!r}; known: {', '.join(_REGISTRY)}") from None
+        close = difflib.get_close_matches(str(name).lower(), list(_REGISTRY), n=3, cutoff=0.6)
+        hint = f"did you mean {' or '.join(repr(c) for c in close)}?" if close else \
+            f"none is close; {len(_REGISTRY)} are known (bfr.corrupt.names() lists them)"
+        raise KeyError(f"unknown corruption {name!r}; {hint}") from None
+
+
+def check_severity(severity: Any) -> int:
+    """``severity`` as an int: integral numbers (``3``, ``3.0``, ``numpy.int64(3)``) give the same
+    realization; anything else (``2.5``, ``True``, ``"3"``) is refused."""
+    if isinstance(severity, (bool, np.bool_)) or not isinstance(severity, (int, float, np.integer, np.floating)):
+        raise ValueError(f"severity must be an integer, got {severity!r}")
+    if not float(severity).is_integer():
+        raise ValueError(f"severity must be an integer, got {severity!r}")
+    return int(severity)
 
 
 def parse_severities(text: str) -> tuple[int, ...]:
@@ -102,6 +116,7 @@ def rng_for(seed: int, frame_id: str, name: str, severity: int, modality: str = 
 def apply(frame: Any, name: str, severity: int, seed: int = 0) -> Any:
     """Return ``frame`` corrupted by ``name`` at ``severity`` (the input is not modified)."""
     entry = info(name)
+    severity = check_severity(severity)
     if severity not in entry.severities:
         raise ValueError(
             f"corruption {name!r} has severities {sorted(entry.severities)}, not {severity}"
