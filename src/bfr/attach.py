@@ -19,6 +19,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -66,7 +67,8 @@ class IdentityReport:
 
 
 def compare_outputs(ref: Any, out: Any, where: str = "output") -> IdentityReport:
-    """Bitwise comparison of two nested outputs (tensors anywhere in dicts, lists, tuples, dataclasses)."""
+    """Bitwise comparison of two nested outputs (tensors or numpy arrays anywhere in dicts, lists,
+    tuples, dataclasses; a host's ``predict`` returns numpy annos)."""
     report = IdentityReport(0, 0, [])
     _compare(ref, out, where, report)
     return report
@@ -84,6 +86,16 @@ def _compare(a: Any, b: Any, where: str, rep: IdentityReport) -> None:
         elif not torch.equal(a, b):
             diff = (a.double() - b.double()).abs().nan_to_num(float("inf")).max().item() if a.numel() else 0
             rep.mismatches.append(f"{where}: values differ (max |diff| {diff:.3g})")
+    elif isinstance(a, np.ndarray):
+        if not isinstance(b, np.ndarray):
+            rep.mismatches.append(f"{where}: array vs {type(b).__name__}")
+            return
+        rep.tensors += 1
+        rep.elements += a.size
+        if a.shape != b.shape or a.dtype != b.dtype:
+            rep.mismatches.append(f"{where}: {a.shape}/{a.dtype} vs {b.shape}/{b.dtype}")
+        elif a.tobytes() != b.tobytes():  # bitwise, as torch.equal (NaN == NaN when the bits agree)
+            rep.mismatches.append(f"{where}: array values differ")
     elif is_sparse(a):
         _compare(a.features, getattr(b, "features", None), f"{where}.features", rep)
         _compare(a.indices, getattr(b, "indices", None), f"{where}.indices", rep)
@@ -366,8 +378,9 @@ def _describe_host_difference(stored: dict[str, Any], host: nn.Module) -> str:
 def load_repair(host: nn.Module, directory: str | os.PathLike, strict: bool = True) -> RepairedHost:
     """Rebuild the repair saved in ``directory`` on ``host`` and load its weights.
 
-    Refuses (``RepairCheckpointError``) a missing or damaged file and a host whose fingerprint
-    differs from the one the repair was trained on (``strict=False`` only warns).
+    Refuses (``RepairCheckpointError``) a missing or damaged file, weights with NaN / inf values and
+    a host whose fingerprint differs from the one the repair was trained on (``strict=False`` only
+    warns about the host).
     """
     from safetensors import SafetensorError
     from safetensors.torch import load_file
@@ -390,7 +403,8 @@ def load_repair(host: nn.Module, directory: str | os.PathLike, strict: bool = Tr
                f"({_describe_host_difference(host_meta, host)}); fingerprint {found[:12]} != "
                f"{str(host_meta.get('fingerprint'))[:12]}")
         if strict:
-            raise RepairCheckpointError(msg + "; pass strict=False to load it anyway")
+            raise RepairCheckpointError(msg + "; use it with the host it was trained on, or train a repair "
+                                        "for this host (bfr repair --host ...)")
         warnings.warn(msg, stacklevel=2)
     if not weights_path.is_file():
         raise RepairCheckpointError(f"{weights_path}: missing")
@@ -404,6 +418,10 @@ def load_repair(host: nn.Module, directory: str | os.PathLike, strict: bool = Tr
         state = load_file(str(weights_path))
     except (SafetensorError, OSError) as e:
         raise RepairCheckpointError(f"{weights_path}: cannot be read as safetensors ({e})") from None
+    bad = sorted(k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all()))
+    if bad:
+        raise RepairCheckpointError(f"{weights_path}: {len(bad)} tensor(s) hold NaN or inf values, e.g. "
+                                    f"{', '.join(bad[:3])} (a diverged training run?)")
     repaired = RepairedHost(host, config)
     try:
         repaired.repairs.load_state_dict(state, strict=True)
