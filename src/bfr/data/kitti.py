@@ -33,7 +33,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from bfr.data._io import atomic_write_bytes, atomic_write_text
+from bfr.data._io import atomic_write_bytes, atomic_write_text, check_name
 from bfr.data.boxes import Boxes3D
 from bfr.data.calib import KITTI_CALIB_KEYS, KittiCalib
 from bfr.data.dataset import FrameSource
@@ -47,6 +47,8 @@ LABEL_FIELDS = (
     "type", "truncated", "occluded", "alpha", "bbox_left", "bbox_top", "bbox_right", "bbox_bottom",
     "height", "width", "length", "x", "y", "z", "rotation_y", "score",
 )
+#: The object classes of the KITTI object benchmark (devkit readme); other names are warned about.
+KITTI_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")
 #: Keys of the annos dict, in the order ``read_label`` returns them.
 ANNO_KEYS = ("name", "truncated", "occluded", "alpha", "bbox", "dimensions", "location", "rotation_y", "score")
 #: Values a DontCare row carries in the fields it does not annotate (KITTI devkit readme).
@@ -72,11 +74,30 @@ def empty_annos() -> dict[str, np.ndarray]:
 
 def _parse_number(token: str, path: Path, line: int, column: int) -> float:
     try:
-        return float(token)
+        value = float(token)
     except ValueError:
         raise DataFormatError(
             path, f"column {column + 1} ({LABEL_FIELDS[column]}) is not a number: {token!r}", line
         ) from None
+    if not np.isfinite(value):
+        raise DataFormatError(path, f"column {column + 1} ({LABEL_FIELDS[column]}): non-finite value {token!r}", line)
+    return value
+
+
+def _check_object(tokens: list[str], values: list[float], path: Path, line: int) -> None:
+    """An object row (not DontCare) needs non-negative dimensions; an unknown class is warned about."""
+    name = tokens[0]
+    if name == "DontCare":
+        return
+    for column in (8, 9, 10):  # height, width, length
+        if values[column - 1] < 0:
+            raise DataFormatError(path, f"column {column + 1} ({LABEL_FIELDS[column]}): negative dimensions "
+                                  f"({tokens[column]!r}); only DontCare rows carry -1", line)
+    if name not in KITTI_CLASSES:
+        close = [c for c in KITTI_CLASSES if c.lower() == name.lower()]
+        hint = f"did you mean {close[0]!r}?" if close else f"known: {', '.join(KITTI_CLASSES)}"
+        message = f"{path}:{line}: class {name!r} is not a KITTI class ({hint}); it is kept as its own class"
+        warnings.warn(message, stacklevel=3)
 
 
 def read_label(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -85,7 +106,9 @@ def read_label(path: str | os.PathLike) -> dict[str, np.ndarray]:
     Returns the annos dict of ``kitti_common.get_label_anno``: ``name`` (N,) str, ``truncated`` (N,),
     ``occluded`` (N,) int, ``alpha`` (N,), ``bbox`` (N, 4) x1 y1 x2 y2, ``dimensions`` (N, 3) reordered to
     **l, h, w**, ``location`` (N, 3) bottom centre (rect), ``rotation_y`` (N,), ``score`` (N,) (zeros
-    for 15-column files), all float64. Every line must have the first line's column count.
+    for 15-column files), all float64. Every line must have the first line's column count, every
+    number must be finite and an object's dimensions non-negative; a class outside ``KITTI_CLASSES``
+    is warned about (``car`` is not ``Car``).
     """
     path = Path(path)
     rows: list[list[str]] = []
@@ -109,6 +132,7 @@ def read_label(path: str | os.PathLike) -> dict[str, np.ndarray]:
             values = [_parse_number(tok, path, lineno, col) for col, tok in enumerate(tokens[1:], start=1)]
             if not float(values[1]).is_integer():
                 raise DataFormatError(path, f"column 3 (occluded) is not an integer: {tokens[2]!r}", lineno)
+            _check_object(tokens, values, path, lineno)
             rows.append(tokens)
             numbers.append(values)
     if not rows:
@@ -233,7 +257,7 @@ def boxes_to_annos(
 # ----- calib ------------------------------------------------------------------------------------
 def read_calib(path: str | os.PathLike) -> KittiCalib:
     """Read a KITTI calib file (``key: v1 v2 ...`` lines; all seven keys of ``KITTI_CALIB_KEYS``
-    required, unknown keys are ignored with a log message)."""
+    required with finite values, unknown keys are ignored with a log message)."""
     path = Path(path)
     values: dict[str, np.ndarray] = {}
     with open(path, encoding="utf-8") as fh:
@@ -260,6 +284,8 @@ def read_calib(path: str | os.PathLike) -> KittiCalib:
                 values[key] = np.array([float(t) for t in tokens]).reshape(shape)
             except ValueError:
                 raise DataFormatError(path, f"{key} has a non-numeric value", lineno) from None
+            if not np.isfinite(values[key]).all():
+                raise DataFormatError(path, f"{key} has a NaN or inf value", lineno)
     missing = [key for key in KITTI_CALIB_KEYS if key not in values]
     if missing:
         raise DataFormatError(path, f"missing calib key(s): {', '.join(missing)}")
@@ -487,6 +513,7 @@ class KittiDataset(FrameSource):
         calib = read_calib(paths["calib"])
         images = {"image_2": read_image(paths["image_2"])} if self.load_images else {}
         image_shape = images["image_2"].shape[:2] if images else read_image_shape(paths["image_2"])
+        check_image_calib(calib, image_shape, paths["calib"], paths["image_2"])
         boxes = labels = None
         dontcare = np.zeros((0, 4))
         if "label_2" in paths:
@@ -502,6 +529,28 @@ class KittiDataset(FrameSource):
         }
         return Frame(frame_id=fid, points=points, images=images, calib=calib, boxes=boxes,
                      labels=labels, meta=meta)
+
+
+#: How far (as a share of the image size) P2's principal point may lie from the image centre before
+#: the image is taken for another size than its calibration's (KITTI: under 5 %).
+PRINCIPAL_POINT_TOLERANCE = 0.25
+
+
+def check_image_calib(calib: KittiCalib, image_shape: tuple[int, ...], calib_path: Path, image_path: Path) -> None:
+    """Refuse an image that P2's principal point (c_u, c_v) lies outside of, and warn when it lies
+    more than ``PRINCIPAL_POINT_TOLERANCE`` of the size from the centre: either way the image does
+    not have the size its calibration was made for, and points would project to the wrong pixels."""
+    h, w = image_shape[:2]
+    cu, cv = float(calib.P2[0, 2]), float(calib.P2[1, 2])
+    where = f"P2 principal point ({cu:.1f}, {cv:.1f}) of {calib_path}"
+    if not (0 <= cu <= w and 0 <= cv <= h):
+        raise DataFormatError(image_path, f"image is {h}x{w}, but the {where} lies outside it: "
+                              "the image does not match its calibration")
+    off = max(abs(cu - w / 2) / w, abs(cv - h / 2) / h)
+    if off > PRINCIPAL_POINT_TOLERANCE:
+        message = (f"{image_path}: image is {h}x{w}, but the {where} is {100 * off:.0f}% of the size off its "
+                   "centre: is the image resized or cropped without its calibration?")
+        warnings.warn(message, stacklevel=3)
 
 
 # ----- writer -----------------------------------------------------------------------------------
@@ -544,6 +593,8 @@ def write_kittic_frame(root: str | os.PathLike, corruption: str, severity: int, 
 
 def write_imagesets(root: str | os.PathLike, splits: Mapping[str, Iterable[str]]) -> dict[str, Path]:
     """Write ``ROOT/ImageSets/<name>.txt`` (one id per line) for each split name -> ids."""
+    for name in splits:
+        check_name(name, "split name")
     return {
         name: atomic_write_text(Path(root) / "ImageSets" / f"{name}.txt", "".join(f"{fid}\n" for fid in ids))
         for name, ids in splits.items()
