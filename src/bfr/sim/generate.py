@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bfr.data._io import atomic_write_text
+from bfr.data._io import atomic_write_text, check_output_folder
 from bfr.data.errors import DataFormatError
 from bfr.data.frame import Frame
 from bfr.data.kitti import write_frame, write_imagesets
@@ -77,7 +77,8 @@ _ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THR
 
 
 def _check_manifest(root: Path, seed: int) -> None:
-    """Refuse to resume into a folder generated with another seed (the frames would mix worlds)."""
+    """Refuse to resume into a folder generated with another seed (the frames would mix worlds), and
+    to write into a folder that holds anything but a world of this tool (e.g. a real KITTI root)."""
     path = root / MANIFEST
     if path.is_file():
         try:
@@ -88,6 +89,7 @@ def _check_manifest(root: Path, seed: int) -> None:
             raise DataFormatError(path, f"field 'seed' is {recorded}, but --seed {seed} was asked for: "
                                   "frames of two worlds would mix; use the same seed or another --out")
     else:
+        check_output_folder(root, [MANIFEST], "bfr sim")
         atomic_write_text(path, json.dumps({"seed": seed, "generator": "bfr.sim"}) + "\n")
 
 
