@@ -6,16 +6,23 @@ folder) and every model scores the *same* corrupted frames, so comparisons are p
 (model, cell) result is written atomically to its own file; a rerun skips finished files, and
 ``--shard i/n`` (or the world size under torchrun) splits the cells over processes and machines.
 
+Each result records the fingerprints of what it was computed from (:func:`cell_inputs`: the host's
+weights, the repair's weights and config, the corruption seed, the data files). A rerun recomputes
+a result whose repair changed; a run folder whose host, data or settings changed is refused, naming
+the keys that differ. A run folder can be extended: a rerun with more models, corruptions or
+severities reuses every finished cell and adds the new ones to ``grid.json``.
+
 Run folder::
 
-    RUN/grid.json                                  models, frames, cells of this run
+    RUN/grid.json                                  models, frames, cells, host and data fingerprints
     RUN/cells/<corruption>_s<severity>/gt.json     ground truth of the cell's frames
     RUN/cells/<corruption>_s<severity>/<model>.json  metrics, per-frame detections (KITTI annos plus
-                                                   ``boxes_lidar``), timing, diagnostics
+                                                   ``boxes_lidar``), timing, diagnostics, inputs
 """
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -29,7 +36,7 @@ from tqdm import tqdm
 
 import bfr
 from bfr.corrupt import apply, names, parse_severities
-from bfr.data._io import atomic_write_text
+from bfr.data._io import atomic_write_text, check_name
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +51,9 @@ class ModelSpec:
 
     name: str
     repair: str | None = None
+
+    def __post_init__(self) -> None:
+        check_name(self.name, "model name")  # it names the model's result file in every cell
 
 
 @dataclasses.dataclass
@@ -89,6 +99,36 @@ class GridConfig:
         d = dataclasses.asdict(self)
         d["severities"], d["classes"] = list(self.severities), list(self.classes)
         return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "GridConfig":
+        fields = {**d, "models": [ModelSpec(**m) for m in d["models"]],
+                  "severities": tuple(d["severities"]), "classes": tuple(d["classes"])}
+        return cls(**fields)
+
+
+#: Settings a run folder may grow in: a rerun adds models, corruptions or severities.
+EXTENSIBLE = ("models", "corruptions", "severities")
+#: Settings that do not change a result (where the folder is named from).
+NOT_COMPARED = ("out",)
+
+
+def merge_configs(old: GridConfig, new: GridConfig, where: str | os.PathLike) -> GridConfig:
+    """The run folder's configuration after a run of ``new`` in a folder holding ``old``: the union
+    of models (a model's repair folder may change: its cells are then recomputed), corruptions and
+    severities. Raises ``ValueError`` naming the keys that differ when anything else changed."""
+    a, b = old.to_dict(), new.to_dict()
+    diff = [f"{k} {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b))
+            if k not in EXTENSIBLE + NOT_COMPARED and a.get(k) != b.get(k)]
+    if diff:
+        raise ValueError(f"{where}: this run folder holds a grid with another configuration ("
+                         f"{'; '.join(diff)}); only {', '.join(EXTENSIBLE)} may be added to a run folder; "
+                         "use a new --out")
+    models = {m.name: m for m in old.models} | {m.name: m for m in new.models}
+    corruptions = None if old.corruptions is None or new.corruptions is None else \
+        list(dict.fromkeys(old.corruptions + new.corruptions))
+    return dataclasses.replace(new, models=list(models.values()), corruptions=corruptions,
+                               severities=tuple(sorted(set(old.severities) | set(new.severities))))
 
 
 def cell_dir(run: str | os.PathLike, corruption: str, severity: int) -> Path:
@@ -185,6 +225,33 @@ def load_models(cfg: GridConfig) -> dict[str, Any]:
     return models
 
 
+def repair_fingerprint(repair: str | os.PathLike) -> str:
+    """SHA-256 of a saved repair's weights checksum and config (what its predictions depend on)."""
+    from bfr.train import resolve_repair_dir
+
+    meta = json.loads((resolve_repair_dir(repair) / "repair.json").read_text())
+    key = json.dumps({"weights": meta["weights"]["sha256"], "config": meta["config"]}, sort_keys=True)
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+def data_fingerprint(ds: Any) -> str:
+    """SHA-256 over a KITTI dataset's frame ids and the size and modification time of each of their
+    files (a quick check as rsync's: the files are not read again on every rerun)."""
+    h = hashlib.sha256(str(ds.imageset.resolve()).encode())
+    for fid in ds.frame_ids:
+        for part, path in sorted(ds.paths(fid).items()):
+            st = path.stat()
+            h.update(f"|{fid}|{part}|{path.resolve()}|{st.st_size}|{st.st_mtime_ns}".encode())
+    return h.hexdigest()
+
+
+def cell_inputs(cfg: GridConfig, models: Mapping[str, Any], host_fp: str, data_fp: str) -> dict[str, dict]:
+    """Model name -> the fingerprints its results are computed from (stored in each result file)."""
+    repairs = {s.name: s.repair for s in cfg.models}
+    return {m: {"host": host_fp, "repair": repair_fingerprint(repairs[m]) if repairs.get(m) else None,
+                "seed": cfg.seed, "data": data_fp} for m in models}
+
+
 def model_specs(repairs: Sequence[str]) -> list[ModelSpec]:
     """``["NAME=DIR" | "DIR", ...]`` -> specs, the bare host first; unnamed repairs are named by variant."""
     from bfr.train import resolve_repair_dir
@@ -202,13 +269,17 @@ def model_specs(repairs: Sequence[str]) -> list[ModelSpec]:
     return specs
 
 
-def _frames_of(cfg: GridConfig, corruption: str, severity: int) -> Iterable[Any]:
+def _dataset_of(cfg: GridConfig, corruption: str, severity: int) -> Any:
+    """The KITTI dataset a cell reads: the clean one, or the KITTI-C copy of the corruption."""
     from bfr.data.kitti import KittiDataset
 
     if corruption != CLEAN and cfg.kittic:
-        ds = KittiDataset(cfg.kittic, split=cfg.split, corruption=corruption, severity=severity)
-    else:
-        ds = KittiDataset(cfg.data, split=cfg.split)
+        return KittiDataset(cfg.kittic, split=cfg.split, corruption=corruption, severity=severity)
+    return KittiDataset(cfg.data, split=cfg.split)
+
+
+def _frames_of(cfg: GridConfig, corruption: str, severity: int) -> Iterable[Any]:
+    ds = _dataset_of(cfg, corruption, severity)
     first = max(len(ds) - cfg.holdout, 0) if cfg.holdout else 0
     n = len(ds) - first if not cfg.max_frames else min(cfg.max_frames, len(ds) - first)
     for i in range(first, first + n):
@@ -218,14 +289,34 @@ def _frames_of(cfg: GridConfig, corruption: str, severity: int) -> Iterable[Any]
         yield frame
 
 
+def _stale(path: Path, inputs: Mapping[str, Any]) -> bool:
+    """The result file is missing, or was computed from other inputs than ``inputs``."""
+    if not path.is_file():
+        return True
+    recorded = json.loads(path.read_text()).get("inputs")
+    if recorded is None:  # written before results carried fingerprints: reused as it is
+        log.warning("%s: no input fingerprints (an older bfr wrote it); reusing it", path)
+        return False
+    changed = sorted(k for k in set(recorded) | set(inputs) if recorded.get(k) != inputs.get(k))
+    if changed:
+        log.warning("%s: recomputing, its %s changed", path, ", ".join(changed))
+    return bool(changed)
+
+
 def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severity: int,
-             progress: bool = True) -> None:
-    """Score every model that has no result yet on the cell's (identically corrupted) frames."""
+             progress: bool = True, inputs: Mapping[str, dict] | None = None) -> None:
+    """Score every model that has no up-to-date result yet on the cell's (identically corrupted)
+    frames. ``inputs``: model -> fingerprints (:func:`cell_inputs`), stored with each result and
+    compared with a stored result's; ``None`` recomputes only missing results."""
     from bfr.eval.kitti import evaluate
     from bfr.models.train import gt_annos
 
     folder = cell_dir(cfg.out, corruption, severity)
-    todo = [m for m in models if not (folder / f"{m}.json").is_file()]
+    if inputs is not None and corruption != CLEAN and cfg.kittic:  # the cell reads its own KITTI-C files
+        data_fp = data_fingerprint(_dataset_of(cfg, corruption, severity))
+        inputs = {m: {**v, "data": data_fp} for m, v in inputs.items()}
+    todo = [m for m in models if (_stale(folder / f"{m}.json", inputs[m]) if inputs is not None
+                                  else not (folder / f"{m}.json").is_file())]
     if not todo:
         return
     diags = {m: Diagnostics(models[m]) for m in todo if isinstance(models[m], bfr.RepairedHost)}
@@ -253,38 +344,80 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
     if batch_frames:
         flush()
     folder.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(folder / "gt.json", json.dumps({"frame_ids": ids, "gt": [annos_to_json(g) for g in gts]}))
+    gt_text = json.dumps({"frame_ids": ids, "gt": [annos_to_json(g) for g in gts]})
+    if not (folder / "gt.json").is_file() or (folder / "gt.json").read_text() != gt_text:
+        atomic_write_text(folder / "gt.json", gt_text)
     for m in todo:
         metrics = evaluate(gts, [strip_lidar(d) for d in dts[m]], classes=cfg.classes)
         record = {"model": m, "corruption": corruption, "severity": severity, "frame_ids": ids,
                   "metrics": metrics, "seconds": seconds[m],
                   "diagnostics": diags[m].result() if m in diags else {},
+                  "inputs": inputs[m] if inputs is not None else None,
                   "detections": [annos_to_json(d) for d in dts[m]]}
         atomic_write_text(folder / f"{m}.json", json.dumps(record))
         log.info("%s %s: %s = %.2f", m, label, PRIMARY_METRIC, metrics.get(PRIMARY_METRIC, float("nan")))
 
 
-def run_grid(cfg: GridConfig, shard: tuple[int, int] = (0, 1), progress: bool = True) -> Path:
-    """Run (or resume) this shard's cells; returns the run folder."""
-    out = Path(cfg.out)
+def _grid_spec(cfg: GridConfig, fingerprints: Mapping[str, str]) -> dict[str, Any]:
+    return {"config": cfg.to_dict(), "cells": [list(c) for c in cfg.cells()], "fingerprints": dict(fingerprints)}
+
+
+def claim_run_folder(cfg: GridConfig, fingerprints: Mapping[str, str]) -> None:
+    """Create ``RUN/grid.json``, or check the run folder's against ``cfg`` and the host and data
+    ``fingerprints`` and extend it (:func:`merge_configs`). Every shard does this, so shards started
+    with other settings are refused instead of mixing their cells into one run."""
+    from bfr.data._io import check_output_folder
+
+    out = check_output_folder(cfg.out, ["grid.json"], "bfr grid")
     out.mkdir(parents=True, exist_ok=True)
     spec_path = out / "grid.json"
-    spec = {"config": cfg.to_dict(), "cells": [list(c) for c in cfg.cells()]}
-    if spec_path.is_file():
-        old = json.loads(spec_path.read_text())
-        if old["config"] != spec["config"]:
-            raise ValueError(f"{spec_path}: this run folder holds a grid with another configuration; "
-                             "use a new --out (or delete the folder)")
-    elif shard[0] == 0:
+    if not spec_path.is_file():
+        tmp = out / f".grid.json.{os.getpid()}.tmp"
+        tmp.write_text(json.dumps(_grid_spec(cfg, fingerprints), indent=2))
+        try:
+            os.link(tmp, spec_path)  # fails if another shard created it first: then check against that one
+        except FileExistsError:
+            pass
+        finally:
+            tmp.unlink()
+    old = json.loads(spec_path.read_text())
+    merged = merge_configs(GridConfig.from_dict(old["config"]), cfg, spec_path)
+    recorded = old.get("fingerprints", {})
+    changed = [f"{k} fingerprint {recorded[k][:12]} -> {v[:12]}" for k, v in fingerprints.items()
+               if k in recorded and recorded[k] != v]
+    if changed:
+        raise ValueError(f"{spec_path}: this run folder holds a grid with another configuration ("
+                         f"{'; '.join(changed)}: the {', '.join(c.split()[0] for c in changed)} changed since "
+                         "its cells were computed); use a new --out")
+    spec = _grid_spec(merged, {**recorded, **fingerprints})
+    if spec != old:
         atomic_write_text(spec_path, json.dumps(spec, indent=2))
+
+
+def run_grid(cfg: GridConfig, shard: tuple[int, int] = (0, 1), progress: bool = True) -> Path:
+    """Run (or resume, or extend) this shard's cells; returns the run folder. Ctrl-C ends it with a
+    ``KeyboardInterrupt`` saying how many of its cells are done."""
+    from bfr.host.freeze import fingerprint
+
+    cells = cfg.cells()
     models = load_models(cfg)
+    host = next(iter(models.values()))
+    fingerprints = {"host": fingerprint(host.host if isinstance(host, bfr.RepairedHost) else host),
+                    "data": data_fingerprint(_dataset_of(cfg, CLEAN, 0))}
+    claim_run_folder(cfg, fingerprints)
+    inputs = cell_inputs(cfg, models, fingerprints["host"], fingerprints["data"])
     i, n = shard
-    mine = cfg.cells()[i::n]
-    log.info("grid %s: %d models (%s), %d of %d cells in shard %d/%d", out, len(models), ", ".join(models),
-             len(mine), len(cfg.cells()), i, n)
-    for corruption, severity in tqdm(mine, desc="cells", disable=not progress):
-        run_cell(cfg, models, corruption, severity, progress)
-    return out
+    mine = cells[i::n]
+    log.info("grid %s: %d models (%s), %d of %d cells in shard %d/%d", cfg.out, len(models), ", ".join(models),
+             len(mine), len(cells), i, n)
+    done = 0
+    try:
+        for corruption, severity in tqdm(mine, desc="cells", disable=not progress):
+            run_cell(cfg, models, corruption, severity, progress, inputs=inputs)
+            done += 1
+    except KeyboardInterrupt:
+        raise KeyboardInterrupt(f"{done}/{len(mine)} cells done in {cfg.out}; rerun to resume") from None
+    return Path(cfg.out)
 
 
 # --- CLI ------------------------------------------------------------------------------------------
