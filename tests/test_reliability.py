@@ -220,3 +220,17 @@ def test_user_errors_are_one_line_with_exit_2(tiny_world, tmp_path, capsys, kitt
     with pytest.raises(KeyError):  # --debug shows the traceback
         main(["corrupt", "--data", str(data), "--out", str(tmp_path / "c"), "--names", "fogg", "--workers", "1",
               "--debug"], report_errors=True)
+
+
+def test_multicorrupt_suite_finishes_on_kitti(kitti_fixture_root, tmp_path, caplog):
+    """KITTI object frames have no previous sample: the suite skips temporal misalignment (saying so)
+    and writes the other nine; asked for by name, it fails naming what it needs."""
+    out = tmp_path / "mc"
+    assert main(["corrupt", "--data", str(kitti_fixture_root), "--out", str(out), "--suite", "multicorrupt",
+                 "--severities", "1", "--frames", "000000", "--workers", "1"]) == 0
+    written = json.loads((out / "kitti_c" / "manifest.json").read_text())["corruptions"]
+    assert len(written) == 9 and "mc_temporal_misalignment" not in written
+    assert "mc_temporal_misalignment needs the previous sample" in caplog.text
+    with pytest.raises(RuntimeError, match="needs the previous sample"):
+        main(["corrupt", "--data", str(kitti_fixture_root), "--out", str(out), "--names",
+              "mc_temporal_misalignment", "--severities", "1", "--workers", "1"])

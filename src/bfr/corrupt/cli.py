@@ -57,10 +57,20 @@ def parse_severities(text: str) -> list[int]:
     return sorted(out)
 
 
-def plan_jobs(corruptions: Iterable[str], severities: Iterable[int]) -> list[tuple[str, int]]:
-    """(name, severity) pairs to write: each name at the requested severities it has."""
+def plan_jobs(corruptions: Iterable[str], severities: Iterable[int], named: bool = False) -> list[tuple[str, int]]:
+    """(name, severity) pairs to write: each name at the requested severities it has.
+
+    KITTI object frames are no sequence, so a corruption that needs the previous sample
+    (``NEEDS_PREVIOUS_FRAME``) is left out of a suite with a warning; asked for by name (``named``),
+    it is kept and fails on the first frame, naming what it needs."""
+    from bfr.corrupt.multicorrupt import NEEDS_PREVIOUS_FRAME
+
     jobs = []
     for name in corruptions:
+        if name in NEEDS_PREVIOUS_FRAME and not named:
+            log.warning("%s needs the previous sample of a sequence, which KITTI object frames do not have; "
+                        "skipping it", name)
+            continue
         have = [s for s in severities if s in info(name).severities]
         skipped = sorted(set(severities) - set(have))
         if skipped:
@@ -176,7 +186,7 @@ def run_corrupt(args: argparse.Namespace) -> int:
 
     data, out = Path(args.data), Path(args.out)
     corruptions = args.names or names(args.suite)
-    jobs = plan_jobs(corruptions, args.severities)
+    jobs = plan_jobs(corruptions, args.severities, named=bool(args.names))
     ds = KittiDataset(data, split=args.split)
     fids = list(args.frames) if args.frames else list(ds.frame_ids)
     for fid in fids:

@@ -278,6 +278,8 @@ def mc_fog(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
 
 
 TEMPORAL = _levels([0.2, 0.4, 0.6])
+#: Corruptions that need the previous sample of a sequence (``frame.meta["prev_frame"]``).
+NEEDS_PREVIOUS_FRAME = ("mc_temporal_misalignment",)
 
 
 @register("mc_temporal_misalignment", modality="both", suites=SUITE,
