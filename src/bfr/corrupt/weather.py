@@ -230,8 +230,8 @@ def rain_image(image: np.ndarray, density_range: tuple[float, float], rng: np.ra
     direction over ``speed * max(H, W)`` pixels (:func:`streak_blur`); the drops blend the image
     toward a drop gray level with weight ``min(1.3 * layer / 255, 1)``. As in imgaug's rain layer
     there is no Gaussian blur (its blur fraction is drawn but unused, so it is not drawn here) and
-    drop_size_uniformity is unused. [AMBIG] imgaug derives the drop gray level (110-240) from the
-    noise sum; here it is drawn ~ U(110, 240).
+    drop_size_uniformity is unused. The drop gray level is imgaug's pseudo-random one
+    (:func:`rain_drop_gray`): 240 unless the first image row holds almost no rain.
     """
     h, w = image.shape[:2]
     density = rng.uniform(*density_range)
@@ -251,8 +251,19 @@ def rain_image(image: np.ndarray, density_range: tuple[float, float], rng: np.ra
     if length > 1:
         noise = streak_blur(noise, max(length, 3), angle)
     alpha = np.clip(1.3 * noise / 255.0, 0.0, 1.0)[..., None].astype(np.float32)
-    drop_gray = np.float32(rng.uniform(110.0, 240.0) / 255.0)
+    drop_gray = np.float32(rain_drop_gray(noise) / 255.0)
     return to_uint8((1 - alpha) * to_unit(image) + alpha * drop_gray)
+
+
+def rain_drop_gray(layer: np.ndarray) -> float:
+    """The gray level (0-255) imgaug 0.4.0's ``RainLayer`` blends its drops toward, from the blurred
+    drop layer (H, W) in 0-255: with ``s`` the sum of the first 1000 values of the layer repeated
+    over 3 channels (s = 1 if it is 0), ``110 + (240 - 110) mod s``. That is 240 whenever s > 130,
+    i.e. on any image whose first row has a little rain; the level is a function of the layer
+    rather than a separate random draw."""
+    first = np.repeat(np.asarray(layer, dtype=np.float64).ravel()[:334], 3)[:1000]
+    total = float(first.sum())
+    return 110.0 + (240.0 - 110.0) % (total if total > 0 else 1.0)
 
 
 @register("rain", modality="both", suites=SUITES, severities=RAIN_SEVERITIES,
