@@ -7,32 +7,13 @@ import json
 import shutil
 
 import pytest
-import torch
 
-import bfr
 from bfr.bench.grid import CLEAN, GridConfig, cell_dir, model_specs, run_grid
 from bfr.bench.report import Run
 from bfr.cli import main
-from bfr.host.recipes import recipe_for_host
-from bfr.models.checkpoint import load_host
 
-from _world import fixture_dataset, tiny_host
-
-
-@pytest.fixture(scope="module")
-def world(tmp_path_factory, kitti_fixture_root):
-    root = tmp_path_factory.mktemp("gridfp")
-    data = fixture_dataset(kitti_fixture_root, root / "data")
-    host_dir = tiny_host(root / "host")
-    host = load_host(host_dir)
-    bfr.attach(host, recipe_for_host(host, "cl", bottleneck=8)).save_repair(root / "identity")
-    repaired = bfr.attach(load_host(host_dir), recipe_for_host(host, "cl", bottleneck=8))
-    torch.manual_seed(3)
-    with torch.no_grad():
-        for p in repaired.trainable_parameters():
-            p.add_(0.5 * torch.randn_like(p))
-    repaired.save_repair(root / "perturbed")
-    return root, data, host_dir
+from _world import tiny_host
+from test_bench_grid import world  # noqa: F401  (the fixture: data, tiny host, identity + perturbed repairs)
 
 
 def config(world, out, repairs=None, **kw) -> GridConfig:

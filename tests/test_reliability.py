@@ -62,6 +62,18 @@ def test_pruning_keeps_later_epochs_and_the_new_one(tmp_path):
     assert sorted(p.name for p in tmp_path.glob("epoch_*")) == ["epoch_002", "epoch_003", "epoch_005"]
 
 
+def test_an_epoch_folder_the_run_did_not_write_is_not_replaced(tmp_path):
+    param = torch.nn.Parameter(torch.zeros(2))
+    opt = torch.optim.AdamW([param])
+    save_checkpoint(tmp_path, {"epoch": 1}, lambda d: None, opt)
+    (tmp_path / "epoch_002").mkdir()
+    (tmp_path / "epoch_002" / "mine.txt").write_text("keep\n")
+    with pytest.raises(OutputFolderError, match="epoch_002: exists but is no epoch folder"):
+        save_checkpoint(tmp_path, {"epoch": 2}, lambda d: None, opt)
+    assert (tmp_path / "epoch_002" / "mine.txt").read_text() == "keep\n"
+    assert latest_checkpoint(tmp_path).name == "epoch_001"
+
+
 def test_non_finite_loss_stops_repair_training_with_the_last_good_checkpoint(tiny_world, tmp_path, monkeypatch):
     forward, calls = RepairObjective.forward, []
 
@@ -154,12 +166,13 @@ def test_atomic_writes_get_the_umask_mode(tmp_path, umask):
 
 def test_stale_temporaries_of_killed_writers_are_removed(tmp_path):
     dead = tmp_path / f".points.bin.{2 ** 22 + 17}.tmp"  # above any pid_max: no such process
+    dead_other = tmp_path / f".labels.txt.{2 ** 22 + 18}.tmp"
     alive = tmp_path / f".points.bin.{os.getppid()}.tmp"  # a running process may still write it
-    other = tmp_path / ".labels.txt.99.tmp"
-    for p in (dead, alive, other):
+    users = tmp_path / ".notes.tmp"  # not a name this tool gives its temporaries
+    for p in (dead, dead_other, alive, users):
         p.write_bytes(b"half")
     atomic_write_bytes(tmp_path / "points.bin", b"\0" * 16)
-    assert not dead.exists() and alive.exists() and other.exists()
+    assert not dead.exists() and not dead_other.exists() and alive.exists() and users.exists()
     assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == ["points.bin"]
 
 

@@ -22,7 +22,7 @@ from typing import Any, Callable
 import torch
 from safetensors.torch import load as load_safetensors, save as save_safetensors
 
-from bfr.data._io import atomic_write_bytes, atomic_write_text, check_output_folder
+from bfr.data._io import OutputFolderError, atomic_write_bytes, atomic_write_text, check_output_folder
 
 LATEST = "latest.json"
 OPTIMIZER = "optimizer.safetensors"
@@ -110,7 +110,10 @@ def save_checkpoint(out: Path, state: dict[str, Any], write_model: Callable[[Pat
     atomic_write_text(tmp / STATE, json.dumps({**state, **groups}, indent=2, sort_keys=True) + "\n")
     final = out / name
     if final.exists():
-        shutil.rmtree(final)
+        if not (final / STATE).is_file():
+            raise OutputFolderError(f"{final}: exists but is no epoch folder of a run (no {STATE}); "
+                                    "move it away or choose another --out")
+        shutil.rmtree(final)  # a later epoch of this run, written before it was killed
     os.replace(tmp, final)
     atomic_write_text(out / LATEST, json.dumps({"epoch": state["epoch"], "dir": name}) + "\n")
     ours = sorted((int(p.name[6:]), p) for p in out.glob("epoch_*")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from pathlib import Path
 from typing import Iterable
 
@@ -17,21 +16,27 @@ class OutputFolderError(ValueError):
     """An output folder holds files that this tool did not write (a run would overwrite them)."""
 
 
-def _remove_stale_temporaries(path: Path) -> None:
-    """Delete ``.<name>.<pid>.tmp`` siblings of ``path`` left by writers that no longer run
-    (a killed process never reaches its cleanup)."""
-    for tmp in path.parent.glob(f".{_glob_escape(path.name)}.*.tmp"):
-        pid = tmp.name[len(path.name) + 2:-len(".tmp")]
-        if pid.isdigit() and int(pid) != os.getpid() and not _process_alive(int(pid)):
-            tmp.unlink(missing_ok=True)
+#: Folders this process has cleared of stale temporaries (each is scanned once per process).
+_CLEANED: set[Path] = set()
+#: The temporary name of :func:`atomic_write_bytes`: ``.<name>.<pid>.tmp``.
+_TEMPORARY = re.compile(r"\..+\.(\d+)\.tmp")
 
 
-def _glob_escape(name: str) -> str:
-    """``name`` with glob metacharacters escaped."""
-    return re.sub(r"([*?\[])", r"[\1]", name)
+def _remove_stale_temporaries(folder: Path) -> None:
+    """Delete the ``.<name>.<pid>.tmp`` files in ``folder`` left by writers that no longer run (a
+    killed process never reaches its cleanup); once per folder and process, as it lists the folder."""
+    if folder in _CLEANED:
+        return
+    _CLEANED.add(folder)
+    for entry in os.scandir(folder):
+        match = _TEMPORARY.fullmatch(entry.name)
+        pid = int(match.group(1)) if match else os.getpid()
+        if pid != os.getpid() and entry.is_file() and not _process_alive(pid):
+            Path(entry.path).unlink(missing_ok=True)
 
 
 def _process_alive(pid: int) -> bool:
+    """Whether a process ``pid`` runs on this machine (signal 0 checks without sending anything)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -48,7 +53,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     earlier writers that were killed are removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_temporaries(path)
+    _remove_stale_temporaries(path.parent)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o666)  # the umask applies, as for open()
     try:
