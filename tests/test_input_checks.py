@@ -130,3 +130,13 @@ def test_corrupt_refuses_another_kitti_root_as_output(root, kitti_fixture_root, 
     assert main(["corrupt", "--data", str(root), "--out", str(root), "--names", "density", "--severities", "2",
                  "--workers", "1"]) == 0
     assert KittiDataset(root, "val", corruption="density", severity=2).frame_ids == ["000000", "000008"]
+
+
+def test_a_frame_id_that_leaves_the_folder_is_refused(root, tmp_path):
+    (root / "ImageSets" / "val.txt").write_text("000008\n../../../../escaped\n")
+    with pytest.raises(DataFormatError, match=r"val.txt:2: frame id '../../../../escaped' cannot be a file name"):
+        KittiDataset(root, "val")
+    with pytest.raises(DataFormatError, match="cannot be a file name"):
+        main(["corrupt", "--data", str(root), "--out", str(tmp_path / "c"), "--names", "density",
+              "--severities", "1", "--workers", "1"])
+    assert not list(tmp_path.rglob("escaped*"))

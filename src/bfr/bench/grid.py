@@ -36,7 +36,7 @@ from tqdm import tqdm
 
 import bfr
 from bfr.corrupt import apply, names, parse_severities
-from bfr.data._io import atomic_write_text, check_name
+from bfr.data._io import atomic_write_text, check_name, check_output_folder
 
 log = logging.getLogger(__name__)
 
@@ -366,8 +366,6 @@ def claim_run_folder(cfg: GridConfig, fingerprints: Mapping[str, str]) -> None:
     """Create ``RUN/grid.json``, or check the run folder's against ``cfg`` and the host and data
     ``fingerprints`` and extend it (:func:`merge_configs`). Every shard does this, so shards started
     with other settings are refused instead of mixing their cells into one run."""
-    from bfr.data._io import check_output_folder
-
     out = check_output_folder(cfg.out, ["grid.json"], "bfr grid")
     out.mkdir(parents=True, exist_ok=True)
     spec_path = out / "grid.json"

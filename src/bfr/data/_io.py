@@ -81,8 +81,9 @@ def check_name(name: str, what: str) -> str:
 
 
 def check_output_folder(root: str | os.PathLike, own: Iterable[str], what: str) -> Path:
-    """Refuse to write into ``root`` unless it is missing, empty, or holds one of the ``own`` marker
-    files (relative paths of the manifest a run of this tool writes there first).
+    """Refuse to write into ``root`` unless it is missing, empty (but for this tool's temporaries), or
+    holds one of the ``own`` marker files (relative paths of the manifest a run of this tool writes
+    there first).
 
     Raises :class:`OutputFolderError` naming the folder and a few of its entries."""
     root = Path(root)
@@ -92,7 +93,7 @@ def check_output_folder(root: str | os.PathLike, own: Iterable[str], what: str) 
         raise OutputFolderError(f"{root}: {what} output must be a folder, this is a file")
     if any((root / marker).is_file() for marker in own):
         return root
-    entries = sorted(p.name for p in root.iterdir())
+    entries = sorted(p.name for p in root.iterdir() if not _TEMPORARY.fullmatch(p.name))  # a writer's own
     if entries:
         shown = ", ".join(entries[:5]) + (f", ... ({len(entries)} entries)" if len(entries) > 5 else "")
         raise OutputFolderError(

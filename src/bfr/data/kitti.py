@@ -33,7 +33,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from bfr.data._io import atomic_write_bytes, atomic_write_text, check_name
+from bfr.data._io import SAFE_NAME, atomic_write_bytes, atomic_write_text, check_name
 from bfr.data.boxes import Boxes3D
 from bfr.data.calib import KITTI_CALIB_KEYS, KittiCalib
 from bfr.data.dataset import FrameSource
@@ -413,7 +413,7 @@ def find_kittic_dir(
 # ----- dataset ----------------------------------------------------------------------------------
 def imageset_entries(path: str | os.PathLike) -> list[tuple[int, str]]:
     """(line number, frame id) of each entry of an ``ImageSets/<split>.txt`` file (one id per line,
-    blank lines skipped; a repeated id is an error)."""
+    blank lines skipped; a repeated id, or one that is no plain file name, is an error)."""
     path = Path(path)
     entries: list[tuple[int, str]] = []
     seen: dict[str, int] = {}
@@ -423,6 +423,9 @@ def imageset_entries(path: str | os.PathLike) -> list[tuple[int, str]]:
             if len(tokens) > 1:
                 raise DataFormatError(path, f"expected one frame id per line, got {text.strip()!r}", lineno)
             if tokens:
+                if not SAFE_NAME.fullmatch(tokens[0]):  # an id names files that are read and written
+                    raise DataFormatError(path, f"frame id {tokens[0]!r} cannot be a file name "
+                                          "(letters, digits and ._+- only)", lineno)
                 if tokens[0] in seen:
                     raise DataFormatError(path, f"frame id {tokens[0]!r} repeats line {seen[tokens[0]]}", lineno)
                 seen[tokens[0]] = lineno
