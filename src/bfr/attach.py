@@ -295,14 +295,14 @@ class RepairedHost(nn.Module):
 
     def save_repair(self, directory: str | os.PathLike) -> Path:
         """Write ``repair.safetensors`` (repair weights only) and ``repair.json`` atomically."""
-        from safetensors.torch import save_file
+        from safetensors.torch import save
+
+        from bfr.data._io import atomic_write_bytes, atomic_write_text
 
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().cpu().contiguous() for k, v in self.repairs.state_dict().items()}
-        tmp = out / (WEIGHTS_FILE + ".tmp")
-        save_file(state, str(tmp), metadata={"format": FORMAT})
-        data = tmp.read_bytes()
+        data = save(state, metadata={"format": FORMAT})
         meta = {
             "format": FORMAT,
             "bfr_version": __version__,
@@ -322,20 +322,14 @@ class RepairedHost(nn.Module):
             },
             "trainable_params": self.parameter_counts()[0],
         }
-        os.replace(tmp, out / WEIGHTS_FILE)
-        _atomic_write_text(out / CONFIG_FILE, json.dumps(meta, indent=2, sort_keys=True))
+        atomic_write_bytes(out / WEIGHTS_FILE, data)
+        atomic_write_text(out / CONFIG_FILE, json.dumps(meta, indent=2, sort_keys=True))
         log.info("saved %s repair (%d params) to %s", self.config.variant, meta["trainable_params"], out)
         return out
 
 
 def _boundary_of(config: RepairConfig, name: str) -> str:
     return config.camera.boundary if name == "camera" else config.lidar[int(name.split("_")[1])].boundary
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def attach(host: nn.Module, config: RepairConfig, check_identity: Any = None) -> RepairedHost:
