@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import shutil
 from pathlib import Path
@@ -66,11 +67,17 @@ class NonFiniteLossError(RuntimeError):
 
 def check_finite_loss(loss: torch.Tensor, step: int, out: str | os.PathLike) -> None:
     """Raise :class:`NonFiniteLossError` if ``loss`` is NaN or inf (call before ``backward``, so the
-    weights and the checkpoints on disk stay those of the last good step)."""
-    if not bool(torch.isfinite(loss.detach()).all()):
+    weights and the checkpoints on disk stay those of the last good step). Under
+    ``torch.distributed`` every rank stops when any rank's loss is not finite."""
+    finite = torch.isfinite(loss.detach()).all().to(torch.float32)
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        torch.distributed.all_reduce(finite, op=torch.distributed.ReduceOp.MIN)
+    if not bool(finite):
         last = latest_checkpoint(out)
         kept = f"the last good checkpoint is {last}" if last is not None else "no checkpoint was written yet"
-        raise NonFiniteLossError(f"loss is {float(loss.detach())} at step {step + 1}: training stopped, {kept}; "
+        value = float(loss.detach())
+        what = f"loss is {value}" if not math.isfinite(value) else "the loss of another rank is not finite"
+        raise NonFiniteLossError(f"{what} at step {step + 1}: training stopped, {kept}; "
                                  "lower the learning rate or check the data")
 
 

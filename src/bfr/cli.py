@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
     parser.add_argument("--debug", action="store_true",
-                        help="show the full traceback of an error instead of its one-line message")
+                        help="show the full traceback of an error instead of its one-line message (default: off)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
@@ -54,7 +54,7 @@ def _accept_debug_everywhere(sub: argparse._SubParsersAction) -> None:
     """Let ``--debug`` also follow a sub-command (``bfr grid ... --debug``), at any depth."""
     for parser in sub.choices.values():
         parser.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                            help="show the full traceback of an error")
+                            help="show the full traceback of an error (default: off)")
         for action in parser._subparsers._group_actions if parser._subparsers else []:
             if isinstance(action, argparse._SubParsersAction):
                 _accept_debug_everywhere(action)
