@@ -19,6 +19,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -66,7 +67,8 @@ class IdentityReport:
 
 
 def compare_outputs(ref: Any, out: Any, where: str = "output") -> IdentityReport:
-    """Bitwise comparison of two nested outputs (tensors anywhere in dicts, lists, tuples, dataclasses)."""
+    """Bitwise comparison of two nested outputs (tensors or numpy arrays anywhere in dicts, lists,
+    tuples, dataclasses; a host's ``predict`` returns numpy annos)."""
     report = IdentityReport(0, 0, [])
     _compare(ref, out, where, report)
     return report
@@ -84,6 +86,16 @@ def _compare(a: Any, b: Any, where: str, rep: IdentityReport) -> None:
         elif not torch.equal(a, b):
             diff = (a.double() - b.double()).abs().nan_to_num(float("inf")).max().item() if a.numel() else 0
             rep.mismatches.append(f"{where}: values differ (max |diff| {diff:.3g})")
+    elif isinstance(a, np.ndarray):
+        if not isinstance(b, np.ndarray):
+            rep.mismatches.append(f"{where}: array vs {type(b).__name__}")
+            return
+        rep.tensors += 1
+        rep.elements += a.size
+        if a.shape != b.shape or a.dtype != b.dtype:
+            rep.mismatches.append(f"{where}: {a.shape}/{a.dtype} vs {b.shape}/{b.dtype}")
+        elif a.tobytes() != b.tobytes():  # bitwise, as torch.equal (NaN == NaN when the bits agree)
+            rep.mismatches.append(f"{where}: array values differ")
     elif is_sparse(a):
         _compare(a.features, getattr(b, "features", None), f"{where}.features", rep)
         _compare(a.indices, getattr(b, "indices", None), f"{where}.indices", rep)
@@ -283,14 +295,14 @@ class RepairedHost(nn.Module):
 
     def save_repair(self, directory: str | os.PathLike) -> Path:
         """Write ``repair.safetensors`` (repair weights only) and ``repair.json`` atomically."""
-        from safetensors.torch import save_file
+        from safetensors.torch import save
+
+        from bfr.data._io import atomic_write_bytes, atomic_write_text
 
         out = Path(directory)
         out.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().cpu().contiguous() for k, v in self.repairs.state_dict().items()}
-        tmp = out / (WEIGHTS_FILE + ".tmp")
-        save_file(state, str(tmp), metadata={"format": FORMAT})
-        data = tmp.read_bytes()
+        data = save(state, metadata={"format": FORMAT})
         meta = {
             "format": FORMAT,
             "bfr_version": __version__,
@@ -310,20 +322,14 @@ class RepairedHost(nn.Module):
             },
             "trainable_params": self.parameter_counts()[0],
         }
-        os.replace(tmp, out / WEIGHTS_FILE)
-        _atomic_write_text(out / CONFIG_FILE, json.dumps(meta, indent=2, sort_keys=True))
+        atomic_write_bytes(out / WEIGHTS_FILE, data)
+        atomic_write_text(out / CONFIG_FILE, json.dumps(meta, indent=2, sort_keys=True))
         log.info("saved %s repair (%d params) to %s", self.config.variant, meta["trainable_params"], out)
         return out
 
 
 def _boundary_of(config: RepairConfig, name: str) -> str:
     return config.camera.boundary if name == "camera" else config.lidar[int(name.split("_")[1])].boundary
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def attach(host: nn.Module, config: RepairConfig, check_identity: Any = None) -> RepairedHost:
@@ -366,8 +372,9 @@ def _describe_host_difference(stored: dict[str, Any], host: nn.Module) -> str:
 def load_repair(host: nn.Module, directory: str | os.PathLike, strict: bool = True) -> RepairedHost:
     """Rebuild the repair saved in ``directory`` on ``host`` and load its weights.
 
-    Refuses (``RepairCheckpointError``) a missing or damaged file and a host whose fingerprint
-    differs from the one the repair was trained on (``strict=False`` only warns).
+    Refuses (``RepairCheckpointError``) a missing or damaged file, weights with NaN / inf values and
+    a host whose fingerprint differs from the one the repair was trained on (``strict=False`` only
+    warns about the host).
     """
     from safetensors import SafetensorError
     from safetensors.torch import load_file
@@ -390,7 +397,8 @@ def load_repair(host: nn.Module, directory: str | os.PathLike, strict: bool = Tr
                f"({_describe_host_difference(host_meta, host)}); fingerprint {found[:12]} != "
                f"{str(host_meta.get('fingerprint'))[:12]}")
         if strict:
-            raise RepairCheckpointError(msg + "; pass strict=False to load it anyway")
+            raise RepairCheckpointError(msg + "; use it with the host it was trained on, or train a repair "
+                                        "for this host (bfr repair --host ...)")
         warnings.warn(msg, stacklevel=2)
     if not weights_path.is_file():
         raise RepairCheckpointError(f"{weights_path}: missing")
@@ -404,6 +412,10 @@ def load_repair(host: nn.Module, directory: str | os.PathLike, strict: bool = Tr
         state = load_file(str(weights_path))
     except (SafetensorError, OSError) as e:
         raise RepairCheckpointError(f"{weights_path}: cannot be read as safetensors ({e})") from None
+    bad = sorted(k for k, v in state.items() if v.is_floating_point() and not bool(torch.isfinite(v).all()))
+    if bad:
+        raise RepairCheckpointError(f"{weights_path}: {len(bad)} tensor(s) hold NaN or inf values, e.g. "
+                                    f"{', '.join(bad[:3])} (a diverged training run?)")
     repaired = RepairedHost(host, config)
     try:
         repaired.repairs.load_state_dict(state, strict=True)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from bfr.data._io import atomic_write_text
+from bfr.data._io import atomic_write_text, check_output_folder
 from bfr.data.errors import DataFormatError
 from bfr.data.frame import Frame
 from bfr.data.kitti import write_frame, write_imagesets
@@ -100,7 +100,8 @@ _ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THR
 
 def _check_manifest(root: Path, seed: int) -> None:
     """Refuse to resume into a folder generated with another seed or world version (the frames
-    would mix worlds)."""
+    would mix worlds), and to write into a folder that holds anything but a world of this tool (e.g. a
+    real KITTI root)."""
     path = root / MANIFEST
     wanted = {"seed": seed, "world": WORLD_VERSION}
     if path.is_file():
@@ -115,6 +116,7 @@ def _check_manifest(root: Path, seed: int) -> None:
                 raise DataFormatError(path, f"field {key!r} is {recorded[key]}, but {flag} is {value}: "
                                       "frames of two worlds would mix; choose another --out")
     else:
+        check_output_folder(root, [MANIFEST], "bfr sim")
         atomic_write_text(path, json.dumps({**wanted, "generator": "bfr.sim"}) + "\n")
 
 
