@@ -30,3 +30,27 @@ def test_spearman_of_a_host_that_orders_like_focals_is_one():
     with pytest.raises(ValueError, match="fogg"):
         difficulty_profile(clean, {"fogg": 1.0})
     assert np.isnan(difficulty_profile(clean, {"snow": 1.0})["spearman"][PAPER_HOSTS[0]])
+
+
+def test_profile_of_a_grid_folder(tmp_path, capsys):
+    """Cells written as `bfr grid` writes them -> the printed and saved profile."""
+    import json
+
+    from bfr.bench.grid import PRIMARY_METRIC, cell_dir, print_profile
+
+    def cell(corruption, severity, ap):
+        folder = cell_dir(tmp_path, corruption, severity)
+        folder.mkdir(parents=True)
+        (folder / "host.json").write_text(json.dumps({"metrics": {PRIMARY_METRIC: ap}}))
+
+    cell("clean", 0, 80.0)
+    cell("snow", 2, 30.0)
+    cell("fog", 2, 50.0)
+    cell("crosstalk", 2, 79.0)
+    cell("fog", 3, 10.0)  # another severity: not in the profile
+    print_profile(tmp_path)
+    saved = json.loads((tmp_path / "difficulty_profile.json").read_text())
+    assert [(r["name"], r["drop"]) for r in saved["rows"]] == [("snow", 50.0), ("fog", 30.0), ("crosstalk", 1.0)]
+    # the paper's drops: snow 51.36 > fog 40.84 > crosstalk 0.09 (Focals Conv-F): same order
+    assert saved["spearman"]["Focals Conv-F"] == pytest.approx(1.0)
+    assert "| snow | 50.00 | 51.30 | 51.36 |" in capsys.readouterr().out

@@ -457,4 +457,20 @@ def run(args: Any) -> int:
                      seed=args.seed, classes=tuple(args.classes.split(",")),
                      corruptions=args.names.split(",") if args.names else None)
     run_grid(cfg, parse_shard(args.shard))
+    if cfg.suite == "kitti-c" and 2 in cfg.severities:
+        print_profile(cfg.out)
     return 0
+
+
+def print_profile(run: str | os.PathLike) -> None:
+    """Print the host's severity-2 drop per corruption beside the paper's hosts (``bench.paper``) and
+    write it to ``RUN/difficulty_profile.{md,json}``; silent while cells are missing (other shards)."""
+    from bfr.bench.paper import format_profile, profile_of_run
+
+    profile = profile_of_run(run)
+    if profile is None:
+        return
+    table = format_profile(profile)
+    print(f"host drop per corruption at severity 2 (Car 3D AP_R40 moderate), {len(profile['rows'])} rows:\n{table}")
+    atomic_write_text(Path(run) / "difficulty_profile.md", table + "\n")
+    atomic_write_text(Path(run) / "difficulty_profile.json", json.dumps(profile, indent=2) + "\n")

@@ -8,6 +8,8 @@ correlation: whether the corruptions that hurt real hosts most also hurt ours mo
 """
 from __future__ import annotations
 
+import json
+import os
 from typing import Mapping
 
 import numpy as np
@@ -64,3 +66,20 @@ def format_profile(profile: dict) -> str:
     rho = profile["spearman"]
     lines.append(f"| Spearman rho vs the host | | {rho['MVX-Net']:.3f} | {rho['Focals Conv-F']:.3f} |")
     return "\n".join(lines)
+
+
+def profile_of_run(run: str | os.PathLike, severity: int = 2, model: str = "host") -> dict | None:
+    """``difficulty_profile`` of ``model`` in a ``bfr grid`` folder from its clean cell and its
+    KITTI-C cells at ``severity`` (Car 3D AP_R40 moderate); None when the clean cell or every
+    Table 1 corruption cell is missing."""
+    from bfr.bench.grid import CLEAN, PRIMARY_METRIC, cell_dir
+
+    def ap(corruption: str, sev: int) -> float | None:
+        path = cell_dir(run, corruption, sev) / f"{model}.json"
+        return json.loads(path.read_text())["metrics"][PRIMARY_METRIC] if path.is_file() else None
+
+    clean = ap(CLEAN, 0)
+    corrupted = {n: v for n in KITTI_C_TABLE1 if n != "clean" and (v := ap(n, severity)) is not None}
+    if clean is None or not corrupted:
+        return None
+    return difficulty_profile(clean, corrupted)
