@@ -2,8 +2,8 @@
 bird's-eye view with the 3D labels and the (unlabelled) clutter outlined, and the world's LiDAR
 reflectance statistics against the real KITTI frame 000008.
 
-``python -m bfr.sim.preview --out docs --seed 0 --index 7`` (the defaults: a street with two decoys
-on the right) writes ``sim_frame.png`` and ``sim_bev.png``; ``--reflectance 20 --kitti
+``python -m bfr.sim.preview --out docs --seed 0 --index 7`` (the defaults: a street with a decoy
+parked next to the ego car) writes ``sim_frame.png`` and ``sim_bev.png``; ``--reflectance 20 --kitti
 ../shared/fixtures/kitti`` also writes ``sim_reflectance.png`` from 20 val-stream frames.
 """
 from __future__ import annotations
