@@ -18,7 +18,7 @@ from typing import Callable, NamedTuple, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from bfr.eval.kitti import KittiEvaluator, parse_key
+from bfr.eval.kitti import KittiEvaluator, parse_metric
 
 log = logging.getLogger(__name__)
 
@@ -47,8 +47,8 @@ def paired_bootstrap(gt_annos: Sequence[dict], dt_a: Sequence[dict], dt_b: Seque
     """Delta = metric(dt_b) - metric(dt_a) with a ``confidence`` percentile interval over ``n``
     frame resamples (deterministic given ``seed``).
 
-    ``metric`` is a KITTI key (``"Car_3d/moderate_R40"``, ``"Pedestrian_bev/hard_AP11"``; strict
-    overlaps; fast path) or any ``fn(gt_annos, dt_annos) -> float`` (recomputed from scratch on
+    ``metric`` is a KITTI key (``"Car_3d/moderate_R40"``, ``"Pedestrian_bev/hard_AP11"``, a named
+    threshold ``"Car_3d@0.5/moderate_R40"``: ``parse_metric``; fast path) or any ``fn(gt_annos, dt_annos) -> float`` (recomputed from scratch on
     every resample, slow).
     """
     if not (len(gt_annos) == len(dt_a) == len(dt_b)):
@@ -58,12 +58,11 @@ def paired_bootstrap(gt_annos: Sequence[dict], dt_a: Sequence[dict], dt_b: Seque
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     weights = resample_weights(len(gt_annos), n, seed)
     if isinstance(metric, str):
-        c, difficulty, name, kind = parse_key(metric)
-        which = 0 if kind == "AP11" else 1
+        c = parse_metric(metric).class_id
         evaluators = [KittiEvaluator(gt_annos, dt, classes=(c,)) for dt in (dt_a, dt_b)]
 
         def score(ev, w):
-            return ev.ap(c, difficulty, name, 0, w)[which]
+            return ev.metric(metric, w)
 
         full = [score(ev, None) for ev in evaluators]
         deltas = np.array([score(evaluators[1], w) - score(evaluators[0], w)

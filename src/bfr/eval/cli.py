@@ -3,9 +3,10 @@
     bfr eval kitti --gt DIR --dt DIR [--ids FILE] [--classes Car,Pedestrian,Cyclist] [--json OUT]
                    [--compare DIR --key Car_3d/moderate_R40 --bootstrap 1000 --seed 0]
 
-Prints the KITTI-format table (AP11 and AP_R40, both overlap sets) and writes OpenPCDet's
-``ret_dict`` as JSON (atomically). With ``--compare`` it also evaluates a second result folder on
-the same frames and prints the paired-bootstrap difference of ``--key`` with its 95 % interval.
+Prints the KITTI-format table (AP11 and AP_R40, both overlap sets), on stderr a note for every
+class and difficulty with fewer than 41 ground truths (AP_R40 is then capped below 100,
+``bfr.eval.kitti.ap_r40_ceiling``), and writes OpenPCDet's ``ret_dict`` as JSON (atomically).
+With ``--compare`` it also evaluates a second result folder on the same frames and prints the paired-bootstrap difference of ``--key`` with its 95 % interval.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import argparse
 import json
 import logging
 import re
+import sys
 from pathlib import Path
 
 from tqdm import tqdm
@@ -49,7 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="a second result folder: report the paired-bootstrap AP difference (compare - dt)")
     k.add_argument("--key", default="Car_3d/moderate_R40",
                    help="metric compared with --compare (default Car_3d/moderate_R40; also e.g. "
-                   "Pedestrian_bev/hard_AP11)")
+                   "Pedestrian_bev/hard_AP11, or Car_3d@0.5/moderate_R40 for the loose 0.5 IoU threshold)")
     k.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for --compare (default 1000)")
     k.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
     k.set_defaults(func=run)
@@ -141,6 +143,8 @@ def run(args: argparse.Namespace) -> int:
     log.info("evaluating %d frames of %s against %s, classes %s", len(ids), args.dt, args.gt, ", ".join(classes))
     result = _evaluator(gt, dt, classes, args.gt, args.dt, ids).result()
     print(result.table(), end="")
+    for note in result.ceiling_notes():  # on stderr: stdout stays the reference's table
+        print(f"note: {note}", file=sys.stderr)
     out = result.ret_dict()
     if args.compare is not None:
         other = _read(args.compare, ids, True, "compared detections")

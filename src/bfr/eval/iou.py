@@ -7,6 +7,14 @@ reference kernel performs (corners, inclusive point-in-rectangle test, orientati
 intersection, pseudo-angle vertex sort, fan triangulation), so IoUs sitting at a threshold land on
 the same side. Each function takes two aligned arrays of boxes, ``a[p]`` against ``b[p]``, and
 returns one value per pair; callers choose which pairs to compute (see ``bev_candidates``).
+
+One deliberate departure (evaluation.md §2.7: identical boxes must give IoU ~ 1): the reference
+kernel breaks down on degenerate intersections (coincident edges and corners, e.g. a box against
+itself), where float32 rounding drops corners from its inclusive inside test and its strict
+crossing test finds no replacement, giving IoU 0 or 1/3 for identical rotated boxes. Every pair is
+also clipped exactly (Sutherland-Hodgman in float64, ``clipped_intersection``); where the two
+areas disagree by more than float32 rounding can explain, the clipped area is used. Elsewhere the
+reference's float32 value is kept, so IoUs at a threshold still land on the reference's side.
 """
 from __future__ import annotations
 
@@ -61,6 +69,15 @@ def _corners(rbox: np.ndarray) -> np.ndarray:
     x = cos * lx + sin * ly + rbox[:, 0:1]
     y = -sin * lx + cos * ly + rbox[:, 1:2]
     return np.stack([x, y], axis=-1)
+
+
+def _corners64(rbox: np.ndarray) -> np.ndarray:
+    """Corners ``(P, 4, 2)`` float64 of rotated boxes ``(P, 5)``, in the order of ``_corners``."""
+    cos, sin = np.cos(rbox[:, 4:5]), np.sin(rbox[:, 4:5])
+    hx, hy = rbox[:, 2:3] / 2, rbox[:, 3:4] / 2
+    lx = np.concatenate([-hx, -hx, hx, hx], axis=1)
+    ly = np.concatenate([-hy, hy, hy, -hy], axis=1)
+    return np.stack([cos * lx + sin * ly + rbox[:, 0:1], -sin * lx + cos * ly + rbox[:, 1:2]], axis=-1)
 
 
 def _inside(points: np.ndarray, rect: np.ndarray) -> np.ndarray:
@@ -136,22 +153,87 @@ def _polygon_area(points: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return area
 
 
+#: Disagreement (m^2) between the reference kernel and exact clipping above which the reference is
+#: taken to have failed on a degenerate intersection: float32 corners of boxes within 100 m are off
+#: by < 1e-5 m, so a non-degenerate reference area differs from the exact one by < ~1e-4 m^2.
+DEGENERATE_TOLERANCE = 1e-3
+
+
+def reference_intersection(rbox1: np.ndarray, rbox2: np.ndarray) -> np.ndarray:
+    """Intersection area (float64) of rotated rectangles ``rbox1[p]`` and ``rbox2[p]`` ``(P, 5)``
+    [cx, cy, dx, dy, angle] computed in float32 as ``rotate_iou.py::inter`` does (rbox1 = query box),
+    degenerate-intersection failures included."""
+    r1 = np.asarray(rbox1, dtype=np.float32).reshape(-1, 5)
+    r2 = np.asarray(rbox2, dtype=np.float32).reshape(-1, 5)
+    c1, c2 = _corners(r1), _corners(r2)
+    in1, in2 = _inside(c1, c2), _inside(c2, c1)
+    # reference order: corner i of box 1, corner i of box 2, ..., then crossings (i major)
+    corner_pts = np.stack([c1, c2], axis=2).reshape(-1, 8, 2)
+    corner_ok = np.stack([in1, in2], axis=2).reshape(-1, 8)
+    cross_pts, cross_ok = _edge_crossings(c1, c2)
+    pts = np.concatenate([corner_pts, cross_pts.reshape(-1, 16, 2)], axis=1)
+    ok = np.concatenate([corner_ok, cross_ok.reshape(-1, 16)], axis=1)
+    return _polygon_area(pts, ok)
+
+
+def clipped_intersection(rbox1: np.ndarray, rbox2: np.ndarray) -> np.ndarray:
+    """Exact intersection area (float64) of rotated rectangles ``(P, 5)``: box 1 clipped by the four
+    half-planes of box 2 (Sutherland-Hodgman), then the shoelace area. Boundary points count as
+    inside, so coincident edges and corners are handled like any other intersection."""
+    r1 = np.asarray(rbox1, dtype=np.float64).reshape(-1, 5)
+    r2 = np.asarray(rbox2, dtype=np.float64).reshape(-1, 5)
+    # the corner order of ``_corners`` is clockwise; reversed it is counter-clockwise
+    poly = _corners64(r1)[:, ::-1]
+    clip = _corners64(r2)[:, ::-1]
+    with np.errstate(divide="ignore", invalid="ignore"):  # unused slots and parallel edges give nan
+        return _clip_area(poly, clip)
+
+
+def _clip_area(poly: np.ndarray, clip: np.ndarray) -> np.ndarray:
+    """Area of convex quads ``poly (P, 4, 2)`` clipped by convex quads ``clip (P, 4, 2)``, both
+    counter-clockwise; at most 8 vertices survive four half-plane clips of a quad."""
+    P = len(poly)
+    verts = np.zeros((P, 8, 2))
+    verts[:, :4] = poly
+    count = np.full(P, 4)
+    for e in range(4):
+        a, b = clip[:, e], clip[:, (e + 1) % 4]
+        edge = b - a
+        slot = np.arange(8)[None, :]
+        valid = slot < count[:, None]
+        nxt = np.where(slot + 1 < count[:, None], slot + 1, 0)
+        q = np.take_along_axis(verts, nxt[..., None], axis=1)
+        side_p = edge[:, None, 0] * (verts[..., 1] - a[:, None, 1]) - edge[:, None, 1] * (verts[..., 0] - a[:, None, 0])
+        side_q = np.take_along_axis(side_p, nxt, axis=1)
+        keep = valid & (side_p >= 0)
+        cross = valid & ((side_p >= 0) != (side_q >= 0))
+        t = side_p / (side_p - side_q)
+        point = verts + t[..., None] * (q - verts)
+        # each vertex emits itself (if inside) then the crossing of its outgoing edge (if any)
+        cand = np.stack([verts, point], axis=2).reshape(P, 16, 2)
+        ok = np.stack([keep, cross], axis=2).reshape(P, 16)
+        order = np.argsort(~ok, axis=1, kind="stable")[:, :8]
+        verts = np.take_along_axis(cand, order[..., None], axis=1)
+        count = np.minimum(ok.sum(axis=1), 8)
+    slot = np.arange(8)[None, :]
+    valid = slot < count[:, None]
+    nxt = np.where(slot + 1 < count[:, None], slot + 1, 0)
+    q = np.take_along_axis(verts, nxt[..., None], axis=1)
+    cross = verts[..., 0] * q[..., 1] - verts[..., 1] * q[..., 0]
+    return np.where(count >= 3, 0.5 * np.abs(np.where(valid, cross, 0.0).sum(axis=1)), 0.0)
+
+
 def rotated_intersection(rbox1: np.ndarray, rbox2: np.ndarray, chunk: int = 65536) -> np.ndarray:
     """Intersection area (float64) of rotated rectangles ``rbox1[p]`` and ``rbox2[p]`` ``(P, 5)``
-    [cx, cy, dx, dy, angle], computed in float32 like ``rotate_iou.py::inter`` (rbox1 = query box)."""
+    [cx, cy, dx, dy, angle]: the reference kernel's float32 area (``reference_intersection``), or
+    the exact clipped area where the kernel fails on a degenerate intersection (module docstring)."""
     r1 = np.asarray(rbox1, dtype=np.float32).reshape(-1, 5)
     r2 = np.asarray(rbox2, dtype=np.float32).reshape(-1, 5)
     out = np.zeros(len(r1), dtype=np.float64)
     for s in range(0, len(r1), chunk):
-        c1, c2 = _corners(r1[s:s + chunk]), _corners(r2[s:s + chunk])
-        in1, in2 = _inside(c1, c2), _inside(c2, c1)
-        # reference order: corner i of box 1, corner i of box 2, ..., then crossings (i major)
-        corner_pts = np.stack([c1, c2], axis=2).reshape(-1, 8, 2)
-        corner_ok = np.stack([in1, in2], axis=2).reshape(-1, 8)
-        cross_pts, cross_ok = _edge_crossings(c1, c2)
-        pts = np.concatenate([corner_pts, cross_pts.reshape(-1, 16, 2)], axis=1)
-        ok = np.concatenate([corner_ok, cross_ok.reshape(-1, 16)], axis=1)
-        out[s:s + chunk] = _polygon_area(pts, ok)
+        ref = reference_intersection(r1[s:s + chunk], r2[s:s + chunk])
+        exact = clipped_intersection(r1[s:s + chunk], r2[s:s + chunk])
+        out[s:s + chunk] = np.where(np.abs(ref - exact) > DEGENERATE_TOLERANCE, exact, ref)
     return out
 
 

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Mapping, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -303,12 +303,21 @@ def _greedy(rank, inst, det, state, kept, ov, score, det_ign, n_state, by_overla
 @dataclass
 class KittiResult:
     """AP arrays [class, difficulty, overlap set] per metric ("bbox", "bev", "3d", "aos") for AP11
-    and AP_R40, the classes evaluated and whether AOS was computed."""
+    and AP_R40, the classes evaluated, whether AOS was computed and the ground-truth counts."""
 
     classes: tuple[int, ...]
     ap11: dict[str, np.ndarray]
     ap_r40: dict[str, np.ndarray]
     compute_aos: bool
+    #: valid (not ignored) ground truths [class, difficulty]
+    n_gt: np.ndarray | None = None
+
+    def ceiling_notes(self) -> list[str]:
+        """``ceiling_notes`` for every evaluated class and difficulty (empty when none is capped)."""
+        if self.n_gt is None:
+            return []
+        return ceiling_notes({f"{CLASS_NAMES[c]} {diff}": int(self.n_gt[j, d])
+                              for j, c in enumerate(self.classes) for d, diff in enumerate(DIFFICULTIES)})
 
     def ret_dict(self) -> dict[str, float]:
         """OpenPCDet's ``ret_dict``: ``{Cls}_{3d,bev,image,aos}/{easy,moderate,hard}_R40`` (strict set)."""
@@ -505,6 +514,16 @@ class KittiEvaluator:
         curve = aos if metric == "aos" else precision
         return ap11(curve), ap_r40(curve)
 
+    def metric(self, key: str, weights: np.ndarray | None = None) -> float:
+        """One number by metric key (``parse_metric``: ``"Car_3d/moderate_R40"``,
+        ``"Car_3d@0.5/moderate_R40"``, ...); ``weights`` (F,) as in ``ComboStats.curves``."""
+        k = parse_metric(key)
+        return self.ap(k.class_id, k.difficulty, k.metric, k.overlap_set, weights)[0 if k.kind == "AP11" else 1]
+
+    def n_gt(self, c: int, difficulty: int) -> int:
+        """Valid (not ignored) ground truths of class id ``c`` at a difficulty index."""
+        return int((self._ignored(c, difficulty)[0] == 0).sum())
+
     def result(self) -> KittiResult:
         """Every AP of ``get_official_eval_result`` for the evaluator's classes."""
         metrics = METRICS + (("aos",) if self.compute_aos else ())
@@ -516,7 +535,8 @@ class KittiEvaluator:
                 for k in range(shape[2]):
                     for m in metrics:
                         a11[m][j, d, k], a40[m][j, d, k] = self.ap(c, d, m, k)
-        return KittiResult(self.classes, a11, a40, self.compute_aos)
+        n_gt = np.array([[self.n_gt(c, d) for d in range(3)] for c in self.classes], dtype=np.int64)
+        return KittiResult(self.classes, a11, a40, self.compute_aos, n_gt.reshape(len(self.classes), 3))
 
 
 def evaluate(gt_annos: Sequence[Mapping[str, np.ndarray]], dt_annos: Sequence[Mapping[str, np.ndarray]],
@@ -539,18 +559,78 @@ def eval_table(gt_annos, dt_annos, classes: Sequence[str | int] = ("Car",)) -> s
     return evaluate_full(gt_annos, dt_annos, classes).table()
 
 
-def parse_key(key: str) -> tuple[int, int, str, str]:
-    """``"Car_3d/moderate_R40"`` -> (class id, difficulty index, metric, "R40"); metric part one of
-    image/bbox, bev, 3d, aos; AP suffix ``_R40`` or ``_AP11``."""
+class MetricKey(NamedTuple):
+    """A parsed metric key: class id, difficulty index, metric (bbox, bev, 3d, aos), "R40" or "AP11",
+    and the overlap set (0 strict, 1 loose; ``MIN_OVERLAPS``)."""
+
+    class_id: int
+    difficulty: int
+    metric: str
+    kind: str
+    overlap_set: int
+
+
+def parse_metric(key: str) -> MetricKey:
+    """``"Car_3d/moderate_R40"`` (strict overlaps, OpenPCDet's ``ret_dict`` keys) or, naming the IoU
+    threshold, ``"Car_3d@0.5/moderate_R40"`` (the loose set's 0.5 for Car) -> ``MetricKey``.
+    Metric part image/bbox, bev, 3d or aos; AP suffix ``_R40`` or ``_AP11``; the threshold must be one
+    of the class's two overlap sets."""
     try:
         head, tail = key.split("/")
+        head, at, threshold = head.partition("@")
         cls, metric = head.rsplit("_", 1)
         diff, kind = tail.rsplit("_", 1)
         metric = {"image": "bbox"}.get(metric, metric)
         if metric not in METRICS + ("aos",) or diff not in DIFFICULTIES or kind not in ("R40", "AP11"):
             raise ValueError
-        return class_index(cls), DIFFICULTIES.index(diff), metric, kind
+        c = class_index(cls)
+        overlap_set = 0
+        if at:
+            sets = MIN_OVERLAPS[:, METRICS.index("bbox" if metric == "aos" else metric), c]
+            matches = np.flatnonzero(np.isclose(sets, float(threshold)))
+            if not len(matches):
+                raise ValueError
+            overlap_set = int(matches[0])
+        return MetricKey(c, DIFFICULTIES.index(diff), metric, kind, overlap_set)
     except ValueError:
-        raise ValueError(f"bad KITTI metric key {key!r}; expected e.g. 'Car_3d/moderate_R40' "
-                         "(metric image|bev|3d|aos, difficulty easy|moderate|hard, suffix R40|AP11)") from None
+        raise ValueError(f"bad KITTI metric key {key!r}; expected e.g. 'Car_3d/moderate_R40' or "
+                         "'Car_3d@0.5/moderate_R40' (metric image|bev|3d|aos, optional @IoU threshold of the "
+                         "class's strict or loose overlap set, difficulty easy|moderate|hard, suffix R40|AP11)") from None
+
+
+def parse_key(key: str) -> tuple[int, int, str, str]:
+    """``"Car_3d/moderate_R40"`` -> (class id, difficulty index, metric, "R40"): ``parse_metric``
+    without the overlap set, for strict-set keys."""
+    return tuple(parse_metric(key))[:4]
+
+
+def metric_label(key: str) -> str:
+    """Display name of a metric key: ``"Car_3d@0.5/moderate_R40"`` -> ``"Car 3D@0.5 AP_R40 (moderate)"``."""
+    k = parse_metric(key)
+    base = "bbox" if k.metric == "aos" else k.metric
+    threshold = MIN_OVERLAPS[k.overlap_set, METRICS.index(base), k.class_id]
+    name = {"bbox": "2D", "bev": "BEV", "3d": "3D", "aos": "AOS"}[k.metric]
+    kind = "AP_R40" if k.kind == "R40" else "AP11"
+    return f"{CLASS_NAMES[k.class_id]} {name}@{threshold:g} {kind} ({DIFFICULTIES[k.difficulty]})"
+
+
+def ap_r40_ceiling(n_gt: int) -> float:
+    """The highest AP_R40 (in %) the official evaluation can give with ``n_gt`` valid ground truths.
+
+    ``get_thresholds`` keeps score i unless ``(i+2)/n - c < c - (i+1)/n``, where ``c`` grows by 1/40
+    per kept score. With ``n < 41`` every step 1/n of the recall exceeds the step 1/40 of ``c``, so
+    ``c <= i/40 < (i+1)/n`` and the right side is negative: every true positive becomes a threshold
+    and there are at most ``n`` thresholds (one per true positive). Precision is filled at indices
+    ``0 .. n_thresholds-1`` only and AP_R40 sums indices 1..40 over 40, so
+    ``AP_R40 <= (n - 1) / 40 * 100``, reached by ``n`` perfect detections. From 41 on the cap is 100.
+    """
+    return float(min(max(n_gt - 1, 0), N_SAMPLE_PTS - 1) / (N_SAMPLE_PTS - 1) * 100)
+
+
+def ceiling_notes(n_gt: Mapping[str, int]) -> list[str]:
+    """One sentence per ``{"Car moderate": n_gt}`` entry whose AP_R40 is capped below 100
+    (``ap_r40_ceiling``); empty when every count reaches 41."""
+    return [f"{what}: only {n} ground truths (< {N_SAMPLE_PTS}), so AP_R40 cannot exceed "
+            f"{ap_r40_ceiling(n):.2f} with the official threshold sampling; score more frames"
+            for what, n in n_gt.items() if n < N_SAMPLE_PTS]
 
