@@ -1,20 +1,21 @@
 """KITTI evaluator speed on a KITTI-val-sized set (3,769 frames; Car, Pedestrian, Cyclist).
 
-    .venv/bin/python benchmarks/kitti_eval.py [--frames 3769] [--root DIR] [--baseline-frames 150]
+    .venv/bin/python benchmarks/kitti_eval.py [--frames 3769] [--root DIR] [--baseline-frames N]
 
 Generates (once, cached under ``--root``) a synthetic label_2 / result folder pair with the object
 statistics of KITTI val (about 4 Cars, 1 Pedestrian, 0.3 Cyclists, Vans, Trucks and DontCare regions
 per frame, projected through the calibration of the real KITTI fixture frame), then times
-``bfr eval kitti`` stages: reading the files, overlaps + matching for the three classes. The
-baseline measured in the same run is a literal per-frame, per-threshold loop port of the reference
-algorithm (``tests/_kitti_loop_reference.py``) on the first ``--baseline-frames`` frames, compared
-with this evaluator on the same frames; the issue's figure for the reference CPU port on the full
-set (~50 s) is printed for context, it is not measured here.
+``bfr eval kitti`` stages: reading the files, overlaps + matching for the three classes, and the
+whole command in a fresh process. The baseline, measured in the same run on the same frames (all of
+them by default), is a literal per-frame, per-threshold loop port of the official algorithm
+(``tests/_kitti_loop_reference.py``); the benchmark checks that both give the same AP_R40 to 1e-4.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -34,7 +35,8 @@ CLASS_STATS = {
     "Car": (3.8, (3.9, 1.6, 1.5)), "Pedestrian": (0.6, (0.8, 0.6, 1.75)), "Cyclist": (0.2, (1.76, 0.6, 1.74)),
     "Van": (0.4, (5.1, 1.9, 2.2)), "Truck": (0.15, (10.1, 2.6, 3.3)),
 }
-REFERENCE_CPU_SECONDS = 50.0  # issue 5: the reference evaluator's CPU port on this set size, 2 cores
+#: What the speed target asks of ``bfr eval kitti`` on this set: at least 10x the official algorithm, <= 5 s.
+TARGET_SECONDS, TARGET_RATIO = 5.0, 10.0
 
 
 def _frame(rng: np.random.Generator, calib) -> tuple[dict, dict]:
@@ -101,14 +103,24 @@ def _timed(fn):
     return out, time.perf_counter() - t
 
 
+def _cli_seconds(root: Path) -> float:
+    """Wall time of ``bfr eval kitti`` on the set in a fresh interpreter (start-up and imports included)."""
+    env = dict(os.environ, PYTHONPATH=str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    cmd = [sys.executable, "-m", "bfr.cli", "eval", "kitti", "--gt", str(root / "gt"), "--dt", str(root / "dt")]
+    t = time.perf_counter()
+    subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=3769, help="frames in the generated set (default 3769)")
     parser.add_argument("--root", type=Path, default=Path("/tmp/bfr_kitti_val_like"),
-                        help="folder of the generated set (reused when it exists)")
-    parser.add_argument("--baseline-frames", type=int, default=150,
-                        help="frames on which the loop-port baseline is timed (default 150)")
-    parser.add_argument("--repeat", type=int, default=3, help="timed repetitions of the evaluation (best kept)")
+                        help="folder of the generated set (reused when it exists; default /tmp/bfr_kitti_val_like)")
+    parser.add_argument("--baseline-frames", type=int, default=0,
+                        help="frames on which the loop-port baseline runs (default 0: all; it takes minutes)")
+    parser.add_argument("--repeat", type=int, default=3,
+                        help="timed repetitions of the evaluation and of the command (best kept; default 3)")
     args = parser.parse_args(argv)
     classes = ("Car", "Pedestrian", "Cyclist")
     ids, t_gen = _timed(lambda: generate(args.root, args.frames))
@@ -118,30 +130,37 @@ def main(argv: list[str] | None = None) -> int:
     for _ in range(args.repeat):
         res, t_eval = _timed(lambda: KittiEvaluator(gt, dt, classes).result())
         best = min(best, t_eval)
+    t_cli = min(_cli_seconds(args.root) for _ in range(args.repeat))
     n_gt = sum(int((a["name"] != "DontCare").sum()) for a in gt)
     n_dt = sum(len(a["name"]) for a in dt)
 
     sys.path.insert(0, str(REPO / "tests"))
     from _kitti_loop_reference import loop_reference_result
 
-    k = args.baseline_frames
+    k = args.baseline_frames or len(ids)
     ref, t_loop = _timed(lambda: loop_reference_result(gt[:k], dt[:k], classes))
     small, t_small = _timed(lambda: KittiEvaluator(gt[:k], dt[:k], classes).result())
     same = all(np.allclose(ref[m], small.ap_r40[m], atol=1e-4) for m in ref)
+    total = t_read + best
 
     print(f"KITTI evaluation, {len(ids)} frames, {n_gt} objects, {n_dt} detections, classes {', '.join(classes)}")
-    print(f"{'stage':<44}{'seconds':>10}")
-    print(f"{'generate set (cached after the first run)':<44}{t_gen:>10.2f}")
-    print(f"{'read label + result files':<44}{t_read:>10.2f}")
-    print(f"{'evaluate (overlaps + matching), best of ' + str(args.repeat):<44}{best:>10.2f}")
-    print(f"{'total (read + evaluate)':<44}{t_read + best:>10.2f}")
-    print(f"{'loop-port baseline, first ' + str(k) + ' frames':<44}{t_loop:>10.2f}")
-    print(f"{'this evaluator, same ' + str(k) + ' frames':<44}{t_small:>10.2f}")
-    print(f"ratio on {k} frames (loop port / this): {t_loop / t_small:.1f}x; identical AP_R40: {same}")
-    print(f"full set vs the issue's reference CPU figure (~{REFERENCE_CPU_SECONDS:.0f} s, not measured here): "
-          f"{REFERENCE_CPU_SECONDS / (t_read + best):.1f}x; target <= 5 s: {'met' if t_read + best <= 5 else 'MISSED'}")
+    print(f"{'stage':<52}{'seconds':>10}")
+    print(f"{'generate set (cached after the first run)':<52}{t_gen:>10.2f}")
+    print(f"{'read label + result files':<52}{t_read:>10.2f}")
+    print(f"{'evaluate (overlaps + matching), best of ' + str(args.repeat):<52}{best:>10.2f}")
+    print(f"{'total (read + evaluate)':<52}{total:>10.2f}")
+    print(f"{'bfr eval kitti, fresh process, best of ' + str(args.repeat):<52}{t_cli:>10.2f}")
+    print(f"{'official algorithm (loop port), ' + str(k) + ' frames':<52}{t_loop:>10.2f}")
+    print(f"{'this evaluator, same ' + str(k) + ' frames':<52}{t_small:>10.2f}")
+    print(f"identical AP_R40 (1e-4) on {k} frames: {same}")
+    print(f"ratio official algorithm / this evaluator, same {k} frames: {t_loop / t_small:.1f}x")
+    if k == len(ids):
+        for what, seconds in (("read + evaluate", total), ("bfr eval kitti command", t_cli)):
+            ok = seconds <= TARGET_SECONDS and t_loop / seconds >= TARGET_RATIO
+            print(f"ratio official algorithm (evaluate only) / {what}: {t_loop / seconds:.1f}x; "
+                  f"target >= {TARGET_RATIO:.0f}x and <= {TARGET_SECONDS:.0f} s: {'met' if ok else 'MISSED'}")
     print(f"Car_3d/moderate_R40 = {res.ret_dict()['Car_3d/moderate_R40']:.4f}")
-    return 0
+    return 0 if same else 1
 
 
 if __name__ == "__main__":

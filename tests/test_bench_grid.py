@@ -135,7 +135,7 @@ def test_table_numbers_and_marks_from_known_cells(tmp_path):
     assert stats["B"]["per_corruption"]["snow"] == pytest.approx(65.0)
     md = render_table(run, table_rows(run, stats), "markdown")
     fog = next(line for line in md.splitlines() if "| Fog |" in line)
-    assert fog.split("|")[3:6] == [" 30.00 ", " **40.00** ", " <u>35.00</u> "]
+    assert fog.split("|")[3:6] == [" 30.00 ", " **40.00** ", " *35.00* "]  # Markdown has no underline
     rce_row = next(line for line in md.splitlines() if "RCE" in line)
     assert "**" in rce_row.split("|")[5]  # B has the lowest RCE: best is the smallest there
     tex = render_table(run, table_rows(run, stats), "latex")

@@ -312,7 +312,8 @@ class RepairedHost(nn.Module):
         }
         os.replace(tmp, out / WEIGHTS_FILE)
         _atomic_write_text(out / CONFIG_FILE, json.dumps(meta, indent=2, sort_keys=True))
-        log.info("saved %s repair (%d params) to %s", self.config.variant, meta["trainable_params"], out)
+        # debug: a checkpoint writes into a temporary folder first and names the final one itself
+        log.debug("saved %s repair (%d params) to %s", self.config.variant, meta["trainable_params"], out)
         return out
 
 

@@ -66,7 +66,7 @@ def attach_demo() -> bool:
 
 def run(args: argparse.Namespace) -> int:
     from bfr.bench.grid import GridConfig, ModelSpec, run_grid
-    from bfr.bench.report import write_report
+    from bfr.bench.report import print_report, write_report
     from bfr.sim.generate import write_dataset
 
     torch.set_num_threads(args.threads)
@@ -89,8 +89,5 @@ def run(args: argparse.Namespace) -> int:
     cfg = GridConfig(host=str(host), models=models, data=str(data), severities=severities,
                      out=str(out / ("grid-full" if args.full else "grid")))
     run_grid(cfg)
-    report = write_report(cfg.out, bootstrap=args.bootstrap)
-    print((report / "table.md").read_text())
-    print((report / "deltas.md").read_text())
-    print(f"report: {report / 'index.html'}")
+    print_report(write_report(cfg.out, bootstrap=args.bootstrap))
     return 0

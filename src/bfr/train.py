@@ -278,7 +278,8 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
         state["history"].append({"epoch": epoch + 1, "steps": steps, **means})
         if rank == 0:
             log.info("epoch %d: %s", epoch + 1, ", ".join(f"{k} {v:.4f}" for k, v in sorted(means.items())))
-            save_checkpoint(out, state, repaired.save_repair, opt)
+            final = save_checkpoint(out, state, repaired.save_repair, opt)
+            log.info("saved BFR-%s epoch %d to %s", cfg.variant, epoch + 1, final)
         if world > 1:
             dist.barrier()
     if world > 1:

@@ -19,6 +19,7 @@ import dataclasses
 import json
 import logging
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -244,7 +245,9 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
             dts[m] += preds
         batch_frames.clear()
 
-    for frame in tqdm(_frames_of(cfg, corruption, severity), desc=label, leave=False, disable=not progress):
+    # the inner bar only on a terminal: nested bars write cursor-up escapes into redirected logs
+    inner = progress and sys.stderr.isatty()
+    for frame in tqdm(_frames_of(cfg, corruption, severity), desc=label, leave=False, disable=not inner):
         gts.append(gt_annos(frame))
         ids.append(frame.frame_id)
         batch_frames.append(frame)
@@ -254,6 +257,7 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
         flush()
     folder.mkdir(parents=True, exist_ok=True)
     atomic_write_text(folder / "gt.json", json.dumps({"frame_ids": ids, "gt": [annos_to_json(g) for g in gts]}))
+    scores = []
     for m in todo:
         metrics = evaluate(gts, [strip_lidar(d) for d in dts[m]], classes=cfg.classes)
         record = {"model": m, "corruption": corruption, "severity": severity, "frame_ids": ids,
@@ -261,7 +265,8 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
                   "diagnostics": diags[m].result() if m in diags else {},
                   "detections": [annos_to_json(d) for d in dts[m]]}
         atomic_write_text(folder / f"{m}.json", json.dumps(record))
-        log.info("%s %s: %s = %.2f", m, label, PRIMARY_METRIC, metrics.get(PRIMARY_METRIC, float("nan")))
+        scores.append(f"{m} {metrics.get(PRIMARY_METRIC, float('nan')):.2f}")
+    log.info("%s (%d frames), %s: %s", label, len(ids), PRIMARY_METRIC, ", ".join(scores))
 
 
 def run_grid(cfg: GridConfig, shard: tuple[int, int] = (0, 1), progress: bool = True) -> Path:

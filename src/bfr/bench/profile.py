@@ -22,12 +22,15 @@ from typing import Any, Callable, Sequence
 import torch
 
 
-def median_ms(fns: Sequence[Callable[[], Any]], repeats: int) -> list[float]:
-    """Median wall time (ms) of each function over ``repeats``, calls interleaved, after a warm-up."""
+def median_ms(fns: Sequence[Callable[[], Any]], repeats: int, bar: Any = None) -> list[float]:
+    """Median wall time (ms) of each function over ``repeats``, calls interleaved, after a warm-up;
+    ``bar`` (a tqdm bar) advances once per repeat."""
     for fn in fns:
         fn()
     times: list[list[float]] = [[] for _ in fns]
     for _ in range(repeats):
+        if bar is not None:
+            bar.update()
         for fn, t in zip(fns, times):
             if torch.cuda.is_available():
                 torch.cuda.synchronize()
@@ -90,19 +93,35 @@ def _peak_child(host: str, repair: str | None, data: str, split: str, batch: int
 
 
 def profile(host: str, repairs: Sequence[str], data: str, split: str = "val", batch: int = 1,
-            repeats: int = 20) -> list[dict[str, Any]]:
-    """One row per model (the host first): params, plug-in params, latency, FPS, memory, GFLOPs."""
+            repeats: int = 20, progress: bool = False) -> list[dict[str, Any]]:
+    """One row per model (the host first): params, plug-in params, latency, FPS, memory, GFLOPs.
+
+    ``progress``: one bar over loading, the timed repeats, FLOP counting and the memory runs."""
+    from tqdm import tqdm
+
     from bfr.bench.grid import model_specs
 
     specs = model_specs(list(repairs))
-    models = [_load(host, s.repair) for s in specs]
+    bar = tqdm(total=3 * len(specs) + repeats, desc="profile", unit="step", disable=not progress, leave=False)
+    models = []
+    for spec in specs:
+        bar.set_postfix_str(f"loading {spec.name}")
+        models.append(_load(host, spec.repair))
+        bar.update()
     frames = _frames(data, split, batch)
     calls = [(lambda m=m: m.predict(m.preprocess(frames))) for m in models]
     with torch.no_grad():
-        latency = median_ms(calls, repeats)
-        flops = [gflops(c) for c in calls]
+        bar.set_postfix_str("timing")
+        latency = median_ms(calls, repeats, bar)
+        bar.set_postfix_str("counting FLOPs")
+        flops = []
+        for c in calls:
+            flops.append(gflops(c))
+            bar.update()
+    bar.set_postfix_str("peak memory")
     rows = []
     for spec, model, ms, gf in zip(specs, models, latency, flops):
+        bar.update()
         if torch.cuda.is_available():
             torch.cuda.reset_peak_memory_stats()
             with torch.no_grad():
@@ -117,6 +136,7 @@ def profile(host: str, repairs: Sequence[str], data: str, split: str = "val", ba
         rows.append({"model": spec.name, "params_m": total / 1e6, "plugin_params_m": plug / 1e6,
                      "latency_ms": ms, "fps": 1e3 * batch / ms, "peak_mb": peak, "gflops": gf,
                      "plugin_gflops": gf - flops[0], "device": "cuda" if torch.cuda.is_available() else "cpu"})
+    bar.close()
     return rows
 
 
@@ -145,7 +165,7 @@ def register(sub: Any) -> None:
 
 def run(args: Any) -> int:
     torch.set_num_threads(args.threads)
-    rows = profile(args.host, args.repair, args.data, args.split, args.batch, args.repeats)
+    rows = profile(args.host, args.repair, args.data, args.split, args.batch, args.repeats, progress=True)
     print(format_rows(rows))
     if args.json:
         from bfr.data._io import atomic_write_text

@@ -21,7 +21,7 @@ import logging
 import multiprocessing as mp
 import os
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
 import numpy as np
 
@@ -209,26 +209,29 @@ def run_corrupt(args: argparse.Namespace) -> int:
 # ----- show -----------------------------------------------------------------------------------------
 
 
-def _bev(ax, frame: Frame, title: str, extent: float) -> None:
-    """Bird's-eye view: forward up, left to the left; points coloured by intensity; box outlines."""
+def _bev(ax, frame: Frame, title: str, extent: float) -> Any:
+    """Bird's-eye view in the report's orientation (``bfr.bench.report.bev_coords``: forward up, right
+    to the right); points coloured by intensity, ground-truth box outlines. Returns the scatter."""
+    from bfr.bench.report import bev_coords, label_bev_axes
+
     forward = frame.meta.get("forward_axis", "x")
     pts = frame.points
     fwd, left = (pts[:, 0], pts[:, 1]) if forward == "x" else (pts[:, 1], -pts[:, 0])
     intensity = pts[:, 3] if pts.shape[1] > 3 else np.zeros(len(pts))
     if len(pts) and intensity.max() > 1.0:  # nuScenes 0-255
         intensity = intensity / 255.0
-    ax.scatter(-left, fwd, c=np.clip(intensity, 0, 1), s=0.3, cmap="viridis", vmin=0, vmax=1, linewidths=0)
+    points = ax.scatter(*bev_coords(fwd, left), c=np.clip(intensity, 0, 1), s=0.3, cmap="viridis", vmin=0, vmax=1,
+                        linewidths=0, rasterized=True)
     if frame.boxes is not None and len(frame.boxes):
         corners = frame.boxes.corners()[:, :4, :2]  # (M, 4, 2) bottom face x, y
         for c in corners:
             f, l = (c[:, 0], c[:, 1]) if forward == "x" else (c[:, 1], -c[:, 0])
-            ax.plot(np.append(-l, -l[0]), np.append(f, f[0]), color="red", linewidth=0.8)
+            ax.plot(*bev_coords(np.append(f, f[0]), np.append(l, l[0])), color="red", linewidth=0.8)
     ax.set_xlim(-extent, extent)
     ax.set_ylim(-extent / 4 if forward == "x" else -extent, extent)
-    ax.set_aspect("equal")
+    label_bev_axes(ax)
     ax.set_title(f"{title}: {len(pts)} points")
-    ax.set_xlabel("right (m)")
-    ax.set_ylabel("forward (m)")
+    return points
 
 
 def _load_frame(data: Path, split: str, frame_id: str | None) -> Frame:
@@ -252,15 +255,20 @@ def run_show(args: argparse.Namespace) -> int:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from tqdm import tqdm
 
+    steps = tqdm(total=3, desc="corrupt show", unit="step", leave=False)
     clean = _load_frame(Path(args.data), args.split, args.frame)
+    steps.update()
     corrupted = apply(clean, args.name, args.severity, seed=args.seed)
+    steps.update()
     default_cam = "CAM_FRONT" if "CAM_FRONT" in clean.images else (sorted(clean.images) or [None])[0]
     cam = args.camera or default_cam
     if cam is not None and cam not in clean.images:
         raise ValueError(f"--camera {cam!r}: frame {args.frame} has cameras {sorted(clean.images)}")
     rows = 2 if cam is not None else 1
-    fig, axes = plt.subplots(rows, 2, figsize=(14, 8.0 if rows == 2 else 5.5), squeeze=False,
+    fig, axes = plt.subplots(rows, 2, figsize=(14, 8.0 if rows == 2 else 5.5), squeeze=False, layout="constrained",
                              gridspec_kw={"height_ratios": [1, 1.7] if rows == 2 else [1]})
     label = f"{args.name} s{args.severity}"
     if cam is not None:
@@ -269,16 +277,19 @@ def run_show(args: argparse.Namespace) -> int:
             ax.set_title(f"{title}: {cam}")
             ax.axis("off")
     for ax, frame, title in ((axes[-1, 0], clean, "clean"), (axes[-1, 1], corrupted, label)):
-        _bev(ax, frame, title, args.range)
+        points = _bev(ax, frame, title, args.range)
+    fig.colorbar(points, ax=list(axes[-1]), shrink=0.8, label="intensity (reflectance, 0-1)")
+    axes[-1, 1].legend(handles=[Line2D([], [], color="red", lw=0.8, label="ground-truth box")], loc="upper right")
     fig.suptitle(f"frame {clean.frame_id}: {args.name} ({info(args.name).modality}) severity {args.severity}, "
                  f"seed {args.seed}")
-    fig.tight_layout()
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
     fig.savefig(tmp, dpi=args.dpi)
     plt.close(fig)
     os.replace(tmp, out)
+    steps.update()
+    steps.close()
     log.info("rendered %s severity %d of frame %s to %s", args.name, args.severity, clean.frame_id, out)
     return 0
 

@@ -550,7 +550,7 @@ def evaluate_full(gt_annos: Sequence[Mapping[str, np.ndarray]], dt_annos: Sequen
                   classes: Sequence[str | int] = ("Car",)) -> KittiResult:
     """All APs (``KittiResult``: AP11 and AP_R40 arrays, ``.ret_dict()``, ``.table()``)."""
     res = KittiEvaluator(gt_annos, dt_annos, classes).result()
-    log.info("KITTI evaluation of %d frames, classes %s", len(gt_annos), ", ".join(CLASS_NAMES[c] for c in res.classes))
+    log.debug("KITTI evaluation of %d frames, classes %s", len(gt_annos), ", ".join(CLASS_NAMES[c] for c in res.classes))
     return res
 
 
