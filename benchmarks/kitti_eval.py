@@ -6,15 +6,18 @@ Generates (once, cached under ``--root``) a synthetic label_2 / result folder pa
 statistics of KITTI val (about 4 Cars, 1 Pedestrian, 0.3 Cyclists, Vans, Trucks and DontCare regions
 per frame, projected through the calibration of the real KITTI fixture frame), then times
 ``bfr eval kitti`` stages: reading the files, overlaps + matching for the three classes, and the
-whole command in a fresh process. The baseline, measured in the same run on the same frames (all of
-them by default), is a literal per-frame, per-threshold loop port of the official algorithm
-(``tests/_kitti_loop_reference.py``); the benchmark checks that both give the same AP_R40 to 1e-4.
+whole command in a fresh process. The baseline, measured in the same run on the same frames (the
+first 500 by default, ``--baseline-frames 0`` for all), is a literal per-frame, per-threshold
+loop port of the official algorithm (``tests/_kitti_loop_reference.py``); the benchmark checks that
+both give the same AP_R40 to 1e-4. Wall and CPU seconds are printed; the targets are judged on CPU
+seconds, which a machine shared with other jobs does not inflate.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import resource
 import subprocess
 import sys
 import time
@@ -98,18 +101,23 @@ def generate(root: Path, frames: int = 3769, seed: int = 0) -> list[str]:
 
 
 def _timed(fn):
-    t = time.perf_counter()
+    """(result, wall seconds, CPU seconds of this process)."""
+    t, c = time.perf_counter(), time.process_time()
     out = fn()
-    return out, time.perf_counter() - t
+    return out, time.perf_counter() - t, time.process_time() - c
 
 
-def _cli_seconds(root: Path) -> float:
-    """Wall time of ``bfr eval kitti`` on the set in a fresh interpreter (start-up and imports included)."""
+def _cli_seconds(root: Path) -> tuple[float, float]:
+    """(wall, CPU) seconds of ``bfr eval kitti`` on the set in a fresh interpreter (start-up and imports
+    included; CPU = user + system time of the child)."""
     env = dict(os.environ, PYTHONPATH=str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""))
     cmd = [sys.executable, "-m", "bfr.cli", "eval", "kitti", "--gt", str(root / "gt"), "--dt", str(root / "dt")]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
     subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    return time.perf_counter() - t
+    wall = time.perf_counter() - t
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,20 +125,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=3769, help="frames in the generated set (default 3769)")
     parser.add_argument("--root", type=Path, default=Path("/tmp/bfr_kitti_val_like"),
                         help="folder of the generated set (reused when it exists; default /tmp/bfr_kitti_val_like)")
-    parser.add_argument("--baseline-frames", type=int, default=0,
-                        help="frames on which the loop-port baseline runs (default 0: all; it takes minutes)")
+    parser.add_argument("--baseline-frames", type=int, default=500,
+                        help="frames on which the loop-port baseline runs, 0 for all (default 500; all 3,769 take "
+                        "several CPU minutes)")
     parser.add_argument("--repeat", type=int, default=3,
                         help="timed repetitions of the evaluation and of the command (best kept; default 3)")
     args = parser.parse_args(argv)
     classes = ("Car", "Pedestrian", "Cyclist")
-    ids, t_gen = _timed(lambda: generate(args.root, args.frames))
-    (gt, dt), t_read = _timed(lambda: ([read_label(args.root / "gt" / f"{i}.txt") for i in ids],
-                                       [read_label(args.root / "dt" / f"{i}.txt") for i in ids]))
-    best = np.inf
-    for _ in range(args.repeat):
-        res, t_eval = _timed(lambda: KittiEvaluator(gt, dt, classes).result())
-        best = min(best, t_eval)
-    t_cli = min(_cli_seconds(args.root) for _ in range(args.repeat))
+    ids, t_gen, _ = _timed(lambda: generate(args.root, args.frames))
+    (gt, dt), read_wall, read_cpu = _timed(lambda: ([read_label(args.root / "gt" / f"{i}.txt") for i in ids],
+                                                    [read_label(args.root / "dt" / f"{i}.txt") for i in ids]))
+    evals = [_timed(lambda: KittiEvaluator(gt, dt, classes).result()) for _ in range(args.repeat)]
+    res = evals[0][0]
+    eval_wall, eval_cpu = min(e[1] for e in evals), min(e[2] for e in evals)
+    cli = [_cli_seconds(args.root) for _ in range(args.repeat)]
+    cli_wall, cli_cpu = min(c[0] for c in cli), min(c[1] for c in cli)
     n_gt = sum(int((a["name"] != "DontCare").sum()) for a in gt)
     n_dt = sum(len(a["name"]) for a in dt)
 
@@ -138,27 +147,31 @@ def main(argv: list[str] | None = None) -> int:
     from _kitti_loop_reference import loop_reference_result
 
     k = args.baseline_frames or len(ids)
-    ref, t_loop = _timed(lambda: loop_reference_result(gt[:k], dt[:k], classes))
-    small, t_small = _timed(lambda: KittiEvaluator(gt[:k], dt[:k], classes).result())
+    ref, loop_wall, loop_cpu = _timed(lambda: loop_reference_result(gt[:k], dt[:k], classes))
+    small, small_wall, small_cpu = _timed(lambda: KittiEvaluator(gt[:k], dt[:k], classes).result())
     same = all(np.allclose(ref[m], small.ap_r40[m], atol=1e-4) for m in ref)
-    total = t_read + best
+    # the loop port's cost is linear in frames (per frame and threshold, at most 41 thresholds)
+    full_loop_cpu = loop_cpu * len(ids) / k
 
     print(f"KITTI evaluation, {len(ids)} frames, {n_gt} objects, {n_dt} detections, classes {', '.join(classes)}")
-    print(f"{'stage':<52}{'seconds':>10}")
-    print(f"{'generate set (cached after the first run)':<52}{t_gen:>10.2f}")
-    print(f"{'read label + result files':<52}{t_read:>10.2f}")
-    print(f"{'evaluate (overlaps + matching), best of ' + str(args.repeat):<52}{best:>10.2f}")
-    print(f"{'total (read + evaluate)':<52}{total:>10.2f}")
-    print(f"{'bfr eval kitti, fresh process, best of ' + str(args.repeat):<52}{t_cli:>10.2f}")
-    print(f"{'official algorithm (loop port), ' + str(k) + ' frames':<52}{t_loop:>10.2f}")
-    print(f"{'this evaluator, same ' + str(k) + ' frames':<52}{t_small:>10.2f}")
+    print(f"{'stage':<52}{'wall s':>9}{'CPU s':>9}")
+    rows = [("read label + result files", read_wall, read_cpu),
+            (f"evaluate (overlaps + matching), best of {args.repeat}", eval_wall, eval_cpu),
+            ("total (read + evaluate)", read_wall + eval_wall, read_cpu + eval_cpu),
+            (f"bfr eval kitti, fresh process, best of {args.repeat}", cli_wall, cli_cpu),
+            (f"official algorithm (loop port), {k} frames", loop_wall, loop_cpu),
+            (f"this evaluator, same {k} frames", small_wall, small_cpu)]
+    for name, wall, cpu in rows:
+        print(f"{name:<52}{wall:>9.2f}{cpu:>9.2f}")
+    print(f"generate set (cached after the first run): {t_gen:.2f} s")
     print(f"identical AP_R40 (1e-4) on {k} frames: {same}")
-    print(f"ratio official algorithm / this evaluator, same {k} frames: {t_loop / t_small:.1f}x")
-    if k == len(ids):
-        for what, seconds in (("read + evaluate", total), ("bfr eval kitti command", t_cli)):
-            ok = seconds <= TARGET_SECONDS and t_loop / seconds >= TARGET_RATIO
-            print(f"ratio official algorithm (evaluate only) / {what}: {t_loop / seconds:.1f}x; "
-                  f"target >= {TARGET_RATIO:.0f}x and <= {TARGET_SECONDS:.0f} s: {'met' if ok else 'MISSED'}")
+    print(f"ratio official algorithm / this evaluator, same {k} frames (CPU): {loop_cpu / small_cpu:.1f}x")
+    scale = "measured" if k == len(ids) else f"scaled linearly from {k} frames"
+    for what, cpu in (("read + evaluate", read_cpu + eval_cpu), ("the bfr eval kitti command", cli_cpu)):
+        ok = cpu <= TARGET_SECONDS and full_loop_cpu / cpu >= TARGET_RATIO
+        print(f"official algorithm on {len(ids)} frames ({full_loop_cpu:.0f} CPU s, {scale}) / {what} "
+              f"({cpu:.2f} CPU s): {full_loop_cpu / cpu:.1f}x; target >= {TARGET_RATIO:.0f}x and <= "
+              f"{TARGET_SECONDS:.0f} s: {'met' if ok else 'MISSED'}")
     print(f"Car_3d/moderate_R40 = {res.ret_dict()['Car_3d/moderate_R40']:.4f}")
     return 0 if same else 1
 

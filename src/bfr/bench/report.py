@@ -414,8 +414,8 @@ def figure_delta_bars(d: dict[str, dict[str, Any]], path: Path, metric: str = PR
     ax.axhline(0.5, color="black", lw=0.6)
     ax.axhline(len(rows) - 1.5, color="black", lw=0.6)
     fig.colorbar(image, ax=ax, shrink=0.6, label="delta AP vs host (points)")
-    ax.set_title(f"Delta AP against the host, {metric_label(metric)}\n(95% paired bootstrap interval; bold: "
-                 "excludes 0)")
+    fig.suptitle(f"Delta AP against the host\n{metric_label(metric)}\ncell: delta [95% paired bootstrap interval]; "
+                 "bold: excludes 0")
     return _save(fig, path)
 
 
@@ -858,8 +858,14 @@ def render_html(run: Run, table_md: str, metrics_md: str, d: dict[str, dict[str,
 
 
 def _figure_html(path: Path, caption: str) -> str:
-    return (f"<figure><img src='figures/{html.escape(path.name)}' alt='{html.escape(caption)}'>"
-            f"<figcaption>{html.escape(caption)}</figcaption></figure>")
+    """A figure shown at its printed share of a page: a column figure at half the page's width."""
+    from PIL import Image
+
+    with Image.open(path) as img:
+        inches = img.size[0] / img.info.get("dpi", (PAPER_DPI,))[0]
+    share = min(100.0, 100.0 * inches / PAGE_WIDTH)
+    return (f"<figure><img src='figures/{html.escape(path.name)}' alt='{html.escape(caption)}' "
+            f"style='width:{share:.0f}%'><figcaption>{html.escape(caption)}</figcaption></figure>")
 
 
 def _table_html(md: str, caption: str, underline: bool = False) -> str:

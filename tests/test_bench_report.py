@@ -1,0 +1,315 @@
+"""The grid report: paper-sized figures (PNG size and dpi, titles, labels, legends outside the data),
+frame selection of the bird's-eye figure, table labels, the captioned HTML page with provenance and
+the small-sample note, and the page rendered in headless Chromium."""
+from __future__ import annotations
+
+import html.parser
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+import bfr
+from bfr.bench import report
+from bfr.bench.grid import CLEAN, GridConfig, cell_dir, model_specs, run_grid
+from bfr.bench.report import (COLUMN_WIDTH, PAGE_WIDTH, PAPER_DPI, Run, figure_delta_bars, figure_diagnostics,
+                              figure_severity, render_table, summary, table_rows, write_report)
+from bfr.eval.kitti import KittiEvaluator
+from bfr.host.recipes import recipe_for_host
+from bfr.models.checkpoint import load_host
+
+from _world import fixture_dataset, tiny_host
+
+KITTI_C = ["snow", "rain", "fog", "strong_sunlight", "density"]
+
+
+def hand_made_run(folder: Path, models=("host", "BFR-C", "BFR-L"), corruptions=("fog", "snow"), severities=(1, 2),
+                  diagnostics: dict | None = None) -> Run:
+    """A run folder with known APs (no detections): AP = 50 + 3 * model index - 5 * severity."""
+    cells = [[CLEAN, 0]] + [[c, s] for c in corruptions for s in severities]
+    spec = {"config": {"models": [{"name": m, "repair": None} for m in models], "suite": "kitti-c"}, "cells": cells}
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "grid.json").write_text(json.dumps(spec))
+    for k, m in enumerate(models):
+        for c, s in cells:
+            cell = cell_dir(folder, c, s)
+            cell.mkdir(parents=True, exist_ok=True)
+            record = {"metrics": {"Car_3d/moderate_R40": 50.0 + 3 * k - 5 * s}, "frame_ids": ["0"], "detections": [],
+                      "diagnostics": (diagnostics or {}).get(m, {})}
+            (cell / f"{m}.json").write_text(json.dumps(record))
+    return Run.load(folder)
+
+
+def fake_deltas(models, corruptions):
+    rng = np.random.default_rng(0)
+
+    def triple():
+        d = float(rng.normal(0, 2))
+        return (d, d - 1.0, d + 1.0)
+
+    return {m: {"clean": triple(), "ap_cor": triple(), "per_corruption": {c: triple() for c in corruptions}}
+            for m in models}
+
+
+@pytest.fixture()
+def captured(monkeypatch):
+    """The matplotlib figures the report saves, kept open for inspection (after saving them)."""
+    figs = []
+    save = report._save
+
+    def keep(fig, path):
+        figs.append(fig)
+        fig.savefig(path, dpi=PAPER_DPI)
+        return path
+
+    monkeypatch.setattr(report, "_save", keep)
+    yield figs
+    report._plt().close("all")
+    del save
+
+
+def png_size_dpi(path: Path) -> tuple[tuple[int, int], tuple[float, float]]:
+    with Image.open(path) as img:
+        return img.size, img.info["dpi"]
+
+
+def test_delta_heat_map_is_a_titled_column_figure_at_300_dpi(tmp_path, captured):
+    names = list(report.GROUPS["Weather"] + report.GROUPS["Sensor"] + report.GROUPS["Motion"] + report.GROUPS["Object"])
+    d = fake_deltas(["BFR-C", "BFR-L", "BFR-CL"], names)
+    path = figure_delta_bars(d, tmp_path / "delta.png")
+    (w, h), dpi = png_size_dpi(path)
+    assert w == round(COLUMN_WIDTH * PAPER_DPI) and dpi == pytest.approx((PAPER_DPI, PAPER_DPI), abs=0.5)
+    assert h / PAPER_DPI < 9.5  # fits a page
+    ax = captured[0].axes[0]
+    assert "Car 3D@0.7 AP_R40 (moderate)" in captured[0].get_suptitle()
+    assert [t.get_text() for t in ax.get_yticklabels()][0] == "None (AP_clean)"
+    assert [t.get_text() for t in ax.get_yticklabels()][-1] == "Average (AP_cor)"
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["BFR-C", "BFR-L", "BFR-CL"]
+    assert len(ax.texts) == (len(names) + 2) * 3 and all("[" in t.get_text() for t in ax.texts)  # every CI shown
+    assert "delta AP" in captured[0].axes[1].get_ylabel()  # the colour bar names its unit
+
+
+@pytest.mark.parametrize("n_corruptions, cols, rows", [(2, 2, 1), (5, 4, 2)])
+def test_severity_panels_adapt_to_the_corruption_count(tmp_path, captured, n_corruptions, cols, rows):
+    run = hand_made_run(tmp_path / "run", corruptions=KITTI_C[:n_corruptions])
+    path = figure_severity(run, tmp_path / "sev.png")
+    fig = captured[0]
+    visible = [ax for ax in fig.axes if ax.axison]
+    assert len(visible) == n_corruptions  # no empty panels
+    assert fig.axes[0].get_gridspec().ncols == cols and fig.axes[0].get_gridspec().nrows == rows
+    (w, _), dpi = png_size_dpi(path)
+    assert w == round((PAGE_WIDTH if cols > 2 else COLUMN_WIDTH) * PAPER_DPI) and dpi[0] == pytest.approx(PAPER_DPI, abs=0.5)
+    assert "Car 3D@0.7 AP_R40 (moderate)" in fig.get_suptitle()
+    assert all(ax.get_ylabel() in ("", "AP_R40 (%)") for ax in visible) and visible[0].get_ylabel() == "AP_R40 (%)"
+    assert any(ax.get_xlabel() == "severity" for ax in visible)
+    assert fig.legends and not any(ax.get_legend() for ax in fig.axes)  # one legend, outside the panels
+    # the plotted values are the cells' APs
+    line = visible[0].get_lines()[0]
+    assert list(line.get_ydata()) == [45.0, 40.0]
+
+
+def _outside(legend, ax) -> bool:
+    fig = ax.figure
+    fig.canvas.draw()
+    lb, ab = legend.get_window_extent(), ax.get_window_extent()
+    return lb.x0 >= ab.x1 - 1 or lb.y1 <= ab.y0 + 1 or lb.x1 <= ab.x0 + 1 or lb.y0 >= ab.y1 - 1
+
+
+def test_diagnostics_titles_once_rho_on_its_own_axis_legends_outside(tmp_path, captured):
+    diag = {"BFR-C": {"camera_amplitude": [0.1, 0.2, 0.3]},
+            "BFR-L": {"lidar_0_weights": [0.7, 0.2, 0.1], "lidar_0_rho": [0.4]}}
+    run = hand_made_run(tmp_path / "run", diagnostics=diag)
+    path = figure_diagnostics(run, tmp_path / "diag.png")
+    fig = captured[0]
+    titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
+    assert titles == ["BFR-C: camera residual-to-feature amplitude", "BFR-L: LiDAR routing at lidar 0"]
+    routing = next(ax for ax in fig.axes if ax.get_ylabel() == "mean routing weight")
+    rho_axis = next(ax for ax in fig.axes if "rho" in ax.get_ylabel())
+    assert rho_axis is not routing and not any("rho" in (line.get_label() or "") for line in routing.get_lines())
+    assert routing.get_ylim() == (0, 1)
+    for ax in fig.axes:
+        if ax.get_legend():
+            assert _outside(ax.get_legend(), ax)
+    (w, _), _ = png_size_dpi(path)
+    assert w == round(PAGE_WIDTH * PAPER_DPI)
+
+
+def test_average_row_is_ap_cor_only_for_the_whole_suite(tmp_path):
+    run = hand_made_run(tmp_path / "run", corruptions=("fog", "snow"))
+    rows = table_rows(run, summary(run))
+    assert rows[-2][1] == "Average of 2 of 20 corruptions"
+    md = render_table(run, rows, "markdown")
+    assert "<u>" not in md and "AP_cor)" not in md.split("Average")[1].splitlines()[0]
+
+
+def test_qualitative_frames_are_random_with_a_seed_unless_recovery_is_asked(tmp_path):
+    """Frame 7 is the only frame where the repair finds the host's missed car: "recovery" picks it,
+    "random" draws a seeded sample that does not depend on recoveries."""
+    folder = tmp_path / "run"
+    cells = [[CLEAN, 0], ["fog", 1]]
+    spec = {"config": {"models": [{"name": "host"}, {"name": "A"}], "suite": "kitti-c"}, "cells": cells}
+    folder.mkdir()
+    (folder / "grid.json").write_text(json.dumps(spec))
+    car = {"name": ["Car"], "location": [[0.0, 1.6, 20.0]], "score": [0.9]}
+    none = {"name": [], "location": [], "score": []}
+    for c, s in cells:
+        cell = cell_dir(folder, c, s)
+        cell.mkdir(parents=True)
+        (cell / "gt.json").write_text(json.dumps({"gt": [car] * 10}))
+        for m in ("host", "A"):
+            dets = [car if (m == "A" and i == 7) else none for i in range(10)]
+            (cell / f"{m}.json").write_text(json.dumps({"metrics": {}, "frame_ids": [str(i) for i in range(10)],
+                                                         "detections": dets}))
+    run = Run.load(folder)
+    assert report._qualitative_frames(run, "A", 1, "recovery", 0) == [("fog", 1, 7)]
+    first = report._qualitative_frames(run, "A", 3, "random", 0)
+    assert first == report._qualitative_frames(run, "A", 3, "random", 0)  # seeded
+    assert len(set(first)) == 3 and first != report._qualitative_frames(run, "A", 3, "random", 1)
+    assert "random" in report.qualitative_caption("random", 0) and "seed 0" in report.qualitative_caption("random", 0)
+    assert "best case" in report.qualitative_caption("recovery", 0)
+    with pytest.raises(ValueError, match="qualitative selection"):
+        report._qualitative_frames(run, "A", 1, "best", 0)
+
+
+# ----- a real (tiny) grid: the written report and its HTML page -------------------------------------
+
+
+@pytest.fixture(scope="module")
+def grid_report(tmp_path_factory, kitti_fixture_root):
+    root = tmp_path_factory.mktemp("report")
+    data = fixture_dataset(kitti_fixture_root, root / "data")
+    host_dir = tiny_host(root / "host")
+    host = load_host(host_dir)
+    bfr.attach(host, recipe_for_host(host, "cl", bottleneck=8)).save_repair(root / "identity")
+    repaired = bfr.attach(load_host(host_dir), recipe_for_host(host, "cl", bottleneck=8))
+    torch.manual_seed(3)
+    with torch.no_grad():
+        for p in repaired.trainable_parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    repaired.save_repair(root / "perturbed")
+    specs = model_specs([f"ident={root / 'identity'}", f"moved={root / 'perturbed'}"])
+    cfg = GridConfig(host=str(host_dir), models=specs, data=str(data), severities=(1, 2), out=str(root / "run"),
+                     corruptions=["fog"], batch_size=2)
+    run_grid(cfg, progress=False)
+    out = write_report(cfg.out, bootstrap=20, command="bfr report RUN", progress=False)
+    return cfg, out
+
+
+class _Page(html.parser.HTMLParser):
+    """Tags of the page in order, with the open-tag stack at each one."""
+
+    def __init__(self):
+        super().__init__()
+        self.stack, self.events, self.text = [], [], []
+
+    def handle_starttag(self, tag, attrs):
+        self.events.append((tag, dict(attrs), list(self.stack)))
+        if tag not in ("img", "meta", "br"):
+            self.stack.append(tag)
+
+    def handle_endtag(self, tag):
+        if tag in self.stack:
+            while self.stack.pop() != tag:
+                pass
+
+    def handle_data(self, data):
+        self.text.append((list(self.stack), data))
+
+
+def test_html_page_has_sections_captions_matrix_and_provenance(grid_report):
+    cfg, out = grid_report
+    source = (out / "index.html").read_text()
+    page = _Page()
+    page.feed(source)
+    tables = [e for e in page.events if e[0] == "table"]
+    captions = [e for e in page.events if e[0] == "caption"]
+    assert len(tables) >= 5 and len(captions) == len(tables)
+    assert all(e[2][-1] == "table" for e in captions)  # each caption is a table's child
+    images = [e for e in page.events if e[0] == "img"]
+    assert {Path(e[1]["src"]).name for e in images} == {"delta_ap.png", "ap_vs_severity.png", "diagnostics.png",
+                                                        "qualitative_bev.png"}
+    assert all("figure" in e[2] for e in images) and source.count("<figcaption>") == len(images)
+    headings = [data.strip() for stack, data in page.text if stack and stack[-1] in ("h1", "h2") and data.strip()]
+    assert "Results in the layout of the paper's Table 1" in headings and "Provenance" in headings
+    assert not any(h in ("delta ap", "ap vs severity", "qualitative bev") for h in headings)
+    # the delta matrix: one row per corruption, a CI in every model's cell
+    assert "Delta Car 3D@0.7 AP_R40 (moderate) per corruption" in source
+    assert source.count("background:rgba(") == 2  # fog x (ident, moved)
+    # provenance: version, fingerprints, seeds, frames, commands
+    for needle in (f"bfr version</th><td>{bfr.__version__}", "host fingerprint", "weights sha256", "bfr grid --host",
+                   "corruption seed 0", "2 frames (000000 .. 000008)", "bfr report RUN", "20 frame resamples, seed 0"):
+        assert needle in source, needle
+    # a subset of the suite: the average row is not called AP_cor, and the caption says why
+    assert "Average of 1 of 20 corruptions" in source and "this run has 1" in source
+
+
+def test_report_three_metrics_and_the_small_sample_note(grid_report, kitti_fixture_root):
+    cfg, out = grid_report
+    data = json.loads((out / "report.json").read_text())
+    assert set(data["summary_by_metric"]) == {"Car_3d/moderate_R40", "Car_bev/moderate_R40",
+                                               "Car_3d@0.5/moderate_R40"}
+    assert set(data["deltas"]["ident"]["metrics"]) == set(data["summary_by_metric"])
+    assert data["deltas"]["ident"]["metrics"]["Car_3d@0.5/moderate_R40"]["ap_cor"] == [0.0, 0.0, 0.0]
+    # the loose-set value equals the evaluator's loose row on the stored detections of the clean cell
+    run = Run.load(cfg.out)
+    dets = [{k: v for k, v in d.items() if k != "boxes_lidar"} for d in run.detections("moved", CLEAN, 0)]
+    res = KittiEvaluator(run.gt(CLEAN, 0), dets).result()
+    assert data["summary_by_metric"]["Car_3d@0.5/moderate_R40"]["moved"]["clean"] == pytest.approx(
+        res.ap_r40["3d"][0, 1, 1])
+    # the fixture frames hold 4 moderate Cars (000008's, see test_eval_degenerate): capped at (4 - 1) / 40
+    assert data["notes"] and "Car moderate: only 4 ground truths" in data["notes"][0]
+    assert "7.50" in data["notes"][0]
+    assert "Small sample." in (out / "index.html").read_text()
+    deltas_md = (out / "deltas.md").read_text()
+    assert "delta 3D@0.7" in deltas_md and "delta BEV@0.7" in deltas_md and "delta 3D@0.5" in deltas_md
+
+
+def test_report_figures_are_paper_sized(grid_report):
+    _, out = grid_report
+    for name, width in (("delta_ap.png", COLUMN_WIDTH), ("ap_vs_severity.png", COLUMN_WIDTH),
+                        ("diagnostics.png", PAGE_WIDTH), ("qualitative_bev.png", PAGE_WIDTH)):
+        (w, _), dpi = png_size_dpi(out / "figures" / name)
+        assert w == round(width * PAPER_DPI) and dpi[0] == pytest.approx(PAPER_DPI, abs=0.5), name
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+CHECK = """<script>
+window.addEventListener('load', () => {
+  const imgs = [...document.images].map(i => [i.getAttribute('src'), i.complete && i.naturalWidth > 0]);
+  const tables = [...document.querySelectorAll('table')].map(t => !!t.querySelector(':scope > caption'));
+  const out = document.createElement('pre');
+  out.id = 'bfr-check';
+  out.textContent = JSON.stringify({imgs, tables});
+  document.body.appendChild(out);
+});
+</script>"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (Debian: apt-get install -y chromium)")
+def test_report_page_in_headless_chromium(grid_report, tmp_path):
+    """Chromium loads the page: every image decodes, every table has a caption; a screenshot is kept."""
+    _, out = grid_report
+    page = out / "check.html"
+    page.write_text((out / "index.html").read_text().replace("</body>", CHECK + "</body>"))
+    flags = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync",
+             f"--user-data-dir={tmp_path / 'profile'}", "--allow-file-access-from-files",
+             "--virtual-time-budget=10000"]
+    dom = subprocess.run(flags + ["--dump-dom", page.as_uri()], capture_output=True, text=True, timeout=120).stdout
+    start = dom.index('<pre id="bfr-check">') + len('<pre id="bfr-check">')
+    result = json.loads(html.unescape(dom[start:dom.index("</pre>", start)]))
+    assert len(result["imgs"]) == 4 and all(ok for _, ok in result["imgs"]), result["imgs"]
+    assert result["tables"] and all(result["tables"])
+    shot = Path(os.environ.get("BFR_REPORT_SCREENSHOT", tmp_path / "report.png"))
+    subprocess.run(flags + ["--window-size=1200,6000", f"--screenshot={shot}", (out / "index.html").as_uri()],
+                   capture_output=True, timeout=120, check=True)
+    with Image.open(shot) as img:
+        assert img.size == (1200, 6000) and np.asarray(img.convert("L")).std() > 5
+    page.unlink()
