@@ -6,8 +6,9 @@
    host never saw);
 3. loads the shipped reference host and its shipped repairs (BFR-C, BFR-L, BFR-CL), runs the
    severity-2 KITTI-C grid on identical corrupted frames (``--full``: severities 1-5), prints the
-   paper-style table with paired bootstrap intervals and writes the report (Markdown, LaTeX, CSV, JSON,
-   figures, HTML) under ``OUT/grid/report``.
+   paper-style table, the three reported metrics and the deltas with paired bootstrap intervals (and
+   a note when the frames hold too few ground truths for AP_R40 to reach 100), and writes the report
+   (Markdown, LaTeX, CSV, JSON, figures, HTML) under ``OUT/grid/report``.
 
 Step 3 needs the checkpoints shipped under ``bfr/assets``; when they are missing, the demo says so and
 stops after step 2.
@@ -27,6 +28,12 @@ log = logging.getLogger(__name__)
 
 #: The shipped reference host and its repairs (``bfr/assets``; see its README for how each was made).
 DEMO_HOST = "hosts/pointfusion"
+#: Validation frames the demo generates and scores.
+DEMO_FRAMES = 16
+#: torch CPU threads. One is reproducible (more threads change the floating-point summation order of
+#: some kernels, and with it the last digit of a few APs) and the fastest on a machine whose other
+#: cores are busy; on an idle machine with 4+ cores, ``--threads`` up to the core count is faster.
+DEMO_THREADS = 1
 DEMO_REPAIRS = {"BFR-C": "repairs/pointfusion-c", "BFR-L": "repairs/pointfusion-l", "BFR-CL": "repairs/pointfusion-cl"}
 
 
@@ -40,11 +47,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the embedded end-to-end demo (what `make demo` runs)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
-    p.add_argument("--frames", type=int, default=16, help="validation frames to generate and score (default 16)")
+    p.add_argument("--frames", type=int, default=DEMO_FRAMES,
+                   help=f"validation frames to generate and score (default {DEMO_FRAMES})")
     p.add_argument("--world-seed", type=int, default=7, help="seed of the generated world (default 7)")
     p.add_argument("--full", action="store_true", help="run severities 1-5 instead of severity 2")
     p.add_argument("--bootstrap", type=int, default=500, help="bootstrap resamples of the report (default 500)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--threads", type=int, default=DEMO_THREADS,
+                   help=f"torch CPU threads (default {DEMO_THREADS}: reproducible numbers, fastest on a busy machine; "
+                   "more only on idle cores, see the README)")
     p.set_defaults(func=run)
 
 
