@@ -41,11 +41,39 @@ def test_demo_runs_the_whole_pipeline_on_generated_frames(tiny_assets, capsys):
     assert len(report["summary"]["host"]["per_corruption"]) == 20
 
 
+README = Path(__file__).resolve().parents[1] / "README.md"
+BEGIN, END = "<!-- bfr demo output -->", "<!-- end of bfr demo output -->"
+
+
+def printed_results(text: str) -> str:
+    """What ``bfr demo`` prints between its step-3 line and the report path (tables, deltas, notes)."""
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("[3/3]")) + 1
+    stop = next(i for i, line in enumerate(lines) if line.startswith("report: "))
+    return "\n".join(lines[start:stop]).strip()
+
+
+def readme_results() -> str:
+    text = README.read_text()
+    return text[text.index(BEGIN) + len(BEGIN):text.index(END)].strip()
+
+
+def test_readme_demo_block_has_the_printed_layout():
+    """The README block holds what ``print_report`` prints: Table 1, the three metrics, the deltas."""
+    block = readme_results()
+    assert block.startswith("| Group | Corruption | host | BFR-C | BFR-L | BFR-CL |")
+    assert "| model | 3D@0.7 AP_clean | 3D@0.7 AP_cor |" in block
+    assert "| model | quantity | delta 3D@0.7 [95% CI] | delta BEV@0.7 [95% CI] | delta 3D@0.5 [95% CI] |" in block
+    assert "<u>" not in block
+
+
 @pytest.mark.slow
-def test_demo_with_shipped_checkpoints(tmp_path):
+def test_demo_with_shipped_checkpoints_prints_the_readme_table(tmp_path, capsys):
+    """The real demo with its defaults prints exactly the README's tables (the numbers are reproducible)."""
     if demo.asset(demo.DEMO_HOST) is None:
         pytest.fail("no shipped host checkpoint: the demo would only run its first two steps")
-    assert main(["demo", "--out", str(tmp_path), "--frames", "16"]) == 0
+    assert main(["demo", "--out", str(tmp_path)]) == 0
+    assert printed_results(capsys.readouterr().out) == readme_results()
 
 
 def test_demo_full_runs_the_five_severity_grid(tiny_assets, monkeypatch):

@@ -216,30 +216,33 @@ def grid_bootstrap(run: Run, model_a: str, model_b: str, cells: Sequence[tuple[s
     return full, float(lo), float(hi)
 
 
-def deltas(run: Run, n: int = 1000, seed: int = 0, progress: bool = False) -> dict[str, dict[str, Any]]:
+def deltas(run: Run, n: int = 1000, seed: int = 0, bar: Any = None) -> dict[str, dict[str, Any]]:
     """Each repaired model vs the host, paired bootstrap (delta, lo, hi) per quantity.
 
     Per model: ``clean`` and ``ap_cor`` in the primary metric, ``per_corruption`` {corruption:
     triple} in the primary metric, and ``metrics`` {metric: {"clean": triple, "ap_cor": triple}} for
-    every ``REPORTED_METRICS`` entry.
+    every ``REPORTED_METRICS`` entry. ``bar`` (a tqdm bar) grows by and advances once per delta.
     """
     host = run.models[0]
     corrupted = [(c, s) for c in run.grid(host) for s in run.severities()]
     out = {}
     todo = [m for m in run.models[1:] if run.grid(m)]
-    jobs = len(todo) * (len(REPORTED_METRICS) * 2 + len(corrupted) // max(len(run.severities()), 1))
-    with tqdm(total=jobs, desc="bootstrap", unit="delta", disable=not progress, leave=False) as bar:
-        def boot(m: str, cells: Sequence[tuple[str, int]], metric: str = PRIMARY_METRIC) -> tuple[float, float, float]:
-            bar.update()
-            return grid_bootstrap(run, host, m, cells, n, seed, metric)
+    if bar is not None:
+        bar.total += len(todo) * (len(REPORTED_METRICS) * 2 + len(run.grid(host)))
+        bar.refresh()
 
-        for m in todo:
-            per_metric = {k: {"clean": boot(m, [(CLEAN, 0)], k), "ap_cor": boot(m, corrupted, k)}
-                          for k in REPORTED_METRICS}
-            out[m] = {"clean": per_metric[PRIMARY_METRIC]["clean"], "ap_cor": per_metric[PRIMARY_METRIC]["ap_cor"],
-                      "per_corruption": {c: boot(m, [(c, s) for s in run.severities()])
-                                         for names in grouped_corruptions(list(run.grid(m))).values() for c in names},
-                      "metrics": per_metric}
+    def boot(m: str, cells: Sequence[tuple[str, int]], metric: str = PRIMARY_METRIC) -> tuple[float, float, float]:
+        result = grid_bootstrap(run, host, m, cells, n, seed, metric)
+        if bar is not None:
+            bar.update()
+        return result
+
+    for m in todo:
+        per_metric = {k: {"clean": boot(m, [(CLEAN, 0)], k), "ap_cor": boot(m, corrupted, k)} for k in REPORTED_METRICS}
+        out[m] = {"clean": per_metric[PRIMARY_METRIC]["clean"], "ap_cor": per_metric[PRIMARY_METRIC]["ap_cor"],
+                  "per_corruption": {c: boot(m, [(c, s) for s in run.severities()])
+                                     for names in grouped_corruptions(list(run.grid(m))).values() for c in names},
+                  "metrics": per_metric}
     return out
 
 
@@ -734,7 +737,8 @@ def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, quali
     if qualitative_selection not in QUALITATIVE_SELECTIONS:
         raise ValueError(f"qualitative selection {qualitative_selection!r}: expected one of "
                          f"{', '.join(QUALITATIVE_SELECTIONS)}")
-    steps = tqdm(total=7, desc="report", unit="step", disable=not progress, leave=False)
+    # one bar (nested bars write cursor escapes into logs): 6 steps plus one per bootstrapped delta
+    steps = tqdm(total=6, desc="report", unit="step", disable=not progress, leave=False)
     run = Run.load(folder)
     out = run.folder / "report"
     figs = out / "figures"
@@ -745,8 +749,7 @@ def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, quali
     metrics_md = render_metrics(run)
     notes = run.ceiling_notes()
     steps.update()
-    d = deltas(run, bootstrap, seed, progress)
-    steps.update()
+    d = deltas(run, bootstrap, seed, steps)
     target = qualitative or (run.models[-1] if len(run.models) > 1 else None)
     files = {"table.md": tables["markdown"], "table.tex": tables["latex"], "table.csv": tables["csv"],
              "metrics.md": metrics_md, "deltas.md": render_deltas(d) if d else "",
