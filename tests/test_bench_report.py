@@ -18,7 +18,7 @@ from PIL import Image
 import bfr
 from bfr.bench import report
 from bfr.bench.grid import CLEAN, GridConfig, cell_dir, model_specs, run_grid
-from bfr.bench.report import (COLUMN_WIDTH, PAGE_WIDTH, PAPER_DPI, Run, figure_delta_bars, figure_diagnostics,
+from bfr.bench.report import (COLUMN_WIDTH, PAGE_WIDTH, PAPER_DPI, Run, figure_delta_heatmap, figure_diagnostics,
                               figure_severity, render_table, summary, table_rows, write_report)
 from bfr.eval.kitti import KittiEvaluator
 from bfr.host.recipes import recipe_for_host
@@ -61,7 +61,6 @@ def fake_deltas(models, corruptions):
 def captured(monkeypatch):
     """The matplotlib figures the report saves, kept open for inspection (after saving them)."""
     figs = []
-    save = report._save
 
     def keep(fig, path):
         figs.append(fig)
@@ -71,7 +70,6 @@ def captured(monkeypatch):
     monkeypatch.setattr(report, "_save", keep)
     yield figs
     report._plt().close("all")
-    del save
 
 
 def png_size_dpi(path: Path) -> tuple[tuple[int, int], tuple[float, float]]:
@@ -82,7 +80,7 @@ def png_size_dpi(path: Path) -> tuple[tuple[int, int], tuple[float, float]]:
 def test_delta_heat_map_is_a_titled_column_figure_at_300_dpi(tmp_path, captured):
     names = list(report.GROUPS["Weather"] + report.GROUPS["Sensor"] + report.GROUPS["Motion"] + report.GROUPS["Object"])
     d = fake_deltas(["BFR-C", "BFR-L", "BFR-CL"], names)
-    path = figure_delta_bars(d, tmp_path / "delta.png")
+    path = figure_delta_heatmap(d, tmp_path / "delta.png")
     (w, h), dpi = png_size_dpi(path)
     assert w == round(COLUMN_WIDTH * PAPER_DPI) and dpi == pytest.approx((PAPER_DPI, PAPER_DPI), abs=0.5)
     assert h / PAPER_DPI < 9.5  # fits a page

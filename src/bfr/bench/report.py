@@ -385,7 +385,7 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
-def figure_delta_bars(d: dict[str, dict[str, Any]], path: Path, metric: str = PRIMARY_METRIC,
+def figure_delta_heatmap(d: dict[str, dict[str, Any]], path: Path, metric: str = PRIMARY_METRIC,
                       average: str = "Average (AP_cor)") -> Path | None:
     """Heat map of delta AP per corruption (rows, paper order, between AP_clean and ``average``, the
     mean over corruptions) and repaired model (columns), each cell the delta and its 95 % interval;
@@ -761,7 +761,7 @@ def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, quali
     for name, text in files.items():
         atomic_write_text(out / name, text)
     figures = []
-    for make in (lambda: figure_delta_bars(d, figs / "delta_ap.png", average=average_label(run)),
+    for make in (lambda: figure_delta_heatmap(d, figs / "delta_ap.png", average=average_label(run)),
                  lambda: figure_severity(run, figs / "ap_vs_severity.png"),
                  lambda: figure_diagnostics(run, figs / "diagnostics.png"),
                  lambda: figure_qualitative(run, target, figs / "qualitative_bev.png", selection=qualitative_selection,
