@@ -78,8 +78,11 @@ def main(argv: list[str] | None = None, report_errors: bool | None = None) -> in
         return 2
     if report_errors is None:
         report_errors = argv is None
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     try:
-        return int(args.func(args) or 0)
+        with logging_redirect_tqdm():  # log lines print above the progress bars instead of through them
+            return int(args.func(args) or 0)
     except USER_ERRORS as exc:
         if args.debug or not report_errors:
             raise
