@@ -18,7 +18,7 @@ from _world import tiny_host
 @pytest.fixture()
 def tiny_assets(tmp_path, monkeypatch):
     """Ship a tiny untrained host and identity repairs in place of the package assets."""
-    host_dir = tiny_host(tmp_path / "assets" / "hosts" / "pointfusion")
+    host_dir = tiny_host(tmp_path / "assets" / "hosts" / "pointfusion-v3")
     host = load_host(host_dir)
     for variant in ("c", "l", "cl"):
         repaired = bfr.attach(load_host(host_dir), recipe_for_host(host, variant, bottleneck=8))

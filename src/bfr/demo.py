@@ -27,7 +27,7 @@ import bfr
 log = logging.getLogger(__name__)
 
 #: The shipped reference host and its repairs (``bfr/assets``; see its README for how each was made).
-DEMO_HOST = "hosts/pointfusion"
+DEMO_HOST = "hosts/pointfusion-v3"
 #: Validation frames the demo generates and scores.
 DEMO_FRAMES = 16
 #: torch CPU threads. One is reproducible (more threads change the floating-point summation order of
