@@ -1,0 +1,82 @@
+"""The shipped hosts and repairs predict exactly what they predicted when their digests were taken.
+
+Each digest is the SHA-256 of the head outputs (heatmap and regression maps, float32 bytes) on two
+real KITTI frames, clean and under Fog severity 3 (seed 0), computed once from the code that trained
+the checkpoints. A change of the library that alters one bit of a shipped model's prediction fails
+here; a checkpoint's host fingerprint is pinned as well.
+"""
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import pytest
+import torch
+
+import bfr
+from bfr.corrupt import registry
+from bfr.data.kitti import KittiDataset
+from bfr.host.freeze import fingerprint
+from bfr.models import load_host
+
+ASSETS = Path(bfr.__file__).resolve().parent / "assets"
+
+#: host folder -> (fingerprint prefix, digest of the host's outputs).
+HOSTS = {
+    "hosts/pointfusion": ("6ea5013f87ccbe28",
+                          "4ac757c0430e99e24e8c16dcc86b203421de49c4ae310cdfc7a7468e8e5555f4"),
+    "hosts/pointfusion-lidar": ("f708bd4d186e1ec3",
+                                "3084c628055045d8b9527bdfabbdd31e8873d86bd62e94341f7dc6c591524e18"),
+    "hosts/bevfusion": ("47a6ea609d7d7d94",
+                        "614930776c24552feb6ccb3a356c2e6e23b3062cdf617da96f587ddf2b1360d8"),
+}
+#: repair folder -> (host folder, digest of the repaired host's outputs).
+REPAIRS = {
+    "repairs/pointfusion-c":
+        ("hosts/pointfusion", "8244ee90cd0f44456d887930b68a5970498edcb2c6cddb4209deb19ab08c356c"),
+    "repairs/pointfusion-l":
+        ("hosts/pointfusion", "8cd0eab35536067d47bbb0f3d4c744dd2ac777d3691f9412cff890feb42e8252"),
+    "repairs/pointfusion-cl":
+        ("hosts/pointfusion", "9067f9d767beb56a27613c02ae493833e218b54c2b8711c3738ba753c1c1ef6a"),
+    "repairs/bevfusion-c":
+        ("hosts/bevfusion", "f86a8033bcce48f6c4c8a597a68a4e1b3fbe20d9f07f0d71f53e9d1f57bae1b8"),
+}
+
+
+@pytest.fixture(scope="module")
+def frames(kitti_fixture_root):
+    ds = KittiDataset(kitti_fixture_root, "val")
+    clean = [ds["000000"], ds["000008"]]
+    return clean + [registry.apply(f, "fog", 3, seed=0) for f in clean]
+
+
+def output_digest(model, frames) -> str:
+    """SHA-256 over the sorted head outputs of ``model`` on each frame, one frame per batch."""
+    h = hashlib.sha256()
+    with torch.no_grad():
+        for frame in frames:
+            out = model(model.preprocess([frame]))
+            for key in sorted(out):
+                h.update(key.encode())
+                h.update(out[key].contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def test_every_shipped_checkpoint_is_pinned():
+    shipped = {f"{p.parent.name}/{p.name}" for p in ASSETS.glob("*/*") if p.is_dir() and any(p.iterdir())}
+    assert shipped == set(HOSTS) | set(REPAIRS)
+
+
+@pytest.mark.parametrize("name", sorted(HOSTS))
+def test_shipped_host_fingerprint_and_predictions(name, frames):
+    host = load_host(ASSETS / name)
+    want_fp, want = HOSTS[name]
+    assert fingerprint(host).startswith(want_fp)
+    assert output_digest(host, frames) == want
+
+
+@pytest.mark.parametrize("name", sorted(REPAIRS))
+def test_shipped_repair_predictions(name, frames):
+    host_name, want = REPAIRS[name]
+    repaired = bfr.load_repair(load_host(ASSETS / host_name), ASSETS / name)
+    assert output_digest(repaired.eval(), frames) == want
