@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from bfr.data.kitti import KittiDataset, read_label
-from bfr.models import BEVFusionHost, BevGrid, HostConfig, PointFusionHost, load_host, save_host
+from bfr.data.bev import BevGrid
+from bfr.models import BEVFusionHost, HostConfig, PointFusionHost, load_host, save_host
 from bfr.models.augment import transform_frame
 from bfr.models.heads import build_targets, circle_nms, decode, focal_loss, gaussian_radius
 from bfr.models.projection import project, sample_at

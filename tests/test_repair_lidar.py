@@ -14,9 +14,9 @@ import torch
 from torch import nn
 
 from bfr.config import LidarRepairConfig, RepairConfig
+from bfr.data.bev import BevGrid
 from bfr.repair import candidates
 from bfr.repair.candidates import (
-    BevGrid,
     RangeCandidate,
     RangeImageSpec,
     bev_occupancy,
@@ -194,7 +194,7 @@ def test_zero_scale_writeback_is_bitwise_and_keeps_gamma_gradient():
 
 
 def test_bev_grid_and_scatter_max():
-    grid = BevGrid.from_config(GRID)
+    grid = BevGrid.from_dict(GRID)
     assert grid.shape == (16, 16) and grid.cell == (1.0, 1.0)
     xy = torch.tensor([[0.5, -7.5], [0.9, -7.1], [15.5, 7.5], [16.0, 0.0], [3.2, 1.7]])
     iy, ix, inside = grid.locate(xy)
@@ -211,7 +211,7 @@ def test_bev_grid_and_scatter_max():
     occ = bev_occupancy(torch.cat([xy, torch.zeros(5, 2)], 1), batch, grid, 2)
     assert occ.sum().item() == 3 and occ[0, 0, 0, 0] and occ[1, 0, 9, 3]
     with pytest.raises(ValueError, match="grid"):
-        BevGrid.from_config({"range": [0, 0, 1, 1]})
+        BevGrid.from_dict({"range": [0, 0, 1, 1]})
 
 
 def test_stack_points_pads_time_and_rejects_bad_shapes():
@@ -238,7 +238,7 @@ def test_spherical_projection_hand_cases():
 
 def test_range_image_keeps_nearest_point_per_pixel():
     spec = RangeImageSpec(beams=4, azimuth_bins=8, fov_deg=(-10.0, 10.0))
-    route = RangeCandidate(4, 4, BevGrid.from_config(GRID), spec)
+    route = RangeCandidate(4, 4, BevGrid.from_dict(GRID), spec)
     pts = torch.tensor([[8.0, 0.0, 0.0, 0.1, 0.0], [4.0, 0.0, 0.0, 0.7, 0.0], [0.0, 5.0, 0.0, 0.3, 0.0]])
     image, pixel = route.range_image(pts, torch.tensor([0, 0, 1]), 2)
     assert image.shape == (2, 7, 4, 8)

@@ -10,6 +10,8 @@ import dataclasses
 import json
 from typing import Any
 
+from bfr.data.bev import BevGrid
+
 
 @dataclasses.dataclass
 class CameraRepairConfig:
@@ -45,7 +47,9 @@ class LidarRepairConfig:
         anchor_logit: initial beta_0 (candidate logits start at 0).
         hidden: projection width d of the router (16 in the sparse instance).
         points: selector of the raw points the point / range routes read (None when unused).
-        grid: BEV geometry for the point / range routes: ``{"range": [x0, y0, x1, y1], "cell": [dx, dy]}``.
+        grid: the BEV grid the point / range routes scatter into (a :class:`~bfr.data.bev.BevGrid`;
+            dicts in its ``to_dict()`` form or ``{"range": [x0, y0, x1, y1], "cell": [dx, dy]}`` are
+            converted), None when those routes are unused.
         lr: learning rate of this branch (paper §4.1: 2e-4).
         candidate_hidden: width of the candidate builders (None: 64 for the dense routes, ``channels``
             for the sparse candidates).
@@ -64,7 +68,7 @@ class LidarRepairConfig:
     anchor_logit: float = 2.0
     hidden: int = 16
     points: str | None = None
-    grid: dict[str, Any] | None = None
+    grid: BevGrid | None = None
     lr: float = 2e-4
     candidate_hidden: int | None = None
     range_image: dict[str, Any] | None = None
@@ -73,6 +77,10 @@ class LidarRepairConfig:
     layerscale_weight: float = 0.01
     residual_weight: float = 1.0
     teacher_weight: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.grid is not None:
+            self.grid = BevGrid.from_dict(self.grid, "LidarRepairConfig.grid")
 
 
 @dataclasses.dataclass

@@ -1,4 +1,5 @@
-"""Data layer: frames, calibration, boxes, KITTI / KITTI-C / nuScenes readers and writers."""
+"""Data layer: frames, calibration, boxes, the BEV grid, KITTI / KITTI-C / nuScenes readers and writers."""
+from bfr.data.bev import BevGrid
 from bfr.data.boxes import Boxes3D, points_in_boxes
 from bfr.data.calib import KittiCalib, NuScenesCalib, NuScenesCameraCalib
 from bfr.data.dataset import FrameDataset, collate_frames
@@ -6,6 +7,7 @@ from bfr.data.errors import DataFormatError
 from bfr.data.frame import Frame
 
 __all__ = [
+    "BevGrid",
     "Boxes3D",
     "DataFormatError",
     "Frame",

@@ -17,6 +17,7 @@ import dataclasses
 from typing import Any
 
 from bfr.config import CameraRepairConfig, LidarRepairConfig, RepairConfig
+from bfr.data.bev import BevGrid
 
 #: The selector of the raw points in the reference hosts' batch dict (the host's first input).
 REFERENCE_POINTS = ":input[0]['points']"
@@ -102,7 +103,7 @@ MOME = HostRecipe(
     camera=CameraRepairConfig(boundary="img_neck", channels=[256, 256], bottleneck=64, residual_weight=1.0),
     lidar=(
         LidarRepairConfig(boundary="pts_bbox_head.transformer:input[0]", channels=256, kind="dense",
-                          candidates=["adapter"], grid={"range": [-54.0, -54.0, 54.0, 54.0], "cell": [0.6, 0.6]}),
+                          candidates=["adapter"], grid=BevGrid((-54.0, 54.0), (-54.0, 54.0), None, 0.6)),
     ),
     caveats=(
         "Only img_neck level 0 (stride 16) reaches the head: MultiExpertDecoding zips img_feats with "
@@ -131,9 +132,6 @@ def reference_recipe(host_config: Any, bottleneck: int = 64) -> HostRecipe:
     BEVFusionHost: BFR-C on its two ``img_neck`` levels (read by ``camera_bev``) and dense BFR-L on
     the ``lidar_bev`` map before the ``fuser``, with the point / range routes on the raw points.
     """
-    from bfr.models.pillars import BevGrid
-
-    grid = BevGrid.from_dict(host_config.grid)
     n_levels = 3 if host_config.model == "pointfusion" else 2
     camera = None
     if host_config.use_camera:
@@ -146,8 +144,7 @@ def reference_recipe(host_config: Any, bottleneck: int = 64) -> HostRecipe:
         lidar = LidarRepairConfig(
             boundary="lidar_bev", channels=host_config.pillar_channels, kind="dense",
             candidates=["adapter", "point", "range"], points=REFERENCE_POINTS,
-            grid={"range": [grid.x_range[0], grid.y_range[0], grid.x_range[1], grid.y_range[1]],
-                  "cell": [grid.cell, grid.cell]})
+            grid=dataclasses.replace(host_config.grid, z_range=None))
     else:
         raise ValueError(f"no recipe for host model {host_config.model!r}")
     return HostRecipe(name=host_config.model, camera=camera, lidar=(lidar,),

@@ -8,8 +8,7 @@
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.bevfusion import BEVFusionHost
 from bfr.models.checkpoint import HOSTS, build_host, load_host, save_host
-from bfr.models.pillars import BevGrid
 from bfr.models.pointfusion import PointFusionHost
 
-__all__ = ["BEVFusionHost", "BevGrid", "FusionHost", "HOSTS", "HostConfig", "PointFusionHost",
+__all__ = ["BEVFusionHost", "FusionHost", "HOSTS", "HostConfig", "PointFusionHost",
            "build_host", "load_host", "save_host"]

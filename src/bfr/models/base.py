@@ -23,11 +23,11 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from bfr.data.bev import BevGrid
 from bfr.data.boxes import Boxes3D
 from bfr.data.kitti import boxes_to_annos, select_annos
 from bfr.models.heads import CenterHead, build_targets, decode, head_loss
 from bfr.models.layers import BEVBackbone
-from bfr.models.pillars import BevGrid
 from bfr.models.projection import in_view
 
 
@@ -43,7 +43,7 @@ class HostConfig:
     Attributes:
         model: ``"pointfusion"`` or ``"bevfusion"``.
         classes: detected classes, in heatmap order.
-        grid: LiDAR BEV grid (``BevGrid.to_dict()``).
+        grid: the LiDAR BEV grid (a ``BevGrid``; its ``to_dict()`` form is accepted and saved).
         image_size: (H, W) the camera image is resized to.
         use_camera: False builds the LiDAR-only twin (no image branch at all).
         camera: camera name in ``Frame.images``.
@@ -58,7 +58,7 @@ class HostConfig:
 
     model: str = "pointfusion"
     classes: tuple[str, ...] = ("Car",)
-    grid: dict[str, Any] = dataclasses.field(default_factory=lambda: BevGrid().to_dict())
+    grid: BevGrid = dataclasses.field(default_factory=BevGrid)
     image_size: tuple[int, int] = (96, 320)
     use_camera: bool = True
     camera: str = "image_2"
@@ -72,8 +72,12 @@ class HostConfig:
     camera_bev_channels: int = 32
     fov_only: bool = True
 
+    def __post_init__(self) -> None:
+        self.grid = BevGrid.from_dict(self.grid, "HostConfig.grid")
+
     def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        return {**d, "grid": self.grid.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "HostConfig":
@@ -100,7 +104,9 @@ class FusionHost(nn.Module):
     def __init__(self, config: HostConfig, bev_in_channels: int):
         super().__init__()
         self.config = config
-        self.grid = BevGrid.from_dict(config.grid)
+        self.grid = config.grid
+        if isinstance(self.grid.cell, tuple):
+            raise ValueError(f"HostConfig.grid: the reference hosts need square cells, got {self.grid.cell!r}")
         if self.grid.nx % 4 or self.grid.ny % 4:
             raise ValueError(f"BEV grid {self.grid.ny}x{self.grid.nx} must be divisible by 4")
         self.bev_backbone = BEVBackbone(bev_in_channels, tuple(config.bev_channels), config.bev_depth,

@@ -15,9 +15,10 @@ from typing import Any
 import torch
 from torch import nn
 
+from bfr.data.bev import BevGrid
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.layers import FPN, ImageBackbone, conv_bn_relu
-from bfr.models.pillars import BevGrid, PillarStage
+from bfr.models.pillars import PillarStage
 from bfr.models.projection import MIN_DEPTH, project, sample_at
 
 

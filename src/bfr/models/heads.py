@@ -14,8 +14,8 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from bfr.data.bev import BevGrid
 from bfr.models.layers import conv_bn_relu
-from bfr.models.pillars import BevGrid
 
 #: Regression channels: dx, dy (sub-cell offset), z, log l, log w, log h, sin yaw, cos yaw.
 REG_CHANNELS = 8

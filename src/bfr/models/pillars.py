@@ -1,4 +1,4 @@
-"""Pillars on a BEV grid (PointPillars, Lang et al., CVPR 2019): grid geometry, point decoration,
+"""Pillars on a BEV grid (PointPillars, Lang et al., CVPR 2019): point decoration,
 the pillar feature stage (optionally fused with image features sampled at each point's calibrated
 projection, as in MVX-Net's PointFusion, Sindagi et al., ICRA 2019) and scatter-max to pillars.
 
@@ -6,68 +6,12 @@ Scatter operations are pure PyTorch (``torch.unique`` + ``scatter_reduce``); no 
 """
 from __future__ import annotations
 
-import dataclasses
-from typing import Any
-
 import torch
 from torch import nn
 
+from bfr.data.bev import BevGrid
 from bfr.models.projection import sample_levels
 from bfr.sparse import SparseTensor
-
-
-@dataclasses.dataclass(frozen=True)
-class BevGrid:
-    """The LiDAR-frame BEV grid (x forward, y left), in metres.
-
-    The default covers the front camera's view out to 51.2 m: KITTI's moderate difficulty needs a
-    2D box at least 25 px tall, which a 1.5 m car (f = 721 px) stops being at about 43 m.
-
-    ``nx`` cells along x (the BEV map's width axis) and ``ny`` along y (its height axis), so a BEV
-    map is (B, C, ny, nx) and cell (iy, ix) has centre (x0 + (ix + 0.5) cell, y0 + (iy + 0.5) cell).
-    """
-
-    x_range: tuple[float, float] = (0.0, 51.2)
-    y_range: tuple[float, float] = (-32.0, 32.0)
-    z_range: tuple[float, float] = (-3.0, 1.0)
-    cell: float = 0.4
-
-    @property
-    def nx(self) -> int:
-        return int(round((self.x_range[1] - self.x_range[0]) / self.cell))
-
-    @property
-    def ny(self) -> int:
-        return int(round((self.y_range[1] - self.y_range[0]) / self.cell))
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "BevGrid":
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
-
-    def in_range(self, xyz: torch.Tensor) -> torch.Tensor:
-        """(N,) bool: points inside the grid's x, y and z ranges."""
-        lo = xyz.new_tensor([self.x_range[0], self.y_range[0], self.z_range[0]])
-        hi = xyz.new_tensor([self.x_range[1], self.y_range[1], self.z_range[1]])
-        return ((xyz >= lo) & (xyz < hi)).all(dim=1)
-
-    def cell_of(self, xy: torch.Tensor) -> torch.Tensor:
-        """(N, 2) long [iy, ix] of in-range points."""
-        ix = ((xy[:, 0] - self.x_range[0]) / self.cell).floor().long().clamp(0, self.nx - 1)
-        iy = ((xy[:, 1] - self.y_range[0]) / self.cell).floor().long().clamp(0, self.ny - 1)
-        return torch.stack([iy, ix], dim=1)
-
-    def cell_centres(self, ny: int | None = None, nx: int | None = None) -> torch.Tensor:
-        """(ny, nx, 2) LiDAR x, y of the cell centres of this grid resampled to ny x nx cells."""
-        ny, nx = ny or self.ny, nx or self.nx
-        x0, x1 = self.x_range
-        y0, y1 = self.y_range
-        xs = x0 + (torch.arange(nx, dtype=torch.float32) + 0.5) * (x1 - x0) / nx
-        ys = y0 + (torch.arange(ny, dtype=torch.float32) + 0.5) * (y1 - y0) / ny
-        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
-        return torch.stack([gx, gy], dim=-1)
 
 
 def linear_bn_relu(c_in: int, c_out: int) -> nn.Sequential:

@@ -13,8 +13,8 @@ Sparse boundary (the Focals Conv-F route), candidates on the anchor's own suppor
     for huge grids), then a feature MLP;
   - :class:`FeatureMLPCandidate`: a per-site MLP on the features.
 
-BEV convention (OpenPCDet / mmdet3d): a map is (B, C, ny, nx), rows along y, columns along x,
-covering ``grid["range"] = [x0, y0, x1, y1]`` (metres, LiDAR frame) with cells ``grid["cell"]``.
+BEV convention (OpenPCDet / mmdet3d): a map is (B, C, ny, nx) on a :class:`bfr.data.bev.BevGrid`,
+rows along y, columns along x.
 All scatters are ``Tensor.scatter_reduce`` (pure PyTorch). Empty point clouds give all-zero maps.
 """
 from __future__ import annotations
@@ -28,9 +28,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from bfr.data.bev import BevGrid
+
 __all__ = [
     "AdapterCandidate",
-    "BevGrid",
     "BoundaryAlign",
     "FeatureMLPCandidate",
     "NeighbourCandidate",
@@ -70,49 +71,6 @@ def stack_points(points: Sequence[torch.Tensor], dtype: torch.dtype,
     if not rows:
         return torch.zeros(0, POINT_COLUMNS, dtype=dtype, device=device), torch.zeros(0, dtype=torch.long, device=device)
     return torch.cat(rows), torch.cat(batch)
-
-
-@dataclasses.dataclass(frozen=True)
-class BevGrid:
-    """A BEV grid: ``range`` (x0, y0, x1, y1) in metres, ``shape`` (ny, nx) cells."""
-
-    range: tuple[float, float, float, float]
-    shape: tuple[int, int]
-
-    @classmethod
-    def from_config(cls, grid: dict[str, Any] | None, field: str = "grid") -> "BevGrid":
-        """From ``{"range": [x0, y0, x1, y1], "cell": [dx, dy]}`` (``LidarRepairConfig.grid``)."""
-        if not grid or "range" not in grid or "cell" not in grid:
-            raise ValueError(f"{field}: the point and range routes need "
-                             f'{{"range": [x0, y0, x1, y1], "cell": [dx, dy]}}, got {grid!r}')
-        x0, y0, x1, y1 = (float(v) for v in grid["range"])
-        dx, dy = (float(v) for v in grid["cell"])
-        if not (x1 > x0 and y1 > y0 and dx > 0 and dy > 0):
-            raise ValueError(f"{field}: need x1 > x0, y1 > y0 and positive cells, got {grid!r}")
-        return cls((x0, y0, x1, y1), (max(1, round((y1 - y0) / dy)), max(1, round((x1 - x0) / dx))))
-
-    def with_shape(self, shape: Sequence[int]) -> "BevGrid":
-        """The same extent divided into ``shape`` (ny, nx) cells (e.g. the anchor's resolution)."""
-        return BevGrid(self.range, (int(shape[0]), int(shape[1])))
-
-    @property
-    def cell(self) -> tuple[float, float]:
-        """(dx, dy) cell size in metres."""
-        x0, y0, x1, y1 = self.range
-        return (x1 - x0) / self.shape[1], (y1 - y0) / self.shape[0]
-
-    def locate(self, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Cells of (N, 2) x, y: (iy, ix) long and ``inside`` bool (N,) (half-open extent)."""
-        (dx, dy), (x0, y0) = self.cell, self.range[:2]
-        ix = torch.floor((xy[:, 0] - x0) / dx).long()
-        iy = torch.floor((xy[:, 1] - y0) / dy).long()
-        inside = (ix >= 0) & (ix < self.shape[1]) & (iy >= 0) & (iy < self.shape[0])
-        return iy, ix, inside
-
-    def centres(self, iy: torch.Tensor, ix: torch.Tensor) -> torch.Tensor:
-        """(N, 2) x, y metric centres of cells (iy, ix)."""
-        (dx, dy), (x0, y0) = self.cell, self.range[:2]
-        return torch.stack([x0 + (ix + 0.5) * dx, y0 + (iy + 0.5) * dy], dim=1)
 
 
 def scatter_max_bev(feats: torch.Tensor, batch: torch.Tensor, iy: torch.Tensor, ix: torch.Tensor,

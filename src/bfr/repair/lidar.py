@@ -27,7 +27,6 @@ from torch import nn
 from bfr.config import LidarRepairConfig
 from bfr.repair.candidates import (
     AdapterCandidate,
-    BevGrid,
     FeatureMLPCandidate,
     NeighbourCandidate,
     PointCandidate,
@@ -66,7 +65,8 @@ def validate_lidar_config(cfg: LidarRepairConfig) -> None:
     if cfg.candidate_hidden is not None and cfg.candidate_hidden < 1:
         raise ValueError(f"LidarRepairConfig.candidate_hidden: must be >= 1 or None, got {cfg.candidate_hidden!r}")
     if cfg.kind == "dense" and {"point", "range"} & set(cfg.candidates):
-        BevGrid.from_config(cfg.grid, "LidarRepairConfig.grid")
+        if cfg.grid is None:
+            raise ValueError("LidarRepairConfig.grid: the point and range routes need a BEV grid, got None")
         RangeImageSpec.from_config(cfg.range_image, "LidarRepairConfig.range_image")
 
 
@@ -95,7 +95,7 @@ class LidarRepair(nn.Module):
         c = int(cfg.channels)
         if cfg.kind == "dense":
             hidden = cfg.candidate_hidden or DENSE_HIDDEN
-            self.grid = BevGrid.from_config(cfg.grid, "LidarRepairConfig.grid") if cfg.grid else None
+            self.grid = cfg.grid
             builders = {
                 "adapter": lambda: AdapterCandidate(c, hidden),
                 "point": lambda: PointCandidate(c, hidden, self.grid),

@@ -1,0 +1,148 @@
+"""The BEV grid: one geometry carried from the data into every model stage and repair route.
+
+As OpenPCDet's ``POINT_CLOUD_RANGE`` + ``VOXEL_SIZE``: the LiDAR-frame extent (x forward, y left,
+metres) and the cell size. A BEV map on the grid is (B, C, ny, nx): rows along y, columns along x,
+cell (iy, ix) has centre (x0 + (ix + 0.5) dx, y0 + (iy + 0.5) dy). Hosts read it from their
+``HostConfig.grid``, BFR-L's point / range routes from ``LidarRepairConfig.grid``.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import torch
+
+
+@dataclasses.dataclass(frozen=True)
+class BevGrid:
+    """A BEV grid: ``x_range`` / ``y_range`` (lo, hi) in metres, ``z_range`` (lo, hi) or None (no
+    height limit), ``cell`` the cell size in metres, one number (square cells) or (dx, dy).
+
+    The default covers the front camera's view out to 51.2 m: KITTI's moderate difficulty needs a
+    2D box at least 25 px tall, which a 1.5 m car (f = 721 px) stops being at about 43 m.
+    """
+
+    x_range: tuple[float, float] = (0.0, 51.2)
+    y_range: tuple[float, float] = (-32.0, 32.0)
+    z_range: tuple[float, float] | None = (-3.0, 1.0)
+    cell: float | tuple[float, float] = 0.4
+
+    def __post_init__(self) -> None:
+        def pair(name: str, v: Any) -> tuple[float, float]:
+            try:
+                lo, hi = (float(x) for x in v)
+            except (TypeError, ValueError):
+                raise ValueError(f"BevGrid.{name}: expected [lo, hi], got {v!r}") from None
+            if not hi > lo:
+                raise ValueError(f"BevGrid.{name}: need hi > lo, got {v!r}")
+            return lo, hi
+
+        object.__setattr__(self, "x_range", pair("x_range", self.x_range))
+        object.__setattr__(self, "y_range", pair("y_range", self.y_range))
+        if self.z_range is not None:
+            object.__setattr__(self, "z_range", pair("z_range", self.z_range))
+        cell = self.cell
+        if isinstance(cell, (list, tuple)):
+            if len(cell) != 2:
+                raise ValueError(f"BevGrid.cell: expected a size or [dx, dy], got {cell!r}")
+            cell = (float(cell[0]), float(cell[1]))
+            sizes = cell
+        else:
+            cell = float(cell)
+            sizes = (cell, cell)
+        if not all(s > 0 for s in sizes):
+            raise ValueError(f"BevGrid.cell: cell sizes must be positive, got {self.cell!r}")
+        object.__setattr__(self, "cell", cell)
+
+    # ----- geometry -----------------------------------------------------------------------------
+    @property
+    def nx(self) -> int:
+        """Cells along x (the map's width)."""
+        return max(1, int(round((self.x_range[1] - self.x_range[0]) / self._cell_xy[0])))
+
+    @property
+    def ny(self) -> int:
+        """Cells along y (the map's height)."""
+        return max(1, int(round((self.y_range[1] - self.y_range[0]) / self._cell_xy[1])))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(ny, nx)."""
+        return self.ny, self.nx
+
+    @property
+    def cell_size(self) -> tuple[float, float]:
+        """(dx, dy) of the ``ny`` x ``nx`` cells that tile the extent exactly."""
+        return (self.x_range[1] - self.x_range[0]) / self.nx, (self.y_range[1] - self.y_range[0]) / self.ny
+
+    @property
+    def _cell_xy(self) -> tuple[float, float]:
+        return self.cell if isinstance(self.cell, tuple) else (self.cell, self.cell)
+
+    def with_shape(self, shape: Sequence[int]) -> "BevGrid":
+        """The same extent divided into ``shape`` (ny, nx) cells (e.g. a feature map's resolution)."""
+        ny, nx = int(shape[0]), int(shape[1])
+        return dataclasses.replace(self, cell=((self.x_range[1] - self.x_range[0]) / nx,
+                                               (self.y_range[1] - self.y_range[0]) / ny))
+
+    def in_range(self, xyz: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: points (N, 3) inside the x, y (and z, when limited) ranges (half-open)."""
+        if self.z_range is None:
+            return self.locate(xyz[:, :2])[2]
+        lo = xyz.new_tensor([self.x_range[0], self.y_range[0], self.z_range[0]])
+        hi = xyz.new_tensor([self.x_range[1], self.y_range[1], self.z_range[1]])
+        return ((xyz >= lo) & (xyz < hi)).all(dim=1)
+
+    def locate(self, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Cells of (N, 2) x, y: (iy, ix) long and ``inside`` bool (N,) (half-open extent)."""
+        (dx, dy), x0, y0 = self.cell_size, self.x_range[0], self.y_range[0]
+        ix = torch.floor((xy[:, 0] - x0) / dx).long()
+        iy = torch.floor((xy[:, 1] - y0) / dy).long()
+        inside = (ix >= 0) & (ix < self.nx) & (iy >= 0) & (iy < self.ny)
+        return iy, ix, inside
+
+    def cell_of(self, xy: torch.Tensor) -> torch.Tensor:
+        """(N, 2) long [iy, ix] of in-range points (clamped to the grid)."""
+        iy, ix, _ = self.locate(xy)
+        return torch.stack([iy.clamp(0, self.ny - 1), ix.clamp(0, self.nx - 1)], dim=1)
+
+    def centres(self, iy: torch.Tensor, ix: torch.Tensor) -> torch.Tensor:
+        """(N, 2) x, y metric centres of cells (iy, ix)."""
+        (dx, dy), x0, y0 = self.cell_size, self.x_range[0], self.y_range[0]
+        return torch.stack([x0 + (ix + 0.5) * dx, y0 + (iy + 0.5) * dy], dim=1)
+
+    def cell_centres(self, ny: int | None = None, nx: int | None = None) -> torch.Tensor:
+        """(ny, nx, 2) float32 x, y of the cell centres of this extent divided into ny x nx cells."""
+        ny, nx = ny or self.ny, nx or self.nx
+        x0, x1 = self.x_range
+        y0, y1 = self.y_range
+        xs = x0 + (torch.arange(nx, dtype=torch.float32) + 0.5) * (x1 - x0) / nx
+        ys = y0 + (torch.arange(ny, dtype=torch.float32) + 0.5) * (y1 - y0) / ny
+        gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+        return torch.stack([gx, gy], dim=-1)
+
+    # ----- serialization ------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """``{"x_range": [..], "y_range": [..], "z_range": [..] | None, "cell": c | [dx, dy]}``."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: "dict[str, Any] | BevGrid", field: str = "grid") -> "BevGrid":
+        """From :meth:`to_dict`'s form, or ``{"range": [x0, y0, x1, y1], "cell": [dx, dy]}`` (no z limit)."""
+        if isinstance(d, BevGrid):
+            return d
+        if not isinstance(d, dict):
+            raise ValueError(f"{field}: expected a BEV grid {{\"x_range\", \"y_range\", \"z_range\", \"cell\"}}, "
+                             f"got {d!r}")
+        if "range" in d:
+            if set(d) != {"range", "cell"} or len(d["range"]) != 4:
+                raise ValueError(f'{field}: expected {{"range": [x0, y0, x1, y1], "cell": [dx, dy]}}, got {d!r}')
+            x0, y0, x1, y1 = d["range"]
+            d = {"x_range": (x0, x1), "y_range": (y0, y1), "z_range": None, "cell": d["cell"]}
+        known = {f.name for f in dataclasses.fields(cls)}
+        if set(d) - known or "cell" not in d:
+            raise ValueError(f"{field}: unknown or missing keys in {d!r}; valid: {sorted(known)} ('cell' required)")
+        try:
+            return cls(**d)
+        except ValueError as e:
+            raise ValueError(f"{field}: {e}") from None
