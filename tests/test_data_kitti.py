@@ -49,6 +49,15 @@ def test_read_label_values(kitti_fixture_root):
     assert annos["location"][-1].tolist() == [-1000] * 3 and annos["occluded"][-1] == -1
 
 
+def test_frame_annos_are_the_label_file_rows(dataset, kitti_fixture_root):
+    for fid in dataset.frame_ids:
+        annos = kitti.frame_annos(dataset[fid])
+        file_rows = kitti.read_label(kitti_fixture_root / "training" / "label_2" / f"{fid}.txt")
+        assert set(annos) == set(file_rows)
+        for key, rows in file_rows.items():
+            assert np.array_equal(annos[key], rows), (fid, key)
+
+
 def test_frame_boxes_match_labels(dataset):
     frame = dataset["000008"]
     dims, loc, rot_y = frame.boxes.to_kitti_camera(frame.calib)

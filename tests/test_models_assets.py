@@ -72,7 +72,7 @@ def reference_world(tmp_path_factory):
 
 @pytest.mark.parametrize("ckpt", FINISHED, ids=lambda p: p.name)
 def test_shipped_checkpoint_reproduces_its_recorded_ap(ckpt, reference_world):
-    from bfr.models.train import evaluate_host
+    from bfr.eval.hosts import evaluate_host
 
     ref = json.loads((ckpt / REFERENCE).read_text())
     frames = reference_world(ref["world_seed"], ref["frames"])

@@ -67,7 +67,7 @@ def test_cli_trains_lidar_only_bevfusion(tmp_path):
 
 def test_eval_host_reports_clean_and_camera_zeroed(tmp_path):
     from bfr.data.kitti import KittiDataset
-    from bfr.models.train import zero_camera
+    from bfr.eval.hosts import zero_camera
 
     frame = KittiDataset(KITTI, "val")["000008"]
     off = zero_camera(frame)

@@ -14,7 +14,8 @@ from safetensors.torch import load_file
 import bfr
 from bfr.host.freeze import fingerprint
 from bfr.models.checkpoint import load_host
-from bfr.train import RepairTrainConfig, latest_checkpoint, resolve_repair_dir, train_repair
+from bfr.runs import latest_checkpoint, resolve_repair_dir
+from bfr.train import RepairTrainConfig, train_repair
 
 from _world import fixture_dataset, tiny_host
 

@@ -35,7 +35,7 @@ from torch import nn
 from tqdm import tqdm
 
 import bfr
-from bfr.checkpoints import LATEST, check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
+from bfr.runs import check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
 from bfr.corrupt.registry import parse_severities
 from bfr.data._io import atomic_write_text
 from bfr.repair.losses import camera_residual_loss, lidar_losses
@@ -158,18 +158,6 @@ def distributed_context() -> tuple[int, int, torch.device]:
         torch.cuda.set_device(local)
         return rank, world, torch.device("cuda", local)
     return rank, world, torch.device("cpu")
-
-
-def resolve_repair_dir(path: str | os.PathLike) -> Path:
-    """A repair folder, or a training run's folder (its latest epoch)."""
-    p = Path(path)
-    if (p / "repair.json").is_file():
-        return p
-    latest = latest_checkpoint(p)
-    if latest is None:
-        raise bfr.RepairCheckpointError(
-            f"{p}: neither a repair folder (repair.json) nor a training run ({LATEST})")
-    return latest
 
 
 def build_optimizer(repaired: bfr.RepairedHost, cfg: RepairTrainConfig) -> torch.optim.AdamW:

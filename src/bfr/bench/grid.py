@@ -176,7 +176,7 @@ class Diagnostics:
 def load_models(cfg: GridConfig) -> dict[str, Any]:
     """Name -> model (a fresh host per model, so every repair sits on its own host copy)."""
     from bfr.models.checkpoint import load_host
-    from bfr.train import resolve_repair_dir
+    from bfr.runs import resolve_repair_dir
 
     models: dict[str, Any] = {}
     for spec in cfg.models:
@@ -187,7 +187,7 @@ def load_models(cfg: GridConfig) -> dict[str, Any]:
 
 def model_specs(repairs: Sequence[str]) -> list[ModelSpec]:
     """``["NAME=DIR" | "DIR", ...]`` -> specs, the bare host first; unnamed repairs are named by variant."""
-    from bfr.train import resolve_repair_dir
+    from bfr.runs import resolve_repair_dir
 
     specs = [ModelSpec("host")]
     for text in repairs:
@@ -222,7 +222,7 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
              progress: bool = True) -> None:
     """Score every model that has no result yet on the cell's (identically corrupted) frames."""
     from bfr.eval.kitti import evaluate
-    from bfr.models.train import gt_annos
+    from bfr.data.kitti import frame_annos
 
     folder = cell_dir(cfg.out, corruption, severity)
     todo = [m for m in models if not (folder / f"{m}.json").is_file()]
@@ -245,7 +245,7 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
         batch_frames.clear()
 
     for frame in tqdm(_frames_of(cfg, corruption, severity), desc=label, leave=False, disable=not progress):
-        gts.append(gt_annos(frame))
+        gts.append(frame_annos(frame))
         ids.append(frame.frame_id)
         batch_frames.append(frame)
         if len(batch_frames) == cfg.batch_size:

@@ -63,7 +63,7 @@ def gflops(fn: Callable[[], Any]) -> float:
 def _load(host: str, repair: str | None) -> Any:
     import bfr
     from bfr.models.checkpoint import load_host
-    from bfr.train import resolve_repair_dir
+    from bfr.runs import resolve_repair_dir
 
     model = load_host(host).eval()
     if repair:

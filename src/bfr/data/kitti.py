@@ -199,6 +199,12 @@ def dontcare_annos(bbox: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
+def frame_annos(frame: Frame) -> dict[str, np.ndarray]:
+    """A KITTI frame's full annos: its objects (``frame.labels``) followed by its DontCare regions
+    (``meta["dontcare_bbox"]``), the rows of its ``label_2`` file and what the KITTI protocol scores against."""
+    return concat_annos(frame.labels, dontcare_annos(frame.meta.get("dontcare_bbox", np.zeros((0, 4)))))
+
+
 def boxes_to_annos(
     boxes: Boxes3D,
     names: Iterable[str],
@@ -525,8 +531,7 @@ def write_frame(
         elif part == "calib" and isinstance(frame.calib, KittiCalib):
             written[part] = write_calib(base / part / PARTS[part].format(fid), frame.calib)
         elif part == "label_2" and frame.labels is not None:
-            annos = concat_annos(frame.labels, dontcare_annos(frame.meta.get("dontcare_bbox", np.zeros((0, 4)))))
-            written[part] = write_label(base / part / PARTS[part].format(fid), annos)
+            written[part] = write_label(base / part / PARTS[part].format(fid), frame_annos(frame))
         elif part in frame.images:
             written[part] = write_image(base / part / f"{fid}.png", frame.images[part])
         elif part not in PARTS and part not in frame.images:

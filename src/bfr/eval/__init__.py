@@ -5,5 +5,6 @@
 - ``bfr.eval.nuscenes``: nuScenes mAP / TP errors / NDS through the devkit on in-memory boxes.
 - ``bfr.eval.robustness``: AP_cor, RCE, severity-2 aggregates, nuScenes-R ratio, MultiCorrupt RA.
 - ``bfr.eval.bootstrap``: paired frame bootstrap of an AP difference.
+- ``bfr.eval.hosts``: ``evaluate_host`` (a detector's KITTI metrics on frames, camera on or zeroed).
 - ``bfr.eval.cli``: ``bfr eval kitti``.
 """

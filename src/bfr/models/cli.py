@@ -63,13 +63,14 @@ def run_eval(args: argparse.Namespace) -> int:
     import torch
 
     from bfr.data._io import atomic_write_text
+    from bfr.data.kitti import KittiDataset
+    from bfr.eval.hosts import evaluate_host
     from bfr.models.checkpoint import load_host
-    from bfr.models.train import evaluate_host, open_split
     from bfr.sim import MANIFEST
 
     torch.set_num_threads(args.threads)
     host = load_host(args.host)
-    ds = open_split(args.data, args.split)
+    ds = KittiDataset(args.data, split=args.split)
     frames = [ds[i] for i in range(len(ds) if not args.frames else min(args.frames, len(ds)))]
     classes = tuple(host.config.classes)
     results = {"clean": evaluate_host(host, frames, classes=classes)}

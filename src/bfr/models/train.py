@@ -24,16 +24,17 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from bfr.checkpoints import check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
-from bfr.data.kitti import concat_annos, dontcare_annos
+from bfr.runs import check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
 from bfr.models.augment import GlobalAugment
 from bfr.models.base import FusionHost, HostConfig
+from bfr.data.kitti import KittiDataset
+from bfr.eval.hosts import evaluate_host
 from bfr.models.checkpoint import build_host, load_host, save_host
 
 log = logging.getLogger(__name__)
@@ -95,40 +96,6 @@ def make_optimizer(host: FusionHost, cfg: TrainConfig) -> torch.optim.AdamW:
                               {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
 
 
-def open_split(root: str, split: str) -> Any:
-    """The ``bfr.data.kitti.KittiDataset`` of ``split`` under ``root``."""
-    from bfr.data.kitti import KittiDataset
-    return KittiDataset(root, split=split)
-
-
-def gt_annos(frame: Any) -> dict[str, np.ndarray]:
-    """The frame's full annos (its objects plus its DontCare regions, which the KITTI protocol
-    needs to ignore detections there), as ``KittiDataset.gt_annos`` reads them."""
-    return concat_annos(frame.labels, dontcare_annos(frame.meta.get("dontcare_bbox", np.zeros((0, 4)))))
-
-
-def zero_camera(frame: Any) -> Any:
-    """The frame with every camera image black (the camera-ablation input of issue 8)."""
-    return frame.replace(images={k: np.zeros_like(v) for k, v in frame.images.items()})
-
-
-def evaluate_host(host: FusionHost, frames: Sequence[Any], batch_size: int = 8,
-                  classes: tuple[str, ...] = ("Car",), progress: bool = True,
-                  camera_off: bool = False) -> dict[str, float]:
-    """KITTI metrics (``bfr.eval.kitti.evaluate``) of ``host`` on ``frames`` (with black camera
-    images when ``camera_off``)."""
-    from bfr.eval.kitti import evaluate
-
-    host.eval()
-    dts, gts = [], []
-    for i in tqdm(range(0, len(frames), batch_size), desc="eval", disable=not progress, leave=False):
-        chunk = [frames[j] for j in range(i, min(i + batch_size, len(frames)))]
-        inputs = [zero_camera(f) for f in chunk] if camera_off else chunk
-        dts += host.predict(host.preprocess(inputs))
-        gts += [gt_annos(f) for f in chunk]
-    return evaluate(gts, [{k: v for k, v in d.items() if k != "boxes_lidar"} for d in dts], classes=classes)
-
-
 def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = None,
                stop_after_epoch: int | None = None, resume_from: str | os.PathLike | None = None) -> FusionHost:
     """Train (or resume) a host; returns it after the last epoch. See the module docstring.
@@ -139,7 +106,7 @@ def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = Non
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    train_set = open_split(cfg.data, cfg.train_split)
+    train_set = KittiDataset(cfg.data, split=cfg.train_split)
     n = len(train_set) if not cfg.max_train_frames else min(cfg.max_train_frames, len(train_set))
     if n < cfg.batch_size:
         raise ValueError(f"{cfg.data}: split {cfg.train_split!r} has {n} frames, fewer than batch size {cfg.batch_size}")
@@ -168,7 +135,7 @@ def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = Non
              cfg.batch_size, sum(p.numel() for p in host.parameters()))
 
     augment = GlobalAugment() if cfg.augment else None
-    val_set = open_split(cfg.data, cfg.val_split) if cfg.val_frames else None
+    val_set = KittiDataset(cfg.data, split=cfg.val_split) if cfg.val_frames else None
     last = cfg.epochs if stop_after_epoch is None else min(cfg.epochs, stop_after_epoch)
     for epoch in range(start_epoch, last):
         host.train()

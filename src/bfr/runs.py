@@ -1,4 +1,4 @@
-"""Epoch checkpoints of a training run, shared by host training and repair training.
+"""Run folders: the epoch checkpoints a training run (host or repair) writes, and how to read them back.
 
 A run folder holds complete epoch folders and an atomic pointer to the newest one::
 
@@ -50,6 +50,19 @@ def latest_checkpoint(out: str | os.PathLike) -> Path | None:
     if not pointer.is_file():
         return None
     return Path(out) / json.loads(pointer.read_text())["dir"]
+
+
+def resolve_repair_dir(path: str | os.PathLike) -> Path:
+    """A repair folder (``repair.json``), or a repair training run's folder (its latest epoch)."""
+    from bfr.attach import CONFIG_FILE, RepairCheckpointError
+
+    p = Path(path)
+    if (p / CONFIG_FILE).is_file():
+        return p
+    latest = latest_checkpoint(p)
+    if latest is None:
+        raise RepairCheckpointError(f"{p}: neither a repair folder ({CONFIG_FILE}) nor a training run ({LATEST})")
+    return latest
 
 
 def check_resumable(folder: Path, key: str, config: Any, may_change: set[str]) -> None:
