@@ -12,7 +12,7 @@ import bfr
 from bfr.data.kitti import KittiDataset
 from bfr.models import load_host
 from bfr.models.cli import command_line
-from bfr.models.train import TrainConfig
+from bfr.training.host import TrainConfig
 
 ASSETS = Path(bfr.__file__).resolve().parent / "assets" / "hosts"
 SHIPPED = sorted(p for p in ASSETS.glob("*") if (p / "host.json").is_file())

@@ -19,7 +19,7 @@ COMMAND_MODULES = [
     "bfr.corrupt.cli",
     "bfr.eval.cli",
     "bfr.models.cli",
-    "bfr.train",
+    "bfr.training.repair",
     "bfr.bench.grid",
     "bfr.bench.report",
     "bfr.bench.profile",

@@ -1,4 +1,4 @@
-"""Reference camera-LiDAR fusion hosts in pure PyTorch and their training (``bfr train-host``).
+"""Reference camera-LiDAR fusion hosts in pure PyTorch (trained by ``bfr train-host``, ``bfr.training.host``).
 
 * ``PointFusionHost`` — MVX-Net analogue: FPN levels sampled at calibrated point projections,
   fused per point, pillars (sparse) -> BEV backbone -> CenterPoint head.

@@ -1,4 +1,4 @@
-"""``bfr train-host`` (train a reference fusion host on a KITTI-layout dataset, see ``bfr.models.train``)
+"""``bfr train-host`` (train a reference fusion host on a KITTI-layout dataset, see ``bfr.training.host``)
 and ``bfr eval-host`` (its KITTI AP, clean and with the camera zeroed)."""
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import json
 import shlex
 from pathlib import Path
 
-from bfr.models.train import TrainConfig, train_host
+from bfr.training.host import TrainConfig, train_host
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -15,7 +15,7 @@ import bfr
 from bfr.host.freeze import fingerprint
 from bfr.models.checkpoint import load_host
 from bfr.runs import latest_checkpoint, resolve_repair_dir
-from bfr.train import RepairTrainConfig, train_repair
+from bfr.training.repair import RepairTrainConfig, train_repair
 
 from _world import fixture_dataset, tiny_host
 

@@ -11,7 +11,7 @@ import torch
 
 from bfr.cli import main
 from bfr.models import load_host
-from bfr.models.train import TrainConfig, latest_checkpoint, learning_rate, train_host
+from bfr.training.host import TrainConfig, latest_checkpoint, learning_rate, train_host
 
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
 TINY_HOST = {"grid": {"x_range": [0.0, 25.6], "y_range": [-12.8, 12.8], "z_range": [-3.0, 1.0], "cell": 0.8},
