@@ -167,3 +167,19 @@ class CorruptionSampler:
                   [(a.name, a.severity) for a in record.camera] or "clean",
                   [(a.name, a.severity) for a in record.lidar] or "clean")
         return out, record
+
+
+class EpochCorruption:
+    """The sampler as a per-sample transform of :class:`bfr.data.dataset.FrameDataset`:
+    ``(frame, rng) -> (frame, CorruptionRecord)`` for the epoch last given to :meth:`set_epoch`
+    (the dataset forwards its own). The draw stays keyed by (seed, frame id, epoch); ``rng`` is unused.
+    """
+
+    def __init__(self, sampler: CorruptionSampler) -> None:
+        self.sampler, self.epoch = sampler, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __call__(self, frame: Frame, rng: np.random.Generator) -> tuple[Frame, CorruptionRecord]:
+        return self.sampler(frame, self.epoch)

@@ -56,27 +56,32 @@ Transform = Callable[[Frame, np.random.Generator], Frame]
 class FrameDataset(Dataset):
     """A ``torch.utils.data.Dataset`` of frames from any indexable ``source`` (``KittiDataset``,
     ``NuScenesDataset``, a list of frames), optionally passed through ``transform(frame, rng)``
-    (a corruption sampler, an augmentation) with ``rng = default_rng([seed, epoch, index])``.
+    (an augmentation, the training corruption sampler) with ``rng = default_rng([seed, epoch, index])``.
 
-    Call ``set_epoch`` before each epoch's iterator is created (with ``persistent_workers=True`` the
-    workers keep the epoch they were started with).
+    ``indices`` restricts the dataset to those positions of ``source`` (default: all). Call
+    ``set_epoch`` before each epoch's iterator is created (with ``persistent_workers=True`` the workers
+    keep the epoch they were started with); a transform with a ``set_epoch`` method is told as well.
     """
 
-    def __init__(self, source: Sequence[Frame], transform: Transform | None = None, seed: int = 0):
+    def __init__(self, source: Sequence[Frame], transform: Transform | None = None, seed: int = 0,
+                 indices: Sequence[int] | None = None):
         self.source, self.transform, self.seed, self.epoch = source, transform, int(seed), 0
+        self.indices = list(range(len(source)) if indices is None else indices)
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
+        if hasattr(self.transform, "set_epoch"):
+            self.transform.set_epoch(self.epoch)
 
     def rng_for(self, index: int) -> np.random.Generator:
         """The generator of sample ``index`` in the current epoch."""
         return np.random.default_rng([self.seed, self.epoch, int(index)])
 
     def __len__(self) -> int:
-        return len(self.source)
+        return len(self.indices)
 
-    def __getitem__(self, index: int) -> Frame:
-        frame = self.source[index]
+    def __getitem__(self, index: int) -> Any:
+        frame = self.source[self.indices[index]]
         return frame if self.transform is None else self.transform(frame, self.rng_for(index))
 
 

@@ -22,23 +22,22 @@ import logging
 import math
 import os
 import sys
-import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from bfr.runs import check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
-from bfr.models.augment import GlobalAugment
-from bfr.models.base import FusionHost, HostConfig
+from bfr.data.frame import Frame
 from bfr.data.kitti import KittiDataset
 from bfr.eval.hosts import evaluate_host
+from bfr.models.augment import GlobalAugment
+from bfr.models.base import FusionHost, HostConfig
 from bfr.models.checkpoint import build_host, load_host, save_host
+from bfr.runs import check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
+from bfr.training.loop import FitState, fit
 
 log = logging.getLogger(__name__)
-
 
 
 @dataclasses.dataclass
@@ -117,7 +116,7 @@ def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = Non
     torch.manual_seed(cfg.seed)
     host = build_host(cfg.host_config())
     opt = make_optimizer(host, cfg)
-    start_epoch, step, history = 0, 0, []
+    state = FitState()
     if cfg.val_frames:
         import bfr.eval.kitti  # noqa: F401  (fail now, not after the first epoch, if it is missing)
     ckpt = Path(resume_from) if resume_from else latest_checkpoint(out) if resume else None
@@ -125,9 +124,9 @@ def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = Non
         # a resumed run may change where it writes, what it reports and how many cores it uses
         check_resumable(ckpt, "train_config", cfg, {"out", "val_frames", "threads"})
         host.load_state_dict(load_host(ckpt).state_dict())
-        state = read_checkpoint(ckpt, opt)
-        start_epoch, step, history = state["epoch"], state["step"], state["history"]
-        log.info("resumed %s from %s (epoch %d, step %d)", cfg.model, ckpt, start_epoch, step)
+        saved = read_checkpoint(ckpt, opt)
+        state = FitState(saved["epoch"], saved["step"], saved["history"])
+        log.info("resumed %s from %s (epoch %d, step %d)", cfg.model, ckpt, state.epoch, state.step)
     elif resume:
         log.info("no checkpoint in %s: starting from scratch", out)
     log.info("training %s%s on %d frames of %s: %d epochs x %d steps, batch %d, %d parameters",
@@ -136,41 +135,30 @@ def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = Non
 
     augment = GlobalAugment() if cfg.augment else None
     val_set = KittiDataset(cfg.data, split=cfg.val_split) if cfg.val_frames else None
-    last = cfg.epochs if stop_after_epoch is None else min(cfg.epochs, stop_after_epoch)
-    for epoch in range(start_epoch, last):
-        host.train()
+    def batches(epoch: int) -> Iterator[list[Frame]]:
+        """The epoch's frame order and, per batch k, one augmentation generator (see the module doc)."""
         order = np.random.default_rng([cfg.seed, epoch]).permutation(n)
-        sums: dict[str, float] = {}
-        t0 = time.time()
-        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{cfg.epochs}", dynamic_ncols=True)
-        for k in bar:
+        for k in range(steps_per_epoch):
             rng = np.random.default_rng([cfg.seed, epoch, k])
-            frames = [train_set[int(i)] for i in order[k * cfg.batch_size:(k + 1) * cfg.batch_size]]
-            if augment is not None:
-                frames = [augment(f, rng) for f in frames]
-            lr = learning_rate(step, total, cfg.lr, cfg.warmup_steps)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            loss, terms = host.loss(host.preprocess(frames))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(host.parameters(), cfg.grad_clip)
-            opt.step()
-            step += 1
-            for name, v in {"loss": loss, **terms}.items():
-                sums[name] = sums.get(name, 0.0) + float(v.detach())
-            bar.set_postfix({k2: f"{v / (k + 1):.3f}" for k2, v in sums.items()} | {"lr": f"{lr:.1e}"})
-        elapsed = time.time() - t0
-        record = {"epoch": epoch + 1, "step": step, "seconds": round(elapsed, 1),
-                  "frames_per_s": round(steps_per_epoch * cfg.batch_size / elapsed, 2),
-                  **{k: round(v / steps_per_epoch, 5) for k, v in sums.items()}}
+            batch = [train_set[int(i)] for i in order[k * cfg.batch_size:(k + 1) * cfg.batch_size]]
+            yield [augment(f, rng) for f in batch] if augment is not None else batch
+
+    def step(batch: list[Frame]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        loss, terms = host.loss(host.preprocess(batch))
+        return loss, {"loss": loss, **terms}
+
+    def end_epoch(state: FitState, record: dict[str, Any]) -> None:
         if val_set is not None:
-            frames = [val_set[i] for i in range(min(cfg.val_frames, len(val_set)))]
-            metrics = evaluate_host(host, frames, classes=tuple(host.config.classes))
+            val = [val_set[i] for i in range(min(cfg.val_frames, len(val_set)))]
+            metrics = evaluate_host(host, val, classes=tuple(host.config.classes))
             record["val"] = {k: float(v) for k, v in metrics.items() if k.endswith("_R40")}
-        history.append(record)
-        log.info("epoch %d: %s", epoch + 1, json.dumps(record))
-        state = {"epoch": epoch + 1, "step": step, "history": history, "train_config": dataclasses.asdict(cfg)}
-        provenance = {"seed": cfg.seed, "command": command, "epoch": epoch + 1, "history": history}
-        save_checkpoint(out, state, lambda d: save_host(host, d, **provenance), opt)
+        log.info("epoch %d: %s", state.epoch, json.dumps(record))
+        saved = {**dataclasses.asdict(state), "train_config": dataclasses.asdict(cfg)}
+        provenance = {"seed": cfg.seed, "command": command, "epoch": state.epoch, "history": state.history}
+        save_checkpoint(out, saved, lambda d: save_host(host, d, **provenance), opt)
+
+    last = cfg.epochs if stop_after_epoch is None else min(cfg.epochs, stop_after_epoch)
+    fit(state, last, batches, step, opt, list(host.parameters()), end_epoch, grad_clip=cfg.grad_clip,
+        lr_at=lambda s: learning_rate(s, total, cfg.lr, cfg.warmup_steps), train_mode=host.train,
+        steps_per_epoch=steps_per_epoch, desc="epoch")
     return host.eval()

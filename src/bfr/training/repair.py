@@ -26,19 +26,22 @@ import logging
 import os
 import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 import torch.distributed as dist
 from safetensors.torch import save as save_safetensors
 from torch import nn
-from tqdm import tqdm
 
 import bfr
-from bfr.runs import check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
 from bfr.corrupt.registry import parse_severities
+from bfr.corrupt.sampler import CorruptionRecord, CorruptionSampler, EpochCorruption
 from bfr.data._io import atomic_write_text
+from bfr.data.dataset import FrameDataset
+from bfr.data.frame import Frame
 from bfr.repair.losses import camera_residual_loss, lidar_losses
+from bfr.runs import check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
+from bfr.training.loop import RECORD_FIELDS, FitState, fit
 
 log = logging.getLogger(__name__)
 
@@ -91,30 +94,6 @@ class RepairTrainConfig:
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         self.severities = tuple(int(s) for s in self.severities)
-
-
-class CorruptedFrames(torch.utils.data.Dataset):
-    """Frames of a dataset corrupted by the training sampler for the current epoch.
-
-    ``ds[i] -> (Frame, CorruptionRecord)``; :meth:`set_epoch` changes the draws (call it before
-    creating the epoch's iterator so that workers see it).
-    """
-
-    def __init__(self, frames: Any, indices: Sequence[int], sampler: Any) -> None:
-        self.frames, self.indices, self.sampler, self.epoch = frames, list(indices), sampler, 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-    def __getitem__(self, i: int) -> Any:
-        return self.sampler(self.frames[self.indices[i]], self.epoch)
-
-
-def _as_list(items: list[Any]) -> list[Any]:
-    return items
 
 
 class RepairObjective(nn.Module):
@@ -176,7 +155,6 @@ RESUME_MAY_CHANGE = {"out", "epochs", "max_steps", "threads", "workers"}
 
 def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | None = None) -> bfr.RepairedHost:
     """Train (or resume) a repair on a frozen host; returns the repaired host after the last epoch."""
-    from bfr.corrupt.sampler import CorruptionSampler
     from bfr.data.kitti import KittiDataset
     from bfr.host.recipes import recipe_for_host
     from bfr.models.checkpoint import load_host
@@ -193,17 +171,16 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
         lcfg.lr = cfg.lr_lidar
     repaired = bfr.attach(host, config).to(device)
     opt = build_optimizer(repaired, cfg)
-    state: dict[str, Any] = {"epoch": 0, "step": 0, "history": [], "config": dataclasses.asdict(cfg),
-                             "command": command or " ".join(sys.argv)}
+    state = FitState()
     last = latest_checkpoint(out) if resume else None
     if last is not None:
         check_resumable(last, "config", cfg, RESUME_MAY_CHANGE)  # --no-resume starts over
         loaded = bfr.load_repair(load_host(cfg.host).to(device), last)  # refuses another host
         repaired.repairs.load_state_dict(loaded.repairs.state_dict())
         saved = read_checkpoint(last, opt)
-        state.update({k: saved[k] for k in ("epoch", "step", "history")})
+        state = FitState(saved["epoch"], saved["step"], saved["history"])
         if rank == 0:
-            log.info("resuming %s from %s (epoch %d, step %d)", cfg.variant, last, state["epoch"], state["step"])
+            log.info("resuming %s from %s (epoch %d, step %d)", cfg.variant, last, state.epoch, state.step)
 
     frames = KittiDataset(cfg.data, split=cfg.split)
     n = len(frames) - cfg.holdout
@@ -214,7 +191,7 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
                          f"({len(frames)} frames, holdout {cfg.holdout})")
     sampler = CorruptionSampler(cfg.seed, camera_p=cfg.camera_p, compose_p=cfg.compose_p,
                                 lidar_p=cfg.lidar_p, severities=cfg.severities)
-    data = CorruptedFrames(frames, range(n), sampler)
+    data = FrameDataset(frames, EpochCorruption(sampler), seed=cfg.seed, indices=range(n))
     dist_sampler = (torch.utils.data.distributed.DistributedSampler(data, world, rank, seed=cfg.seed)
                     if world > 1 else None)
     objective: nn.Module = RepairObjective(repaired, cfg.camera_residual_weight)
@@ -228,47 +205,33 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
                  "corruption p camera %.2f / lidar %.2f", cfg.variant.upper(), cfg.host, n, cfg.epochs,
                  trainable, world, cfg.camera_p, cfg.lidar_p)
 
-    repaired.train()
-    done = False
-    while state["epoch"] < cfg.epochs and not done:
-        epoch = state["epoch"]
+    def batches(epoch: int) -> torch.utils.data.DataLoader:
         data.set_epoch(epoch)
         if dist_sampler is not None:
             dist_sampler.set_epoch(epoch)
-        loader = torch.utils.data.DataLoader(
+        return torch.utils.data.DataLoader(
             data, batch_size=cfg.batch_size, shuffle=dist_sampler is None, sampler=dist_sampler,
-            num_workers=cfg.workers, collate_fn=_as_list,
-            generator=torch.Generator().manual_seed(cfg.seed * 1000 + epoch))
-        sums: dict[str, float] = {}
-        bar = tqdm(loader, desc=f"BFR-{cfg.variant.upper()} epoch {epoch + 1}/{cfg.epochs}",
-                   disable=rank != 0, dynamic_ncols=True)
-        steps = 0
-        for items in bar:
-            batch = host.preprocess([f for f, _ in items])
-            camera_clean = torch.tensor([r.camera_clean for _, r in items], device=device)
-            lidar_clean = torch.tensor([r.lidar_clean for _, r in items], device=device)
-            total, terms = objective(batch, camera_clean, lidar_clean)
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            if cfg.grad_clip:
-                torch.nn.utils.clip_grad_norm_(repaired.trainable_parameters(), cfg.grad_clip)
-            opt.step()
-            state["step"] += 1
-            steps += 1
-            for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + float(v.detach())
-            bar.set_postfix(loss=f"{float(total.detach()):.3f}")
-            if cfg.max_steps and state["step"] >= cfg.max_steps:
-                done = True
-                break
-        state["epoch"] = epoch + 1
-        means = {k: v / max(steps, 1) for k, v in sums.items()}
-        state["history"].append({"epoch": epoch + 1, "steps": steps, **means})
+            num_workers=cfg.workers, collate_fn=list, generator=torch.Generator().manual_seed(cfg.seed * 1000 + epoch))
+
+    def step(items: list[tuple[Frame, CorruptionRecord]]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        batch = host.preprocess([f for f, _ in items])
+        camera_clean = torch.tensor([r.camera_clean for _, r in items], device=device)
+        lidar_clean = torch.tensor([r.lidar_clean for _, r in items], device=device)
+        return objective(batch, camera_clean, lidar_clean)
+
+    def end_epoch(state: FitState, record: dict[str, Any]) -> None:
         if rank == 0:
-            log.info("epoch %d: %s", epoch + 1, ", ".join(f"{k} {v:.4f}" for k, v in sorted(means.items())))
-            save_checkpoint(out, state, repaired.save_repair, opt)
+            log.info("epoch %d: %s", state.epoch, ", ".join(
+                f"{k} {v:.4f}" for k, v in sorted(record.items()) if k not in RECORD_FIELDS))
+            saved = {**dataclasses.asdict(state), "config": dataclasses.asdict(cfg),
+                     "command": command or " ".join(sys.argv)}
+            save_checkpoint(out, saved, repaired.save_repair, opt)
         if world > 1:
             dist.barrier()
+
+    fit(state, cfg.epochs, batches, step, opt, repaired.trainable_parameters(), end_epoch,
+        grad_clip=cfg.grad_clip, max_steps=cfg.max_steps, train_mode=repaired.train,
+        desc=f"BFR-{cfg.variant.upper()} epoch", progress=rank == 0)
     if world > 1:
         check_ranks_agree(repaired, out, rank)
     repaired.eval()
