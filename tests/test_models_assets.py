@@ -12,7 +12,7 @@ import bfr
 from bfr.data.kitti import KittiDataset
 from bfr.models import load_host
 from bfr.models.cli import command_line
-from bfr.training.host import TrainConfig
+from bfr.training.host import HostTrainConfig
 
 ASSETS = Path(bfr.__file__).resolve().parent / "assets" / "hosts"
 SHIPPED = sorted(p for p in ASSETS.glob("*") if (p / "host.json").is_file())
@@ -32,7 +32,7 @@ def test_shipped_checkpoint_loads_and_records_its_provenance(ckpt):
     if (ckpt / "state.json").is_file():  # a resumable (work in progress) checkpoint
         state = json.loads((ckpt / "state.json").read_text())
         assert state["epoch"] == meta["epoch"]
-        cfg = TrainConfig(**state["train_config"])
+        cfg = HostTrainConfig(**state["train_config"])
         assert command_line(cfg) == meta["command"] and cfg.seed == meta["seed"]
         assert cfg.host_config() == host.config
     out = host(host.preprocess([KittiDataset(KITTI, "val")["000008"]]))

@@ -11,16 +11,16 @@ import torch
 
 from bfr.cli import main
 from bfr.models import load_host
-from bfr.training.host import TrainConfig, latest_checkpoint, learning_rate, train_host
+from bfr.training.host import HostTrainConfig, latest_checkpoint, learning_rate, train_host
 
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
 TINY_HOST = {"grid": {"x_range": [0.0, 25.6], "y_range": [-12.8, 12.8], "z_range": [-3.0, 1.0], "cell": 0.8},
              "image_size": [32, 96]}
 
 
-def tiny(out: Path, **kw) -> TrainConfig:
+def tiny(out: Path, **kw) -> HostTrainConfig:
     kw = {"epochs": 3, **kw}
-    return TrainConfig(data=str(KITTI), out=str(out), batch_size=1, train_split="val", val_frames=0,
+    return HostTrainConfig(data=str(KITTI), out=str(out), batch_size=1, train_split="val", val_frames=0,
                        warmup_steps=2, threads=1, host=TINY_HOST, **kw)
 
 

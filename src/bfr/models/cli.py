@@ -7,11 +7,11 @@ import json
 import shlex
 from pathlib import Path
 
-from bfr.training.host import TrainConfig, train_host
+from bfr.training.host import HostTrainConfig, train_host
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    d = TrainConfig(data="")
+    d = HostTrainConfig(data="")
     p = sub.add_parser(
         "train-host", help="train a reference camera-LiDAR fusion host (PointFusionHost / BEVFusionHost)",
         description="Train PointFusionHost (MVX-Net analogue) or BEVFusionHost (BEVFusion/MoME analogue) with "
@@ -88,9 +88,9 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def command_line(cfg: TrainConfig) -> str:
+def command_line(cfg: HostTrainConfig) -> str:
     """The ``bfr train-host`` command that reproduces ``cfg`` (flags that differ from the defaults)."""
-    default = TrainConfig(data=cfg.data)
+    default = HostTrainConfig(data=cfg.data)
     flags = {"data": cfg.data, "model": cfg.model, "epochs": cfg.epochs, "out": cfg.out, "seed": cfg.seed}
     for name in ("batch_size", "lr", "weight_decay", "warmup_steps", "max_train_frames", "val_frames",
                  "train_split", "val_split", "threads"):
@@ -108,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
         overrides = json.loads(args.host_config)
     except json.JSONDecodeError as e:
         raise SystemExit(f"--host-config: invalid JSON ({e.msg} at column {e.colno})")
-    cfg = TrainConfig(
+    cfg = HostTrainConfig(
         data=args.data, model=args.model, epochs=args.epochs, out=args.out, seed=args.seed,
         lidar_only=args.lidar_only, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
         warmup_steps=args.warmup_steps, max_train_frames=args.max_train_frames, val_frames=args.val_frames,

@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
-class TrainConfig:
+class HostTrainConfig:
     """Everything a host training run depends on (saved in each checkpoint's ``state.json``).
 
     Attributes:
@@ -87,7 +87,7 @@ def learning_rate(step: int, total: int, base: float, warmup: int) -> float:
     return base * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
 
 
-def make_optimizer(host: FusionHost, cfg: TrainConfig) -> torch.optim.AdamW:
+def make_optimizer(host: FusionHost, cfg: HostTrainConfig) -> torch.optim.AdamW:
     """AdamW; no weight decay on biases and normalization parameters (1-D tensors)."""
     decay = [p for p in host.parameters() if p.ndim > 1]
     no_decay = [p for p in host.parameters() if p.ndim <= 1]
@@ -95,7 +95,7 @@ def make_optimizer(host: FusionHost, cfg: TrainConfig) -> torch.optim.AdamW:
                               {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
 
 
-def train_host(cfg: TrainConfig, resume: bool = False, command: str | None = None,
+def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None = None,
                stop_after_epoch: int | None = None, resume_from: str | os.PathLike | None = None) -> FusionHost:
     """Train (or resume) a host; returns it after the last epoch. See the module docstring.
 
