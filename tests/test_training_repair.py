@@ -15,7 +15,7 @@ import bfr
 from bfr.host.freeze import fingerprint
 from bfr.models.checkpoint import load_host
 from bfr.runs import latest_checkpoint, resolve_repair_dir
-from bfr.training.repair import RepairTrainConfig, train_repair
+from bfr.training.repair import RepairTrainConfig, build_optimizer, train_repair
 
 from _world import fixture_dataset, tiny_host
 
@@ -92,3 +92,15 @@ def test_torchrun_two_processes_keep_ranks_identical(tiny_world, tmp_path):
     # Each rank took one step on its own frame; DDP averaged the gradients, so the repair moved.
     repaired = bfr.load_repair(load_host(host_dir), resolve_repair_dir(out))
     assert torch.count_nonzero(repaired.repairs["camera"].gammas[0]) > 0
+
+
+def test_the_learning_rate_saved_is_the_one_used(tiny_world):
+    _, host_dir = tiny_world
+    host = load_host(host_dir)
+    cfg = RepairTrainConfig(host=str(host_dir), data="", variant="cl", lr_camera=1e-3)
+    repaired = bfr.attach(host, cfg.repair_config(host))
+    opt = build_optimizer(repaired, cfg.weight_decay)
+    lrs = {g["name"]: g["lr"] for g in opt.param_groups}
+    assert lrs == {"camera": 1e-3, "lidar_0": bfr.LidarRepairConfig("x", 1).lr}  # the override, the recipe's
+    saved = bfr.RepairConfig.from_dict(repaired.config.to_dict())
+    assert (saved.camera.lr, saved.lidar[0].lr) == (lrs["camera"], lrs["lidar_0"])

@@ -124,7 +124,7 @@ REAL_HOSTS: dict[str, HostRecipe] = {r.name: r for r in (MVXNET, FOCALSCONV, MOM
 
 # ----- reference hosts (bfr.models) ------------------------------------------------------------
 
-def reference_recipe(host_config: Any, bottleneck: int = 64) -> HostRecipe:
+def reference_recipe(host_config: Any, bottleneck: int | None = None) -> HostRecipe:
     """The recipe of a ``bfr.models`` host from its ``HostConfig``.
 
     PointFusionHost: BFR-C on the ``img_neck`` tuple (every FPN level, read by the calibrated point
@@ -136,7 +136,7 @@ def reference_recipe(host_config: Any, bottleneck: int = 64) -> HostRecipe:
     camera = None
     if host_config.use_camera:
         camera = CameraRepairConfig(boundary="img_neck", channels=[host_config.fpn_channels] * n_levels,
-                                    bottleneck=bottleneck)
+                                    **({} if bottleneck is None else {"bottleneck": bottleneck}))
     if host_config.model == "pointfusion":
         lidar = LidarRepairConfig(boundary="pillar_stage", channels=host_config.pillar_channels, kind="sparse",
                                   candidates=["neighbour", "mlp"], hidden=16, sparse_dims=2)
@@ -170,6 +170,6 @@ def recipe(name: str, variant: str = "cl", *, camera_boundary: str | None = None
     return dataclasses.replace(base, camera=camera, lidar=lidar).config(variant)
 
 
-def recipe_for_host(host: Any, variant: str = "cl", bottleneck: int = 64) -> RepairConfig:
+def recipe_for_host(host: Any, variant: str = "cl", bottleneck: int | None = None) -> RepairConfig:
     """``RepairConfig`` of a ``bfr.models`` host (PointFusionHost / BEVFusionHost) for ``variant``."""
     return reference_recipe(host.config, bottleneck).config(variant)

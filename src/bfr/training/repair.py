@@ -56,10 +56,13 @@ class RepairTrainConfig:
         host: host checkpoint folder (``bfr.models.checkpoint.load_host``). data: KITTI-layout root.
         variant: ``c`` (BFR-C), ``l`` (BFR-L) or ``cl`` (both, jointly). out: checkpoint folder.
         epochs: passes over the training frames (paper: 6). batch_size: frames per step and process.
-        lr_camera / lr_lidar: per-branch AdamW learning rates (paper §4.1). weight_decay: AdamW decay.
+        lr_camera / lr_lidar: per-branch AdamW learning rates (paper §4.1), camera_residual_weight:
+            lambda_C of eq. 8, bottleneck: BFR-C bottleneck b; each replaces that field of the host's
+            recipe (``CameraRepairConfig.lr`` / ``residual_weight`` / ``bottleneck``,
+            ``LidarRepairConfig.lr``), None keeps the recipe's. The optimizer reads them from the
+            repair's config, which is what ``repair.json`` saves. weight_decay: AdamW decay.
         camera_p / compose_p / lidar_p / severities: the corruption sampler (paper §4.1).
-        camera_residual_weight: lambda_C of eq. 8 (paper: 0 on the KITTI hosts, 1 on MoME).
-        bottleneck: BFR-C bottleneck b. split: ImageSets split to train on. holdout: the last N frames
+        split: ImageSets split to train on. holdout: the last N frames
         of ``split`` are left out of training (for choosing hyperparameters, never the reported val).
         max_frames: use only the first N frames (0: all). max_steps: stop after N optimizer steps
         (0: run every epoch). seed: corruption draws, frame order, repair initialization.
@@ -72,15 +75,15 @@ class RepairTrainConfig:
     out: str = "runs/repair"
     epochs: int = 6
     batch_size: int = 4
-    lr_camera: float = 4.63e-4
-    lr_lidar: float = 2e-4
+    lr_camera: float | None = None
+    lr_lidar: float | None = None
     weight_decay: float = 0.01
     camera_p: float = 0.8
     compose_p: float = 0.3
     lidar_p: float = 0.5
     severities: tuple[int, ...] = (1, 2, 3)
-    camera_residual_weight: float = 0.0
-    bottleneck: int = 64
+    camera_residual_weight: float | None = None
+    bottleneck: int | None = None
     split: str = "train"
     holdout: int = 0
     max_frames: int = 0
@@ -94,6 +97,18 @@ class RepairTrainConfig:
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         self.severities = tuple(int(s) for s in self.severities)
+
+    def repair_config(self, host: nn.Module) -> bfr.RepairConfig:
+        """The host's recipe for ``variant`` with this run's repair hyperparameters in it."""
+        from bfr.host.recipes import recipe_for_host
+
+        config = recipe_for_host(host, self.variant, self.bottleneck)
+        camera = {"lr": self.lr_camera, "residual_weight": self.camera_residual_weight}
+        lidar = {"lr": self.lr_lidar}
+        return bfr.RepairConfig(
+            camera=config.camera and dataclasses.replace(
+                config.camera, **{k: v for k, v in camera.items() if v is not None}),
+            lidar=[dataclasses.replace(c, **{k: v for k, v in lidar.items() if v is not None}) for c in config.lidar])
 
 
 class RepairObjective(nn.Module):
@@ -139,14 +154,14 @@ def distributed_context() -> tuple[int, int, torch.device]:
     return rank, world, torch.device("cpu")
 
 
-def build_optimizer(repaired: bfr.RepairedHost, cfg: RepairTrainConfig) -> torch.optim.AdamW:
-    """AdamW over the repair only: one group per branch at its paper learning rate."""
+def build_optimizer(repaired: bfr.RepairedHost, weight_decay: float) -> torch.optim.AdamW:
+    """AdamW over the repair only: one group per branch at the learning rate of its config."""
     groups = []
     for name, module in repaired.repairs.items():
         params = [p for p in module.parameters() if p.requires_grad]
-        lr = cfg.lr_camera if name == "camera" else cfg.lr_lidar
+        lr = repaired.config.camera.lr if name == "camera" else repaired.config.lidar[int(name.split("_")[1])].lr
         groups.append({"params": params, "lr": lr, "initial_lr": lr, "name": name})
-    return torch.optim.AdamW(groups, weight_decay=cfg.weight_decay)
+    return torch.optim.AdamW(groups, weight_decay=weight_decay)
 
 
 #: Fields a resumed run may change: where it writes, how long it runs, how many cores it uses.
@@ -156,7 +171,6 @@ RESUME_MAY_CHANGE = {"out", "epochs", "max_steps", "threads", "workers"}
 def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | None = None) -> bfr.RepairedHost:
     """Train (or resume) a repair on a frozen host; returns the repaired host after the last epoch."""
     from bfr.data.kitti import KittiDataset
-    from bfr.host.recipes import recipe_for_host
     from bfr.models.checkpoint import load_host
 
     torch.set_num_threads(cfg.threads)
@@ -164,13 +178,8 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
     host = load_host(cfg.host).to(device)
-    config = recipe_for_host(host, cfg.variant, bottleneck=cfg.bottleneck)
-    if config.camera is not None:
-        config.camera.lr, config.camera.residual_weight = cfg.lr_camera, cfg.camera_residual_weight
-    for lcfg in config.lidar:
-        lcfg.lr = cfg.lr_lidar
-    repaired = bfr.attach(host, config).to(device)
-    opt = build_optimizer(repaired, cfg)
+    repaired = bfr.attach(host, cfg.repair_config(host)).to(device)
+    opt = build_optimizer(repaired, cfg.weight_decay)
     state = FitState()
     last = latest_checkpoint(out) if resume else None
     if last is not None:
@@ -194,7 +203,8 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
     data = FrameDataset(frames, EpochCorruption(sampler), seed=cfg.seed, indices=range(n))
     dist_sampler = (torch.utils.data.distributed.DistributedSampler(data, world, rank, seed=cfg.seed)
                     if world > 1 else None)
-    objective: nn.Module = RepairObjective(repaired, cfg.camera_residual_weight)
+    camera_residual_weight = repaired.config.camera.residual_weight if repaired.config.camera else 0.0
+    objective: nn.Module = RepairObjective(repaired, camera_residual_weight)
     if world > 1:
         objective = nn.parallel.DistributedDataParallel(
             objective, device_ids=[device.index] if device.type == "cuda" else None,
@@ -272,15 +282,20 @@ def register(sub: Any) -> None:
     p.add_argument("--out", default=None, help="checkpoint folder (default: runs/repair-<variant>)")
     p.add_argument("--epochs", type=int, default=d.epochs, help=f"epochs (default {d.epochs}, as the paper)")
     p.add_argument("--batch-size", type=int, default=d.batch_size, help="frames per step and process")
-    p.add_argument("--lr-camera", type=float, default=d.lr_camera, help="BFR-C learning rate (paper 4.63e-4)")
-    p.add_argument("--lr-lidar", type=float, default=d.lr_lidar, help="BFR-L learning rate (paper 2e-4)")
+    cam, lid = bfr.CameraRepairConfig.__dataclass_fields__, bfr.LidarRepairConfig.__dataclass_fields__
+    p.add_argument("--lr-camera", type=float, default=None,
+                   help=f"BFR-C learning rate (default: the recipe's, {cam['lr'].default} as the paper)")
+    p.add_argument("--lr-lidar", type=float, default=None,
+                   help=f"BFR-L learning rate (default: the recipe's, {lid['lr'].default} as the paper)")
     p.add_argument("--camera-p", type=float, default=d.camera_p, help="probability of a camera corruption")
     p.add_argument("--compose-p", type=float, default=d.compose_p, help="probability of composing two")
     p.add_argument("--lidar-p", type=float, default=d.lidar_p, help="probability of a LiDAR corruption")
     p.add_argument("--severities", default="1-3", help="training severities, e.g. 1-3 or 1,2")
-    p.add_argument("--camera-residual-weight", type=float, default=d.camera_residual_weight,
-                   help="lambda_C of the clean-camera residual (paper: 0 on KITTI hosts)")
-    p.add_argument("--bottleneck", type=int, default=d.bottleneck, help="BFR-C bottleneck width")
+    p.add_argument("--camera-residual-weight", type=float, default=None,
+                   help="lambda_C of the clean-camera residual (default: the recipe's, "
+                   f"{cam['residual_weight'].default} on the KITTI hosts as the paper)")
+    p.add_argument("--bottleneck", type=int, default=None,
+                   help=f"BFR-C bottleneck width (default: the recipe's, {cam['bottleneck'].default})")
     p.add_argument("--split", default=d.split, help="ImageSets split to train on")
     p.add_argument("--holdout", type=int, default=0, help="leave the last N frames out (model selection)")
     p.add_argument("--max-frames", type=int, default=0, help="train on the first N frames only")
