@@ -27,6 +27,17 @@ VARIANTS = {
 }
 
 
+def test_repairs_are_addressed_as_branches():
+    config = bfr.RepairConfig(camera=CAMERA, lidar=[SPARSE, DENSE])
+    repaired = bfr.attach(trained_looking_host(), config)
+    assert [b.name for b in repaired.branches] == ["camera", "lidar_0", "lidar_1"]  # the saved weights' prefixes
+    assert repaired.camera_branch.config is config.camera and repaired.camera_branch.lr == CAMERA.lr
+    assert [b.config for b in repaired.lidar_branches] == [SPARSE, DENSE]
+    assert all(b.module is repaired.repairs[b.name] for b in repaired.branches)
+    routing = repaired.lidar_branches[0].module.router(torch.zeros(3, 32), [torch.ones(3, 32)] * 2)
+    assert routing.weights.shape == (3, 3) and routing.rho.shape == (3, 2) and torch.equal(routing.out, routing[0])
+
+
 def trained_looking_host(seed: int = 0) -> ToyFusionHost:
     """The toy host with non-trivial BatchNorm statistics, in eval mode."""
     torch.manual_seed(seed)
@@ -38,9 +49,8 @@ def trained_looking_host(seed: int = 0) -> ToyFusionHost:
 
 def scale_lidar_gammas(repaired: bfr.RepairedHost, value: float) -> None:
     with torch.no_grad():
-        for name, m in repaired.repairs.items():
-            if name.startswith("lidar_"):
-                m.router.gamma.fill_(value)
+        for branch in repaired.lidar_branches:
+            branch.module.router.gamma.fill_(value)
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
@@ -54,9 +64,8 @@ def test_identity_at_init_and_live_boundary(variant):
     repaired.train()  # training mode too (aux terms computed) leaves the output bitwise unchanged
     out = repaired(batch)
     assert all(torch.equal(ref[k], out[k]) for k in ref)
-    for name, m in repaired.repairs.items():
-        if name.startswith("lidar_"):
-            assert m.aux and m.rho is not None
+    for branch in repaired.lidar_branches:
+        assert branch.module.aux and branch.module.rho is not None
     repaired.eval()
     scale_lidar_gammas(repaired, 0.5)
     with torch.no_grad():

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from bfr import __version__
-from bfr.config import RepairConfig
+from bfr.config import CameraRepairConfig, LidarRepairConfig, RepairConfig
 from bfr.host.freeze import fingerprint, freeze, set_host_mode, tensor_signature
 from bfr.host.selectors import Selector, SelectorError, is_sparse
 from bfr.repair.camera import CameraRepair
@@ -111,6 +111,21 @@ def _compare(a: Any, b: Any, where: str, rep: IdentityReport) -> None:
             rep.mismatches.append(f"{where}: {type(a).__name__} values differ")
 
 
+@dataclasses.dataclass(frozen=True)
+class Branch:
+    """One installed repair: its ``name`` (its key in ``RepairedHost.repairs`` and the prefix of its
+    saved weights), its module and the config it was built from."""
+
+    name: str
+    module: nn.Module
+    config: CameraRepairConfig | LidarRepairConfig
+
+    @property
+    def lr(self) -> float:
+        """The branch's learning rate (its config's)."""
+        return self.config.lr
+
+
 class RepairedHost(nn.Module):
     """A frozen host with BFR repairs installed at its boundaries (build it with :func:`attach`).
 
@@ -118,6 +133,8 @@ class RepairedHost(nn.Module):
         host: the wrapped detector (frozen; its parameters never receive gradients).
         config: the :class:`~bfr.config.RepairConfig`.
         repairs: ``nn.ModuleDict`` of the repair modules: ``"camera"`` and ``"lidar_0"``, ``"lidar_1"``, ...
+        branches: the same repairs as :class:`Branch` objects (name, module, config), camera first,
+            then the LiDAR repairs in ``config.lidar`` order; address a repair through these.
     """
 
     def __init__(self, host: nn.Module, config: RepairConfig) -> None:
@@ -125,6 +142,7 @@ class RepairedHost(nn.Module):
         self.host = host
         self.config = config
         self.repairs = nn.ModuleDict()
+        self.branches: list[Branch] = []
         self._modes_before = {n: m.training for n, m in host.named_modules()}
         self._requires_grad_before = freeze(host)
         self._handles: list[Any] = []
@@ -142,8 +160,8 @@ class RepairedHost(nn.Module):
     def _install(self) -> None:
         cam = self.config.camera
         if cam is not None:
-            self.repairs["camera"] = CameraRepair.from_config(cam)
-            self._hook(Selector.parse(cam.boundary), self._camera_fn)
+            camera = self._add_branch("camera", CameraRepair.from_config(cam), cam)
+            self._hook(Selector.parse(cam.boundary), self._camera_fn(camera))
         points_selectors = {c.points for c in self.config.lidar if c.points}
         if len(points_selectors) > 1:
             raise SelectorError(f"all LiDAR repairs must read the same points, got {sorted(points_selectors)}")
@@ -152,9 +170,23 @@ class RepairedHost(nn.Module):
         for i, lcfg in enumerate(self.config.lidar):
             from bfr.repair.lidar import build_lidar_repair  # BFR-L; imported only when used
 
-            name = f"lidar_{i}"
-            self.repairs[name] = build_lidar_repair(lcfg)
-            self._hook(Selector.parse(lcfg.boundary), self._lidar_fn(name, lcfg.points is not None))
+            lidar = self._add_branch(f"lidar_{i}", build_lidar_repair(lcfg), lcfg)
+            self._hook(Selector.parse(lcfg.boundary), self._lidar_fn(lidar, lcfg.points is not None))
+
+    def _add_branch(self, name: str, module: nn.Module, config: CameraRepairConfig | LidarRepairConfig) -> nn.Module:
+        self.repairs[name] = module
+        self.branches.append(Branch(name, module, config))
+        return module
+
+    @property
+    def camera_branch(self) -> Branch | None:
+        """The BFR-C branch, or None."""
+        return next((b for b in self.branches if isinstance(b.config, CameraRepairConfig)), None)
+
+    @property
+    def lidar_branches(self) -> list[Branch]:
+        """The BFR-L branches, in ``config.lidar`` order."""
+        return [b for b in self.branches if isinstance(b.config, LidarRepairConfig)]
 
     def _hook(self, sel: Selector, fn: Callable[[Selector, list[Any]], list[Any]], observe: bool = False) -> None:
         """Install ``fn`` (selected leaves -> new leaves) at ``sel``; ``observe`` hooks return nothing."""
@@ -176,23 +208,26 @@ class RepairedHost(nn.Module):
 
             self._handles.append(module.register_forward_hook(hook))
 
-    def _camera_fn(self, sel: Selector, leaves: list[Any]) -> list[Any]:
-        if any(is_sparse(x) for x in leaves):
-            raise SelectorError(f"camera boundary {sel.text!r} selects a sparse tensor; BFR-C needs dense levels")
-        return self.repairs["camera"](leaves)
+    def _camera_fn(self, camera: nn.Module) -> Callable[[Selector, list[Any]], list[Any]]:
+        def fn(sel: Selector, leaves: list[Any]) -> list[Any]:
+            if any(is_sparse(x) for x in leaves):
+                raise SelectorError(f"camera boundary {sel.text!r} selects a sparse tensor; BFR-C needs dense levels")
+            return camera(leaves)
+
+        return fn
 
     def _capture_points(self, sel: Selector, leaves: list[Any]) -> list[Any]:
         self._points = leaves
         return leaves
 
-    def _lidar_fn(self, name: str, needs_points: bool) -> Callable[[Selector, list[Any]], list[Any]]:
+    def _lidar_fn(self, lidar: nn.Module, needs_points: bool) -> Callable[[Selector, list[Any]], list[Any]]:
         def fn(sel: Selector, leaves: list[Any]) -> list[Any]:
             if len(leaves) != 1:
                 raise SelectorError(f"LiDAR boundary {sel.text!r} must select one tensor, it selects {len(leaves)}")
             if needs_points and self._points is None:
                 raise SelectorError(
                     f"LiDAR boundary {sel.text!r} needs raw points, but its points selector had not run yet")
-            return [self.repairs[name](leaves[0], points=self._points)]
+            return [lidar(leaves[0], points=self._points)]
 
         return fn
 
@@ -296,7 +331,7 @@ class RepairedHost(nn.Module):
             "bfr_version": __version__,
             "variant": self.config.variant,
             "config": self.config.to_dict(),
-            "boundaries": {name: _boundary_of(self.config, name) for name in self.repairs},
+            "boundaries": {b.name: b.config.boundary for b in self.branches},
             "host": {
                 "class": f"{type(self.host).__module__}.{type(self.host).__qualname__}",
                 "fingerprint": fingerprint(self.host),
@@ -314,10 +349,6 @@ class RepairedHost(nn.Module):
         _atomic_write_text(out / CONFIG_FILE, json.dumps(meta, indent=2, sort_keys=True))
         log.info("saved %s repair (%d params) to %s", self.config.variant, meta["trainable_params"], out)
         return out
-
-
-def _boundary_of(config: RepairConfig, name: str) -> str:
-    return config.camera.boundary if name == "camera" else config.lidar[int(name.split("_")[1])].boundary
 
 
 def _atomic_write_text(path: Path, text: str) -> None:

@@ -30,6 +30,7 @@ from tqdm import tqdm
 import bfr
 from bfr.corrupt import apply, names, parse_severities
 from bfr.data._io import atomic_write_text
+from bfr.repair.gates import Routing
 
 log = logging.getLogger(__name__)
 
@@ -145,12 +146,10 @@ class Diagnostics:
         self.sums: dict[str, np.ndarray] = {}
         self.counts: dict[str, int] = {}
         self.handles = []
-        repairs = repaired.repairs
-        if "camera" in repairs:
-            self.handles.append(repairs["camera"].register_forward_hook(self._camera))
-        for name, module in repairs.items():
-            if name.startswith("lidar_"):
-                self.handles.append(module.router.register_forward_hook(self._router(name)))
+        if repaired.camera_branch is not None:
+            self.handles.append(repaired.camera_branch.module.register_forward_hook(self._camera))
+        for branch in repaired.lidar_branches:
+            self.handles.append(branch.module.router.register_forward_hook(self._router(branch.name)))
 
     def _add(self, key: str, value: np.ndarray) -> None:
         self.sums[key] = self.sums.get(key, 0) + value
@@ -161,10 +160,9 @@ class Diagnostics:
         self._add("camera_amplitude", np.asarray(ratios))
 
     def _router(self, name: str):
-        def hook(_m: Any, _args: tuple, out: tuple) -> None:
-            weights, rho = out[1], out[3]
-            self._add(f"{name}_weights", weights.detach().flatten(1).mean(1).double().numpy())
-            self._add(f"{name}_rho", rho.detach().movedim(1, 0).flatten(1).mean(1).double().numpy())
+        def hook(_m: Any, _args: tuple, routing: Routing) -> None:
+            self._add(f"{name}_weights", routing.weights.detach().flatten(1).mean(1).double().numpy())
+            self._add(f"{name}_rho", routing.rho.detach().movedim(1, 0).flatten(1).mean(1).double().numpy())
         return hook
 
     def result(self) -> dict[str, list[float]]:

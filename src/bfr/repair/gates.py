@@ -16,7 +16,7 @@ sites are (N, C); the router is written once for both as (N, C, *S).
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import torch
 from torch import nn
@@ -102,6 +102,15 @@ def normalized_entropy(w: torch.Tensor, dim: int = 0) -> torch.Tensor:
     return (h / math.log(k)).clamp(0.0, 1.0)
 
 
+class Routing(NamedTuple):
+    """What :class:`InnovationRouter` returns (a tuple, also addressable by field)."""
+
+    out: torch.Tensor  #: B' (N, C, *S), bitwise the anchor while gamma == 0
+    weights: torch.Tensor  #: w (E+1, N, *S), softmax over sources, anchor first
+    mix: torch.Tensor  #: sum_{e>=1} w_e (B_e - B_0), (N, C, *S), so that B' - B_0 = gamma * mix
+    rho: torch.Tensor  #: (N, 2, *S) = [normalized entropy of w, w_0]
+
+
 class InnovationRouter(nn.Module):
     """Anchor-relative innovation routing with a learned-centre gate (paper eqs. 6-7).
 
@@ -151,7 +160,7 @@ class InnovationRouter(nn.Module):
         return self.beta[e] + self.kernel(dist)
 
     def forward(self, anchor: torch.Tensor, candidates: Sequence[torch.Tensor],
-                valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                valid: torch.Tensor | None = None) -> Routing:
         """Route the candidates' innovations into the anchor.
 
         Args:
@@ -160,10 +169,7 @@ class InnovationRouter(nn.Module):
             valid: optional (E, N, *S) bool; a candidate without evidence at a site gets weight 0 there.
 
         Returns:
-            out: B' (N, C, *S), bitwise ``anchor`` while gamma == 0.
-            weights: w (E+1, N, *S), softmax over sources, anchor first.
-            mix: sum_{e>=1} w_e (B_e - B_0), (N, C, *S) (so that B' - B_0 = gamma * mix).
-            rho: (N, 2, *S) = [normalized entropy of w, w_0].
+            :class:`Routing` ``(out, weights, mix, rho)``.
         """
         if len(candidates) != self.num_sources - 1 or any(c.shape != anchor.shape for c in candidates):
             raise ValueError(f"InnovationRouter: candidates {[tuple(c.shape) for c in candidates]} do not match "
@@ -182,4 +188,4 @@ class InnovationRouter(nn.Module):
         gamma = self.gamma.view(1, -1, *(1,) * (anchor.dim() - 2))
         out = zero_scale_writeback(anchor, gamma, mix)
         rho = torch.stack([normalized_entropy(w, 0), w[0]], dim=1)
-        return out, w, mix, rho
+        return Routing(out, w, mix, rho)

@@ -117,24 +117,23 @@ class RepairObjective(nn.Module):
     ``forward(batch, camera_clean (B,) bool, lidar_clean (B,) bool) -> (total, {name: term})``.
     """
 
-    def __init__(self, repaired: bfr.RepairedHost, camera_residual_weight: float) -> None:
+    def __init__(self, repaired: bfr.RepairedHost) -> None:
         super().__init__()
         self.repaired = repaired
-        self.camera_residual_weight = camera_residual_weight
 
     def forward(self, batch: Any, camera_clean: torch.Tensor, lidar_clean: torch.Tensor) -> Any:
         out = self.repaired.loss(batch)
         det, terms = out if isinstance(out, tuple) else (out, {})
         terms = {f"det/{k}": v for k, v in terms.items()}
         terms["det"] = det
-        repairs = self.repaired.repairs
         aux: dict[str, torch.Tensor] = {}
-        if "camera" in repairs and self.camera_residual_weight:
-            aux["camera_residual"] = camera_residual_loss(repairs["camera"].deltas, camera_clean,
-                                                          self.camera_residual_weight)
-        for i, cfg in enumerate(self.repaired.config.lidar):
-            for name, value in lidar_losses(repairs[f"lidar_{i}"], cfg, lidar_clean).items():
-                aux[f"{name}/{i}" if len(self.repaired.config.lidar) > 1 else name] = value
+        camera, lidar = self.repaired.camera_branch, self.repaired.lidar_branches
+        if camera is not None and camera.config.residual_weight:
+            aux["camera_residual"] = camera_residual_loss(camera.module.deltas, camera_clean,
+                                                          camera.config.residual_weight)
+        for i, branch in enumerate(lidar):
+            for name, value in lidar_losses(branch.module, branch.config, lidar_clean).items():
+                aux[f"{name}/{i}" if len(lidar) > 1 else name] = value
         total = det + sum(aux.values()) if aux else det
         terms.update(aux)
         return total, terms
@@ -157,10 +156,9 @@ def distributed_context() -> tuple[int, int, torch.device]:
 def build_optimizer(repaired: bfr.RepairedHost, weight_decay: float) -> torch.optim.AdamW:
     """AdamW over the repair only: one group per branch at the learning rate of its config."""
     groups = []
-    for name, module in repaired.repairs.items():
-        params = [p for p in module.parameters() if p.requires_grad]
-        lr = repaired.config.camera.lr if name == "camera" else repaired.config.lidar[int(name.split("_")[1])].lr
-        groups.append({"params": params, "lr": lr, "initial_lr": lr, "name": name})
+    for b in repaired.branches:
+        params = [p for p in b.module.parameters() if p.requires_grad]
+        groups.append({"params": params, "lr": b.lr, "initial_lr": b.lr, "name": b.name})
     return torch.optim.AdamW(groups, weight_decay=weight_decay)
 
 
@@ -203,8 +201,7 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
     data = FrameDataset(frames, EpochCorruption(sampler), seed=cfg.seed, indices=range(n))
     dist_sampler = (torch.utils.data.distributed.DistributedSampler(data, world, rank, seed=cfg.seed)
                     if world > 1 else None)
-    camera_residual_weight = repaired.config.camera.residual_weight if repaired.config.camera else 0.0
-    objective: nn.Module = RepairObjective(repaired, camera_residual_weight)
+    objective: nn.Module = RepairObjective(repaired)
     if world > 1:
         objective = nn.parallel.DistributedDataParallel(
             objective, device_ids=[device.index] if device.type == "cuda" else None,
