@@ -304,3 +304,16 @@ def test_camera_repair_recomputes_in_training_with_the_same_gradients():
     assert saved_ckpt == [levels[0].shape, repair.gammas[0].shape, levels[1].shape, repair.gammas[1].shape]
     # eq. 3: the deltas are C' - C = gamma * R(C)
     torch.testing.assert_close(repair.deltas[1], repair.gammas[1].view(1, -1, 1, 1) * repair.residuals[1](levels[1]))
+
+
+@pytest.mark.parametrize("field,kw", [
+    ("boundary", dict(boundary="")),
+    ("channels", dict(channels=[])),
+    ("channels", dict(channels=[16, 0])),
+    ("groups", dict(bottleneck=10, groups=4)),
+    ("lr", dict(lr=-1.0)),
+])
+def test_camera_config_checks_itself_when_written(field, kw):
+    base = dict(boundary="img_neck", channels=[16, 16], bottleneck=16, groups=4)
+    with pytest.raises(ValueError, match=f"CameraRepairConfig.{field}"):
+        bfr.CameraRepairConfig(**{**base, **kw})

@@ -15,14 +15,13 @@ from torch import nn
 
 from bfr.config import LidarRepairConfig, RepairConfig
 from bfr.data.bev import BevGrid
+from bfr.data.range_image import RangeImageSpec, spherical_projection
 from bfr.repair import candidates
 from bfr.repair.candidates import (
     RangeCandidate,
-    RangeImageSpec,
     bev_occupancy,
     scatter_max_bev,
     sparse_neighbours,
-    spherical_projection,
     stack_points,
 )
 from bfr.repair.gates import InnovationRouter, normalized_entropy, zero_scale_writeback
@@ -611,3 +610,37 @@ def test_teacher_sites_without_points_are_the_active_anchor_cells():
     occ = m.aux["occupancy"][0, 0]
     assert occ.nonzero().tolist() == [[1, 2], [3, 0]]
     assert "lidar_teacher" in lidar_losses(m, m.cfg, torch.tensor([True]))
+
+
+def test_default_candidates_follow_kind():
+    assert LidarRepairConfig("conv3", 32, kind="sparse").candidates == ["neighbour", "mlp"]
+    assert LidarRepairConfig("bev", 32).candidates == ["adapter", "point", "range"]
+    build_lidar_repair(LidarRepairConfig("conv3", 32, kind="sparse"))  # builds without naming candidates
+
+
+@pytest.mark.parametrize("field,kw", [
+    ("kind", dict(kind="voxel")),
+    ("candidates", dict(candidates=["mlp"])),
+    ("gate", dict(gate="sigmoid")),
+    ("hidden", dict(hidden=0)),
+    ("grid", dict(grid={"range": [0, 0, 1]})),
+    ("range_image", dict(range_image={"fov_deg": [10.0, -10.0]})),
+    ("lr", dict(lr=0.0)),
+])
+def test_lidar_config_checks_itself_when_written(field, kw):
+    with pytest.raises(ValueError, match=f"LidarRepairConfig.{field}"):
+        dense_cfg(**kw)
+    with pytest.raises(ValueError, match=f"LidarRepairConfig.{field}"):
+        dataclasses.replace(dense_cfg(), **kw)
+
+
+def test_typed_fields_and_router_gates():
+    from bfr.config import GATES
+    from bfr.repair.gates import GATE_KERNELS
+
+    cfg = dense_cfg()
+    assert isinstance(cfg.grid, BevGrid) and cfg.grid.shape == (16, 16)
+    assert isinstance(cfg.range_image, RangeImageSpec) and cfg.range_image.beams == 8
+    assert set(GATES) == set(GATE_KERNELS)
+    with pytest.raises(ValueError, match=r"RepairConfig.lidar\[0\].*unknown field"):
+        RepairConfig.from_dict({"lidar": [{"boundary": "bev", "channels": 8, "cell": 1.0}]})

@@ -1,8 +1,10 @@
-"""Repair configurations: plain dataclasses, JSON round-trippable.
+"""Repair configurations: typed dataclasses that check themselves, JSON round-trippable.
 
 ``RepairConfig(camera=CameraRepairConfig(...), lidar=LidarRepairConfig(...))`` describes BFR-C,
 BFR-L or their composition BFR-CL. Boundary selectors are strings over the host's module paths
-(see :mod:`bfr.host.selectors`).
+(see :mod:`bfr.host.selectors`). Every config validates (and normalizes) its fields in
+``__post_init__``, so a bad value fails where it is written, with an error naming the field;
+``dataclasses.replace`` checks again.
 """
 from __future__ import annotations
 
@@ -11,6 +13,18 @@ import json
 from typing import Any
 
 from bfr.data.bev import BevGrid
+from bfr.data.range_image import RangeImageSpec
+
+#: Candidate builders of BFR-L per boundary kind (``LidarRepairConfig.candidates``); the first is
+#: the default of its kind.
+CANDIDATES = {"dense": ("adapter", "point", "range"), "sparse": ("neighbour", "mlp")}
+#: Gate kernels of the innovation router (``bfr.repair.gates.GATE_KERNELS``).
+GATES = ("polynomial", "laplace", "gaussian", "constant")
+
+
+def _check(ok: bool, where: str, message: str) -> None:
+    if not ok:
+        raise ValueError(f"{where}: {message}")
 
 
 @dataclasses.dataclass
@@ -33,6 +47,21 @@ class CameraRepairConfig:
     residual_weight: float = 0.0
     lr: float = 4.63e-4
 
+    def __post_init__(self) -> None:
+        where = "CameraRepairConfig"
+        _check(isinstance(self.boundary, str) and bool(self.boundary), f"{where}.boundary",
+               f"a non-empty selector string, got {self.boundary!r}")
+        _check(isinstance(self.channels, (list, tuple)) and len(self.channels) > 0, f"{where}.channels",
+               f"one channel count per level, got {self.channels!r}")
+        self.channels = [int(c) for c in self.channels]
+        _check(all(c >= 1 for c in self.channels), f"{where}.channels", f"must be >= 1, got {self.channels}")
+        _check(int(self.bottleneck) >= 1 and int(self.groups) >= 1, f"{where}.bottleneck",
+               f"bottleneck and groups must be >= 1, got {self.bottleneck}, {self.groups}")
+        _check(int(self.bottleneck) % int(self.groups) == 0, f"{where}.groups",
+               f"bottleneck {self.bottleneck} is not divisible by {self.groups} GroupNorm groups")
+        _check(self.residual_weight >= 0, f"{where}.residual_weight", f"must be >= 0, got {self.residual_weight}")
+        _check(self.lr > 0, f"{where}.lr", f"must be > 0, got {self.lr}")
+
 
 @dataclasses.dataclass
 class LidarRepairConfig:
@@ -42,7 +71,8 @@ class LidarRepairConfig:
         boundary: selector of the LiDAR boundary, e.g. ``"pts_backbone"`` or ``"backbone_3d.conv3[0]"``.
         channels: channels c_s of the anchor at the boundary.
         kind: ``"dense"`` (BEV map, B x C x H x W) or ``"sparse"`` (features N x C at active sites).
-        candidates: candidate builders; dense: ``adapter``, ``point``, ``range``; sparse: ``neighbour``, ``mlp``.
+        candidates: candidate builders; dense: ``adapter``, ``point``, ``range``; sparse: ``neighbour``,
+            ``mlp`` (None: every candidate of the kind, :data:`CANDIDATES`).
         gate: gate kernel: ``polynomial`` (default), ``laplace``, ``gaussian`` or ``constant``.
         anchor_logit: initial beta_0 (candidate logits start at 0).
         hidden: projection width d of the router (16 in the sparse instance).
@@ -53,8 +83,8 @@ class LidarRepairConfig:
         lr: learning rate of this branch (paper §4.1: 2e-4).
         candidate_hidden: width of the candidate builders (None: 64 for the dense routes, ``channels``
             for the sparse candidates).
-        range_image: range route geometry ``{"beams": 32, "azimuth_bins": 512, "fov_deg": [-30, 10]}``
-            (None: those defaults).
+        range_image: range route geometry (a :class:`~bfr.data.range_image.RangeImageSpec`; a dict of
+            its fields or None is converted, missing fields take its defaults).
         sparse_dims: spatial dims D of the sparse indices (N, 1 + D) (3 for voxels, 2 for pillars).
         balance_weight, layerscale_weight, residual_weight, teacher_weight: auxiliary loss weights
             (paper §3.4: 0.01, 0.01, 1.0; the candidate teacher is on for the dense route only).
@@ -63,7 +93,7 @@ class LidarRepairConfig:
     boundary: str
     channels: int
     kind: str = "dense"
-    candidates: list[str] = dataclasses.field(default_factory=lambda: ["adapter", "point", "range"])
+    candidates: list[str] | None = None
     gate: str = "polynomial"
     anchor_logit: float = 2.0
     hidden: int = 16
@@ -71,7 +101,7 @@ class LidarRepairConfig:
     grid: BevGrid | None = None
     lr: float = 2e-4
     candidate_hidden: int | None = None
-    range_image: dict[str, Any] | None = None
+    range_image: RangeImageSpec = dataclasses.field(default_factory=RangeImageSpec)
     sparse_dims: int = 3
     balance_weight: float = 0.01
     layerscale_weight: float = 0.01
@@ -79,8 +109,29 @@ class LidarRepairConfig:
     teacher_weight: float = 1.0
 
     def __post_init__(self) -> None:
+        where = "LidarRepairConfig"
+        _check(self.kind in CANDIDATES, f"{where}.kind", f"{self.kind!r} is not 'dense' or 'sparse'")
+        allowed = CANDIDATES[self.kind]
+        self.candidates = list(allowed if self.candidates is None else self.candidates)
+        _check(all(c in allowed for c in self.candidates) and len(set(self.candidates)) == len(self.candidates),
+               f"{where}.candidates", f"{self.candidates} must be distinct names from {list(allowed)} "
+               f"for kind={self.kind!r}")
+        _check(self.gate in GATES, f"{where}.gate", f"{self.gate!r} is not one of {sorted(GATES)}")
+        for name in ("channels", "hidden", "sparse_dims"):
+            _check(int(getattr(self, name)) >= 1, f"{where}.{name}", f"must be >= 1, got {getattr(self, name)!r}")
+        _check(self.candidate_hidden is None or self.candidate_hidden >= 1, f"{where}.candidate_hidden",
+               f"must be >= 1 or None, got {self.candidate_hidden!r}")
+        for name in ("balance_weight", "layerscale_weight", "residual_weight", "teacher_weight"):
+            _check(getattr(self, name) >= 0, f"{where}.{name}", f"must be >= 0, got {getattr(self, name)!r}")
+        _check(self.lr > 0, f"{where}.lr", f"must be > 0, got {self.lr}")
         if self.grid is not None:
-            self.grid = BevGrid.from_dict(self.grid, "LidarRepairConfig.grid")
+            self.grid = BevGrid.from_dict(self.grid, f"{where}.grid")
+        self.range_image = RangeImageSpec.from_dict(self.range_image, f"{where}.range_image")
+
+    @property
+    def needs_grid(self) -> bool:
+        """Whether the candidates include a dense route that scatters into ``grid`` (point, range)."""
+        return self.kind == "dense" and bool({"point", "range"} & set(self.candidates))
 
 
 @dataclasses.dataclass
@@ -109,9 +160,12 @@ class RepairConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "RepairConfig":
+        """From :meth:`to_dict`'s form; an unknown key is an error naming it."""
+        unknown = set(d) - {"camera", "lidar"}
+        _check(not unknown, "RepairConfig", f"unknown key(s) {sorted(unknown)}; valid: camera, lidar")
         return cls(
-            camera=CameraRepairConfig(**d["camera"]) if d.get("camera") else None,
-            lidar=[LidarRepairConfig(**c) for c in d.get("lidar", [])],
+            camera=_from_fields(CameraRepairConfig, d["camera"], "camera") if d.get("camera") else None,
+            lidar=[_from_fields(LidarRepairConfig, c, f"lidar[{i}]") for i, c in enumerate(d.get("lidar", []))],
         )
 
     def to_json(self) -> str:
@@ -120,3 +174,10 @@ class RepairConfig:
     @classmethod
     def from_json(cls, text: str) -> "RepairConfig":
         return cls.from_dict(json.loads(text))
+
+
+def _from_fields(cls: type, d: dict[str, Any], where: str) -> Any:
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - fields
+    _check(not unknown, f"RepairConfig.{where}", f"unknown field(s) {sorted(unknown)} of {cls.__name__}")
+    return cls(**d)

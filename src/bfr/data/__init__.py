@@ -5,6 +5,7 @@ from bfr.data.calib import KittiCalib, NuScenesCalib, NuScenesCameraCalib
 from bfr.data.dataset import FrameDataset, collate_frames
 from bfr.data.errors import DataFormatError
 from bfr.data.frame import Frame
+from bfr.data.range_image import RangeImageSpec
 
 __all__ = [
     "BevGrid",
@@ -15,6 +16,7 @@ __all__ = [
     "KittiCalib",
     "NuScenesCalib",
     "NuScenesCameraCalib",
+    "RangeImageSpec",
     "collate_frames",
     "points_in_boxes",
 ]

@@ -19,16 +19,16 @@ All scatters are ``Tensor.scatter_reduce`` (pure PyTorch). Empty point clouds gi
 """
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
-from typing import Any, Sequence
+from typing import Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from bfr.data.bev import BevGrid
+from bfr.data.range_image import RangeImageSpec, spherical_projection
 
 __all__ = [
     "AdapterCandidate",
@@ -37,12 +37,10 @@ __all__ = [
     "NeighbourCandidate",
     "PointCandidate",
     "RangeCandidate",
-    "RangeImageSpec",
     "bev_occupancy",
     "neighbour_pairs",
     "scatter_max_bev",
     "sparse_neighbours",
-    "spherical_projection",
     "stack_points",
 ]
 
@@ -158,51 +156,6 @@ class PointCandidate(nn.Module):
         feats = self.mlp(torch.cat([pts, offsets], dim=1))
         bev = scatter_max_bev(feats, batch, iy, ix, self.grid, anchor.shape[0])
         return self.align(bev, anchor.shape[-2:])
-
-
-@dataclasses.dataclass(frozen=True)
-class RangeImageSpec:
-    """Spherical range image: ``beams`` rows over elevations ``fov_deg`` (down, up), ``azimuth_bins`` columns.
-
-    The default is a 32-beam sensor with a -30..+10 degree vertical field of view (nuScenes' HDL-32E
-    spans about -30.7..+10.7; KITTI's HDL-64E about -24.9..+2.0).
-    """
-
-    beams: int = 32
-    azimuth_bins: int = 512
-    fov_deg: tuple[float, float] = (-30.0, 10.0)
-
-    @classmethod
-    def from_config(cls, spec: dict[str, Any] | None, field: str = "range_image") -> "RangeImageSpec":
-        spec = dict(spec or {})
-        unknown = set(spec) - {"beams", "azimuth_bins", "fov_deg"}
-        if unknown:
-            raise ValueError(f"{field}: unknown keys {sorted(unknown)} (expected beams, azimuth_bins, fov_deg)")
-        out = cls(**{k: tuple(v) if k == "fov_deg" else int(v) for k, v in spec.items()})
-        if out.beams < 1 or out.azimuth_bins < 1 or not out.fov_deg[1] > out.fov_deg[0]:
-            raise ValueError(f"{field}: need beams >= 1, azimuth_bins >= 1 and fov_deg (down < up), got {spec!r}")
-        return out
-
-
-def spherical_projection(pts: torch.Tensor, spec: RangeImageSpec) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Pixel of each point in the range image (RangeNet++ projection, Milioto et al. 2019).
-
-    u = 0.5 (1 - atan2(y, x) / pi) * W and v = (1 - (asin(z / r) - fov_down) / fov) * H, clamped to the
-    image (points above / below the field of view land on the first / last row).
-
-    Args:
-        pts: (N, >=3) x, y, z, ...
-
-    Returns:
-        row (N,) long, col (N,) long, range r (N,).
-    """
-    r = torch.linalg.vector_norm(pts[:, :3], dim=1)
-    azimuth = torch.atan2(pts[:, 1], pts[:, 0])
-    elevation = torch.asin((pts[:, 2] / r.clamp_min(1e-6)).clamp(-1.0, 1.0))
-    down, up = (math.radians(a) for a in spec.fov_deg)
-    col = torch.floor(0.5 * (1.0 - azimuth / math.pi) * spec.azimuth_bins).long().clamp(0, spec.azimuth_bins - 1)
-    row = torch.floor((1.0 - (elevation - down) / (up - down)) * spec.beams).long().clamp(0, spec.beams - 1)
-    return row, col, r
 
 
 class RangeCandidate(nn.Module):

@@ -31,43 +31,17 @@ from bfr.repair.candidates import (
     NeighbourCandidate,
     PointCandidate,
     RangeCandidate,
-    RangeImageSpec,
     bev_occupancy,
     stack_points,
 )
-from bfr.repair.gates import GATE_KERNELS, InnovationRouter
+from bfr.repair.gates import InnovationRouter
 
-__all__ = ["DENSE_CANDIDATES", "SPARSE_CANDIDATES", "LidarRepair", "build_lidar_repair", "validate_lidar_config"]
+__all__ = ["LidarRepair", "build_lidar_repair"]
 
 log = logging.getLogger(__name__)
 
-#: Candidate builders per boundary kind (``LidarRepairConfig.candidates``).
-DENSE_CANDIDATES = ("adapter", "point", "range")
-SPARSE_CANDIDATES = ("neighbour", "mlp")
 #: Default candidate width: dense routes use 64, sparse candidates the anchor's channels.
 DENSE_HIDDEN = 64
-
-
-def validate_lidar_config(cfg: LidarRepairConfig) -> None:
-    """Raise ValueError naming the offending ``LidarRepairConfig`` field."""
-    allowed = {"dense": DENSE_CANDIDATES, "sparse": SPARSE_CANDIDATES}
-    if cfg.kind not in allowed:
-        raise ValueError(f"LidarRepairConfig.kind: {cfg.kind!r} is not 'dense' or 'sparse'")
-    bad = [c for c in cfg.candidates if c not in allowed[cfg.kind]]
-    if bad or len(set(cfg.candidates)) != len(cfg.candidates):
-        raise ValueError(f"LidarRepairConfig.candidates: {list(cfg.candidates)} must be distinct names from "
-                         f"{list(allowed[cfg.kind])} for kind={cfg.kind!r}")
-    if cfg.gate not in GATE_KERNELS:
-        raise ValueError(f"LidarRepairConfig.gate: {cfg.gate!r} is not one of {sorted(GATE_KERNELS)}")
-    for name in ("channels", "hidden"):
-        if int(getattr(cfg, name)) < 1:
-            raise ValueError(f"LidarRepairConfig.{name}: must be >= 1, got {getattr(cfg, name)!r}")
-    if cfg.candidate_hidden is not None and cfg.candidate_hidden < 1:
-        raise ValueError(f"LidarRepairConfig.candidate_hidden: must be >= 1 or None, got {cfg.candidate_hidden!r}")
-    if cfg.kind == "dense" and {"point", "range"} & set(cfg.candidates):
-        if cfg.grid is None:
-            raise ValueError("LidarRepairConfig.grid: the point and range routes need a BEV grid, got None")
-        RangeImageSpec.from_config(cfg.range_image, "LidarRepairConfig.range_image")
 
 
 def _is_sparse(anchor: Any) -> bool:
@@ -90,7 +64,9 @@ class LidarRepair(nn.Module):
 
     def __init__(self, cfg: LidarRepairConfig) -> None:
         super().__init__()
-        validate_lidar_config(cfg)
+        if cfg.needs_grid and cfg.grid is None:
+            raise ValueError(f"LidarRepairConfig.grid: the point and range routes {list(cfg.candidates)} need a "
+                             "BEV grid, got None")
         self.cfg = cfg
         c = int(cfg.channels)
         if cfg.kind == "dense":
@@ -99,7 +75,7 @@ class LidarRepair(nn.Module):
             builders = {
                 "adapter": lambda: AdapterCandidate(c, hidden),
                 "point": lambda: PointCandidate(c, hidden, self.grid),
-                "range": lambda: RangeCandidate(c, hidden, self.grid, RangeImageSpec.from_config(cfg.range_image)),
+                "range": lambda: RangeCandidate(c, hidden, self.grid, cfg.range_image),
             }
         else:
             hidden = cfg.candidate_hidden or c
