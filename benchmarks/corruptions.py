@@ -1,5 +1,5 @@
 """Median time of every registered corruption at every severity on a ~120k-point frame and a
-375 x 1242 image (issue 6, item 6), against the targets and the reference implementation's figures.
+375 x 1242 image, against the targets and the reference implementation's figures.
 
 The frame: an HDL-64E-like full scan (64 beams x 1900 azimuth steps = 121,600 rays over a ground
 plane and far walls, 10 car boxes with points on their surfaces), the real KITTI image and

@@ -34,7 +34,7 @@ CLASS_STATS = {
     "Car": (3.8, (3.9, 1.6, 1.5)), "Pedestrian": (0.6, (0.8, 0.6, 1.75)), "Cyclist": (0.2, (1.76, 0.6, 1.74)),
     "Van": (0.4, (5.1, 1.9, 2.2)), "Truck": (0.15, (10.1, 2.6, 3.3)),
 }
-REFERENCE_CPU_SECONDS = 50.0  # issue 5: the reference evaluator's CPU port on this set size, 2 cores
+REFERENCE_CPU_SECONDS = 50.0  # the reference evaluator's CPU port on this set size, 2 cores
 
 
 def _frame(rng: np.random.Generator, calib) -> tuple[dict, dict]:

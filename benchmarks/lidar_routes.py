@@ -1,4 +1,4 @@
-"""Added latency of each BFR-L route (issue 4), against a baseline measured in the same run.
+"""Added latency of each BFR-L route, against a baseline measured in the same run.
 
     .venv/bin/python benchmarks/lidar_routes.py                 # small scale, a few seconds
     .venv/bin/python benchmarks/lidar_routes.py --scale paper   # MoME / Focals Conv-F boundary sizes

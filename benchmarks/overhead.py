@@ -1,4 +1,4 @@
-"""Overhead of an attached repair (issues 2 and 9): inference latency and repair-training cost.
+"""Overhead of an attached repair: inference latency and repair-training cost.
 
 Measures, in one run and on the same machine:
   * forward latency (median over repeats, calls interleaved) of the frozen host vs the repaired host;

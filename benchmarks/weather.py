@@ -1,6 +1,6 @@
 """Median time of each part of the weather corruptions (LiDAR, camera) per severity.
 
-Targets (issue 6): rain / snow / fog LiDAR part <= 150 ms on a ~120k-point frame, camera parts
+Targets: rain / snow / fog LiDAR part <= 150 ms on a ~120k-point frame, camera parts
 <= 100 ms on a 375 x 1242 image, 2 cores. Frame: the 121,600-point scan of
 ``benchmarks/corruptions.py`` (``scan_frame``) and the real KITTI image 000008. Reference figures
 from ``specs/corruptions.md`` §4 (2 cores): LISA 14 s, Hahner fog 0.7 s per frame. Baseline

@@ -3,7 +3,6 @@ fixtures (``../shared/fixtures``) and small synthetic frames with objects of kno
 from __future__ import annotations
 
 import functools
-from pathlib import Path
 
 import numpy as np
 
@@ -11,7 +10,9 @@ from bfr.data import Boxes3D, Frame, points_in_boxes
 from bfr.data.kitti import KittiDataset, read_calib
 from bfr.data.nuscenes import read_sample_info
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+from _world import SHARED_DIR
+
+FIXTURES = SHARED_DIR / "fixtures"
 
 #: Synthetic boxes x, y, z, l, w, h, yaw (LiDAR frame, geometric centre), all in front of the
 #: KITTI camera of fixture 000008's calibration except the last one (behind the car).

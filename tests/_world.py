@@ -1,4 +1,5 @@
-"""Shared test helpers: the two real KITTI fixture frames as a dataset, and a tiny untrained host."""
+"""Shared test helpers: where the reference material lives, the two real KITTI fixture frames as a
+dataset, and a tiny untrained host."""
 from __future__ import annotations
 
 import shutil
@@ -8,6 +9,11 @@ import torch
 
 from bfr.models.base import HostConfig
 from bfr.models.checkpoint import build_host, save_host
+
+#: ``/work/shared`` seen from the repository: ``tests/_world.py`` -> parents[2].
+SHARED_DIR = Path(__file__).resolve().parents[2] / "shared"
+#: Real KITTI frames 000000 and 000008 in the official layout (ImageSets/val.txt lists both).
+KITTI_FIXTURES = SHARED_DIR / "fixtures" / "kitti"
 
 #: A PointFusionHost small enough for CPU tests (seconds per step).
 TINY_HOST = dict(image_size=[32, 96], image_channels=[8, 8, 16, 16], fpn_channels=8, pillar_channels=16,

@@ -10,8 +10,7 @@ import torch
 # over the same two cores made ops 3-5x slower; the Makefile runs two test processes instead (xdist).
 torch.set_num_threads(1)
 
-#: ``/work/shared`` seen from the repository: ``tests/conftest.py`` -> parents[2].
-SHARED_DIR = Path(__file__).resolve().parents[2] / "shared"
+from _world import KITTI_FIXTURES, SHARED_DIR
 
 
 @pytest.fixture(scope="session")
@@ -25,7 +24,7 @@ def shared_dir() -> Path:
 @pytest.fixture(scope="session")
 def kitti_fixture_root(shared_dir: Path) -> Path:
     """Real KITTI frames 000000 and 000008 in the official layout (ImageSets/val.txt lists both)."""
-    return shared_dir / "fixtures" / "kitti"
+    return KITTI_FIXTURES
 
 
 @pytest.fixture(scope="session")

@@ -1,4 +1,4 @@
-"""The attach API (issue 2): selectors, freezing, exact identity, detach, save / load."""
+"""The attach API: selectors, freezing, exact identity, detach, save / load."""
 from __future__ import annotations
 
 import copy

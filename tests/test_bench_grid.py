@@ -1,4 +1,4 @@
-"""The grid runner and the report (issue 10) on the real fixture frames with a tiny host."""
+"""The grid runner and the report on the real fixture frames with a tiny host."""
 from __future__ import annotations
 
 import dataclasses

@@ -21,8 +21,8 @@ from bfr.corrupt.mie import mie_efficiencies, mie_table
 from bfr.data import Frame
 from bfr.data.kitti import KittiDataset, read_calib
 from bfr.data.nuscenes import read_sample_info
+from _world import SHARED_DIR as SHARED
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
 VECTORS = SHARED / "testvectors" / "weather"
 WEATHER = ("snow", "rain", "fog", "strong_sunlight")
 FOG_ALPHAS = ("0.005", "0.01", "0.02", "0.03", "0.06")

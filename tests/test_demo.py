@@ -1,4 +1,4 @@
-"""`bfr demo` end to end (issue 10): a small version by default, the real one marked slow."""
+"""`bfr demo` end to end: a small version by default, the real one marked slow."""
 from __future__ import annotations
 
 import json

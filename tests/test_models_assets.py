@@ -13,10 +13,10 @@ from bfr.data.kitti import KittiDataset
 from bfr.models import load_host
 from bfr.models.cli import command_line
 from bfr.training.host import HostTrainConfig
+from _world import KITTI_FIXTURES as KITTI
 
 ASSETS = Path(bfr.__file__).resolve().parent / "assets" / "hosts"
 SHIPPED = sorted(p for p in ASSETS.glob("*") if (p / "host.json").is_file())
-KITTI = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
 
 
 def test_at_least_one_checkpoint_is_shipped():
@@ -86,7 +86,7 @@ def test_shipped_checkpoint_reproduces_its_recorded_ap(ckpt, reference_world):
 
 
 def test_the_shipped_fusion_host_needs_its_camera_and_beats_its_lidar_only_twin():
-    """Issue 8's camera targets on the reference world (each figure is re-checked against a fresh
+    """The camera targets on the reference world (each figure is re-checked against a fresh
     evaluation by ``test_shipped_checkpoint_reproduces_its_recorded_ap``): zeroing the camera costs
     >= 5 AP, and the fusion host beats its LiDAR-only twin, trained with the same budget, by >= 3."""
     fusion, twin = (json.loads((ASSETS / name / REFERENCE).read_text()) for name in ("pointfusion", "pointfusion-lidar"))

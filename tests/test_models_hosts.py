@@ -3,7 +3,6 @@ decode against hand-computed values, overfitting, KITTI-format predictions, chec
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,9 +15,8 @@ from bfr.models.augment import transform_frame
 from bfr.models.heads import build_targets, circle_nms, decode, focal_loss, gaussian_radius
 from bfr.models.projection import project, sample_at
 from bfr.sparse import SparseTensor
+from _world import KITTI_FIXTURES as KITTI, SHARED_DIR as SHARED
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-KITTI = SHARED / "fixtures" / "kitti"
 
 #: A small host for fast tests: 25.6 m x 25.6 m grid, quarter-size image.
 SMALL_GRID = BevGrid(x_range=(0.0, 25.6), y_range=(-12.8, 12.8), cell=0.8).to_dict()

@@ -3,7 +3,6 @@
 on stand-ins that copy the real hosts' attribute paths and output types (specs/hosts.md §1)."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import pytest
 import torch
@@ -12,11 +11,11 @@ from torch import nn
 from bfr.attach import attach
 from bfr.data.kitti import KittiDataset
 from bfr.host.recipes import REAL_HOSTS, recipe, recipe_for_host
-from bfr.host.selectors import Selector, is_sparse
+from bfr.host.selectors import Selector
 from bfr.models import BEVFusionHost, HostConfig, PointFusionHost
-from bfr.sparse import SparseTensor
+from bfr.sparse import SparseTensor, is_sparse
+from _world import KITTI_FIXTURES as KITTI
 
-KITTI = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
 
 
 def conv_bn(c_in, c_out, stride=1):

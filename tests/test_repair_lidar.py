@@ -1,4 +1,4 @@
-"""BFR-L (issue 4): gate kernels, innovation routing, candidates, dense and sparse routes, losses.
+"""BFR-L: gate kernels, innovation routing, candidates, dense and sparse routes, losses.
 
 Expected values are hand-computed from the paper's formulas (eqs. 6-7, §3.4), never taken from the
 code under test.

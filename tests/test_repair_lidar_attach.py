@@ -1,4 +1,4 @@
-"""BFR-L attached to a frozen host through ``bfr.attach`` (issue 4): exact identity alone and with
+"""BFR-L attached to a frozen host through ``bfr.attach``: exact identity alone and with
 BFR-C, live boundaries, training gradients confined to the repair, save / load."""
 from __future__ import annotations
 

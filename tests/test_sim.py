@@ -1,4 +1,4 @@
-"""bfr.sim: the synthetic KITTI-format world (issue 7).
+"""bfr.sim: the synthetic KITTI-format world.
 
 Default tests use a 2-frame dataset written once by ``bfr sim`` (with 2 worker processes) and a
 few in-memory frames; the 200-frame difficulty split is ``@pytest.mark.slow``.
@@ -19,8 +19,8 @@ from bfr.sim.generate import generate_frame, write_dataset
 from bfr.sim.labels import OCCLUSION_THRESHOLDS
 from bfr.sim.scene import CAR_PAINTS, PAINT_BRIGHTNESS
 from bfr.sim.stats import KITTI_LIKE_SHARES, difficulty_counts
+from _world import SHARED_DIR as SHARED
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
 SEED = 7
 
 

@@ -12,8 +12,8 @@ import torch
 from bfr.cli import main
 from bfr.models import load_host
 from bfr.training.host import HostTrainConfig, latest_checkpoint, learning_rate, train_host
+from _world import KITTI_FIXTURES as KITTI
 
-KITTI = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
 TINY_HOST = {"grid": {"x_range": [0.0, 25.6], "y_range": [-12.8, 12.8], "z_range": [-3.0, 1.0], "cell": 0.8},
              "image_size": [32, 96]}
 

@@ -1,4 +1,4 @@
-"""Repair training (issue 9): single process, resume, and two-process DDP with torchrun."""
+"""Repair training: single process, resume, and two-process DDP with torchrun."""
 from __future__ import annotations
 
 import json

@@ -24,9 +24,11 @@ from torch import nn
 
 from bfr import __version__
 from bfr.config import CameraRepairConfig, LidarRepairConfig, RepairConfig
+from bfr.data._io import atomic_write_bytes, atomic_write_text, state_dict_bytes
 from bfr.host.freeze import fingerprint, freeze, set_host_mode, tensor_signature
-from bfr.host.selectors import Selector, SelectorError, is_sparse
+from bfr.host.selectors import Selector, SelectorError
 from bfr.repair.camera import CameraRepair
+from bfr.sparse import is_sparse
 
 log = logging.getLogger(__name__)
 
@@ -318,14 +320,8 @@ class RepairedHost(nn.Module):
 
     def save_repair(self, directory: str | os.PathLike) -> Path:
         """Write ``repair.safetensors`` (repair weights only) and ``repair.json`` atomically."""
-        from safetensors.torch import save_file
-
         out = Path(directory)
-        out.mkdir(parents=True, exist_ok=True)
-        state = {k: v.detach().cpu().contiguous() for k, v in self.repairs.state_dict().items()}
-        tmp = out / (WEIGHTS_FILE + ".tmp")
-        save_file(state, str(tmp), metadata={"format": FORMAT})
-        data = tmp.read_bytes()
+        data = state_dict_bytes(self.repairs, metadata={"format": FORMAT})
         meta = {
             "format": FORMAT,
             "bfr_version": __version__,
@@ -341,20 +337,14 @@ class RepairedHost(nn.Module):
                 "file": WEIGHTS_FILE,
                 "bytes": len(data),
                 "sha256": hashlib.sha256(data).hexdigest(),
-                "tensors": {k: list(v.shape) for k, v in state.items()},
+                "tensors": {k: list(v.shape) for k, v in self.repairs.state_dict().items()},
             },
             "trainable_params": self.parameter_counts()[0],
         }
-        os.replace(tmp, out / WEIGHTS_FILE)
-        _atomic_write_text(out / CONFIG_FILE, json.dumps(meta, indent=2, sort_keys=True))
+        atomic_write_bytes(out / WEIGHTS_FILE, data)
+        atomic_write_text(out / CONFIG_FILE, json.dumps(meta, indent=2, sort_keys=True))
         log.info("saved %s repair (%d params) to %s", self.config.variant, meta["trainable_params"], out)
         return out
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def attach(host: nn.Module, config: RepairConfig, check_identity: Any = None) -> RepairedHost:

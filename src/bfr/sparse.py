@@ -7,8 +7,15 @@ exactly and swaps the features.
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import torch
+
+
+def is_sparse(x: Any) -> bool:
+    """True for sparse containers: this module's :class:`SparseTensor` or spconv's
+    ``SparseConvTensor`` (duck-typed on ``.features``, ``.indices`` and ``.replace_feature``)."""
+    return hasattr(x, "features") and hasattr(x, "indices") and callable(getattr(x, "replace_feature", None))
 
 
 @dataclasses.dataclass

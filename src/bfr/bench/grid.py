@@ -129,11 +129,6 @@ def annos_from_json(d: Mapping[str, list]) -> dict[str, np.ndarray]:
     return out
 
 
-def strip_lidar(annos: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The KITTI fields of a prediction (without the host's extra ``boxes_lidar``), as evaluators take."""
-    return {k: v for k, v in annos.items() if k != "boxes_lidar"}
-
-
 class Diagnostics:
     """Forward hooks that record the paper's §4.4 diagnostics of a repaired model.
 
@@ -253,7 +248,7 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
     folder.mkdir(parents=True, exist_ok=True)
     atomic_write_text(folder / "gt.json", json.dumps({"frame_ids": ids, "gt": [annos_to_json(g) for g in gts]}))
     for m in todo:
-        metrics = evaluate(gts, [strip_lidar(d) for d in dts[m]], classes=cfg.classes)
+        metrics = evaluate(gts, dts[m], classes=cfg.classes)
         record = {"model": m, "corruption": corruption, "severity": severity, "frame_ids": ids,
                   "metrics": metrics, "seconds": seconds[m],
                   "diagnostics": diags[m].result() if m in diags else {},

@@ -23,7 +23,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from bfr.bench.grid import CLEAN, PRIMARY_METRIC, annos_from_json, cell_dir, strip_lidar
+from bfr.bench.grid import CLEAN, PRIMARY_METRIC, annos_from_json, cell_dir
 from bfr.data._io import atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -142,7 +142,7 @@ def grid_bootstrap(run: Run, model_a: str, model_b: str, cells: Sequence[tuple[s
     evs = []
     for corruption, severity in cells:
         gt = run.gt(corruption, severity)
-        pair = [KittiEvaluator(gt, [strip_lidar(d) for d in run.detections(m, corruption, severity)], classes=(c,))
+        pair = [KittiEvaluator(gt, run.detections(m, corruption, severity), classes=(c,))
                 for m in (model_a, model_b)]
         evs.append(pair)
     n_frames = len(run.cells[(model_a, cells[0][0], cells[0][1])]["frame_ids"])

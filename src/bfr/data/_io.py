@@ -1,10 +1,12 @@
-"""Small file helpers shared by the dataset writers: atomic writes, so an interrupted job never
-leaves a half-written file that a later reader would take for a real one."""
+"""Small file helpers shared by every writer: atomic writes, so an interrupted job never leaves a
+half-written file that a later reader would take for a real one, and the safetensors bytes of a
+module's weights."""
 from __future__ import annotations
 
 import os
 import tempfile
 from pathlib import Path
+from typing import Any
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
@@ -26,3 +28,10 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     """``atomic_write_bytes`` for text, always UTF-8 with ``\\n`` line ends."""
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def state_dict_bytes(module: Any, metadata: dict[str, str] | None = None) -> bytes:
+    """safetensors bytes of ``module.state_dict()`` (contiguous CPU copies), with ``metadata``."""
+    from safetensors.torch import save
+
+    return save({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}, metadata=metadata)

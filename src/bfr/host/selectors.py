@@ -26,16 +26,13 @@ from typing import Any, Sequence
 import torch
 from torch import nn
 
+from bfr.sparse import is_sparse
+
 _SUBSCRIPT = re.compile(r"\[([^\[\]]+)\]")
 
 
 class SelectorError(ValueError):
     """A selector that does not parse or does not match the host."""
-
-
-def is_sparse(x: Any) -> bool:
-    """True for spconv-style sparse tensors (duck-typed on ``.features`` and ``.replace_feature``)."""
-    return hasattr(x, "features") and callable(getattr(x, "replace_feature", None))
 
 
 def is_leaf(x: Any) -> bool:

@@ -9,10 +9,10 @@ import os
 from pathlib import Path
 from typing import Any
 
-from safetensors.torch import load as load_safetensors, save as save_safetensors
+from safetensors.torch import load as load_safetensors
 from torch import nn
 
-from bfr.data._io import atomic_write_bytes, atomic_write_text
+from bfr.data._io import atomic_write_bytes, atomic_write_text, state_dict_bytes
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.bevfusion import BEVFusionHost
 from bfr.models.pointfusion import PointFusionHost
@@ -33,15 +33,10 @@ def build_host(config: HostConfig) -> FusionHost:
     return HOSTS[config.model](config)
 
 
-def tensors_bytes(module: nn.Module) -> bytes:
-    """safetensors bytes of ``module.state_dict()`` (contiguous CPU copies)."""
-    return save_safetensors({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()})
-
-
 def save_host(host: FusionHost, directory: str | os.PathLike, **provenance: Any) -> Path:
     """Write ``host.safetensors`` and ``host.json`` (config + ``provenance``) atomically."""
     directory = Path(directory)
-    atomic_write_bytes(directory / WEIGHTS, tensors_bytes(host))
+    atomic_write_bytes(directory / WEIGHTS, state_dict_bytes(host))
     meta = {"config": host.config.to_dict(), **provenance}
     atomic_write_text(directory / CONFIG, json.dumps(meta, indent=2, sort_keys=True) + "\n")
     log.debug("saved %s host to %s", host.config.model, directory)

@@ -35,6 +35,7 @@ from bfr.repair.candidates import (
     stack_points,
 )
 from bfr.repair.gates import InnovationRouter
+from bfr.sparse import is_sparse
 
 __all__ = ["LidarRepair", "build_lidar_repair"]
 
@@ -42,10 +43,6 @@ log = logging.getLogger(__name__)
 
 #: Default candidate width: dense routes use 64, sparse candidates the anchor's channels.
 DENSE_HIDDEN = 64
-
-
-def _is_sparse(anchor: Any) -> bool:
-    return all(hasattr(anchor, a) for a in ("features", "indices", "replace_feature"))
 
 
 class LidarRepair(nn.Module):
@@ -114,7 +111,7 @@ class LidarRepair(nn.Module):
                 raise TypeError(f"LidarRepair({self.cfg.boundary}): kind='sparse' got a dense tensor "
                                 f"{tuple(anchor.shape)}")
             return self._forward_dense(anchor, points)
-        if _is_sparse(anchor):
+        if is_sparse(anchor):
             if self.cfg.kind != "sparse":
                 raise TypeError(f"LidarRepair({self.cfg.boundary}): kind='dense' got a sparse anchor")
             return self._forward_sparse(anchor)

@@ -30,13 +30,12 @@ from typing import Any
 
 import torch
 import torch.distributed as dist
-from safetensors.torch import save as save_safetensors
 from torch import nn
 
 import bfr
 from bfr.corrupt.registry import parse_severities
 from bfr.corrupt.sampler import CorruptionRecord, CorruptionSampler, EpochCorruption
-from bfr.data._io import atomic_write_text
+from bfr.data._io import atomic_write_text, state_dict_bytes
 from bfr.data.dataset import FrameDataset
 from bfr.data.frame import Frame
 from bfr.repair.losses import camera_residual_loss, lidar_losses
@@ -252,8 +251,7 @@ def check_ranks_agree(repaired: bfr.RepairedHost, out: Path, rank: int) -> None:
 
     from bfr.host.freeze import fingerprint
 
-    state = repaired.repairs.state_dict()
-    digest = hashlib.sha256(save_safetensors({k: v.detach().cpu().contiguous() for k, v in state.items()}))
+    digest = hashlib.sha256(state_dict_bytes(repaired.repairs))
     mine = {"rank": rank, "repair_sha256": digest.hexdigest(), "host_fingerprint": fingerprint(repaired.host)}
     gathered: list[Any] = [None] * dist.get_world_size()
     dist.all_gather_object(gathered, mine)
