@@ -185,3 +185,35 @@ def test_kittic_on_the_real_frame(name, real):
     assert _digest(real) == before
     _check_modality(name, real, out)
     assert _changed(name, real, out), f"{name}: no change on the real frame 000008"
+
+
+def test_corrupt_modules_import_without_a_circle():
+    """The registry imports no corruption module, and the modules' imports form no cycle."""
+    import ast
+    from pathlib import Path
+
+    import bfr.corrupt as package
+
+    folder = Path(package.__file__).parent
+    graph = {}
+    for path in folder.glob("*.py"):
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("bfr.corrupt"):
+                deps |= ({node.module.split(".")[2]} if node.module != "bfr.corrupt" else {a.name for a in node.names})
+        graph[path.stem] = deps - {"__init__"}
+    assert not {d for d in graph["registry"] if d in graph}
+    done, active = set(), []
+
+    def visit(m):
+        assert m not in active, f"import cycle: {' -> '.join(active + [m])}"
+        if m in done or m == "__init__":
+            return
+        active.append(m)
+        for d in graph.get(m, ()):
+            visit(d)
+        active.pop()
+        done.add(m)
+
+    for module in graph:
+        visit(module)

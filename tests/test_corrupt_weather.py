@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import bfr.corrupt as corrupt
-from bfr.corrupt import weather
+from bfr.corrupt import frames, weather
 from bfr.corrupt.fog_model import backscatter_ratio, simulate_fog, soft_target_table
 from bfr.corrupt.lisa import (LOST, MARSHALL_GUNN, MARSHALL_PALMER, OBJECT, SCATTERED, LidarParams,
                               extinction_backscatter, fresnel, lisa)
@@ -457,7 +457,7 @@ def test_entry_empty_cloud_and_no_camera(name, synthetic_frame):
 def test_sunlight_removes_exactly_the_points_under_the_disc(wall_frame):
     out = corrupt.apply(wall_frame, "strong_sunlight", 5, seed=2)
     # re-derive the sun from the same camera stream and check the removed set
-    _, camera_rng = weather.split_rng(corrupt.rng_for(2, "wall", "strong_sunlight", 5, "both"))
+    _, camera_rng = frames.split_rng(corrupt.rng_for(2, "wall", "strong_sunlight", 5, "both"))
     _, centre, radius = weather.sun_flare(wall_frame.images["image_2"], 70, camera_rng)
     uv, depth = wall_frame.calib.lidar_to_img(wall_frame.points)
     under = (depth >= 0) & (np.linalg.norm(uv - centre, axis=1) < radius)
@@ -480,7 +480,7 @@ def test_sunlight_lidar_only_variant_touches_the_stated_share(synthetic_frame):
 def test_nuscenes_frame_intensity_scale_and_front_camera():
     frame = read_sample_info(SHARED / "fixtures" / "nuscenes" / "sample_info.json", load_images=True)
     frame = frame.replace(images={k: frame.images[k] for k in ("CAM_FRONT", "CAM_BACK")})
-    assert weather.intensity_max(frame) == 255.0
+    assert frames.intensity_max(frame) == 255.0
     fogged = corrupt.apply(frame, "fog", 5, seed=0)
     assert fogged.points[:, 3].max() > 1.5  # stays on the 0-255 scale
     assert fogged.points[:, 4].tobytes() == frame.points[:, 4].tobytes()

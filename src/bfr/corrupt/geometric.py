@@ -24,10 +24,10 @@ import numpy as np
 
 import scipy.ndimage as ndi
 
+from bfr.corrupt.frames import project, split_rng
 from bfr.corrupt.lidar import in_box_index, with_points
 from bfr.corrupt.objects import has_objects_to_project
 from bfr.corrupt.registry import register
-from bfr.corrupt.weather import split_rng, project
 from bfr.data.boxes import Boxes3D, box_corners, wrap_angle
 from bfr.data.calib import KittiCalib, NuScenesCalib
 from bfr.data.frame import Frame

@@ -104,17 +104,17 @@ def jitter(frame: Frame, rows: np.ndarray | slice, noise_fn, scale: float, rng: 
     return with_points(frame, add_noise(points, rows, noise_fn(rng, n_rows, noise_width(points), scale)))
 
 
-def gaussian_noise(rng: np.random.Generator, n: int, k: int, sigma: float) -> np.ndarray:
+def gaussian_offsets(rng: np.random.Generator, n: int, k: int, sigma: float) -> np.ndarray:
     """(n, k) N(0, sigma^2) (spec §2.8)."""
     return rng.normal(0.0, sigma, size=(n, k))
 
 
-def uniform_noise(rng: np.random.Generator, n: int, k: int, half_width: float) -> np.ndarray:
+def uniform_offsets(rng: np.random.Generator, n: int, k: int, half_width: float) -> np.ndarray:
     """(n, k) U(-c, c) (spec §2.9)."""
     return rng.uniform(-half_width, half_width, size=(n, k))
 
 
-def impulse_noise(rng: np.random.Generator, n: int, k: int, magnitude: float = 0.1) -> np.ndarray:
+def impulse_offsets(rng: np.random.Generator, n: int, k: int, magnitude: float = 0.1) -> np.ndarray:
     """(n, k) ``magnitude * (+-1)``, an independent sign per entry (spec §2.10)."""
     return magnitude * rng.choice(np.array([-1.0, 1.0]), size=(n, k))
 
@@ -277,7 +277,7 @@ CROSSTALK = _kitti_c_table([0.004, 0.008, 0.012, 0.016, 0.020])
 def crosstalk(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """LiDAR crosstalk: ``int(r N)`` random points get N(0, 3^2) on x, y, z and intensity."""
     rows = random_rows(rng, len(frame.points), int(CROSSTALK[severity] * len(frame.points)))
-    return jitter(frame, rows, gaussian_noise, 3.0, rng)
+    return jitter(frame, rows, gaussian_offsets, 3.0, rng)
 
 
 NOISE_SCALE = _kitti_c_table([0.02, 0.04, 0.06, 0.08, 0.10])
@@ -293,7 +293,7 @@ NOISE_SCALE = _kitti_c_table([0.02, 0.04, 0.06, 0.08, 0.10])
 @noted(NOISE_DEVIATIONS)
 def gaussian_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Gaussian (L): N(0, sigma^2) on x, y, z and intensity of every point."""
-    return jitter(frame, slice(None), gaussian_noise, NOISE_SCALE[severity], rng)
+    return jitter(frame, slice(None), gaussian_offsets, NOISE_SCALE[severity], rng)
 
 
 @register(
@@ -306,7 +306,7 @@ def gaussian_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
 @noted(NOISE_DEVIATIONS)
 def uniform_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Uniform (L): U(-c, c) on x, y, z and intensity of every point."""
-    return jitter(frame, slice(None), uniform_noise, NOISE_SCALE[severity], rng)
+    return jitter(frame, slice(None), uniform_offsets, NOISE_SCALE[severity], rng)
 
 
 IMPULSE_DIVISOR = _kitti_c_table([30, 25, 20, 15, 10])
@@ -323,7 +323,7 @@ IMPULSE_DIVISOR = _kitti_c_table([30, 25, 20, 15, 10])
 def impulse_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Impulse (L): ``N // d`` random points get +-0.1 (independent sign) on x, y, z and intensity."""
     rows = random_rows(rng, len(frame.points), len(frame.points) // IMPULSE_DIVISOR[severity])
-    return jitter(frame, rows, impulse_noise, 0.1, rng)
+    return jitter(frame, rows, impulse_offsets, 0.1, rng)
 
 
 # ----- azimuth windows: nuScenes-C FOV lost (spec §2.24), nuScenes-R limited FOV (spec §3.1) ------

@@ -24,10 +24,11 @@ from bfr.corrupt.camera import (
     shot_noise,
 )
 from bfr.corrupt.fog_model import GAMMA, simulate_fog
+from bfr.corrupt.frames import intensity_max, split_rng
 from bfr.corrupt.lidar import drop_random, forward_axis, keep_beams, with_points
 from bfr.corrupt.lisa import MARSHALL_GUNN
 from bfr.corrupt.registry import register
-from bfr.corrupt.weather import lisa_frame, split_rng, intensity_max, plasma_fractal, snow_image
+from bfr.corrupt.weather import lisa_frame, plasma_fractal, snow_image
 from bfr.data.frame import Frame
 
 SUITE = ("multicorrupt",)

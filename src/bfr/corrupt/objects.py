@@ -20,21 +20,21 @@ from __future__ import annotations
 import numpy as np
 
 from bfr.corrupt.camera import convex_hull_mask, horizontal_motion_blur, moving_object_image
+from bfr.corrupt.frames import project
 from bfr.corrupt.lidar import (
     IMPULSE_DIVISOR,
     NOISE_SCALE,
     add_noise,
     forward_axis,
-    gaussian_noise,
-    impulse_noise,
+    gaussian_offsets,
+    impulse_offsets,
     in_box_index,
     jitter,
     noted,
-    uniform_noise,
+    uniform_offsets,
     with_points,
 )
 from bfr.corrupt.registry import register
-from bfr.corrupt.weather import project
 from bfr.data.calib import NuScenesCalib
 from bfr.data.frame import Frame
 
@@ -209,7 +209,7 @@ def local_cutout(frame: Frame, severity: int, rng: np.random.Generator) -> Frame
 @noted(DEVIATIONS)
 def local_gaussian(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Local Gaussian: N(0, sigma^2), sigma = 0.02 ... 0.10, on x, y, z, intensity of in-box points."""
-    return jitter(frame, _in_box(frame)[0], gaussian_noise, NOISE_SCALE[severity], rng)
+    return jitter(frame, _in_box(frame)[0], gaussian_offsets, NOISE_SCALE[severity], rng)
 
 
 @register(
@@ -222,7 +222,7 @@ def local_gaussian(frame: Frame, severity: int, rng: np.random.Generator) -> Fra
 @noted(DEVIATIONS)
 def local_uniform(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Local uniform: U(-c, c), c = 0.02 ... 0.10, on x, y, z, intensity of in-box points."""
-    return jitter(frame, _in_box(frame)[0], uniform_noise, NOISE_SCALE[severity], rng)
+    return jitter(frame, _in_box(frame)[0], uniform_offsets, NOISE_SCALE[severity], rng)
 
 
 @register(
@@ -238,4 +238,4 @@ def local_impulse(frame: Frame, severity: int, rng: np.random.Generator) -> Fram
     (independent sign per channel) on x, y, z and intensity."""
     rows, box, count = _in_box(frame)
     rank = rank_in_group(box, rng.random(len(rows)))
-    return jitter(frame, rows[rank < (count // IMPULSE_DIVISOR[severity])[box]], impulse_noise, 0.1, rng)
+    return jitter(frame, rows[rank < (count // IMPULSE_DIVISOR[severity])[box]], impulse_offsets, 0.1, rng)

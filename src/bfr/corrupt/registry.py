@@ -57,14 +57,8 @@ def register(
     return deco
 
 
-def _load_all() -> None:
-    """Import every module that registers corruptions (idempotent)."""
-    from bfr.corrupt import _modules  # noqa: F401  (imports register the entries)
-
-
 def names(suite: str | None = None) -> list[str]:
     """The corruption names of ``suite`` (all when ``None``), in registration order."""
-    _load_all()
     out = [n for n, i in _REGISTRY.items() if suite is None or suite in i.suites]
     if suite is not None and not out:
         known = sorted({s for i in _REGISTRY.values() for s in i.suites})
@@ -74,7 +68,6 @@ def names(suite: str | None = None) -> list[str]:
 
 def info(name: str) -> CorruptionInfo:
     """The registry entry of ``name``; an unknown name lists the known ones."""
-    _load_all()
     try:
         return _REGISTRY[name]
     except KeyError:

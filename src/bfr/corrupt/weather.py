@@ -23,6 +23,7 @@ from PIL import Image
 
 from bfr.corrupt.camera import line_kernel, to_uint8, to_unit, map_images
 from bfr.corrupt.fog_model import simulate_fog
+from bfr.corrupt.frames import front_camera, intensity_max, project, split_rng
 from bfr.corrupt.lidar import add_noise, random_rows, with_points
 from bfr.corrupt.lisa import LOST, MARSHALL_GUNN, MARSHALL_PALMER, ParticleModel, lisa
 from bfr.corrupt.registry import register
@@ -69,11 +70,6 @@ SUN_SEVERITIES = {s: {"flare_sigma_px": SUN_SIGMA[s - 1], "point_noise_ratio": S
 # ----- shared helpers ---------------------------------------------------------------------------
 
 
-def intensity_max(frame: Frame) -> float:
-    """Full scale of the intensity channel: 255 for nuScenes, 1 for KITTI (and KITTI-format data)."""
-    return 255.0 if frame.meta.get("dataset") == "nuscenes" else 1.0
-
-
 def kittic_tone(image: np.ndarray, gray: float, value: float | None) -> np.ndarray:
     """KITTI-C's weather post-processing of a uint8 image (spec §2.1 steps 2-3).
 
@@ -89,12 +85,6 @@ def kittic_tone(image: np.ndarray, gray: float, value: float | None) -> np.ndarr
     if v_max == 0:
         return x
     return np.clip(x.astype(np.float32) * np.float32(256.0 * value / v_max), 0, 255).astype(np.uint8)
-
-
-def split_rng(rng: np.random.Generator) -> tuple[np.random.Generator, np.random.Generator]:
-    """(lidar_rng, camera_rng): independent child streams of the entry's generator."""
-    lidar_rng, camera_rng = rng.spawn(2)
-    return lidar_rng, camera_rng
 
 
 def _resize(plane: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -380,22 +370,6 @@ def fog(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
 
 
 # ----- strong sunlight ------------------------------------------------------------------------------
-
-
-def front_camera(frame: Frame) -> str | None:
-    """The camera that gets the sun: ``CAM_FRONT`` (nuScenes), ``image_2`` (KITTI), else the first."""
-    for name in ("CAM_FRONT", "image_2"):
-        if name in frame.images:
-            return name
-    return min(frame.images) if frame.images else None
-
-
-def project(frame: Frame, camera: str, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(uv (N, 2), depth (N,)) of LiDAR ``points`` in ``camera`` with the frame's calibration."""
-    calib = frame.calib
-    if hasattr(calib, "cameras"):  # nuScenes: one calibration per camera
-        return calib.lidar_to_img(points, camera)
-    return calib.lidar_to_img(points)
 
 
 def _gaussian_blob(u: np.ndarray, v: np.ndarray, cu: float, cv: float, sigma: float) -> np.ndarray:
