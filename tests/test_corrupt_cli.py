@@ -154,3 +154,15 @@ def test_every_flag_has_help():
         for action in p._actions:
             if action.option_strings:
                 assert action.help, f"{action.option_strings} has no help"
+
+
+def test_corrupt_list_names_every_kitti_c_corruption(capsys):
+    kitti_c = {  # the 20 corruptions of the KITTI-C benchmark (specs/corruptions.md)
+        "snow", "rain", "fog", "strong_sunlight", "density", "cutout", "crosstalk", "gaussian_l", "uniform_l",
+        "impulse_l", "gaussian_c", "uniform_c", "impulse_c", "moving_object", "motion_blur", "local_density",
+        "local_cutout", "local_gaussian", "local_uniform", "local_impulse",
+    }
+    assert main(["corrupt", "list", "--suite", "kitti-c"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()]
+    assert {r[0] for r in rows} == kitti_c and len(rows) == 20
+    assert all(r[1] in ("camera", "lidar", "both") and r[3] == "1,2,3,4,5" for r in rows)

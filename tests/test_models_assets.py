@@ -11,7 +11,7 @@ import torch
 import bfr
 from bfr.data.kitti import KittiDataset
 from bfr.models import load_host
-from bfr.models.cli import command_line
+from bfr.training.cli import host_command_line
 from bfr.training.host import HostTrainConfig
 from _world import KITTI_FIXTURES as KITTI
 
@@ -33,7 +33,7 @@ def test_shipped_checkpoint_loads_and_records_its_provenance(ckpt):
         state = json.loads((ckpt / "state.json").read_text())
         assert state["epoch"] == meta["epoch"]
         cfg = HostTrainConfig(**state["train_config"])
-        assert command_line(cfg) == meta["command"] and cfg.seed == meta["seed"]
+        assert host_command_line(cfg) == meta["command"] and cfg.seed == meta["seed"]
         assert cfg.host_config() == host.config
     out = host(host.preprocess([KittiDataset(KITTI, "val")["000008"]]))
     assert all(torch.isfinite(v).all() for v in out.values())

@@ -104,3 +104,20 @@ def test_the_learning_rate_saved_is_the_one_used(tiny_world):
     assert lrs == {"camera": 1e-3, "lidar_0": bfr.LidarRepairConfig("x", 1).lr}  # the override, the recipe's
     saved = bfr.RepairConfig.from_dict(repaired.config.to_dict())
     assert (saved.camera.lr, saved.lidar[0].lr) == (lrs["camera"], lrs["lidar_0"])
+
+
+def test_repair_flags_are_derived_from_the_config_fields():
+    import dataclasses
+
+    from bfr.cli import build_parser
+
+    parser = build_parser()
+    text = parser._subparsers._group_actions[0].choices["repair"].format_help()
+    for f in dataclasses.fields(RepairTrainConfig):
+        assert "--" + f.name.replace("_", "-") in text, f.name
+    args = parser.parse_args(["repair", "--host", "H", "--data", "D", "--batch-size", "3", "--severities", "2-3",
+                              "--lr-camera", "1e-3"])
+    from bfr.cli_fields import config_from_args
+
+    cfg = config_from_args(RepairTrainConfig, args, out="o")
+    assert (cfg.batch_size, cfg.severities, cfg.lr_camera, cfg.lr_lidar, cfg.epochs) == (3, (2, 3), 1e-3, None, 6)

@@ -324,13 +324,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     _common(s, data_required=True)
     s.add_argument("--frame", metavar="ID", help="KITTI frame id, e.g. 000008 (required for a KITTI root; "
                    "for a nuScenes info JSON, or a folder holding sample_info.json, the sample it holds)")
-    s.add_argument("--name", required=True, help="corruption name (see 'bfr corrupt --help' suites)")
+    s.add_argument("--name", required=True, help="corruption name (see 'bfr corrupt list')")
     s.add_argument("--severity", type=int, default=3, help="severity (default: 3)")
     s.add_argument("--out", required=True, metavar="PNG", help="output image file, e.g. fog.png")
     s.add_argument("--camera", help="camera to show (default: CAM_FRONT on nuScenes, image_2 on KITTI)")
     s.add_argument("--range", type=float, default=40.0, help="bird's-eye half-width in metres (default: 40)")
     s.add_argument("--dpi", type=int, default=110, help="output resolution (default: 110)")
     s.set_defaults(func=run_show)
+    ls = actions.add_parser("list", help="list the corruption names with modality, severities and suites",
+                            description="List every registered corruption (or those of --suite): name, "
+                            "modality, severities and the suites it belongs to.")
+    ls.add_argument("--suite", default=None, help="only this suite's corruptions (default: all)")
+    ls.set_defaults(func=run_list)
+
+
+def run_list(args: argparse.Namespace) -> int:
+    """``bfr corrupt list``: one line per corruption."""
+    for name in names(args.suite):
+        entry = info(name)
+        severities = ",".join(str(s) for s in sorted(entry.severities))
+        print(f"{name:28s} {entry.modality:12s} severities {severities:10s} {', '.join(entry.suites)}")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:

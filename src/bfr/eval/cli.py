@@ -1,4 +1,5 @@
-"""``bfr eval kitti``: the official KITTI evaluation of a result folder against a label folder.
+"""``bfr eval kitti``: the official KITTI evaluation of a result folder against a label folder;
+``bfr eval-host``: a host checkpoint's KITTI AP on a dataset split, clean and with the camera zeroed.
 
     bfr eval kitti --gt DIR --dt DIR [--ids FILE] [--classes Car,Pedestrian,Cyclist] [--json OUT]
                    [--compare DIR --key Car_3d/moderate_R40 --bootstrap 1000 --seed 0]
@@ -53,6 +54,49 @@ def register(sub: argparse._SubParsersAction) -> None:
     k.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for --compare (default 1000)")
     k.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
     k.set_defaults(func=run)
+
+    e = sub.add_parser(
+        "eval-host", help="KITTI Car AP_R40 of a host checkpoint, clean and with the camera zeroed",
+        description="Evaluate a host checkpoint (host.safetensors + host.json) on a KITTI-layout split with "
+        "the official KITTI protocol (bfr.eval.kitti): clean, and with every camera image black (the camera "
+        "ablation). Prints the moderate 3D / BEV AP and writes all metrics as JSON.")
+    e.add_argument("--host", required=True, help="host checkpoint folder")
+    e.add_argument("--data", required=True, help="KITTI-layout dataset root")
+    e.add_argument("--split", default="val", help="ImageSets split (default val)")
+    e.add_argument("--max-frames", type=int, default=0, help="use only the first N frames (default 0: all)")
+    e.add_argument("--no-camera-ablation", action="store_true", help="skip the camera-zeroed evaluation")
+    e.add_argument("--out", default=None, help="write the metrics JSON here (default: print only)")
+    e.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    e.set_defaults(func=run_eval_host)
+
+
+def run_eval_host(args: argparse.Namespace) -> int:
+    """``bfr eval-host``."""
+    import torch
+
+    from bfr.data.kitti import KittiDataset
+    from bfr.eval.hosts import evaluate_host
+    from bfr.models.checkpoint import load_host
+    from bfr.sim import MANIFEST
+
+    torch.set_num_threads(args.threads)
+    host = load_host(args.host)
+    ds = KittiDataset(args.data, split=args.split)
+    frames = [ds[i] for i in range(len(ds) if not args.max_frames else min(args.max_frames, len(ds)))]
+    classes = tuple(host.config.classes)
+    results = {"clean": evaluate_host(host, frames, classes=classes)}
+    if host.config.use_camera and not args.no_camera_ablation:
+        results["camera_zeroed"] = evaluate_host(host, frames, classes=classes, camera_off=True)
+    for name, metrics in results.items():
+        print(f"{name:14s} " + "  ".join(f"{k} {metrics[f'{c}_{k}/moderate_R40']:.2f}"
+                                          for c in classes for k in ("3d", "bev")))
+    if args.out:
+        record = {"host": args.host, "data": args.data, "split": args.split, "frames": len(frames)}
+        manifest = Path(args.data) / MANIFEST
+        if manifest.is_file():  # a generated world: record its seed so the frames can be regenerated
+            record["world_seed"] = json.loads(manifest.read_text())["seed"]
+        atomic_write_text(args.out, json.dumps({**record, **results}, indent=2) + "\n")
+    return 0
 
 
 def _frame_ids(gt_dir: Path, dt_dirs: list[Path], ids_file: Path | None) -> list[str]:

@@ -28,12 +28,13 @@ from typing import Any, Iterator
 import numpy as np
 import torch
 
+from bfr.cli_fields import config_field, parse_json_object
 from bfr.data.frame import Frame
 from bfr.data.kitti import KittiDataset
 from bfr.eval.hosts import evaluate_host
 from bfr.models.augment import GlobalAugment
 from bfr.models.base import FusionHost, HostConfig
-from bfr.models.checkpoint import build_host, load_host, save_host
+from bfr.models.checkpoint import HOSTS, build_host, load_host, save_host
 from bfr.runs import check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
 from bfr.training.loop import FitState, fit
 
@@ -42,37 +43,30 @@ log = logging.getLogger(__name__)
 
 @dataclasses.dataclass
 class HostTrainConfig:
-    """Everything a host training run depends on (saved in each checkpoint's ``state.json``).
+    """Everything a host training run depends on (saved in each checkpoint's ``state.json``); each
+    field's ``help`` (its ``bfr train-host`` flag's help) says what it is. The cosine schedule spans
+    all ``epochs``; the optimization defaults follow OpenPCDet."""
 
-    Attributes:
-        data: KITTI-layout root (``training/``, ``ImageSets/``). model: ``pointfusion`` | ``bevfusion``.
-        epochs: total epochs (the cosine schedule spans all of them). out: checkpoint folder.
-        seed: seed of initialization, frame order and augmentation. lidar_only: build the LiDAR-only twin.
-        batch_size, lr, weight_decay, warmup_steps, grad_clip: optimization (OpenPCDet-like defaults).
-        train_split / val_split: ImageSets names. max_train_frames: use only the first N train frames.
-        val_frames: evaluate Car AP_R40 on the first N val frames after every epoch (0: never).
-        threads: torch CPU threads. augment: apply ``GlobalAugment``.
-        host: ``HostConfig`` fields overriding the defaults (e.g. ``{"image_size": [96, 320]}``).
-    """
-
-    data: str
-    model: str = "pointfusion"
-    epochs: int = 10
-    out: str = "runs/host"
-    seed: int = 0
-    lidar_only: bool = False
-    batch_size: int = 4
-    lr: float = 2e-3
-    weight_decay: float = 0.01
-    warmup_steps: int = 200
-    grad_clip: float = 10.0
-    train_split: str = "train"
-    val_split: str = "val"
-    max_train_frames: int = 0
-    val_frames: int = 200
-    threads: int = 2
-    augment: bool = True
-    host: dict[str, Any] = dataclasses.field(default_factory=dict)
+    data: str = config_field(help="KITTI-layout dataset root (training/, ImageSets/)")
+    model: str = config_field("pointfusion", help="which host to train", choices=tuple(HOSTS))
+    epochs: int = config_field(10, help="total epochs of the schedule")
+    out: str = config_field("runs/host", help="checkpoint folder")
+    seed: int = config_field(0, help="seed of init, frame order and augmentation")
+    lidar_only: bool = config_field(False, help="build the LiDAR-only twin (no image branch)")
+    batch_size: int = config_field(4, help="frames per step")
+    lr: float = config_field(2e-3, help="peak AdamW learning rate")
+    weight_decay: float = config_field(0.01, help="AdamW weight decay")
+    warmup_steps: int = config_field(200, help="linear warm-up steps")
+    grad_clip: float = config_field(10.0, help="gradient norm clip (0: off)")
+    train_split: str = config_field("train", help="ImageSets split to train on")
+    val_split: str = config_field("val", help="ImageSets split to validate on")
+    max_train_frames: int = config_field(0, help="use only the first N train frames (0: all)")
+    val_frames: int = config_field(200, help="evaluate on the first N val frames after each epoch (0: never)")
+    threads: int = config_field(2, help="torch CPU threads")
+    augment: bool = config_field(True, help="flip / rotation / scaling augmentation")
+    host: dict[str, Any] = config_field(
+        help='JSON object of HostConfig overrides, e.g. \'{"image_size": [96, 320]}\'', flag="--host-config",
+        default_factory=dict, parse=parse_json_object, format=lambda d: json.dumps(d, sort_keys=True))
 
     def host_config(self) -> HostConfig:
         fields = {"model": self.model, "use_camera": not self.lidar_only, **self.host}

@@ -33,6 +33,7 @@ import torch.distributed as dist
 from torch import nn
 
 import bfr
+from bfr.cli_fields import config_field
 from bfr.corrupt.registry import parse_severities
 from bfr.corrupt.sampler import CorruptionRecord, CorruptionSampler, EpochCorruption
 from bfr.data._io import atomic_write_text, state_dict_bytes
@@ -45,52 +46,47 @@ from bfr.training.loop import RECORD_FIELDS, FitState, fit
 log = logging.getLogger(__name__)
 
 VARIANTS = ("c", "l", "cl")
+#: The recipe defaults the repair hyperparameters fall back to.
+_CAMERA = {f.name: f.default for f in dataclasses.fields(bfr.CameraRepairConfig)}
+_LIDAR = {f.name: f.default for f in dataclasses.fields(bfr.LidarRepairConfig)}
 
 
 @dataclasses.dataclass
 class RepairTrainConfig:
-    """Everything a repair training run depends on (saved in every checkpoint's ``state.json``).
+    """Everything a repair training run depends on (saved in every checkpoint's ``state.json``); each
+    field's ``help`` (its ``bfr repair`` flag's help) says what it is.
 
-    Attributes:
-        host: host checkpoint folder (``bfr.models.checkpoint.load_host``). data: KITTI-layout root.
-        variant: ``c`` (BFR-C), ``l`` (BFR-L) or ``cl`` (both, jointly). out: checkpoint folder.
-        epochs: passes over the training frames (paper: 6). batch_size: frames per step and process.
-        lr_camera / lr_lidar: per-branch AdamW learning rates (paper §4.1), camera_residual_weight:
-            lambda_C of eq. 8, bottleneck: BFR-C bottleneck b; each replaces that field of the host's
-            recipe (``CameraRepairConfig.lr`` / ``residual_weight`` / ``bottleneck``,
-            ``LidarRepairConfig.lr``), None keeps the recipe's. The optimizer reads them from the
-            repair's config, which is what ``repair.json`` saves. weight_decay: AdamW decay.
-        camera_p / compose_p / lidar_p / severities: the corruption sampler (paper §4.1).
-        split: ImageSets split to train on. holdout: the last N frames
-        of ``split`` are left out of training (for choosing hyperparameters, never the reported val).
-        max_frames: use only the first N frames (0: all). max_steps: stop after N optimizer steps
-        (0: run every epoch). seed: corruption draws, frame order, repair initialization.
-        threads: torch CPU threads per process. workers: DataLoader worker processes.
+    ``lr_camera``, ``lr_lidar``, ``camera_residual_weight`` and ``bottleneck`` replace that field of
+    the host's recipe (``CameraRepairConfig.lr`` / ``residual_weight`` / ``bottleneck``,
+    ``LidarRepairConfig.lr``); None keeps the recipe's. The optimizer reads them from the repair's
+    config, which is what ``repair.json`` saves.
     """
 
-    host: str
-    data: str
-    variant: str = "cl"
-    out: str = "runs/repair"
-    epochs: int = 6
-    batch_size: int = 4
-    lr_camera: float | None = None
-    lr_lidar: float | None = None
-    weight_decay: float = 0.01
-    camera_p: float = 0.8
-    compose_p: float = 0.3
-    lidar_p: float = 0.5
-    severities: tuple[int, ...] = (1, 2, 3)
-    camera_residual_weight: float | None = None
-    bottleneck: int | None = None
-    split: str = "train"
-    holdout: int = 0
-    max_frames: int = 0
-    max_steps: int = 0
-    seed: int = 0
-    threads: int = 2
-    workers: int = 0
-    grad_clip: float = 10.0
+    host: str = config_field(help="host checkpoint folder (from `bfr train-host`)")
+    data: str = config_field(help="KITTI-layout dataset root (training/, ImageSets/)")
+    variant: str = config_field("cl", help="c = BFR-C, l = BFR-L, cl = both", choices=VARIANTS)
+    out: str = config_field("runs/repair", help="checkpoint folder")
+    epochs: int = config_field(6, help="passes over the training frames (6 as the paper)")
+    batch_size: int = config_field(4, help="frames per step and process")
+    lr_camera: float | None = config_field(None, help=f"BFR-C learning rate (none: the recipe's, {_CAMERA['lr']})")
+    lr_lidar: float | None = config_field(None, help=f"BFR-L learning rate (none: the recipe's, {_LIDAR['lr']})")
+    weight_decay: float = config_field(0.01, help="AdamW weight decay")
+    camera_p: float = config_field(0.8, help="probability of a camera corruption (paper §4.1)")
+    compose_p: float = config_field(0.3, help="probability of composing a second camera corruption")
+    lidar_p: float = config_field(0.5, help="probability of a LiDAR corruption")
+    severities: tuple[int, ...] = config_field((1, 2, 3), help="training severities, e.g. 1-3 or 1,2",
+                                               parse=parse_severities)
+    camera_residual_weight: float | None = config_field(
+        None, help=f"lambda_C of the clean-camera residual, eq. 8 (none: the recipe's, {_CAMERA['residual_weight']})")
+    bottleneck: int | None = config_field(None, help=f"BFR-C bottleneck width (none: the recipe's, {_CAMERA['bottleneck']})")
+    split: str = config_field("train", help="ImageSets split to train on")
+    holdout: int = config_field(0, help="leave the last N frames of the split out (model selection)")
+    max_frames: int = config_field(0, help="train on the first N frames only (0: all)")
+    max_steps: int = config_field(0, help="stop after N optimizer steps (0: every epoch; smoke runs)")
+    seed: int = config_field(0, help="seed of corruptions, frame order and initialization")
+    threads: int = config_field(2, help="torch CPU threads per process")
+    workers: int = config_field(0, help="DataLoader worker processes")
+    grad_clip: float = config_field(10.0, help="gradient norm clip of the repair (0: off)")
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -259,56 +255,3 @@ def check_ranks_agree(repaired: bfr.RepairedHost, out: Path, rank: int) -> None:
         atomic_write_text(out / "ranks.json", json.dumps(gathered, indent=2) + "\n")
     if len({g["repair_sha256"] for g in gathered}) != 1 or len({g["host_fingerprint"] for g in gathered}) != 1:
         raise RuntimeError(f"distributed ranks disagree after training: {gathered}")
-
-
-# --- CLI ------------------------------------------------------------------------------------------
-
-
-def register(sub: Any) -> None:
-    p = sub.add_parser(
-        "repair", help="train a BFR repair on a frozen host",
-        description="Train BFR-C, BFR-L or BFR-CL through a frozen host's detection loss. Only the repair "
-        "is optimized; host weights and normalization statistics never change. Under torchrun the repair "
-        "is trained with DistributedDataParallel. A killed run resumes from its last epoch.")
-    d = RepairTrainConfig("", "")
-    p.add_argument("--host", required=True, help="host checkpoint folder (from `bfr train-host`)")
-    p.add_argument("--data", required=True, help="KITTI-layout dataset root (training/, ImageSets/)")
-    p.add_argument("--variant", choices=VARIANTS, default=d.variant, help="c = BFR-C, l = BFR-L, cl = both")
-    p.add_argument("--out", default=None, help="checkpoint folder (default: runs/repair-<variant>)")
-    p.add_argument("--epochs", type=int, default=d.epochs, help=f"epochs (default {d.epochs}, as the paper)")
-    p.add_argument("--batch-size", type=int, default=d.batch_size, help="frames per step and process")
-    cam, lid = bfr.CameraRepairConfig.__dataclass_fields__, bfr.LidarRepairConfig.__dataclass_fields__
-    p.add_argument("--lr-camera", type=float, default=None,
-                   help=f"BFR-C learning rate (default: the recipe's, {cam['lr'].default} as the paper)")
-    p.add_argument("--lr-lidar", type=float, default=None,
-                   help=f"BFR-L learning rate (default: the recipe's, {lid['lr'].default} as the paper)")
-    p.add_argument("--camera-p", type=float, default=d.camera_p, help="probability of a camera corruption")
-    p.add_argument("--compose-p", type=float, default=d.compose_p, help="probability of composing two")
-    p.add_argument("--lidar-p", type=float, default=d.lidar_p, help="probability of a LiDAR corruption")
-    p.add_argument("--severities", default="1-3", help="training severities, e.g. 1-3 or 1,2")
-    p.add_argument("--camera-residual-weight", type=float, default=None,
-                   help="lambda_C of the clean-camera residual (default: the recipe's, "
-                   f"{cam['residual_weight'].default} on the KITTI hosts as the paper)")
-    p.add_argument("--bottleneck", type=int, default=None,
-                   help=f"BFR-C bottleneck width (default: the recipe's, {cam['bottleneck'].default})")
-    p.add_argument("--split", default=d.split, help="ImageSets split to train on")
-    p.add_argument("--holdout", type=int, default=0, help="leave the last N frames out (model selection)")
-    p.add_argument("--max-frames", type=int, default=0, help="train on the first N frames only")
-    p.add_argument("--max-steps", type=int, default=0, help="stop after N optimizer steps (smoke runs)")
-    p.add_argument("--seed", type=int, default=0, help="seed of corruptions, order and initialization")
-    p.add_argument("--threads", type=int, default=d.threads, help="torch CPU threads per process")
-    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
-    p.add_argument("--no-resume", action="store_true", help="start over even if OUT has a checkpoint")
-    p.set_defaults(func=run)
-
-
-def run(args: Any) -> int:
-    cfg = RepairTrainConfig(
-        host=args.host, data=args.data, variant=args.variant, out=args.out or f"runs/repair-{args.variant}",
-        epochs=args.epochs, batch_size=args.batch_size, lr_camera=args.lr_camera, lr_lidar=args.lr_lidar,
-        camera_p=args.camera_p, compose_p=args.compose_p, lidar_p=args.lidar_p,
-        severities=parse_severities(args.severities), camera_residual_weight=args.camera_residual_weight,
-        bottleneck=args.bottleneck, split=args.split, holdout=args.holdout, max_frames=args.max_frames,
-        max_steps=args.max_steps, seed=args.seed, threads=args.threads, workers=args.workers)
-    train_repair(cfg, resume=not args.no_resume, command="bfr " + " ".join(sys.argv[1:]))
-    return 0
