@@ -27,7 +27,7 @@ import numpy as np
 
 from bfr.corrupt.registry import apply, info, names
 from bfr.data import Frame
-from bfr.data._io import atomic_write_bytes, atomic_write_text
+from bfr.data._io import atomic_write_bytes, atomic_write_text, check_output_folder
 from bfr.data.kitti import (
     KITTIC_DIRNAME, PARTS, KittiDataset, boxes_to_annos, kittic_frame_dir, write_imagesets, write_kittic_frame,
 )
@@ -57,10 +57,20 @@ def parse_severities(text: str) -> list[int]:
     return sorted(out)
 
 
-def plan_jobs(corruptions: Iterable[str], severities: Iterable[int]) -> list[tuple[str, int]]:
-    """(name, severity) pairs to write: each name at the requested severities it has."""
+def plan_jobs(corruptions: Iterable[str], severities: Iterable[int], named: bool = False) -> list[tuple[str, int]]:
+    """(name, severity) pairs to write: each name at the requested severities it has.
+
+    KITTI object frames are no sequence, so a corruption that needs the previous sample
+    (``NEEDS_PREVIOUS_FRAME``) is left out of a suite with a warning; asked for by name (``named``),
+    it is kept and fails on the first frame, naming what it needs."""
+    from bfr.corrupt.multicorrupt import NEEDS_PREVIOUS_FRAME
+
     jobs = []
     for name in corruptions:
+        if name in NEEDS_PREVIOUS_FRAME and not named:
+            log.warning("%s needs the previous sample of a sequence, which KITTI object frames do not have; "
+                        "skipping it", name)
+            continue
         have = [s for s in severities if s in info(name).severities]
         skipped = sorted(set(severities) - set(have))
         if skipped:
@@ -145,10 +155,16 @@ def _corrupt_frame(fid: str) -> tuple[str, int, int]:
 # ----- manifest -----------------------------------------------------------------------------------
 
 
-def _check_manifest(out: Path, seed: int, split: str, jobs: list[tuple[str, int]],
+def _check_manifest(out: Path, data: Path, seed: int, split: str, jobs: list[tuple[str, int]],
                     overwrite: bool) -> tuple[Path, dict]:
-    """The manifest path and its updated content; refuses to mix seeds or splits in one copy."""
+    """The manifest path and its updated content. Refuses to mix seeds or splits in one copy, and to
+    write into a folder this tool did not write: ``OUT`` (or ``OUT/kitti_c`` when ``OUT`` is the
+    source root) must be new, empty, or hold the manifest of an earlier run."""
     path = out / KITTIC_DIRNAME / "manifest.json"
+    if out.resolve() == data.resolve():
+        check_output_folder(out / KITTIC_DIRNAME, ["manifest.json"], "bfr corrupt")
+    else:
+        check_output_folder(out, [f"{KITTIC_DIRNAME}/manifest.json"], "bfr corrupt")
     entries: dict[str, list[int]] = {}
     if path.is_file():
         try:
@@ -170,12 +186,12 @@ def run_corrupt(args: argparse.Namespace) -> int:
 
     data, out = Path(args.data), Path(args.out)
     corruptions = args.names or names(args.suite)
-    jobs = plan_jobs(corruptions, args.severities)
+    jobs = plan_jobs(corruptions, args.severities, named=bool(args.names))
     ds = KittiDataset(data, split=args.split)
     fids = list(args.frames) if args.frames else list(ds.frame_ids)
     for fid in fids:
         ds.paths(fid)  # unknown ids fail here, naming the ImageSets file
-    manifest_path, manifest = _check_manifest(out, args.seed, args.split, jobs, args.overwrite)
+    manifest_path, manifest = _check_manifest(out, data, args.seed, args.split, jobs, args.overwrite)
     # written first, so that an interrupted run is resumed only with the same seed
     atomic_write_text(manifest_path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
     if out.resolve() != data.resolve():
@@ -243,7 +259,7 @@ def _load_frame(data: Path, split: str, frame_id: str | None) -> Frame:
             raise KeyError(f"{info_json} holds sample {frame.frame_id!r}, not {frame_id!r}")
         return frame
     if frame_id is None:
-        raise SystemExit("bfr corrupt show: --frame is required for a KITTI root")
+        raise SystemExit("error: bfr corrupt show: --frame is required for a KITTI root")
     return KittiDataset(data, split=split)[frame_id]
 
 
@@ -350,8 +366,8 @@ def run_list(args: argparse.Namespace) -> int:
 def run(args: argparse.Namespace) -> int:
     """``bfr corrupt`` (the writer); ``bfr corrupt show`` dispatches to :func:`run_show`."""
     if args.data is None or args.out is None:
-        raise SystemExit("bfr corrupt: --data and --out are required (or use 'bfr corrupt show ...')")
+        raise SystemExit("error: bfr corrupt: --data and --out are required (or use 'bfr corrupt show ...')")
     if args.workers < 1:
-        raise SystemExit(f"bfr corrupt: --workers must be >= 1, got {args.workers}")
+        raise SystemExit(f"error: bfr corrupt: --workers must be >= 1, got {args.workers}")
     return run_corrupt(args)
 

@@ -35,7 +35,9 @@ from bfr.eval.hosts import evaluate_host
 from bfr.models.augment import GlobalAugment
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.checkpoint import HOSTS, build_host, load_host, save_host
-from bfr.runs import check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
+from bfr.runs import (
+    check_finite_loss, check_resumable, check_run_folder, latest_checkpoint, read_checkpoint, save_checkpoint,
+)
 from bfr.training.loop import FitState, fit
 
 log = logging.getLogger(__name__)
@@ -97,7 +99,7 @@ def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None =
     ``cfg.epochs`` schedule are done, as if killed there; ``resume=True`` continues from the newest
     checkpoint in ``cfg.out``, ``resume_from`` from a given epoch folder (e.g. a shipped one)."""
     torch.set_num_threads(cfg.threads)
-    out = Path(cfg.out)
+    out = check_run_folder(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     train_set = KittiDataset(cfg.data, split=cfg.train_split)
     n = len(train_set) if not cfg.max_train_frames else min(cfg.max_train_frames, len(train_set))
@@ -154,5 +156,5 @@ def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None =
     last = cfg.epochs if stop_after_epoch is None else min(cfg.epochs, stop_after_epoch)
     fit(state, last, batches, step, opt, list(host.parameters()), end_epoch, grad_clip=cfg.grad_clip,
         lr_at=lambda s: learning_rate(s, total, cfg.lr, cfg.warmup_steps), train_mode=host.train,
-        steps_per_epoch=steps_per_epoch, desc="epoch")
+        check_loss=lambda loss, s: check_finite_loss(loss, s, out), steps_per_epoch=steps_per_epoch, desc="epoch")
     return host.eval()

@@ -44,6 +44,7 @@ def fit(
     lr_at: Callable[[int], float] | None = None,
     max_steps: int = 0,
     train_mode: Callable[[], Any] | None = None,
+    check_loss: Callable[[torch.Tensor, int], None] | None = None,
     steps_per_epoch: int | None = None,
     desc: str = "epoch",
     progress: bool = True,
@@ -62,6 +63,8 @@ def fit(
         max_steps: stop after this many optimizer steps in all (0: no limit); the epoch in progress
             still ends with its record and ``end_epoch``.
         train_mode: called at the start of each epoch to put the model in training mode.
+        check_loss: ``check_loss(loss, step)`` before each backward (e.g. ``bfr.runs.check_finite_loss``:
+            it raises on a NaN / inf loss, so the weights and checkpoints stay the last good step's).
         steps_per_epoch: the progress bar's total when ``batches(epoch)`` has no length.
     """
     while state.epoch < epochs:
@@ -82,6 +85,8 @@ def fit(
                     group["lr"] = lr
                 postfix["lr"] = f"{lr:.1e}"
             loss, terms = step(batch)
+            if check_loss is not None:
+                check_loss(loss, state.step)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if grad_clip:

@@ -40,7 +40,9 @@ from bfr.data._io import atomic_write_text, state_dict_bytes
 from bfr.data.dataset import FrameDataset
 from bfr.data.frame import Frame
 from bfr.repair.losses import camera_residual_loss, lidar_losses
-from bfr.runs import check_resumable, latest_checkpoint, read_checkpoint, save_checkpoint
+from bfr.runs import (
+    check_finite_loss, check_resumable, check_run_folder, latest_checkpoint, read_checkpoint, save_checkpoint,
+)
 from bfr.training.loop import RECORD_FIELDS, FitState, fit
 
 log = logging.getLogger(__name__)
@@ -169,7 +171,7 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
     torch.set_num_threads(cfg.threads)
     rank, world, device = distributed_context()
     torch.manual_seed(cfg.seed)
-    out = Path(cfg.out)
+    out = check_run_folder(cfg.out)
     host = load_host(cfg.host).to(device)
     repaired = bfr.attach(host, cfg.repair_config(host)).to(device)
     opt = build_optimizer(repaired, cfg.weight_decay)
@@ -233,6 +235,7 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
 
     fit(state, cfg.epochs, batches, step, opt, repaired.trainable_parameters(), end_epoch,
         grad_clip=cfg.grad_clip, max_steps=cfg.max_steps, train_mode=repaired.train,
+        check_loss=lambda loss, s: check_finite_loss(loss, s, out),
         desc=f"BFR-{cfg.variant.upper()} epoch", progress=rank == 0)
     if world > 1:
         check_ranks_agree(repaired, out, rank)
