@@ -11,12 +11,12 @@ import torch
 import bfr
 from bfr.data.kitti import KittiDataset
 from bfr.models import load_host
-from bfr.models.cli import command_line
-from bfr.models.train import TrainConfig
+from bfr.training.cli import host_command_line
+from bfr.training.host import HostTrainConfig
+from _world import KITTI_FIXTURES as KITTI
 
 ASSETS = Path(bfr.__file__).resolve().parent / "assets" / "hosts"
 SHIPPED = sorted(p for p in ASSETS.glob("*") if (p / "host.json").is_file())
-KITTI = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
 
 
 def test_at_least_one_checkpoint_is_shipped():
@@ -32,8 +32,8 @@ def test_shipped_checkpoint_loads_and_records_its_provenance(ckpt):
     if (ckpt / "state.json").is_file():  # a resumable (work in progress) checkpoint
         state = json.loads((ckpt / "state.json").read_text())
         assert state["epoch"] == meta["epoch"]
-        cfg = TrainConfig(**state["train_config"])
-        assert command_line(cfg) == meta["command"] and cfg.seed == meta["seed"]
+        cfg = HostTrainConfig(**state["train_config"])
+        assert host_command_line(cfg) == meta["command"] and cfg.seed == meta["seed"]
         assert cfg.host_config() == host.config
     out = host(host.preprocess([KittiDataset(KITTI, "val")["000008"]]))
     assert all(torch.isfinite(v).all() for v in out.values())
@@ -72,7 +72,7 @@ def reference_world(tmp_path_factory):
 
 @pytest.mark.parametrize("ckpt", FINISHED, ids=lambda p: p.name)
 def test_shipped_checkpoint_reproduces_its_recorded_ap(ckpt, reference_world):
-    from bfr.models.train import evaluate_host
+    from bfr.eval.hosts import evaluate_host
 
     from bfr.sim.generate import WORLD_VERSION
 
@@ -91,7 +91,7 @@ def test_shipped_checkpoint_reproduces_its_recorded_ap(ckpt, reference_world):
 
 
 def test_the_shipped_fusion_host_needs_its_camera_and_beats_its_lidar_only_twin():
-    """Issue 8's camera targets on the reference world (each figure is re-checked against a fresh
+    """The camera targets on the reference world (each figure is re-checked against a fresh
     evaluation by ``test_shipped_checkpoint_reproduces_its_recorded_ap``): zeroing the camera costs
     >= 5 AP, and the fusion host beats its LiDAR-only twin, trained with the same budget, by >= 3."""
     fusion, twin = (json.loads((ASSETS / name / REFERENCE).read_text()) for name in ("pointfusion", "pointfusion-lidar"))

@@ -11,13 +11,13 @@ import pytest
 import torch
 
 import bfr
-from bfr.checkpoints import NonFiniteLossError, latest_checkpoint, save_checkpoint
+from bfr.runs import NonFiniteLossError, latest_checkpoint, save_checkpoint
 from bfr.cli import main
 from bfr.corrupt import apply, info
 from bfr.data._io import OutputFolderError, atomic_write_bytes, atomic_write_text, check_name
 from bfr.host.recipes import recipe_for_host
 from bfr.models.checkpoint import load_host
-from bfr.train import RepairObjective, RepairTrainConfig, train_repair
+from bfr.training.repair import RepairObjective, RepairTrainConfig, train_repair
 
 from _corrupt_frames import kitti_frame
 from _world import fixture_dataset, tiny_host
@@ -94,7 +94,7 @@ def test_non_finite_loss_stops_repair_training_with_the_last_good_checkpoint(tin
 
 def test_non_finite_loss_stops_host_training(tmp_path, monkeypatch, kitti_fixture_root):
     from bfr.models.base import FusionHost
-    from bfr.models.train import TrainConfig, train_host
+    from bfr.training.host import HostTrainConfig, train_host
 
     loss, calls = FusionHost.loss, []
 
@@ -104,7 +104,7 @@ def test_non_finite_loss_stops_host_training(tmp_path, monkeypatch, kitti_fixtur
         return (total * float("inf") if len(calls) > 2 else total), terms
 
     monkeypatch.setattr(FusionHost, "loss", diverging)
-    cfg = TrainConfig(data=str(kitti_fixture_root), out=str(tmp_path / "host"), epochs=3, batch_size=1,
+    cfg = HostTrainConfig(data=str(kitti_fixture_root), out=str(tmp_path / "host"), epochs=3, batch_size=1,
                       train_split="val", val_frames=0, warmup_steps=1, threads=1,
                       host={"image_size": [32, 96], "grid": {"x_range": [0.0, 25.6], "y_range": [-12.8, 12.8],
                                                              "z_range": [-3.0, 1.0], "cell": 0.8}})

@@ -1,4 +1,4 @@
-"""BFR-L (issue 4): gate kernels, innovation routing, candidates, dense and sparse routes, losses.
+"""BFR-L: gate kernels, innovation routing, candidates, dense and sparse routes, losses.
 
 Expected values are hand-computed from the paper's formulas (eqs. 6-7, §3.4), never taken from the
 code under test.
@@ -14,15 +14,14 @@ import torch
 from torch import nn
 
 from bfr.config import LidarRepairConfig, RepairConfig
+from bfr.data.bev import BevGrid
+from bfr.data.range_image import RangeImageSpec, spherical_projection
 from bfr.repair import candidates
 from bfr.repair.candidates import (
-    BevGrid,
     RangeCandidate,
-    RangeImageSpec,
     bev_occupancy,
     scatter_max_bev,
     sparse_neighbours,
-    spherical_projection,
     stack_points,
 )
 from bfr.repair.gates import InnovationRouter, normalized_entropy, zero_scale_writeback
@@ -194,7 +193,7 @@ def test_zero_scale_writeback_is_bitwise_and_keeps_gamma_gradient():
 
 
 def test_bev_grid_and_scatter_max():
-    grid = BevGrid.from_config(GRID)
+    grid = BevGrid.from_dict(GRID)
     assert grid.shape == (16, 16) and grid.cell == (1.0, 1.0)
     xy = torch.tensor([[0.5, -7.5], [0.9, -7.1], [15.5, 7.5], [16.0, 0.0], [3.2, 1.7]])
     iy, ix, inside = grid.locate(xy)
@@ -211,7 +210,7 @@ def test_bev_grid_and_scatter_max():
     occ = bev_occupancy(torch.cat([xy, torch.zeros(5, 2)], 1), batch, grid, 2)
     assert occ.sum().item() == 3 and occ[0, 0, 0, 0] and occ[1, 0, 9, 3]
     with pytest.raises(ValueError, match="grid"):
-        BevGrid.from_config({"range": [0, 0, 1, 1]})
+        BevGrid.from_dict({"range": [0, 0, 1, 1]})
 
 
 def test_stack_points_pads_time_and_rejects_bad_shapes():
@@ -238,7 +237,7 @@ def test_spherical_projection_hand_cases():
 
 def test_range_image_keeps_nearest_point_per_pixel():
     spec = RangeImageSpec(beams=4, azimuth_bins=8, fov_deg=(-10.0, 10.0))
-    route = RangeCandidate(4, 4, BevGrid.from_config(GRID), spec)
+    route = RangeCandidate(4, 4, BevGrid.from_dict(GRID), spec)
     pts = torch.tensor([[8.0, 0.0, 0.0, 0.1, 0.0], [4.0, 0.0, 0.0, 0.7, 0.0], [0.0, 5.0, 0.0, 0.3, 0.0]])
     image, pixel = route.range_image(pts, torch.tensor([0, 0, 1]), 2)
     assert image.shape == (2, 7, 4, 8)
@@ -611,3 +610,37 @@ def test_teacher_sites_without_points_are_the_active_anchor_cells():
     occ = m.aux["occupancy"][0, 0]
     assert occ.nonzero().tolist() == [[1, 2], [3, 0]]
     assert "lidar_teacher" in lidar_losses(m, m.cfg, torch.tensor([True]))
+
+
+def test_default_candidates_follow_kind():
+    assert LidarRepairConfig("conv3", 32, kind="sparse").candidates == ["neighbour", "mlp"]
+    assert LidarRepairConfig("bev", 32).candidates == ["adapter", "point", "range"]
+    build_lidar_repair(LidarRepairConfig("conv3", 32, kind="sparse"))  # builds without naming candidates
+
+
+@pytest.mark.parametrize("field,kw", [
+    ("kind", dict(kind="voxel")),
+    ("candidates", dict(candidates=["mlp"])),
+    ("gate", dict(gate="sigmoid")),
+    ("hidden", dict(hidden=0)),
+    ("grid", dict(grid={"range": [0, 0, 1]})),
+    ("range_image", dict(range_image={"fov_deg": [10.0, -10.0]})),
+    ("lr", dict(lr=0.0)),
+])
+def test_lidar_config_checks_itself_when_written(field, kw):
+    with pytest.raises(ValueError, match=f"LidarRepairConfig.{field}"):
+        dense_cfg(**kw)
+    with pytest.raises(ValueError, match=f"LidarRepairConfig.{field}"):
+        dataclasses.replace(dense_cfg(), **kw)
+
+
+def test_typed_fields_and_router_gates():
+    from bfr.config import GATES
+    from bfr.repair.gates import GATE_KERNELS
+
+    cfg = dense_cfg()
+    assert isinstance(cfg.grid, BevGrid) and cfg.grid.shape == (16, 16)
+    assert isinstance(cfg.range_image, RangeImageSpec) and cfg.range_image.beams == 8
+    assert set(GATES) == set(GATE_KERNELS)
+    with pytest.raises(ValueError, match=r"RepairConfig.lidar\[0\].*unknown field"):
+        RepairConfig.from_dict({"lidar": [{"boundary": "bev", "channels": 8, "cell": 1.0}]})

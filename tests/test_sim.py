@@ -19,8 +19,8 @@ from bfr.sim.generate import SPLIT_STREAMS, STREAM_SIZE, generate_frame, stream_
 from bfr.sim.labels import OCCLUSION_THRESHOLDS
 from bfr.sim.scene import CAR_PAINTS, PAINT_BRIGHTNESS
 from bfr.sim.stats import KITTI_LIKE_SHARES, difficulty_counts
+from _world import SHARED_DIR as SHARED
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
 SEED = 7
 
 

@@ -38,6 +38,7 @@ from tqdm import tqdm
 import bfr
 from bfr.corrupt import apply, names, parse_severities
 from bfr.data._io import atomic_write_text, check_name, check_output_folder
+from bfr.repair.gates import Routing
 
 log = logging.getLogger(__name__)
 
@@ -169,11 +170,6 @@ def annos_from_json(d: Mapping[str, list]) -> dict[str, np.ndarray]:
     return out
 
 
-def strip_lidar(annos: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The KITTI fields of a prediction (without the host's extra ``boxes_lidar``), as evaluators take."""
-    return {k: v for k, v in annos.items() if k != "boxes_lidar"}
-
-
 class Diagnostics:
     """Forward hooks that record the paper's §4.4 diagnostics of a repaired model.
 
@@ -186,12 +182,10 @@ class Diagnostics:
         self.sums: dict[str, np.ndarray] = {}
         self.counts: dict[str, int] = {}
         self.handles = []
-        repairs = repaired.repairs
-        if "camera" in repairs:
-            self.handles.append(repairs["camera"].register_forward_hook(self._camera))
-        for name, module in repairs.items():
-            if name.startswith("lidar_"):
-                self.handles.append(module.router.register_forward_hook(self._router(name)))
+        if repaired.camera_branch is not None:
+            self.handles.append(repaired.camera_branch.module.register_forward_hook(self._camera))
+        for branch in repaired.lidar_branches:
+            self.handles.append(branch.module.router.register_forward_hook(self._router(branch.name)))
 
     def _add(self, key: str, value: np.ndarray) -> None:
         self.sums[key] = self.sums.get(key, 0) + value
@@ -202,10 +196,9 @@ class Diagnostics:
         self._add("camera_amplitude", np.asarray(ratios))
 
     def _router(self, name: str):
-        def hook(_m: Any, _args: tuple, out: tuple) -> None:
-            weights, rho = out[1], out[3]
-            self._add(f"{name}_weights", weights.detach().flatten(1).mean(1).double().numpy())
-            self._add(f"{name}_rho", rho.detach().movedim(1, 0).flatten(1).mean(1).double().numpy())
+        def hook(_m: Any, _args: tuple, routing: Routing) -> None:
+            self._add(f"{name}_weights", routing.weights.detach().flatten(1).mean(1).double().numpy())
+            self._add(f"{name}_rho", routing.rho.detach().movedim(1, 0).flatten(1).mean(1).double().numpy())
         return hook
 
     def result(self) -> dict[str, list[float]]:
@@ -217,7 +210,7 @@ class Diagnostics:
 def load_models(cfg: GridConfig) -> dict[str, Any]:
     """Name -> model (a fresh host per model, so every repair sits on its own host copy)."""
     from bfr.models.checkpoint import load_host
-    from bfr.train import resolve_repair_dir
+    from bfr.runs import resolve_repair_dir
 
     models: dict[str, Any] = {}
     for spec in cfg.models:
@@ -228,7 +221,7 @@ def load_models(cfg: GridConfig) -> dict[str, Any]:
 
 def repair_fingerprint(repair: str | os.PathLike) -> str:
     """SHA-256 of a saved repair's weights checksum and config (what its predictions depend on)."""
-    from bfr.train import resolve_repair_dir
+    from bfr.runs import resolve_repair_dir
 
     meta = json.loads((resolve_repair_dir(repair) / "repair.json").read_text())
     key = json.dumps({"weights": meta["weights"]["sha256"], "config": meta["config"]}, sort_keys=True)
@@ -255,7 +248,7 @@ def cell_inputs(cfg: GridConfig, models: Mapping[str, Any], host_fp: str, data_f
 
 def model_specs(repairs: Sequence[str]) -> list[ModelSpec]:
     """``["NAME=DIR" | "DIR", ...]`` -> specs, the bare host first; unnamed repairs are named by variant."""
-    from bfr.train import resolve_repair_dir
+    from bfr.runs import resolve_repair_dir
 
     specs = [ModelSpec("host")]
     for text in repairs:
@@ -310,7 +303,7 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
     frames. ``inputs``: model -> fingerprints (:func:`cell_inputs`), stored with each result and
     compared with a stored result's; ``None`` recomputes only missing results."""
     from bfr.eval.kitti import evaluate
-    from bfr.models.train import gt_annos
+    from bfr.data.kitti import frame_annos
 
     folder = cell_dir(cfg.out, corruption, severity)
     if inputs is not None and corruption != CLEAN and cfg.kittic:  # the cell reads its own KITTI-C files
@@ -339,7 +332,7 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
     # the inner bar only on a terminal: nested bars write cursor-up escapes into redirected logs
     inner = progress and sys.stderr.isatty()
     for frame in tqdm(_frames_of(cfg, corruption, severity), desc=label, leave=False, disable=not inner):
-        gts.append(gt_annos(frame))
+        gts.append(frame_annos(frame))
         ids.append(frame.frame_id)
         batch_frames.append(frame)
         if len(batch_frames) == cfg.batch_size:
@@ -352,7 +345,7 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
         atomic_write_text(folder / "gt.json", gt_text)
     scores = []
     for m in todo:
-        metrics = evaluate(gts, [strip_lidar(d) for d in dts[m]], classes=cfg.classes)
+        metrics = evaluate(gts, dts[m], classes=cfg.classes)
         record = {"model": m, "corruption": corruption, "severity": severity, "frame_ids": ids,
                   "metrics": metrics, "seconds": seconds[m],
                   "diagnostics": diags[m].result() if m in diags else {},

@@ -36,7 +36,7 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from bfr.bench.grid import CLEAN, PRIMARY_METRIC, annos_from_json, cell_dir, strip_lidar
+from bfr.bench.grid import CLEAN, PRIMARY_METRIC, annos_from_json, cell_dir
 from bfr.data._io import atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -125,7 +125,7 @@ class Run:
         c = parse_metric(metric).class_id
         key = (model, corruption, severity, c)
         if key not in self._evaluators:
-            dets = [strip_lidar(d) for d in self.detections(model, corruption, severity)]
+            dets = self.detections(model, corruption, severity)
             self._evaluators[key] = KittiEvaluator(self.gt(corruption, severity), dets, classes=(c,))
         return self._evaluators[key]
 
@@ -700,7 +700,7 @@ def provenance(run: Run, bootstrap: int, seed: int, command: str | None,
         except Exception as err:  # the report is still worth writing when the host moved
             host_fp = f"not computed ({type(err).__name__}: {err})"
         rows.append(("host fingerprint", host_fp))
-        from bfr.train import resolve_repair_dir
+        from bfr.runs import resolve_repair_dir
 
         for m in cfg["models"]:
             if not m.get("repair"):

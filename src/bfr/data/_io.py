@@ -1,12 +1,12 @@
-"""Small file helpers shared by the writers: atomic writes with the umask's file mode, names that
-may become path components, and the check that an output folder is this tool's own before a run
-writes into it."""
+"""Small file helpers shared by the writers: atomic writes with the umask's file mode, the
+safetensors bytes of a module's weights, names that may become path components, and the check that
+an output folder is this tool's own before a run writes into it."""
 from __future__ import annotations
 
 import os
 import re
 from pathlib import Path
-from typing import Iterable
+from typing import Any, Iterable
 
 #: A name that may become one path component: letters, digits, ``._+-``, not starting with a dot.
 SAFE_NAME = re.compile(r"[A-Za-z0-9_+-][A-Za-z0-9._+-]*")
@@ -69,6 +69,13 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     """``atomic_write_bytes`` for text, always UTF-8 with ``\\n`` line ends."""
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def state_dict_bytes(module: Any, metadata: dict[str, str] | None = None) -> bytes:
+    """safetensors bytes of ``module.state_dict()`` (contiguous CPU copies), with ``metadata``."""
+    from safetensors.torch import save
+
+    return save({k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}, metadata=metadata)
 
 
 def check_name(name: str, what: str) -> str:

@@ -1,4 +1,4 @@
-"""Reference camera-LiDAR fusion hosts in pure PyTorch and their training (``bfr train-host``).
+"""Reference camera-LiDAR fusion hosts in pure PyTorch (trained by ``bfr train-host``, ``bfr.training.host``).
 
 * ``PointFusionHost`` — MVX-Net analogue: FPN levels sampled at calibrated point projections,
   fused per point, pillars (sparse) -> BEV backbone -> CenterPoint head.
@@ -8,8 +8,7 @@
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.bevfusion import BEVFusionHost
 from bfr.models.checkpoint import HOSTS, build_host, load_host, save_host
-from bfr.models.pillars import BevGrid
 from bfr.models.pointfusion import PointFusionHost
 
-__all__ = ["BEVFusionHost", "BevGrid", "FusionHost", "HOSTS", "HostConfig", "PointFusionHost",
+__all__ = ["BEVFusionHost", "FusionHost", "HOSTS", "HostConfig", "PointFusionHost",
            "build_host", "load_host", "save_host"]

@@ -13,35 +13,34 @@ Sparse boundary (the Focals Conv-F route), candidates on the anchor's own suppor
     for huge grids), then a feature MLP;
   - :class:`FeatureMLPCandidate`: a per-site MLP on the features.
 
-BEV convention (OpenPCDet / mmdet3d): a map is (B, C, ny, nx), rows along y, columns along x,
-covering ``grid["range"] = [x0, y0, x1, y1]`` (metres, LiDAR frame) with cells ``grid["cell"]``.
+BEV convention (OpenPCDet / mmdet3d): a map is (B, C, ny, nx) on a :class:`bfr.data.bev.BevGrid`,
+rows along y, columns along x.
 All scatters are ``Tensor.scatter_reduce`` (pure PyTorch). Empty point clouds give all-zero maps.
 """
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
-from typing import Any, Sequence
+from typing import Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from bfr.data.bev import BevGrid
+from bfr.data.range_image import RangeImageSpec, spherical_projection
+
 __all__ = [
     "AdapterCandidate",
-    "BevGrid",
     "BoundaryAlign",
     "FeatureMLPCandidate",
     "NeighbourCandidate",
     "PointCandidate",
     "RangeCandidate",
-    "RangeImageSpec",
     "bev_occupancy",
     "neighbour_pairs",
     "scatter_max_bev",
     "sparse_neighbours",
-    "spherical_projection",
     "stack_points",
 ]
 
@@ -70,49 +69,6 @@ def stack_points(points: Sequence[torch.Tensor], dtype: torch.dtype,
     if not rows:
         return torch.zeros(0, POINT_COLUMNS, dtype=dtype, device=device), torch.zeros(0, dtype=torch.long, device=device)
     return torch.cat(rows), torch.cat(batch)
-
-
-@dataclasses.dataclass(frozen=True)
-class BevGrid:
-    """A BEV grid: ``range`` (x0, y0, x1, y1) in metres, ``shape`` (ny, nx) cells."""
-
-    range: tuple[float, float, float, float]
-    shape: tuple[int, int]
-
-    @classmethod
-    def from_config(cls, grid: dict[str, Any] | None, field: str = "grid") -> "BevGrid":
-        """From ``{"range": [x0, y0, x1, y1], "cell": [dx, dy]}`` (``LidarRepairConfig.grid``)."""
-        if not grid or "range" not in grid or "cell" not in grid:
-            raise ValueError(f"{field}: the point and range routes need "
-                             f'{{"range": [x0, y0, x1, y1], "cell": [dx, dy]}}, got {grid!r}')
-        x0, y0, x1, y1 = (float(v) for v in grid["range"])
-        dx, dy = (float(v) for v in grid["cell"])
-        if not (x1 > x0 and y1 > y0 and dx > 0 and dy > 0):
-            raise ValueError(f"{field}: need x1 > x0, y1 > y0 and positive cells, got {grid!r}")
-        return cls((x0, y0, x1, y1), (max(1, round((y1 - y0) / dy)), max(1, round((x1 - x0) / dx))))
-
-    def with_shape(self, shape: Sequence[int]) -> "BevGrid":
-        """The same extent divided into ``shape`` (ny, nx) cells (e.g. the anchor's resolution)."""
-        return BevGrid(self.range, (int(shape[0]), int(shape[1])))
-
-    @property
-    def cell(self) -> tuple[float, float]:
-        """(dx, dy) cell size in metres."""
-        x0, y0, x1, y1 = self.range
-        return (x1 - x0) / self.shape[1], (y1 - y0) / self.shape[0]
-
-    def locate(self, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Cells of (N, 2) x, y: (iy, ix) long and ``inside`` bool (N,) (half-open extent)."""
-        (dx, dy), (x0, y0) = self.cell, self.range[:2]
-        ix = torch.floor((xy[:, 0] - x0) / dx).long()
-        iy = torch.floor((xy[:, 1] - y0) / dy).long()
-        inside = (ix >= 0) & (ix < self.shape[1]) & (iy >= 0) & (iy < self.shape[0])
-        return iy, ix, inside
-
-    def centres(self, iy: torch.Tensor, ix: torch.Tensor) -> torch.Tensor:
-        """(N, 2) x, y metric centres of cells (iy, ix)."""
-        (dx, dy), (x0, y0) = self.cell, self.range[:2]
-        return torch.stack([x0 + (ix + 0.5) * dx, y0 + (iy + 0.5) * dy], dim=1)
 
 
 def scatter_max_bev(feats: torch.Tensor, batch: torch.Tensor, iy: torch.Tensor, ix: torch.Tensor,
@@ -200,51 +156,6 @@ class PointCandidate(nn.Module):
         feats = self.mlp(torch.cat([pts, offsets], dim=1))
         bev = scatter_max_bev(feats, batch, iy, ix, self.grid, anchor.shape[0])
         return self.align(bev, anchor.shape[-2:])
-
-
-@dataclasses.dataclass(frozen=True)
-class RangeImageSpec:
-    """Spherical range image: ``beams`` rows over elevations ``fov_deg`` (down, up), ``azimuth_bins`` columns.
-
-    The default is a 32-beam sensor with a -30..+10 degree vertical field of view (nuScenes' HDL-32E
-    spans about -30.7..+10.7; KITTI's HDL-64E about -24.9..+2.0).
-    """
-
-    beams: int = 32
-    azimuth_bins: int = 512
-    fov_deg: tuple[float, float] = (-30.0, 10.0)
-
-    @classmethod
-    def from_config(cls, spec: dict[str, Any] | None, field: str = "range_image") -> "RangeImageSpec":
-        spec = dict(spec or {})
-        unknown = set(spec) - {"beams", "azimuth_bins", "fov_deg"}
-        if unknown:
-            raise ValueError(f"{field}: unknown keys {sorted(unknown)} (expected beams, azimuth_bins, fov_deg)")
-        out = cls(**{k: tuple(v) if k == "fov_deg" else int(v) for k, v in spec.items()})
-        if out.beams < 1 or out.azimuth_bins < 1 or not out.fov_deg[1] > out.fov_deg[0]:
-            raise ValueError(f"{field}: need beams >= 1, azimuth_bins >= 1 and fov_deg (down < up), got {spec!r}")
-        return out
-
-
-def spherical_projection(pts: torch.Tensor, spec: RangeImageSpec) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Pixel of each point in the range image (RangeNet++ projection, Milioto et al. 2019).
-
-    u = 0.5 (1 - atan2(y, x) / pi) * W and v = (1 - (asin(z / r) - fov_down) / fov) * H, clamped to the
-    image (points above / below the field of view land on the first / last row).
-
-    Args:
-        pts: (N, >=3) x, y, z, ...
-
-    Returns:
-        row (N,) long, col (N,) long, range r (N,).
-    """
-    r = torch.linalg.vector_norm(pts[:, :3], dim=1)
-    azimuth = torch.atan2(pts[:, 1], pts[:, 0])
-    elevation = torch.asin((pts[:, 2] / r.clamp_min(1e-6)).clamp(-1.0, 1.0))
-    down, up = (math.radians(a) for a in spec.fov_deg)
-    col = torch.floor(0.5 * (1.0 - azimuth / math.pi) * spec.azimuth_bins).long().clamp(0, spec.azimuth_bins - 1)
-    row = torch.floor((1.0 - (elevation - down) / (up - down)) * spec.beams).long().clamp(0, spec.beams - 1)
-    return row, col, r
 
 
 class RangeCandidate(nn.Module):

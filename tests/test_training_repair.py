@@ -1,4 +1,4 @@
-"""Repair training (issue 9): single process, resume, and two-process DDP with torchrun."""
+"""Repair training: single process, resume, and two-process DDP with torchrun."""
 from __future__ import annotations
 
 import json
@@ -14,7 +14,8 @@ from safetensors.torch import load_file
 import bfr
 from bfr.host.freeze import fingerprint
 from bfr.models.checkpoint import load_host
-from bfr.train import RepairTrainConfig, latest_checkpoint, resolve_repair_dir, train_repair
+from bfr.runs import latest_checkpoint, resolve_repair_dir
+from bfr.training.repair import RepairTrainConfig, build_optimizer, train_repair
 
 from _world import fixture_dataset, tiny_host
 
@@ -91,3 +92,32 @@ def test_torchrun_two_processes_keep_ranks_identical(tiny_world, tmp_path):
     # Each rank took one step on its own frame; DDP averaged the gradients, so the repair moved.
     repaired = bfr.load_repair(load_host(host_dir), resolve_repair_dir(out))
     assert torch.count_nonzero(repaired.repairs["camera"].gammas[0]) > 0
+
+
+def test_the_learning_rate_saved_is_the_one_used(tiny_world):
+    _, host_dir = tiny_world
+    host = load_host(host_dir)
+    cfg = RepairTrainConfig(host=str(host_dir), data="", variant="cl", lr_camera=1e-3)
+    repaired = bfr.attach(host, cfg.repair_config(host))
+    opt = build_optimizer(repaired, cfg.weight_decay)
+    lrs = {g["name"]: g["lr"] for g in opt.param_groups}
+    assert lrs == {"camera": 1e-3, "lidar_0": bfr.LidarRepairConfig("x", 1).lr}  # the override, the recipe's
+    saved = bfr.RepairConfig.from_dict(repaired.config.to_dict())
+    assert (saved.camera.lr, saved.lidar[0].lr) == (lrs["camera"], lrs["lidar_0"])
+
+
+def test_repair_flags_are_derived_from_the_config_fields():
+    import dataclasses
+
+    from bfr.cli import build_parser
+
+    parser = build_parser()
+    text = parser._subparsers._group_actions[0].choices["repair"].format_help()
+    for f in dataclasses.fields(RepairTrainConfig):
+        assert "--" + f.name.replace("_", "-") in text, f.name
+    args = parser.parse_args(["repair", "--host", "H", "--data", "D", "--batch-size", "3", "--severities", "2-3",
+                              "--lr-camera", "1e-3"])
+    from bfr.cli_fields import config_from_args
+
+    cfg = config_from_args(RepairTrainConfig, args, out="o")
+    assert (cfg.batch_size, cfg.severities, cfg.lr_camera, cfg.lr_lidar, cfg.epochs) == (3, (2, 3), 1e-3, None, 6)

@@ -1,0 +1,65 @@
+"""``bfr train-host`` (train a reference fusion host, :mod:`bfr.training.host`) and ``bfr repair``
+(train BFR-C / BFR-L / BFR-CL on a frozen host, :mod:`bfr.training.repair`).
+
+Every flag that sets a training hyperparameter is derived from a field of ``HostTrainConfig`` /
+``RepairTrainConfig`` (:mod:`bfr.cli_fields`): the name with dashes, the field's help and default.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from bfr.cli_fields import add_config_arguments, command_line, config_from_args
+from bfr.training.host import HostTrainConfig
+from bfr.training.repair import RepairTrainConfig
+
+#: ``bfr train-host`` flags written into every recorded command, changed from the default or not.
+HOST_COMMAND_FIELDS = ("data", "model", "epochs", "out", "seed")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train-host", help="train a reference camera-LiDAR fusion host (PointFusionHost / BEVFusionHost)",
+        description="Train PointFusionHost (MVX-Net analogue) or BEVFusionHost (BEVFusion/MoME analogue) with "
+        "AdamW + cosine schedule and flip/rotation/scaling augmentation; writes an atomic checkpoint "
+        "(safetensors + JSON) after every epoch and resumes from the newest one with --resume.")
+    add_config_arguments(p, HostTrainConfig)
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+    p.add_argument("--resume-from", default=None, metavar="DIR",
+                   help="continue from this epoch folder (e.g. a shipped src/bfr/assets/hosts/*-wip) instead of "
+                   "the newest in --out; the training config must match the one saved there")
+    p.add_argument("--stop-after-epoch", type=int, default=None,
+                   help="end this run after that many epochs of the schedule (resume later with --resume)")
+    p.set_defaults(func=run_train_host)
+
+    r = sub.add_parser(
+        "repair", help="train a BFR repair on a frozen host",
+        description="Train BFR-C, BFR-L or BFR-CL through a frozen host's detection loss. Only the repair "
+        "is optimized; host weights and normalization statistics never change. Under torchrun the repair "
+        "is trained with DistributedDataParallel. A killed run resumes from its last epoch.")
+    add_config_arguments(r, RepairTrainConfig, defaults={"out": "runs/repair-<variant>"})
+    r.set_defaults(out=None)
+    r.add_argument("--no-resume", action="store_true", help="start over even if OUT has a checkpoint")
+    r.set_defaults(func=run_repair)
+
+
+def host_command_line(cfg: HostTrainConfig) -> str:
+    """The ``bfr train-host`` command that reproduces ``cfg`` (flags that differ from the defaults)."""
+    return command_line("bfr train-host", cfg, always=HOST_COMMAND_FIELDS)
+
+
+def run_train_host(args: argparse.Namespace) -> int:
+    from bfr.training.host import train_host
+
+    cfg = config_from_args(HostTrainConfig, args)
+    train_host(cfg, resume=args.resume, command=host_command_line(cfg), stop_after_epoch=args.stop_after_epoch,
+               resume_from=args.resume_from)
+    return 0
+
+
+def run_repair(args: argparse.Namespace) -> int:
+    from bfr.training.repair import train_repair
+
+    cfg = config_from_args(RepairTrainConfig, args, out=args.out or f"runs/repair-{args.variant}")
+    train_repair(cfg, resume=not args.no_resume, command="bfr " + " ".join(sys.argv[1:]))
+    return 0

@@ -1,0 +1,160 @@
+"""Training of the reference hosts (``bfr train-host``): AdamW with linear warm-up and a cosine
+schedule, global flip / rotation / scaling augmentation, a tqdm progress bar with ETA, and an atomic
+checkpoint every epoch that a killed run resumes from.
+
+Determinism: the frame order of epoch e is ``default_rng([seed, e]).permutation``, the
+augmentation of batch k in epoch e draws from ``default_rng([seed, e, k])``, and the learning rate
+is a function of the global step, so a run resumed from the checkpoint of epoch e continues exactly
+the schedule of an uninterrupted run.
+
+Output folder layout::
+
+    OUT/epoch_003/host.safetensors, host.json     the host after epoch 3 (``load_host`` reads it)
+    OUT/epoch_003/optimizer.safetensors           AdamW moments
+    OUT/epoch_003/state.json                      epoch, step, optimizer hyperparameters, history
+    OUT/latest.json                               {"epoch": 3, "dir": "epoch_003"} (atomic pointer)
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import torch
+
+from bfr.cli_fields import config_field, parse_json_object
+from bfr.data.frame import Frame
+from bfr.data.kitti import KittiDataset
+from bfr.eval.hosts import evaluate_host
+from bfr.models.augment import GlobalAugment
+from bfr.models.base import FusionHost, HostConfig
+from bfr.models.checkpoint import HOSTS, build_host, load_host, save_host
+from bfr.runs import (
+    check_finite_loss, check_resumable, check_run_folder, latest_checkpoint, read_checkpoint, save_checkpoint,
+)
+from bfr.training.loop import FitState, fit
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class HostTrainConfig:
+    """Everything a host training run depends on (saved in each checkpoint's ``state.json``); each
+    field's ``help`` (its ``bfr train-host`` flag's help) says what it is. The cosine schedule spans
+    all ``epochs``; the optimization defaults follow OpenPCDet."""
+
+    data: str = config_field(help="KITTI-layout dataset root (training/, ImageSets/)")
+    model: str = config_field("pointfusion", help="which host to train", choices=tuple(HOSTS))
+    epochs: int = config_field(10, help="total epochs of the schedule")
+    out: str = config_field("runs/host", help="checkpoint folder")
+    seed: int = config_field(0, help="seed of init, frame order and augmentation")
+    lidar_only: bool = config_field(False, help="build the LiDAR-only twin (no image branch)")
+    batch_size: int = config_field(4, help="frames per step")
+    lr: float = config_field(2e-3, help="peak AdamW learning rate")
+    weight_decay: float = config_field(0.01, help="AdamW weight decay")
+    warmup_steps: int = config_field(200, help="linear warm-up steps")
+    grad_clip: float = config_field(10.0, help="gradient norm clip (0: off)")
+    train_split: str = config_field("train", help="ImageSets split to train on")
+    val_split: str = config_field("val", help="ImageSets split to validate on")
+    max_train_frames: int = config_field(0, help="use only the first N train frames (0: all)")
+    val_frames: int = config_field(200, help="evaluate on the first N val frames after each epoch (0: never)")
+    threads: int = config_field(2, help="torch CPU threads")
+    augment: bool = config_field(True, help="flip / rotation / scaling augmentation")
+    host: dict[str, Any] = config_field(
+        help='JSON object of HostConfig overrides, e.g. \'{"image_size": [96, 320]}\'', flag="--host-config",
+        default_factory=dict, parse=parse_json_object, format=lambda d: json.dumps(d, sort_keys=True))
+
+    def host_config(self) -> HostConfig:
+        fields = {"model": self.model, "use_camera": not self.lidar_only, **self.host}
+        return HostConfig.from_dict(fields)
+
+
+def learning_rate(step: int, total: int, base: float, warmup: int) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay from ``base`` to ``base / 100``."""
+    if step < warmup:
+        return base * (step + 1) / warmup
+    t = (step - warmup) / max(1, total - warmup)
+    return base * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
+
+
+def make_optimizer(host: FusionHost, cfg: HostTrainConfig) -> torch.optim.AdamW:
+    """AdamW; no weight decay on biases and normalization parameters (1-D tensors)."""
+    decay = [p for p in host.parameters() if p.ndim > 1]
+    no_decay = [p for p in host.parameters() if p.ndim <= 1]
+    return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+
+
+def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None = None,
+               stop_after_epoch: int | None = None, resume_from: str | os.PathLike | None = None) -> FusionHost:
+    """Train (or resume) a host; returns it after the last epoch. See the module docstring.
+
+    ``stop_after_epoch`` ends this run (after its checkpoint) once that many epochs of the
+    ``cfg.epochs`` schedule are done, as if killed there; ``resume=True`` continues from the newest
+    checkpoint in ``cfg.out``, ``resume_from`` from a given epoch folder (e.g. a shipped one)."""
+    torch.set_num_threads(cfg.threads)
+    out = check_run_folder(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    train_set = KittiDataset(cfg.data, split=cfg.train_split)
+    n = len(train_set) if not cfg.max_train_frames else min(cfg.max_train_frames, len(train_set))
+    if n < cfg.batch_size:
+        raise ValueError(f"{cfg.data}: split {cfg.train_split!r} has {n} frames, fewer than batch size {cfg.batch_size}")
+    steps_per_epoch = n // cfg.batch_size
+    total = steps_per_epoch * cfg.epochs
+    command = command or " ".join(sys.argv)
+
+    torch.manual_seed(cfg.seed)
+    host = build_host(cfg.host_config())
+    opt = make_optimizer(host, cfg)
+    state = FitState()
+    if cfg.val_frames:
+        import bfr.eval.kitti  # noqa: F401  (fail now, not after the first epoch, if it is missing)
+    ckpt = Path(resume_from) if resume_from else latest_checkpoint(out) if resume else None
+    if ckpt is not None:
+        # a resumed run may change where it writes, what it reports and how many cores it uses
+        check_resumable(ckpt, "train_config", cfg, {"out", "val_frames", "threads"})
+        host.load_state_dict(load_host(ckpt).state_dict())
+        saved = read_checkpoint(ckpt, opt)
+        state = FitState(saved["epoch"], saved["step"], saved["history"])
+        log.info("resumed %s from %s (epoch %d, step %d)", cfg.model, ckpt, state.epoch, state.step)
+    elif resume:
+        log.info("no checkpoint in %s: starting from scratch", out)
+    log.info("training %s%s on %d frames of %s: %d epochs x %d steps, batch %d, %d parameters",
+             cfg.model, " (LiDAR only)" if cfg.lidar_only else "", n, cfg.data, cfg.epochs, steps_per_epoch,
+             cfg.batch_size, sum(p.numel() for p in host.parameters()))
+
+    augment = GlobalAugment() if cfg.augment else None
+    val_set = KittiDataset(cfg.data, split=cfg.val_split) if cfg.val_frames else None
+    def batches(epoch: int) -> Iterator[list[Frame]]:
+        """The epoch's frame order and, per batch k, one augmentation generator (see the module doc)."""
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(n)
+        for k in range(steps_per_epoch):
+            rng = np.random.default_rng([cfg.seed, epoch, k])
+            batch = [train_set[int(i)] for i in order[k * cfg.batch_size:(k + 1) * cfg.batch_size]]
+            yield [augment(f, rng) for f in batch] if augment is not None else batch
+
+    def step(batch: list[Frame]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        loss, terms = host.loss(host.preprocess(batch))
+        return loss, {"loss": loss, **terms}
+
+    def end_epoch(state: FitState, record: dict[str, Any]) -> None:
+        if val_set is not None:
+            val = [val_set[i] for i in range(min(cfg.val_frames, len(val_set)))]
+            metrics = evaluate_host(host, val, classes=tuple(host.config.classes))
+            record["val"] = {k: float(v) for k, v in metrics.items() if k.endswith("_R40")}
+        log.info("epoch %d: %s", state.epoch, json.dumps(record))
+        saved = {**dataclasses.asdict(state), "train_config": dataclasses.asdict(cfg)}
+        provenance = {"seed": cfg.seed, "command": command, "epoch": state.epoch, "history": state.history}
+        save_checkpoint(out, saved, lambda d: save_host(host, d, **provenance), opt)
+
+    last = cfg.epochs if stop_after_epoch is None else min(cfg.epochs, stop_after_epoch)
+    fit(state, last, batches, step, opt, list(host.parameters()), end_epoch, grad_clip=cfg.grad_clip,
+        lr_at=lambda s: learning_rate(s, total, cfg.lr, cfg.warmup_steps), train_mode=host.train,
+        check_loss=lambda loss, s: check_finite_loss(loss, s, out), steps_per_epoch=steps_per_epoch, desc="epoch")
+    return host.eval()
