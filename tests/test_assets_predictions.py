@@ -2,7 +2,8 @@
 
 Each digest is the SHA-256 of the head outputs (heatmap and regression maps, float32 bytes) on two
 real KITTI frames, clean and under Fog severity 3 (seed 0), computed once from the code that trained
-the checkpoints. A change of the library that alters one bit of a shipped model's prediction fails
+the checkpoints (the world-v4 ``pointfusion`` and ``pointfusion-lidar`` with the code of their training run,
+before the layout of ``bfr.training`` moved). A change of the library that alters one bit of a shipped model's prediction fails
 here; a checkpoint's host fingerprint is pinned as well.
 """
 from __future__ import annotations
@@ -23,21 +24,23 @@ ASSETS = Path(bfr.__file__).resolve().parent / "assets"
 
 #: host folder -> (fingerprint prefix, digest of the host's outputs).
 HOSTS = {
-    "hosts/pointfusion": ("6ea5013f87ccbe28",
-                          "4ac757c0430e99e24e8c16dcc86b203421de49c4ae310cdfc7a7468e8e5555f4"),
-    "hosts/pointfusion-lidar": ("f708bd4d186e1ec3",
-                                "3084c628055045d8b9527bdfabbdd31e8873d86bd62e94341f7dc6c591524e18"),
+    "hosts/pointfusion": ("80a97e7f0718cee5",
+                          "a2016452ba94cbd72dff5c45da75a3d53504c8fe76b0d6cfaeefa3b6beb1bf2f"),
+    "hosts/pointfusion-lidar": ("2730bdc723ccd4fa",
+                                "c94d810503e8abe39d195fbfb515719af53f18b1d722d87b29cf3c409039ca15"),
+    "hosts/pointfusion-v3": ("6ea5013f87ccbe28",
+                             "4ac757c0430e99e24e8c16dcc86b203421de49c4ae310cdfc7a7468e8e5555f4"),
     "hosts/bevfusion": ("47a6ea609d7d7d94",
                         "614930776c24552feb6ccb3a356c2e6e23b3062cdf617da96f587ddf2b1360d8"),
 }
 #: repair folder -> (host folder, digest of the repaired host's outputs).
 REPAIRS = {
     "repairs/pointfusion-c":
-        ("hosts/pointfusion", "8244ee90cd0f44456d887930b68a5970498edcb2c6cddb4209deb19ab08c356c"),
+        ("hosts/pointfusion-v3", "8244ee90cd0f44456d887930b68a5970498edcb2c6cddb4209deb19ab08c356c"),
     "repairs/pointfusion-l":
-        ("hosts/pointfusion", "8cd0eab35536067d47bbb0f3d4c744dd2ac777d3691f9412cff890feb42e8252"),
+        ("hosts/pointfusion-v3", "8cd0eab35536067d47bbb0f3d4c744dd2ac777d3691f9412cff890feb42e8252"),
     "repairs/pointfusion-cl":
-        ("hosts/pointfusion", "9067f9d767beb56a27613c02ae493833e218b54c2b8711c3738ba753c1c1ef6a"),
+        ("hosts/pointfusion-v3", "9067f9d767beb56a27613c02ae493833e218b54c2b8711c3738ba753c1c1ef6a"),
     "repairs/bevfusion-c":
         ("hosts/bevfusion", "f86a8033bcce48f6c4c8a597a68a4e1b3fbe20d9f07f0d71f53e9d1f57bae1b8"),
 }
