@@ -37,7 +37,7 @@ def test_demo_runs_the_whole_pipeline_on_generated_frames(tiny_assets, capsys):
     assert set(report["summary"]) == {"host", "BFR-C", "BFR-L", "BFR-CL"}
     # Untrained repairs are exact identities, so every delta is exactly zero.
     assert all(d["ap_cor"] == [0.0, 0.0, 0.0] for d in report["deltas"].values())
-    assert (out / "data" / "ImageSets" / "val.txt").read_text().split() == ["000000"]
+    assert (out / "data" / "ImageSets" / "val.txt").read_text().split() == ["200000"]  # the val stream
     assert len(report["summary"]["host"]["per_corruption"]) == 20
 
 

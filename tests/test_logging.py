@@ -6,7 +6,7 @@ import logging
 import pytest
 
 from bfr.bench.grid import GridConfig, ModelSpec, cell_dir, run_grid
-from bfr.train import RepairTrainConfig, train_repair
+from bfr.training.repair import RepairTrainConfig, train_repair
 
 from _world import fixture_dataset, tiny_host
 
