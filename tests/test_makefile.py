@@ -25,7 +25,11 @@ def project(tmp_path):
 
 
 def dry_run(folder: Path, target: str) -> list[str]:
-    out = subprocess.run(["make", "-n", target], cwd=folder, capture_output=True, text=True, check=True).stdout
+    # run as a top-level make even under `make test` (a sub-make inherits MAKEFLAGS / MAKELEVEL and prints
+    # "Entering directory" lines)
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MAKELEVEL", "MFLAGS")}
+    out = subprocess.run(["make", "-n", "--no-print-directory", target], cwd=folder, capture_output=True, text=True,
+                         check=True, env=env).stdout
     return [line for line in out.splitlines() if line.strip()]
 
 
