@@ -12,24 +12,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
-from bfr.corrupt import apply
-from bfr.data.boxes import points_in_boxes
 from bfr.data.kitti import KittiDataset
 from bfr.sim.generate import generate_frame, stream_frames
-from bfr.sim.stats import reflectance_profile
+from bfr.sim.stats import car_returns_kept, in_view, reflectance_profile
 
 KITTI = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
-
-
-def car_points_kept(frames, name: str, severity: int = 2) -> float:
-    before = after = 0
-    for f in frames:
-        boxes = np.asarray(f.boxes)[np.asarray(f.labels["name"]) == "Car"]
-        before += points_in_boxes(f.points[:, :3], boxes).any(1).sum()
-        after += points_in_boxes(apply(f, name, severity, seed=0).points[:, :3], boxes).any(1).sum()
-    return after / max(before, 1)
 
 
 def main() -> None:
@@ -41,8 +28,7 @@ def main() -> None:
     real = [KittiDataset(KITTI, "val")["000008"]]
     sim = []
     for k in stream_frames("val", args.frames):
-        f = generate_frame(args.seed, k).frame
-        sim.append(f.replace(points=f.points[f.calib.fov_mask(f.points, f.meta["image_shape"])]))
+        sim.append(in_view(generate_frame(args.seed, k).frame))
     r, s = reflectance_profile(real), reflectance_profile(sim)
     rows = [("returns in view", "n", "{:,}"), ("zero share", "zero", "{:.1%}"), ("q10 / q50 / q90", None, None),
             ("zero share in Car boxes", "zero_in_car", "{:.1%}"), ("zero share outside boxes", "zero_off_box", "{:.1%}"),
@@ -59,8 +45,8 @@ def main() -> None:
     print(f"| zero share per car (min .. max) | {min(r['zero_per_car']):.2f} .. {max(r['zero_per_car']):.2f} "
           f"| {min(s['zero_per_car']):.2f} .. {max(s['zero_per_car']):.2f} ({len(s['zero_per_car'])} cars) |")
     for name in ("rain", "snow"):
-        print(f"| Car returns kept by LISA {name}, s2 | {car_points_kept(real, name):.1%} "
-              f"| {car_points_kept(sim[:args.lisa_frames], name):.1%} ({args.lisa_frames} frames) |")
+        print(f"| Car returns kept by LISA {name}, s2 | {car_returns_kept(real, name):.1%} "
+              f"| {car_returns_kept(sim[:args.lisa_frames], name):.1%} ({args.lisa_frames} frames) |")
 
 
 if __name__ == "__main__":

@@ -32,3 +32,22 @@ def tiny_host(out: Path, model: str = "pointfusion", seed: int = 0) -> Path:
     """Save an untrained tiny host checkpoint to ``out``."""
     torch.manual_seed(seed)
     return save_host(build_host(HostConfig.from_dict({"model": model, **TINY_HOST})), out)
+
+
+def identity_and_perturbed_repairs(root: Path) -> Path:
+    """A tiny host in ``root/host`` and two BFR-CL repairs of it: ``root/identity`` (untrained, an exact
+    identity) and ``root/perturbed`` (weights moved by 0.5 N(0, 1), seed 3). Returns the host folder."""
+    import bfr
+    from bfr.host.recipes import recipe_for_host
+    from bfr.models.checkpoint import load_host
+
+    host_dir = tiny_host(root / "host")
+    host = load_host(host_dir)
+    bfr.attach(host, recipe_for_host(host, "cl", bottleneck=8)).save_repair(root / "identity")
+    repaired = bfr.attach(load_host(host_dir), recipe_for_host(host, "cl", bottleneck=8))
+    torch.manual_seed(3)
+    with torch.no_grad():
+        for p in repaired.trainable_parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    repaired.save_repair(root / "perturbed")
+    return host_dir

@@ -6,15 +6,11 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
-import bfr
 from bfr.bench.grid import CLEAN, GridConfig, cell_dir, model_specs, parse_shard, run_grid
 from bfr.bench.report import Run, render_table, summary, table_rows, write_report
-from bfr.host.recipes import recipe_for_host
-from bfr.models.checkpoint import load_host
 
-from _world import fixture_dataset, tiny_host
+from _world import fixture_dataset, identity_and_perturbed_repairs
 
 NAMES = ["fog", "gaussian_c"]
 
@@ -23,15 +19,7 @@ NAMES = ["fog", "gaussian_c"]
 def world(tmp_path_factory, kitti_fixture_root):
     root = tmp_path_factory.mktemp("grid")
     data = fixture_dataset(kitti_fixture_root, root / "data")
-    host_dir = tiny_host(root / "host")
-    host = load_host(host_dir)
-    bfr.attach(host, recipe_for_host(host, "cl", bottleneck=8)).save_repair(root / "identity")
-    repaired = bfr.attach(load_host(host_dir), recipe_for_host(host, "cl", bottleneck=8))
-    torch.manual_seed(3)
-    with torch.no_grad():
-        for p in repaired.trainable_parameters():
-            p.add_(0.5 * torch.randn_like(p))
-    repaired.save_repair(root / "perturbed")
+    host_dir = identity_and_perturbed_repairs(root)
     return root, data, host_dir
 
 

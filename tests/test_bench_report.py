@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from PIL import Image
 
 import bfr
@@ -21,10 +20,8 @@ from bfr.bench.grid import CLEAN, GridConfig, cell_dir, model_specs, run_grid
 from bfr.bench.report import (COLUMN_WIDTH, PAGE_WIDTH, PAPER_DPI, Run, figure_delta_heatmap, figure_diagnostics,
                               figure_severity, render_table, summary, table_rows, write_report)
 from bfr.eval.kitti import KittiEvaluator
-from bfr.host.recipes import recipe_for_host
-from bfr.models.checkpoint import load_host
 
-from _world import fixture_dataset, tiny_host
+from _world import fixture_dataset, identity_and_perturbed_repairs
 
 KITTI_C = ["snow", "rain", "fog", "strong_sunlight", "density"]
 
@@ -182,15 +179,7 @@ def test_qualitative_frames_are_random_with_a_seed_unless_recovery_is_asked(tmp_
 def grid_report(tmp_path_factory, kitti_fixture_root):
     root = tmp_path_factory.mktemp("report")
     data = fixture_dataset(kitti_fixture_root, root / "data")
-    host_dir = tiny_host(root / "host")
-    host = load_host(host_dir)
-    bfr.attach(host, recipe_for_host(host, "cl", bottleneck=8)).save_repair(root / "identity")
-    repaired = bfr.attach(load_host(host_dir), recipe_for_host(host, "cl", bottleneck=8))
-    torch.manual_seed(3)
-    with torch.no_grad():
-        for p in repaired.trainable_parameters():
-            p.add_(0.5 * torch.randn_like(p))
-    repaired.save_repair(root / "perturbed")
+    host_dir = identity_and_perturbed_repairs(root)
     specs = model_specs([f"ident={root / 'identity'}", f"moved={root / 'perturbed'}"])
     cfg = GridConfig(host=str(host_dir), models=specs, data=str(data), severities=(1, 2), out=str(root / "run"),
                      corruptions=["fog"], batch_size=2)

@@ -6,12 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bfr.corrupt import apply
-from bfr.data.boxes import points_in_boxes
 from bfr.data.kitti import KittiDataset
 from bfr.sim import materials, meshes
 from bfr.sim.generate import generate_frame
-from bfr.sim.stats import reflectance_profile
+from bfr.sim.stats import car_returns_kept, in_view, reflectance_profile
 
 
 @pytest.fixture(scope="module")
@@ -22,11 +20,7 @@ def real(kitti_fixture_root):
 @pytest.fixture(scope="module")
 def sim_frames():
     """Five val-stream frames of world seed 11, cropped to the camera's view like 000008."""
-    frames = []
-    for k in range(200_000, 200_005):
-        f = generate_frame(11, k).frame
-        frames.append(f.replace(points=f.points[f.calib.fov_mask(f.points, f.meta["image_shape"])]))
-    return frames
+    return [in_view(generate_frame(11, k).frame) for k in range(200_000, 200_005)]
 
 
 def test_profile_of_000008_matches_an_independent_measurement(real):
@@ -66,14 +60,7 @@ def test_sim_reflectance_resembles_kitti_000008(real, sim_frames):
 def test_lisa_strips_cars_like_on_real_kitti(real, sim_frames, name):
     """LISA at severity 2 removes about half of a real car's returns (the weak ones): the world must
     lose a similar share, or weather cannot hurt a host the way it does on KITTI-C."""
-    def kept(frames):
-        before = after = 0
-        for f in frames:
-            boxes = np.asarray(f.boxes)[np.asarray(f.labels["name"]) == "Car"]
-            before += points_in_boxes(f.points[:, :3], boxes).any(1).sum()
-            after += points_in_boxes(apply(f, name, 2, seed=0).points[:, :3], boxes).any(1).sum()
-        return after / before
-    k_real, k_sim = kept([real]), kept(sim_frames)
+    k_real, k_sim = car_returns_kept([real], name), car_returns_kept(sim_frames, name)
     assert k_real < 0.6  # what the real frame shows
     assert abs(k_sim - k_real) <= 0.12, (k_sim, k_real)
 

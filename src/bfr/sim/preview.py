@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 
 from bfr.data.boxes import box_corners  # noqa: E402
 from bfr.sim.generate import SimFrame, generate_frame, stream_frames  # noqa: E402
-from bfr.sim.stats import RANGE_BINS, reflectance_profile  # noqa: E402
+from bfr.sim.stats import RANGE_BINS, in_view, reflectance_profile  # noqa: E402
 
 log = logging.getLogger(__name__)
 _COLORS = {"Car": "lime", "Van": "cyan", "Truck": "magenta", "Pedestrian": "yellow", "Cyclist": "orange",
@@ -83,10 +83,8 @@ def save_reflectance_png(real: list, sim: list, path: Path) -> None:
     frames ``sim`` (``Frame`` lists): histograms on the 0.01 grid, and the share of returns that read
     exactly 0 overall, inside Car boxes, outside every box and per range bin."""
     profiles = {"KITTI (real)": reflectance_profile(real), "bfr sim": reflectance_profile(sim)}
-    values = {"KITTI (real)": np.concatenate([f.points[f.calib.fov_mask(f.points, f.meta["image_shape"]), 3]
-                                              for f in real]),
-              "bfr sim": np.concatenate([f.points[f.calib.fov_mask(f.points, f.meta["image_shape"]), 3]
-                                         for f in sim])}
+    values = {name: np.concatenate([in_view(f).points[:, 3] for f in frames])
+              for name, frames in (("KITTI (real)", real), ("bfr sim", sim))}
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(7.0, 2.8), dpi=300)
     bins = np.arange(-0.005, 1.0, 0.01)
     for (name, v), color in zip(values.items(), ("black", "tab:orange")):

@@ -37,6 +37,23 @@ def difficulty_counts(annos_list: Iterable[Mapping[str, np.ndarray]], name: str 
 RANGE_BINS = ((0.0, 10.0), (10.0, 20.0), (20.0, 40.0), (40.0, 80.0))
 
 
+def in_view(frame: Any) -> Any:
+    """``frame`` with only the points that project into its camera image (KITTI's benchmark crop)."""
+    return frame.replace(points=frame.points[frame.calib.fov_mask(frame.points, frame.meta["image_shape"])])
+
+
+def car_returns_kept(frames: Iterable[Any], name: str, severity: int = 2, seed: int = 0) -> float:
+    """Share of the returns inside Car boxes that corruption ``name`` at ``severity`` leaves."""
+    from bfr.corrupt import apply
+
+    before = after = 0
+    for f in frames:
+        boxes = np.asarray(f.boxes)[np.asarray(f.labels["name"]) == "Car"]
+        before += points_in_boxes(f.points[:, :3], boxes).any(1).sum()
+        after += points_in_boxes(apply(f, name, severity, seed=seed).points[:, :3], boxes).any(1).sum()
+    return float(after / max(before, 1))
+
+
 def reflectance_profile(frames: Iterable[Any]) -> dict[str, Any]:
     """The LiDAR reflectance statistics that LISA rain / snow, fog and sunlight key on, over the points
     of ``frames`` (``Frame`` objects) inside the front camera's field of view (KITTI's benchmark crop):
@@ -48,9 +65,9 @@ def reflectance_profile(frames: Iterable[Any]) -> dict[str, Any]:
     """
     refl, dist, in_car, off_box, per_car = [], [], [], [], []
     for f in frames:
-        p = f.points[f.calib.fov_mask(f.points, f.meta["image_shape"])]
+        p = in_view(f).points
         inside = points_in_boxes(p[:, :3], np.asarray(f.boxes))
-        car = np.asarray(f.labels["name"])[: inside.shape[1]] == "Car"
+        car = np.asarray(f.labels["name"]) == "Car"
         refl.append(p[:, 3])
         dist.append(np.hypot(p[:, 0], p[:, 1]))
         in_car.append(inside[:, car].any(axis=1))
