@@ -205,6 +205,32 @@ def test_camera_residual_loss_matches_eq8():
         pytest.approx((5 + 10) / 2)
 
 
+def test_camera_residual_loss_relative_divides_by_feature_energy():
+    deltas = [torch.full((2, 2, 3, 3), 2.0), torch.full((2, 1, 2, 2), 1.0)]  # 2 samples x 1 view
+    energies = [torch.tensor([4.0, 1.0]), torch.tensor([0.5, 1.0])]
+    loss = camera_residual_loss(deltas, torch.tensor([True, True]), 1.0, energies)
+    # Sample 0: 4 / 4 + 1 / 0.5 = 3; sample 1: 4 / 1 + 1 / 1 = 5; batch mean 4.
+    assert loss.item() == pytest.approx(4.0)
+    # Scaling the features and the residuals together leaves the relative anchor unchanged.
+    scaled = camera_residual_loss([3 * d for d in deltas], torch.tensor([True, True]), 1.0,
+                                  [9 * e for e in energies])
+    assert scaled.item() == pytest.approx(4.0)
+
+
+def test_camera_repair_records_feature_energy():
+    host = make_host()
+    repaired = bfr.attach(host, camera("img_neck", FPN))
+    levels = []
+    hook = host.img_neck.register_forward_hook(lambda m, i, o: levels.extend(o))
+    with torch.no_grad():
+        repaired(toy_batch(host))
+    hook.remove()
+    energies = repaired.repairs["camera"].energies
+    assert len(energies) == len(FPN)
+    for x, e in zip(levels, energies):
+        assert torch.allclose(e, (x ** 2).mean(dim=(1, 2, 3)))
+
+
 def test_repair_exposes_deltas_after_forward():
     host = make_host()
     repaired = bfr.attach(host, camera("img_neck", FPN))
@@ -312,6 +338,7 @@ def test_camera_repair_recomputes_in_training_with_the_same_gradients():
     ("channels", dict(channels=[16, 0])),
     ("groups", dict(bottleneck=10, groups=4)),
     ("lr", dict(lr=-1.0)),
+    ("residual_norm", dict(residual_norm="squared")),
 ])
 def test_camera_config_checks_itself_when_written(field, kw):
     base = dict(boundary="img_neck", channels=[16, 16], bottleneck=16, groups=4)

@@ -27,6 +27,10 @@ def _check(ok: bool, where: str, message: str) -> None:
         raise ValueError(f"{where}: {message}")
 
 
+#: How eq. 8's clean-camera residual is scaled (see ``CameraRepairConfig.residual_norm``).
+RESIDUAL_NORMS = ("absolute", "relative")
+
+
 @dataclasses.dataclass
 class CameraRepairConfig:
     """BFR-C (paper §3.2, eqs. 3-4).
@@ -37,6 +41,10 @@ class CameraRepairConfig:
         bottleneck: bottleneck width b of R_l (64 for MoME / MVX-Net and the Focals 16 -> 64 instance).
         groups: GroupNorm groups in the bottleneck.
         residual_weight: lambda_C of the clean-camera residual term (eq. 8); 0 disables it.
+        residual_norm: ``"absolute"`` (eq. 8 as the paper writes it: the mean of delta_l^2) or
+            ``"relative"`` (an option beyond the paper: each level's mean delta_l^2 divided by that
+            sample's mean C_l^2, so lambda_C weighs the residual's share of the feature energy and
+            does not depend on the host's feature scale).
         lr: learning rate of this branch (paper §4.1: 4.63e-4 on Focals Conv-F).
     """
 
@@ -45,6 +53,7 @@ class CameraRepairConfig:
     bottleneck: int = 64
     groups: int = 8
     residual_weight: float = 0.0
+    residual_norm: str = "absolute"
     lr: float = 4.63e-4
 
     def __post_init__(self) -> None:
@@ -60,6 +69,8 @@ class CameraRepairConfig:
         _check(int(self.bottleneck) % int(self.groups) == 0, f"{where}.groups",
                f"bottleneck {self.bottleneck} is not divisible by {self.groups} GroupNorm groups")
         _check(self.residual_weight >= 0, f"{where}.residual_weight", f"must be >= 0, got {self.residual_weight}")
+        _check(self.residual_norm in RESIDUAL_NORMS, f"{where}.residual_norm",
+               f"{self.residual_norm!r} is not one of {RESIDUAL_NORMS}")
         _check(self.lr > 0, f"{where}.lr", f"must be > 0, got {self.lr}")
 
 

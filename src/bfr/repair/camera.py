@@ -47,7 +47,8 @@ class CameraRepair(nn.Module):
     """BFR-C over L camera levels (channels may differ per level).
 
     After a forward, ``self.deltas`` holds delta_l = C'_l - C_l for each level, (N, C_l, H_l, W_l),
-    which :func:`bfr.repair.losses.camera_residual_loss` turns into the clean-camera term of eq. 8.
+    and ``self.energies`` each level's per-view feature energy mean(C_l^2), (N,), detached;
+    :func:`bfr.repair.losses.camera_residual_loss` turns them into the clean-camera term of eq. 8.
     """
 
     def __init__(self, channels: list[int], bottleneck: int = 64, groups: int = 8) -> None:
@@ -56,6 +57,7 @@ class CameraRepair(nn.Module):
         self.residuals = nn.ModuleList(CameraResidual(c, bottleneck, groups) for c in self.channels)
         self.gammas = nn.ParameterList(nn.Parameter(torch.zeros(c)) for c in self.channels)
         self.deltas: list[torch.Tensor] = []
+        self.energies: list[torch.Tensor] = []
 
     @classmethod
     def from_config(cls, cfg: CameraRepairConfig) -> "CameraRepair":
@@ -69,7 +71,7 @@ class CameraRepair(nn.Module):
                 f"{self.channels}, but the boundary provides {len(levels)} level(s) with channels "
                 f"{[int(x.shape[1]) for x in levels]}"
             )
-        out, self.deltas = [], []
+        out, self.deltas, self.energies = [], [], []
         recompute = torch.is_grad_enabled() and self.training
         for l, (x, residual, gamma) in enumerate(zip(levels, self.residuals, self.gammas)):
             if x.dim() != 4 or x.shape[1] != gamma.numel():
@@ -79,6 +81,7 @@ class CameraRepair(nn.Module):
             repaired = (checkpoint(_add_residual, x, residual, gamma, use_reentrant=False) if recompute
                         else _add_residual(x, residual, gamma))
             self.deltas.append(repaired - x)
+            self.energies.append(x.detach().flatten(1).square().mean(1))
             out.append(repaired)
         return out
 

@@ -12,7 +12,8 @@ import torch
 
 
 def camera_residual_loss(
-    deltas: list[torch.Tensor], camera_clean: torch.Tensor, weight: float
+    deltas: list[torch.Tensor], camera_clean: torch.Tensor, weight: float,
+    energies: list[torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """lambda_C * m_C * sum_l ||delta_l||^2 / |delta_l| (eq. 8), averaged over the batch.
 
@@ -20,15 +21,21 @@ def camera_residual_loss(
         deltas: per level (B * V, C_l, H_l, W_l), the residuals ``CameraRepair.deltas`` (V views per sample).
         camera_clean: (B,) bool, m_C: True where the sample's camera input is clean.
         weight: lambda_C.
+        energies: per level (B * V,), the host features' mean(C_l^2) (``CameraRepair.energies``), for
+            ``residual_norm="relative"``: each view's term is divided by its level's energy. None: eq. 8.
     Returns:
-        A scalar: the batch mean over samples of m_C(b) * sum_l mean(delta_l(b) ** 2).
+        A scalar: the batch mean over samples of m_C(b) * sum_l mean(delta_l(b) ** 2) (each view's
+        mean divided by its energy when ``energies`` is given).
     """
     b = camera_clean.shape[0]
     per_sample = torch.zeros(b, device=camera_clean.device)
-    for delta in deltas:
+    for l, delta in enumerate(deltas):
         if delta.shape[0] % b:
             raise ValueError(f"residual batch {delta.shape[0]} is not a multiple of {b} samples")
-        per_sample = per_sample + delta.reshape(b, -1).pow(2).mean(dim=1)
+        per_view = delta.flatten(1).pow(2).mean(dim=1)  # (B * V,)
+        if energies is not None:
+            per_view = per_view / energies[l].clamp_min(torch.finfo(per_view.dtype).tiny)
+        per_sample = per_sample + per_view.reshape(b, -1).mean(dim=1)
     return weight * (camera_clean.to(per_sample.dtype) * per_sample).mean()
 
 

@@ -34,6 +34,7 @@ from torch import nn
 
 import bfr
 from bfr.cli_fields import config_field
+from bfr.config import RESIDUAL_NORMS
 from bfr.corrupt.registry import parse_severities
 from bfr.corrupt.sampler import CorruptionRecord, CorruptionSampler, EpochCorruption
 from bfr.data._io import atomic_write_text, state_dict_bytes
@@ -58,9 +59,9 @@ class RepairTrainConfig:
     """Everything a repair training run depends on (saved in every checkpoint's ``state.json``); each
     field's ``help`` (its ``bfr repair`` flag's help) says what it is.
 
-    ``lr_camera``, ``lr_lidar``, ``camera_residual_weight`` and ``bottleneck`` replace that field of
-    the host's recipe (``CameraRepairConfig.lr`` / ``residual_weight`` / ``bottleneck``,
-    ``LidarRepairConfig.lr``); None keeps the recipe's. The optimizer reads them from the repair's
+    ``lr_camera``, ``lr_lidar``, ``camera_residual_weight``, ``camera_residual_norm`` and ``bottleneck``
+    replace that field of the host's recipe (``CameraRepairConfig.lr`` / ``residual_weight`` /
+    ``residual_norm`` / ``bottleneck``, ``LidarRepairConfig.lr``); None keeps the recipe's. The optimizer reads them from the repair's
     config, which is what ``repair.json`` saves.
     """
 
@@ -80,6 +81,9 @@ class RepairTrainConfig:
                                                parse=parse_severities)
     camera_residual_weight: float | None = config_field(
         None, help=f"lambda_C of the clean-camera residual, eq. 8 (none: the recipe's, {_CAMERA['residual_weight']})")
+    camera_residual_norm: str | None = config_field(
+        None, help=f"eq. 8 scaled 'absolute' (the paper) or 'relative' to the features' energy (none: the "
+                   f"recipe's, {_CAMERA['residual_norm']})", choices=RESIDUAL_NORMS)
     bottleneck: int | None = config_field(None, help=f"BFR-C bottleneck width (none: the recipe's, {_CAMERA['bottleneck']})")
     split: str = config_field("train", help="ImageSets split to train on")
     holdout: int = config_field(0, help="leave the last N frames of the split out (model selection)")
@@ -100,7 +104,8 @@ class RepairTrainConfig:
         from bfr.host.recipes import recipe_for_host
 
         config = recipe_for_host(host, self.variant, self.bottleneck)
-        camera = {"lr": self.lr_camera, "residual_weight": self.camera_residual_weight}
+        camera = {"lr": self.lr_camera, "residual_weight": self.camera_residual_weight,
+                  "residual_norm": self.camera_residual_norm}
         lidar = {"lr": self.lr_lidar}
         return bfr.RepairConfig(
             camera=config.camera and dataclasses.replace(
@@ -126,8 +131,10 @@ class RepairObjective(nn.Module):
         aux: dict[str, torch.Tensor] = {}
         camera, lidar = self.repaired.camera_branch, self.repaired.lidar_branches
         if camera is not None and camera.config.residual_weight:
+            relative = camera.config.residual_norm == "relative"
             aux["camera_residual"] = camera_residual_loss(camera.module.deltas, camera_clean,
-                                                          camera.config.residual_weight)
+                                                          camera.config.residual_weight,
+                                                          camera.module.energies if relative else None)
         for i, branch in enumerate(lidar):
             for name, value in lidar_losses(branch.module, branch.config, lidar_clean).items():
                 aux[f"{name}/{i}" if len(lidar) > 1 else name] = value
