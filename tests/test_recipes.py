@@ -237,3 +237,35 @@ def test_reference_host_recipes_attach_with_identity(cls, model):
     lidar_sel = recipe_for_host(host, "l").lidar[0].boundary
     (leaf,) = selected(host, lidar_sel, (batch,), {})
     assert is_sparse(leaf) == (model == "pointfusion")
+
+
+def test_pointfusion_point_boundary_reads_every_point_before_the_max_pool():
+    torch.manual_seed(0)
+    host = PointFusionHost(HostConfig(model="pointfusion", grid={"x_range": [0.0, 25.6], "y_range": [-12.8, 12.8],
+                                                              "z_range": [-3.0, 1.0], "cell": 0.8},
+                                      image_size=(48, 160))).eval()
+    batch = host.preprocess([KittiDataset(KITTI, "val")["000008"]])
+    cfg = recipe_for_host(host, "l", lidar_boundary="points")
+    assert cfg.lidar[0].candidates == ["mlp"]
+    (points,) = selected(host, cfg.lidar[0].boundary, (batch,), {})
+    (pillars,) = selected(host, recipe_for_host(host, "l").lidar[0].boundary, (batch,), {})
+    # One row per in-range point, rows sharing their pillar's index; pooling them gives the pillars.
+    in_range = host.grid.in_range(batch["points"][0][:, :3]).sum()
+    assert points.features.shape[0] == int(in_range) > pillars.features.shape[0]
+    assert torch.equal(torch.unique(points.indices, dim=0), pillars.indices)
+    repaired = attach(host, cfg)
+    assert repaired.verify_identity(batch).ok
+    with pytest.raises(ValueError, match="pointfusion host only"):
+        recipe_for_host(BEVFusionHost(HostConfig(model="bevfusion")), "l", lidar_boundary="points")
+
+
+def test_pillar_max_pool_by_hand():
+    from bfr.models.pillars import PillarMaxPool
+    from bfr.sparse import SparseTensor
+
+    feats = torch.tensor([[1.0, 5.0], [3.0, -1.0], [2.0, 2.0], [0.5, 0.5]])
+    idx = torch.tensor([[1, 0, 2], [0, 1, 1], [1, 0, 2], [0, 1, 1]], dtype=torch.int32)
+    out = PillarMaxPool()(SparseTensor(feats, idx, spatial_shape=(2, 3), batch_size=2))
+    # Pillars in (batch, iy, ix) order: (0, 1, 1) holds rows 1 and 3, (1, 0, 2) rows 0 and 2.
+    assert out.indices.tolist() == [[0, 1, 1], [1, 0, 2]]
+    assert out.features.tolist() == [[3.0, 0.5], [2.0, 5.0]]

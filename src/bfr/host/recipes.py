@@ -124,11 +124,20 @@ REAL_HOSTS: dict[str, HostRecipe] = {r.name: r for r in (MVXNET, FOCALSCONV, MOM
 
 # ----- reference hosts (bfr.models) ------------------------------------------------------------
 
-def reference_recipe(host_config: Any, bottleneck: int | None = None) -> HostRecipe:
+#: PointFusionHost's two LiDAR boundaries: the pillars the stage returns (the recipe's default) or
+#: the per-point features before the pillar max-pool (an option beyond the paper: a noisy return
+#: is repaired before its pillar's max can pick it up); candidates ``mlp`` only there, since points
+#: share their pillar's index.
+POINTFUSION_LIDAR_BOUNDARIES = {"pillars": "pillar_stage", "points": "pillar_stage.pool:input[0]"}
+
+
+def reference_recipe(host_config: Any, bottleneck: int | None = None, lidar_boundary: str = "pillars") -> HostRecipe:
     """The recipe of a ``bfr.models`` host from its ``HostConfig``.
 
     PointFusionHost: BFR-C on the ``img_neck`` tuple (every FPN level, read by the calibrated point
-    sampling in ``pillar_stage``) and sparse BFR-L on the ``pillar_stage`` SparseTensor.
+    sampling in ``pillar_stage``) and sparse BFR-L on the ``pillar_stage`` SparseTensor (or, with
+    ``lidar_boundary="points"``, on the per-point features before the max-pool, see
+    :data:`POINTFUSION_LIDAR_BOUNDARIES`).
     BEVFusionHost: BFR-C on its two ``img_neck`` levels (read by ``camera_bev``) and dense BFR-L on
     the ``lidar_bev`` map before the ``fuser``, with the point / range routes on the raw points.
     """
@@ -137,9 +146,16 @@ def reference_recipe(host_config: Any, bottleneck: int | None = None) -> HostRec
     if host_config.use_camera:
         camera = CameraRepairConfig(boundary="img_neck", channels=[host_config.fpn_channels] * n_levels,
                                     **({} if bottleneck is None else {"bottleneck": bottleneck}))
+    if lidar_boundary not in POINTFUSION_LIDAR_BOUNDARIES:
+        raise ValueError(f"lidar_boundary {lidar_boundary!r}: expected one of {list(POINTFUSION_LIDAR_BOUNDARIES)}")
+    if lidar_boundary != "pillars" and host_config.model != "pointfusion":
+        raise ValueError(f"lidar_boundary {lidar_boundary!r} exists on the pointfusion host only, "
+                         f"not {host_config.model!r}")
     if host_config.model == "pointfusion":
-        lidar = LidarRepairConfig(boundary="pillar_stage", channels=host_config.pillar_channels, kind="sparse",
-                                  candidates=["neighbour", "mlp"], hidden=16, sparse_dims=2)
+        lidar = LidarRepairConfig(boundary=POINTFUSION_LIDAR_BOUNDARIES[lidar_boundary],
+                                  channels=host_config.pillar_channels, kind="sparse",
+                                  candidates=["neighbour", "mlp"] if lidar_boundary == "pillars" else ["mlp"],
+                                  hidden=16, sparse_dims=2)
     elif host_config.model == "bevfusion":
         lidar = LidarRepairConfig(
             boundary="lidar_bev", channels=host_config.pillar_channels, kind="dense",
@@ -170,6 +186,7 @@ def recipe(name: str, variant: str = "cl", *, camera_boundary: str | None = None
     return dataclasses.replace(base, camera=camera, lidar=lidar).config(variant)
 
 
-def recipe_for_host(host: Any, variant: str = "cl", bottleneck: int | None = None) -> RepairConfig:
+def recipe_for_host(host: Any, variant: str = "cl", bottleneck: int | None = None,
+                    lidar_boundary: str = "pillars") -> RepairConfig:
     """``RepairConfig`` of a ``bfr.models`` host (PointFusionHost / BEVFusionHost) for ``variant``."""
-    return reference_recipe(host.config, bottleneck).config(variant)
+    return reference_recipe(host.config, bottleneck, lidar_boundary).config(variant)

@@ -1,6 +1,8 @@
 """Pillars on a BEV grid (PointPillars, Lang et al., CVPR 2019): point decoration,
 the pillar feature stage (optionally fused with image features sampled at each point's calibrated
-projection, as in MVX-Net's PointFusion, Sindagi et al., ICRA 2019) and scatter-max to pillars.
+projection, as in MVX-Net's PointFusion, Sindagi et al., ICRA 2019) and scatter-max to pillars
+(:class:`PillarMaxPool`, a submodule so that the per-point features it reads are a selectable
+boundary: ``"pillar_stage.pool:input[0]"``).
 
 Scatter operations are pure PyTorch (``torch.unique`` + ``scatter_reduce``); no compiled ops.
 """
@@ -27,6 +29,27 @@ POINT_FEATURES = 9
 #: identity; a corrupted return with intensity 9 (Crosstalk adds N(0, 3^2) to every channel) cannot
 #: dominate its pillar's max-pool. The x, y, z features are bounded by the grid's range filter.
 POINT_INTENSITY = ("raw", "tanh")
+
+
+class PillarMaxPool(nn.Module):
+    """Max-pool per-point features to their pillars (PointPillars §2.1), no parameters.
+
+    ``forward(points) -> pillars``: ``points`` is a :class:`SparseTensor` with one row per point,
+    features (N, C) and int32 indices (N, 3) [batch, iy, ix] of the point's pillar (rows may share an
+    index); the result has one row per occupied pillar, in ascending (batch, iy, ix) order, with the
+    channel-wise max of its points.
+    """
+
+    def forward(self, points: SparseTensor) -> SparseTensor:
+        ny, nx = points.spatial_shape
+        idx = points.indices.long()
+        flat = (idx[:, 0] * ny + idx[:, 1]) * nx + idx[:, 2]
+        uniq, inverse = torch.unique(flat, return_inverse=True)
+        feats = points.features
+        pooled = feats.new_zeros((uniq.shape[0], feats.shape[1])).scatter_reduce(
+            0, inverse[:, None].expand_as(feats), feats, reduce="amax", include_self=False)
+        indices = torch.stack([uniq // (nx * ny), (uniq // nx) % ny, uniq % nx], dim=1).to(torch.int32)
+        return SparseTensor(features=pooled, indices=indices, spatial_shape=(ny, nx), batch_size=points.batch_size)
 
 
 class PillarStage(nn.Module):
@@ -59,6 +82,7 @@ class PillarStage(nn.Module):
             self.image_mlp = linear_bn_relu(image_channels, fused_image_channels)
             fused += fused_image_channels
         self.fuse = linear_bn_relu(fused, out_channels)
+        self.pool = PillarMaxPool()
 
     def forward(self, points: list[torch.Tensor], img_feats: tuple[torch.Tensor, ...] | None = None,
                 lidar2img: torch.Tensor | None = None,
@@ -95,11 +119,6 @@ class PillarStage(nn.Module):
             feats = torch.cat([feats, self.image_mlp(sampled)], dim=1)
         feats = self.fuse(feats)
 
-        pooled = feats.new_zeros((n_pillars, feats.shape[1])).scatter_reduce(
-            0, inverse[:, None].expand_as(feats), feats, reduce="amax", include_self=False)
-        ix = uniq % grid.nx
-        iy = (uniq // grid.nx) % grid.ny
-        b = uniq // (grid.nx * grid.ny)
-        indices = torch.stack([b, iy, ix], dim=1).to(torch.int32)
-        return SparseTensor(features=pooled, indices=indices, spatial_shape=(grid.ny, grid.nx),
-                            batch_size=len(points))
+        point_sites = torch.stack([bidx, cell[:, 0], cell[:, 1]], dim=1).to(torch.int32)
+        return self.pool(SparseTensor(features=feats, indices=point_sites, spatial_shape=(grid.ny, grid.nx),
+                                      batch_size=len(points)))

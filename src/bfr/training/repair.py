@@ -85,6 +85,9 @@ class RepairTrainConfig:
         None, help=f"eq. 8 scaled 'absolute' (the paper) or 'relative' to the features' energy (none: the "
                    f"recipe's, {_CAMERA['residual_norm']})", choices=RESIDUAL_NORMS)
     bottleneck: int | None = config_field(None, help=f"BFR-C bottleneck width (none: the recipe's, {_CAMERA['bottleneck']})")
+    lidar_boundary: str = config_field(
+        "pillars", help="PointFusionHost's BFR-L boundary: 'pillars' (the stage's output, the recipe's) or "
+                        "'points' (per-point features before the pillar max-pool)", choices=("pillars", "points"))
     split: str = config_field("train", help="ImageSets split to train on")
     holdout: int = config_field(0, help="leave the last N frames of the split out (model selection)")
     max_frames: int = config_field(0, help="train on the first N frames only (0: all)")
@@ -103,7 +106,7 @@ class RepairTrainConfig:
         """The host's recipe for ``variant`` with this run's repair hyperparameters in it."""
         from bfr.host.recipes import recipe_for_host
 
-        config = recipe_for_host(host, self.variant, self.bottleneck)
+        config = recipe_for_host(host, self.variant, self.bottleneck, self.lidar_boundary)
         camera = {"lr": self.lr_camera, "residual_weight": self.camera_residual_weight,
                   "residual_norm": self.camera_residual_norm}
         lidar = {"lr": self.lr_lidar}
