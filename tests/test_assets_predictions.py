@@ -3,7 +3,7 @@
 Each digest is the SHA-256 of the head outputs (heatmap and regression maps, float32 bytes) on two
 real KITTI frames, clean and under Fog severity 3 (seed 0), computed once from the code that trained
 the checkpoints (the world-v4 ``pointfusion`` and ``pointfusion-lidar`` with the code of their training run,
-before the layout of ``bfr.training`` moved). A change of the library that alters one bit of a shipped model's prediction fails
+before the layout of ``bfr.training`` moved; the world-v4 repairs with the code that trained them). A change of the library that alters one bit of a shipped model's prediction fails
 here; a checkpoint's host fingerprint is pinned as well.
 """
 from __future__ import annotations
@@ -36,10 +36,14 @@ HOSTS = {
 #: repair folder -> (host folder, digest of the repaired host's outputs).
 REPAIRS = {
     "repairs/pointfusion-c":
-        ("hosts/pointfusion-v3", "8244ee90cd0f44456d887930b68a5970498edcb2c6cddb4209deb19ab08c356c"),
+        ("hosts/pointfusion", "63918d182653123f61f40787083e46791e2bc9c8518a7cdd230821c209e43c24"),
     "repairs/pointfusion-l":
+        ("hosts/pointfusion", "a15e056da531dae3e250a072d7377fef174bfcce99ccccfe240d40a3fc4689c5"),
+    "repairs/pointfusion-v3-c":
+        ("hosts/pointfusion-v3", "8244ee90cd0f44456d887930b68a5970498edcb2c6cddb4209deb19ab08c356c"),
+    "repairs/pointfusion-v3-l":
         ("hosts/pointfusion-v3", "8cd0eab35536067d47bbb0f3d4c744dd2ac777d3691f9412cff890feb42e8252"),
-    "repairs/pointfusion-cl":
+    "repairs/pointfusion-v3-cl":
         ("hosts/pointfusion-v3", "9067f9d767beb56a27613c02ae493833e218b54c2b8711c3738ba753c1c1ef6a"),
     "repairs/bevfusion-c":
         ("hosts/bevfusion", "f86a8033bcce48f6c4c8a597a68a4e1b3fbe20d9f07f0d71f53e9d1f57bae1b8"),

@@ -18,11 +18,12 @@ from _world import tiny_host
 @pytest.fixture()
 def tiny_assets(tmp_path, monkeypatch):
     """Ship a tiny untrained host and identity repairs in place of the package assets."""
-    host_dir = tiny_host(tmp_path / "assets" / "hosts" / "pointfusion-v3")
+    host_dir = tiny_host(tmp_path / "assets" / demo.DEMO_HOST)
     host = load_host(host_dir)
-    for variant in ("c", "l", "cl"):
+    for name, rel in demo.DEMO_REPAIRS.items():  # "BFR-CL": "repairs/..."
+        variant = name.removeprefix("BFR-").lower()
         repaired = bfr.attach(load_host(host_dir), recipe_for_host(host, variant, bottleneck=8))
-        repaired.save_repair(tmp_path / "assets" / "repairs" / f"pointfusion-{variant}")
+        repaired.save_repair(tmp_path / "assets" / rel)
     monkeypatch.setattr(demo, "asset", lambda rel: tmp_path / "assets" / rel)
     return tmp_path
 

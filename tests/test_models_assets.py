@@ -13,6 +13,7 @@ from bfr.data.kitti import KittiDataset
 from bfr.models import load_host
 from bfr.training.cli import host_command_line
 from bfr.training.host import HostTrainConfig
+from bfr.training.repair import RepairTrainConfig
 from _world import KITTI_FIXTURES as KITTI
 
 ASSETS = Path(bfr.__file__).resolve().parent / "assets" / "hosts"
@@ -104,6 +105,7 @@ def test_the_shipped_fusion_host_needs_its_camera_and_beats_its_lidar_only_twin(
     assert {**meta["pointfusion-lidar"]["config"], "use_camera": True} == meta["pointfusion"]["config"]
 
 
+DEFAULT_REPAIR_SEED = RepairTrainConfig.__dataclass_fields__["seed"].default
 REPAIRS = Path(bfr.__file__).resolve().parent / "assets" / "repairs"
 SHIPPED_REPAIRS = sorted(p for p in REPAIRS.glob("*") if (p / "repair.json").is_file())
 
@@ -118,7 +120,10 @@ def test_the_demo_repairs_are_shipped():
 def test_shipped_repair_loads_strictly_on_its_shipped_host_and_records_its_provenance(ckpt):
     prov = json.loads((ckpt / "provenance.json").read_text())
     assert {"host", "command", "seed", "train_config"} <= set(prov)
-    assert prov["command"].startswith("bfr repair ") and f"--seed {prov['seed']}" in prov["command"]
+    assert prov["command"].startswith("bfr repair ")
+    # The seed is in the command, or the command ran with the default seed that its config records.
+    assert f"--seed {prov['seed']}" in prov["command"] or (
+        "--seed" not in prov["command"] and prov["seed"] == DEFAULT_REPAIR_SEED == prov["train_config"]["seed"])
     assert (ckpt / "repair.safetensors").stat().st_size < 2 ** 20
     host_dir = ASSETS.parent / prov["host"]
     repaired = bfr.load_repair(load_host(host_dir), ckpt)  # strict: refuses a host with other weights

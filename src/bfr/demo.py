@@ -34,7 +34,7 @@ DEMO_FRAMES = 16
 #: some kernels, and with it the last digit of a few APs) and the fastest on a machine whose other
 #: cores are busy; on an idle machine with 4+ cores, ``--threads`` up to the core count is faster.
 DEMO_THREADS = 1
-DEMO_REPAIRS = {"BFR-C": "repairs/pointfusion-c", "BFR-L": "repairs/pointfusion-l", "BFR-CL": "repairs/pointfusion-cl"}
+DEMO_REPAIRS = {"BFR-C": "repairs/pointfusion-v3-c", "BFR-L": "repairs/pointfusion-v3-l", "BFR-CL": "repairs/pointfusion-v3-cl"}
 
 
 def asset(relative: str) -> Path | None:
