@@ -3,9 +3,12 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 
 import pytest
 
+import bfr
 from bfr.cli import main
 from bfr.data.errors import DataFormatError
 
@@ -83,3 +86,28 @@ def test_compare_with_itself(small, tmp_path, capsys):
     boot = json.loads(out.read_text())["paired_bootstrap"]
     assert (boot["delta"], boot["lo"], boot["hi"]) == (0.0, 0.0, 0.0)
     assert "95% bootstrap CI [+0.0000, +0.0000]" in capsys.readouterr().out
+
+
+def test_command_runs_without_torch(kitti_eval_vectors):
+    """``bfr eval kitti`` (the command, in a fresh interpreter) prints the reference table and never loads
+    torch: the package root, ``bfr.data``, the KITTI reader and the CLI import it only where tensors are made."""
+    root = kitti_eval_vectors / "set_a"
+    code = ("import sys; from bfr.cli import main\n"
+            f"rc = main(['eval', 'kitti', '--gt', {str(root / 'gt')!r}, '--dt', {str(root / 'dt')!r}])\n"
+            "print('torch loaded:', 'torch' in sys.modules, 'rc:', rc)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    table, status = out.rsplit("torch loaded:", 1)
+    assert status.split() == ["False", "rc:", "0"]
+    assert table == (root / "expected.txt").read_text().split("\n\n{")[0] + "\n"
+
+
+def test_public_names_load_on_use():
+    """``import bfr`` stays torch-free; its public names resolve to their defining modules on first use."""
+    code = ("import sys, bfr\n"
+            "print('torch' in sys.modules, 'attach' in dir(bfr))\n"
+            "from bfr.attach import attach; from bfr.config import RepairConfig\n"
+            "print(bfr.attach is attach, bfr.RepairConfig is RepairConfig, 'torch' in sys.modules)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "True", "True", "True", "True"]
+    with pytest.raises(AttributeError, match="no attribute 'no_such_name'"):
+        bfr.no_such_name

@@ -3,46 +3,54 @@
     import bfr
     repaired = bfr.attach(host, bfr.recipe("mvxnet", "c"))  # or bfr.RepairConfig(camera=...)
     repaired.print_trainable_parameters()
+
+The public names below load their module (and with it torch) on first use (PEP 562), so
+``import bfr`` and the commands that only read and score files (``bfr eval kitti``) stay torch-free.
 """
+from __future__ import annotations
+
 from importlib.metadata import PackageNotFoundError, version
+from typing import TYPE_CHECKING
+
+from bfr._lazy import lazy_exports
 
 try:
     __version__ = version("bfr")  # pyproject.toml's, the one source of the version
 except PackageNotFoundError:  # a source tree on sys.path that was never installed
     __version__ = "0+unknown"
 
-from bfr.attach import (  # noqa: E402
-    Branch,
-    IdentityError,
-    IdentityReport,
-    RepairCheckpointError,
-    RepairedHost,
-    attach,
-    load_repair,
-)
-from bfr.config import CameraRepairConfig, LidarRepairConfig, RepairConfig  # noqa: E402
-from bfr.data.bev import BevGrid  # noqa: E402
-from bfr.host.recipes import recipe, recipe_for_host  # noqa: E402
-from bfr.host.selectors import Selector, SelectorError  # noqa: E402
-from bfr.repair import CameraRepair, InnovationRouter, LidarRepair  # noqa: E402
+#: public name -> the module that defines it.
+_EXPORTS = {
+    "Branch": "bfr.attach",
+    "IdentityError": "bfr.attach",
+    "IdentityReport": "bfr.attach",
+    "RepairCheckpointError": "bfr.attach",
+    "RepairedHost": "bfr.attach",
+    "attach": "bfr.attach",
+    "load_repair": "bfr.attach",
+    "CameraRepairConfig": "bfr.config",
+    "LidarRepairConfig": "bfr.config",
+    "RepairConfig": "bfr.config",
+    "BevGrid": "bfr.data.bev",
+    "recipe": "bfr.host.recipes",
+    "recipe_for_host": "bfr.host.recipes",
+    "Selector": "bfr.host.selectors",
+    "SelectorError": "bfr.host.selectors",
+    "CameraRepair": "bfr.repair",
+    "InnovationRouter": "bfr.repair",
+    "LidarRepair": "bfr.repair",
+}
 
-__all__ = [
-    "BevGrid",
-    "Branch",
-    "CameraRepair",
-    "CameraRepairConfig",
-    "IdentityError",
-    "IdentityReport",
-    "InnovationRouter",
-    "LidarRepair",
-    "LidarRepairConfig",
-    "RepairCheckpointError",
-    "RepairConfig",
-    "RepairedHost",
-    "Selector",
-    "SelectorError",
-    "attach",
-    "load_repair",
-    "recipe",
-    "recipe_for_host",
-]
+__all__ = sorted(_EXPORTS)
+
+if TYPE_CHECKING:
+    from bfr.attach import (Branch, IdentityError, IdentityReport, RepairCheckpointError, RepairedHost, attach,
+                            load_repair)
+    from bfr.config import CameraRepairConfig, LidarRepairConfig, RepairConfig
+    from bfr.data.bev import BevGrid
+    from bfr.host.recipes import recipe, recipe_for_host
+    from bfr.host.selectors import Selector, SelectorError
+    from bfr.repair import CameraRepair, InnovationRouter, LidarRepair
+
+
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

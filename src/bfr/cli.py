@@ -33,7 +33,10 @@ COMMAND_MODULES = [
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``bfr`` parser. With ``command`` (a sub-command's name) the modules after the one that adds it
+    are not imported, so a command loads only what it and the modules listed before it need
+    (``bfr eval kitti`` never imports torch); without it, or for an unknown name, every module is."""
     parser = argparse.ArgumentParser(
         prog="bfr",
         description="Boundary Feature Repair: make a frozen camera-LiDAR 3D detector robust "
@@ -45,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
+        if command in sub.choices:
+            break
     _accept_debug_everywhere(sub)
     return parser
 
@@ -66,7 +71,8 @@ def main(argv: list[str] | None = None, report_errors: bool | None = None) -> in
     user error prints one ``error: ...`` line and returns 2, Ctrl-C one line and 130; otherwise
     (a Python caller passing ``argv``) the exception propagates, as it does with ``--debug``.
     """
-    parser = build_parser()
+    words = sys.argv[1:] if argv is None else argv
+    parser = build_parser(next((w for w in words if not w.startswith("-")), None))  # global flags take no value
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,

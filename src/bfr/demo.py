@@ -20,8 +20,6 @@ import logging
 from importlib import resources
 from pathlib import Path
 
-import torch
-
 import bfr
 
 log = logging.getLogger(__name__)
@@ -60,6 +58,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def attach_demo() -> bool:
     """Step 1: BFR-C on the toy host; identity certificate; returns True when it holds."""
+    import torch
+
     from bfr.host.toy import ToyFusionHost, toy_batch
 
     torch.manual_seed(0)
@@ -75,6 +75,8 @@ def attach_demo() -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
     from bfr.bench.grid import GridConfig, ModelSpec, run_grid
     from bfr.bench.report import print_report, write_report
     from bfr.sim.generate import write_dataset

@@ -199,21 +199,17 @@ def grid_bootstrap(run: Run, model_a: str, model_b: str, cells: Sequence[tuple[s
                    seed: int = 0, metric: str = PRIMARY_METRIC) -> tuple[float, float, float]:
     """Paired bootstrap of mean_cells AP(b) - AP(a): the same frame resample in every cell.
 
-    Built on :mod:`bfr.eval.bootstrap` (resample weights) and ``KittiEvaluator`` (matching computed
-    once per cell and model; a resample re-weights frames). Returns (delta, lo, hi), 95 % percentile.
+    Built on :func:`bfr.eval.bootstrap.bootstrap_delta` and ``KittiEvaluator`` (matching computed once per
+    cell and model; a resample re-weights frames). Returns (delta, lo, hi), 95 % percentile.
     """
-    from bfr.eval.bootstrap import resample_weights
+    from bfr.eval.bootstrap import bootstrap_delta
 
     evs = [(run.evaluator(model_a, c, s, metric), run.evaluator(model_b, c, s, metric)) for c, s in cells]
-    weights = resample_weights(run.n_frames(), n, seed)
 
     def delta(w: np.ndarray | None) -> float:
         return float(np.mean([b.metric(metric, w) - a.metric(metric, w) for a, b in evs]))
 
-    full = delta(None)
-    samples = np.array([delta(w) for w in weights])
-    lo, hi = np.percentile(samples, [2.5, 97.5])
-    return full, float(lo), float(hi)
+    return tuple(bootstrap_delta(delta, run.n_frames(), n, seed))
 
 
 def deltas(run: Run, n: int = 1000, seed: int = 0, bar: Any = None) -> dict[str, dict[str, Any]]:

@@ -18,7 +18,6 @@ import logging
 
 import numpy as np
 import scipy.ndimage as ndi
-import torch
 from PIL import Image
 
 from bfr.corrupt.camera import line_kernel, to_uint8, to_unit, map_images
@@ -95,6 +94,8 @@ def _resize(plane: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 def _zoom_bilinear(plane: np.ndarray, zoom: float) -> np.ndarray:
     """``scipy.ndimage.zoom(plane, zoom, order=1)`` (corner-aligned bilinear) via torch, float32."""
+    import torch  # here, not at the top: reading and corrupting frames does not need torch otherwise
+
     h, w = plane.shape
     size = (int(round(h * zoom)), int(round(w * zoom)))
     with torch.no_grad():

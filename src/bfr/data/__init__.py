@@ -1,22 +1,39 @@
-"""Data layer: frames, calibration, boxes, the BEV grid, KITTI / KITTI-C / nuScenes readers and writers."""
-from bfr.data.bev import BevGrid
-from bfr.data.boxes import Boxes3D, points_in_boxes
-from bfr.data.calib import KittiCalib, NuScenesCalib, NuScenesCameraCalib
-from bfr.data.dataset import FrameDataset, collate_frames
-from bfr.data.errors import DataFormatError
-from bfr.data.frame import Frame
-from bfr.data.range_image import RangeImageSpec
+"""Data layer: frames, calibration, boxes, the BEV grid, KITTI / KITTI-C / nuScenes readers and writers.
 
-__all__ = [
-    "BevGrid",
-    "Boxes3D",
-    "DataFormatError",
-    "Frame",
-    "FrameDataset",
-    "KittiCalib",
-    "NuScenesCalib",
-    "NuScenesCameraCalib",
-    "RangeImageSpec",
-    "collate_frames",
-    "points_in_boxes",
-]
+The names below load their module on first use (PEP 562): the readers and the evaluators import
+``bfr.data`` without importing torch, which only the BEV grid, range images and ``FrameDataset`` need.
+"""
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from bfr._lazy import lazy_exports
+
+#: public name -> the module that defines it.
+_EXPORTS = {
+    "BevGrid": "bfr.data.bev",
+    "Boxes3D": "bfr.data.boxes",
+    "points_in_boxes": "bfr.data.boxes",
+    "KittiCalib": "bfr.data.calib",
+    "NuScenesCalib": "bfr.data.calib",
+    "NuScenesCameraCalib": "bfr.data.calib",
+    "FrameDataset": "bfr.data.dataset",
+    "collate_frames": "bfr.data.dataset",
+    "DataFormatError": "bfr.data.errors",
+    "Frame": "bfr.data.frame",
+    "RangeImageSpec": "bfr.data.range_image",
+}
+
+__all__ = sorted(_EXPORTS)
+
+if TYPE_CHECKING:
+    from bfr.data.bev import BevGrid
+    from bfr.data.boxes import Boxes3D, points_in_boxes
+    from bfr.data.calib import KittiCalib, NuScenesCalib, NuScenesCameraCalib
+    from bfr.data.dataset import FrameDataset, collate_frames
+    from bfr.data.errors import DataFormatError
+    from bfr.data.frame import Frame
+    from bfr.data.range_image import RangeImageSpec
+
+
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

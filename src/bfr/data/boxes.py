@@ -12,10 +12,10 @@ lidar z = camera-bottom z + h/2, ``yaw = -(pi/2 + rotation_y)`` and back ``rotat
 """
 from __future__ import annotations
 
+import sys
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 if TYPE_CHECKING:
     from bfr.data.calib import KittiCalib
@@ -26,6 +26,13 @@ _CORNER_SIGNS = np.array(
     [[1, 1, -1], [1, -1, -1], [-1, -1, -1], [-1, 1, -1], [1, 1, 1], [1, -1, 1], [-1, -1, 1], [-1, 1, 1]],
     dtype=np.float64,
 ) / 2.0
+
+
+def _torch_of(value: Any):
+    """The ``torch`` module when ``value`` is a torch tensor, else None. Never imports torch: a value
+    can only be a tensor once torch is loaded, so reading and scoring labels stays torch-free."""
+    torch = sys.modules.get("torch")
+    return torch if torch is not None and isinstance(value, torch.Tensor) else None
 
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
@@ -43,7 +50,7 @@ class Boxes3D:
     __slots__ = ("tensor",)
 
     def __init__(self, tensor: Any):
-        if isinstance(tensor, torch.Tensor):
+        if _torch_of(tensor) is not None:
             tensor = tensor.detach().cpu().numpy()
         array = np.array(tensor, dtype=np.float32)
         if array.size == 0:
@@ -161,7 +168,8 @@ def points_in_boxes(xyz: Any, boxes: Any) -> Any:
     """
     if isinstance(boxes, Boxes3D):
         boxes = boxes.tensor
-    if isinstance(xyz, torch.Tensor):
+    torch = _torch_of(xyz)
+    if torch is not None:
         xp = torch
         boxes = torch.as_tensor(boxes, dtype=xyz.dtype, device=xyz.device).reshape(-1, 7)
         out = torch.zeros((xyz.shape[0], boxes.shape[0]), dtype=torch.bool, device=xyz.device)

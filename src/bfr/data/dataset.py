@@ -1,4 +1,4 @@
-"""Frames for PyTorch: the indexed-source base of the dataset readers, a ``torch`` Dataset with
+"""Frames for PyTorch: a ``torch`` Dataset with
 per-sample deterministic randomness, and ``collate_frames`` for variable point / box counts.
 
 Seeding: the generator a transform receives depends only on ``(seed, epoch, index)``
@@ -8,46 +8,13 @@ sample, so a batch is the same with 0 or 8 DataLoader workers and across runs.
 from __future__ import annotations
 
 import random
-from typing import Any, Callable, Iterator, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from bfr.data.frame import Frame
-
-
-class FrameSource:
-    """Base of the dataset readers: frames addressed by position or by id.
-
-    Subclasses call ``super().__init__(frame_ids, source_name)`` and implement ``load(frame_id)``;
-    ``ds[i]`` (negative allowed) and ``ds["id"]`` both return ``load(id)``.
-    """
-
-    def __init__(self, frame_ids: Sequence[str], source_name: str):
-        self.frame_ids = list(frame_ids)
-        self.source_name = source_name
-        self._positions = {fid: i for i, fid in enumerate(self.frame_ids)}
-
-    def load(self, frame_id: str) -> Frame:
-        raise NotImplementedError
-
-    def __len__(self) -> int:
-        return len(self.frame_ids)
-
-    def resolve(self, key: int | str) -> str:
-        """The frame id of ``key`` (a position or an id); KeyError for an unknown id."""
-        if isinstance(key, str):
-            if key not in self._positions:
-                raise KeyError(f"frame id {key!r} is not in {self.source_name}")
-            return key
-        return self.frame_ids[key]
-
-    def __getitem__(self, key: int | str) -> Frame:
-        return self.load(self.resolve(key))
-
-    def __iter__(self) -> Iterator[Frame]:
-        return (self.load(fid) for fid in self.frame_ids)
+from bfr.data.frame import Frame, FrameSource
 
 
 Transform = Callable[[Frame, np.random.Generator], Frame]

@@ -1,4 +1,5 @@
-"""``Frame``: the one currency between loaders, corruptions, hosts and evaluators.
+"""``Frame``: the one currency between loaders, corruptions, hosts and evaluators; ``FrameSource``:
+the base of the dataset readers (frames addressed by position or by id).
 
 A frame is immutable by convention: corruptions and transforms return a new frame built with
 :meth:`Frame.replace` and never write into the arrays of their input.
@@ -6,7 +7,7 @@ A frame is immutable by convention: corruptions and transforms return a new fram
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
@@ -42,3 +43,36 @@ class Frame:
     def replace(self, **changes: Any) -> "Frame":
         """A new frame with ``changes`` applied; unchanged fields are shared, not copied."""
         return dataclasses.replace(self, **changes)
+
+
+class FrameSource:
+    """Base of the dataset readers: frames addressed by position or by id.
+
+    Subclasses call ``super().__init__(frame_ids, source_name)`` and implement ``load(frame_id)``;
+    ``ds[i]`` (negative allowed) and ``ds["id"]`` both return ``load(id)``.
+    """
+
+    def __init__(self, frame_ids: Sequence[str], source_name: str):
+        self.frame_ids = list(frame_ids)
+        self.source_name = source_name
+        self._positions = {fid: i for i, fid in enumerate(self.frame_ids)}
+
+    def load(self, frame_id: str) -> Frame:
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def resolve(self, key: int | str) -> str:
+        """The frame id of ``key`` (a position or an id); KeyError for an unknown id."""
+        if isinstance(key, str):
+            if key not in self._positions:
+                raise KeyError(f"frame id {key!r} is not in {self.source_name}")
+            return key
+        return self.frame_ids[key]
+
+    def __getitem__(self, key: int | str) -> Frame:
+        return self.load(self.resolve(key))
+
+    def __iter__(self) -> Iterator[Frame]:
+        return (self.load(fid) for fid in self.frame_ids)

@@ -36,9 +36,8 @@ from PIL import Image, UnidentifiedImageError
 from bfr.data._io import SAFE_NAME, atomic_write_bytes, atomic_write_text, check_name
 from bfr.data.boxes import Boxes3D
 from bfr.data.calib import KITTI_CALIB_KEYS, KittiCalib
-from bfr.data.dataset import FrameSource
 from bfr.data.errors import DataFormatError
-from bfr.data.frame import Frame
+from bfr.data.frame import Frame, FrameSource
 
 log = logging.getLogger(__name__)
 

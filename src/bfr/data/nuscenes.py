@@ -19,9 +19,8 @@ import numpy as np
 
 from bfr.data.boxes import Boxes3D
 from bfr.data.calib import NuScenesCalib, NuScenesCameraCalib
-from bfr.data.dataset import FrameSource
 from bfr.data.errors import DataFormatError
-from bfr.data.frame import Frame
+from bfr.data.frame import Frame, FrameSource
 from bfr.data.kitti import read_image, read_image_shape, read_points
 
 log = logging.getLogger(__name__)

@@ -40,12 +40,26 @@ def resample_weights(n_frames: int, n: int, seed: int) -> np.ndarray:
     return weights
 
 
+def bootstrap_delta(delta: Callable[[np.ndarray | None], float], n_frames: int, n: int = 1000, seed: int = 0,
+                    confidence: float = 0.95, progress: bool = False) -> PairedDelta:
+    """``delta(None)`` (a difference on all frames) with the ``confidence`` percentile interval of
+    ``delta(w)`` over ``n`` resamples, ``w`` the (n_frames,) multiplicities of ``resample_weights(n_frames,
+    n, seed)``. A paired design: ``delta`` scores both detectors (or every cell) on the same ``w``."""
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    samples = np.array([delta(w) for w in tqdm(resample_weights(n_frames, n, seed), desc="bootstrap",
+                                                disable=not progress)])
+    tail = round((1 - confidence) * 50, 12)  # percent in each tail: 2.5 for 95 %
+    lo, hi = np.percentile(samples, [tail, 100 - tail])
+    return PairedDelta(float(delta(None)), float(lo), float(hi))
+
+
 def paired_bootstrap(gt_annos: Sequence[dict], dt_a: Sequence[dict], dt_b: Sequence[dict],
                      metric: str | Callable[[Sequence[dict], Sequence[dict]], float] = "Car_3d/moderate_R40",
                      n: int = 1000, seed: int = 0, confidence: float = 0.95,
                      progress: bool = False) -> PairedDelta:
     """Delta = metric(dt_b) - metric(dt_a) with a ``confidence`` percentile interval over ``n``
-    frame resamples (deterministic given ``seed``).
+    frame resamples (deterministic given ``seed``; ``bootstrap_delta``).
 
     ``metric`` is a KITTI key (``"Car_3d/moderate_R40"``, ``"Pedestrian_bev/hard_AP11"``, a named
     threshold ``"Car_3d@0.5/moderate_R40"``: ``parse_metric``; fast path) or any ``fn(gt_annos, dt_annos) -> float`` (recomputed from scratch on
@@ -54,29 +68,20 @@ def paired_bootstrap(gt_annos: Sequence[dict], dt_a: Sequence[dict], dt_b: Seque
     if not (len(gt_annos) == len(dt_a) == len(dt_b)):
         raise ValueError(f"paired bootstrap needs the same frames: {len(gt_annos)} gt, {len(dt_a)} and "
                          f"{len(dt_b)} detection frames")
-    if not 0 < confidence < 1:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
-    weights = resample_weights(len(gt_annos), n, seed)
     if isinstance(metric, str):
         c = parse_metric(metric).class_id
-        evaluators = [KittiEvaluator(gt_annos, dt, classes=(c,)) for dt in (dt_a, dt_b)]
+        ev_a, ev_b = (KittiEvaluator(gt_annos, dt, classes=(c,)) for dt in (dt_a, dt_b))
 
-        def score(ev, w):
-            return ev.metric(metric, w)
-
-        full = [score(ev, None) for ev in evaluators]
-        deltas = np.array([score(evaluators[1], w) - score(evaluators[0], w)
-                           for w in tqdm(weights, desc="bootstrap", disable=not progress)])
+        def delta(w: np.ndarray | None) -> float:
+            return ev_b.metric(metric, w) - ev_a.metric(metric, w)
     else:
-        full = [metric(gt_annos, dt_a), metric(gt_annos, dt_b)]
-        deltas = np.empty(n)
-        for b, w in enumerate(tqdm(weights, desc="bootstrap", disable=not progress)):
-            idx = np.repeat(np.arange(len(gt_annos)), w)
-            pick = [gt_annos[i] for i in idx], [dt_a[i] for i in idx], [dt_b[i] for i in idx]
-            deltas[b] = metric(pick[0], pick[2]) - metric(pick[0], pick[1])
-    tail = (1 - confidence) / 2 * 100
-    lo, hi = np.percentile(deltas, [tail, 100 - tail])
+        def delta(w: np.ndarray | None) -> float:
+            idx = np.arange(len(gt_annos)) if w is None else np.repeat(np.arange(len(gt_annos)), w)
+            gt = [gt_annos[i] for i in idx]
+            return metric(gt, [dt_b[i] for i in idx]) - metric(gt, [dt_a[i] for i in idx])
+
+    result = bootstrap_delta(delta, len(gt_annos), n, seed, confidence, progress)
     log.info("paired bootstrap of %s over %d frames, %d resamples (seed %d): delta %.4f [%.4f, %.4f]",
              metric if isinstance(metric, str) else getattr(metric, "__name__", "metric"),
-             len(gt_annos), n, seed, full[1] - full[0], lo, hi)
-    return PairedDelta(float(full[1] - full[0]), float(lo), float(hi))
+             len(gt_annos), n, seed, *result)
+    return result
