@@ -107,17 +107,21 @@ def _timed(fn):
     return out, time.perf_counter() - t, time.process_time() - c
 
 
-def _cli_seconds(root: Path) -> tuple[float, float]:
-    """(wall, CPU) seconds of ``bfr eval kitti`` on the set in a fresh interpreter (start-up and imports
-    included; CPU = user + system time of the child)."""
+def _child_seconds(args: list[str]) -> tuple[float, float]:
+    """(wall, CPU) seconds of ``python ARGS`` in a fresh interpreter (start-up and imports included;
+    CPU = user + system time of the child)."""
     env = dict(os.environ, PYTHONPATH=str(REPO / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    cmd = [sys.executable, "-m", "bfr.cli", "eval", "kitti", "--gt", str(root / "gt"), "--dt", str(root / "dt")]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    subprocess.run([sys.executable, *args], check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def _cli_seconds(root: Path) -> tuple[float, float]:
+    """(wall, CPU) seconds of ``bfr eval kitti`` on the set in a fresh interpreter."""
+    return _child_seconds(["-m", "bfr.cli", "eval", "kitti", "--gt", str(root / "gt"), "--dt", str(root / "dt")])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -140,6 +144,9 @@ def main(argv: list[str] | None = None) -> int:
     eval_wall, eval_cpu = min(e[1] for e in evals), min(e[2] for e in evals)
     cli = [_cli_seconds(args.root) for _ in range(args.repeat)]
     cli_wall, cli_cpu = min(c[0] for c in cli), min(c[1] for c in cli)
+    # baseline for the start-up: what importing torch alone costs (the command must not pay it)
+    imp = [_child_seconds(["-c", "import torch"]) for _ in range(args.repeat)]
+    torch_wall, torch_cpu = min(c[0] for c in imp), min(c[1] for c in imp)
     n_gt = sum(int((a["name"] != "DontCare").sum()) for a in gt)
     n_dt = sum(len(a["name"]) for a in dt)
 
@@ -159,11 +166,13 @@ def main(argv: list[str] | None = None) -> int:
             (f"evaluate (overlaps + matching), best of {args.repeat}", eval_wall, eval_cpu),
             ("total (read + evaluate)", read_wall + eval_wall, read_cpu + eval_cpu),
             (f"bfr eval kitti, fresh process, best of {args.repeat}", cli_wall, cli_cpu),
+            (f"python -c 'import torch', best of {args.repeat}", torch_wall, torch_cpu),
             (f"official algorithm (loop port), {k} frames", loop_wall, loop_cpu),
             (f"this evaluator, same {k} frames", small_wall, small_cpu)]
     for name, wall, cpu in rows:
         print(f"{name:<52}{wall:>9.2f}{cpu:>9.2f}")
     print(f"generate set (cached after the first run): {t_gen:.2f} s")
+    print(f"bfr eval kitti / python -c 'import torch' (CPU): {cli_cpu / torch_cpu:.2f}x")
     print(f"identical AP_R40 (1e-4) on {k} frames: {same}")
     print(f"ratio official algorithm / this evaluator, same {k} frames (CPU): {loop_cpu / small_cpu:.1f}x")
     scale = "measured" if k == len(ids) else f"scaled linearly from {k} frames"

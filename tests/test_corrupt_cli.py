@@ -57,6 +57,19 @@ def test_copy_reads_back_as_the_registry_output(written, kitti_fixture_root):
     assert manifest == {"seed": 4, "split": "val", "corruptions": {"density": [1, 2], "gaussian_c": [1, 2]}}
 
 
+def test_names_comma_separated_like_grid(written, kitti_fixture_root):
+    """``--names a,b`` (the grid's spelling) plans the same jobs as ``--names a b``: both removed outputs come
+    back, byte for byte, and nothing else is rewritten."""
+    victims = [kittic_frame_dir(written, "gaussian_c", 1) / "image_2" / "000008.png",
+               kittic_frame_dir(written, "density", 1) / "velodyne" / "000008.bin"]
+    before = {v: v.read_bytes() for v in victims}
+    for v in victims:
+        v.unlink()
+    assert _run(kitti_fixture_root, written, "--names", "gaussian_c,density", "--severities", "1-2",
+                "--seed", "4") == 0
+    assert all(v.is_file() and v.read_bytes() == before[v] for v in victims)
+
+
 def test_resume_skips_finished_and_redoes_missing(written, kitti_fixture_root):
     files = sorted(p for p in (written / "kitti_c").rglob("*") if p.is_file() and p.suffix != ".json")
     stamps = {p: p.stat().st_mtime_ns for p in files}
@@ -166,3 +179,4 @@ def test_corrupt_list_names_every_kitti_c_corruption(capsys):
     rows = [line.split() for line in capsys.readouterr().out.splitlines()]
     assert {r[0] for r in rows} == kitti_c and len(rows) == 20
     assert all(r[1] in ("camera", "lidar", "both") and r[3] == "1,2,3,4,5" for r in rows)
+

@@ -156,7 +156,8 @@ def register(sub: Any) -> None:
     p.add_argument("--repair", action="append", default=[], metavar="[NAME=]DIR", help="repair folder (repeatable)")
     p.add_argument("--data", required=True, help="KITTI-layout root whose frames are fed")
     p.add_argument("--split", default="val", help="ImageSets split (default val)")
-    p.add_argument("--batch", type=int, default=1, help="frames per call (default 1)")
+    p.add_argument("--batch-size", "--batch", dest="batch_size", type=int, default=1,
+                   help="frames per call (default 1; --batch is the old spelling)")
     p.add_argument("--repeats", type=int, default=20, help="timed repeats (default 20)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
@@ -165,7 +166,7 @@ def register(sub: Any) -> None:
 
 def run(args: Any) -> int:
     torch.set_num_threads(args.threads)
-    rows = profile(args.host, args.repair, args.data, args.split, args.batch, args.repeats, progress=True)
+    rows = profile(args.host, args.repair, args.data, args.split, args.batch_size, args.repeats, progress=True)
     print(format_rows(rows))
     if args.json:
         from bfr.data._io import atomic_write_text

@@ -185,8 +185,9 @@ def run_corrupt(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     data, out = Path(args.data), Path(args.out)
-    corruptions = args.names or names(args.suite)
-    jobs = plan_jobs(corruptions, args.severities, named=bool(args.names))
+    named = [n for token in args.names or [] for n in token.split(",") if n]
+    corruptions = named or names(args.suite)
+    jobs = plan_jobs(corruptions, args.severities, named=bool(named))
     ds = KittiDataset(data, split=args.split)
     fids = list(args.frames) if args.frames else list(ds.frame_ids)
     for fid in fids:
@@ -333,7 +334,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--suite", default="kitti-c",
                    help="registry suite to write (kitti-c, kitti-c-extra, nuscenes-c, nuscenes-r, "
                    "multicorrupt, image-mix; default: kitti-c); ignored when --names is given")
-    p.add_argument("--names", nargs="+", metavar="NAME", help="corruption names instead of a whole suite")
+    p.add_argument("--names", nargs="+", metavar="NAMES",
+                   help="comma-separated corruption names instead of a whole suite, as in 'bfr grid --names' "
+                   "(space-separated names are accepted too; default: the whole --suite)")
     p.add_argument("--severities", type=parse_severities, default=parse_severities("1-5"),
                    help="severities, e.g. 1-5, 1,3,5 or 2 (default: 1-5); a corruption is written at "
                    "those of them it has")
