@@ -133,12 +133,12 @@ def test_table_numbers_and_marks_from_known_cells(tmp_path):
 
 
 def test_holdout_scores_only_the_frames_repair_training_left_out(world, kitti_fixture_root):
-    from bfr.bench.grid import _frames_of
+    from bfr.bench.grid import frames_of
     from bfr.data.kitti import KittiDataset
 
     train = KittiDataset(kitti_fixture_root, split="val").frame_ids
     cfg = grid_config(world, "unused", split="val", data=str(kitti_fixture_root))
-    ids = lambda c: [f.frame_id for f in _frames_of(c, CLEAN, 0)]  # noqa: E731
+    ids = lambda c: [f.frame_id for f in frames_of(c, CLEAN, 0)]  # noqa: E731
     assert ids(cfg) == list(train)
     assert ids(dataclasses.replace(cfg, holdout=1)) == list(train[-1:])
     assert ids(dataclasses.replace(cfg, holdout=1, max_frames=5)) == list(train[-1:])

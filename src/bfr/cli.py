@@ -30,6 +30,7 @@ COMMAND_MODULES = [
     "bfr.bench.grid",
     "bfr.bench.report",
     "bfr.bench.profile",
+    "bfr.bench.diagnose",
 ]
 
 

@@ -3,7 +3,8 @@
 A field is declared once, with its help in ``dataclasses.field(metadata={"help": ...})``; its flag
 is the field name with dashes (``batch_size`` -> ``--batch-size``), its type the annotation's, its
 default the field's, and ``--help`` prints that default. Booleans get ``--x`` / ``--no-x``. Metadata
-``parse`` (a function of the flag's text), ``choices`` and ``flag`` (another name) refine a field.
+``parse`` (a function of the flag's text), ``choices`` and ``flag`` (another name) refine a field;
+``repeat`` makes a tuple field a repeatable flag (``--repair A --repair B``).
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from typing import Any, Iterable
 
 def config_field(default: Any = dataclasses.MISSING, *, help: str, **metadata: Any) -> Any:
     """A dataclass field with its command-line ``help`` (and optional ``parse`` / ``choices`` /
-    ``flag`` / ``format`` metadata); ``default_factory`` is passed through."""
+    ``flag`` / ``format`` / ``repeat`` metadata); ``default_factory`` is passed through."""
     factory = metadata.pop("default_factory", dataclasses.MISSING)
     return dataclasses.field(default=default, default_factory=factory, metadata={"help": help, **metadata})
 
@@ -71,7 +72,9 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, skip: Itera
             parser.add_argument(field_flag(f), action=argparse.BooleanOptionalAction, default=default,
                                 help=f"{text} (default: {'on' if default else 'off'})")
             continue
-        if "parse" in f.metadata:
+        if f.metadata.get("repeat"):
+            kw.update(action="append", type=str, metavar=f.name.upper())
+        elif "parse" in f.metadata:
             kw["type"] = f.metadata["parse"]
         elif _scalar_type(hints[f.name]) is not None:
             kw["type"] = _scalar_type(hints[f.name])
@@ -111,6 +114,8 @@ def command_line(command: str, config: Any, always: Iterable[str] = ()) -> str:
             continue
         if isinstance(value, bool):
             switches.append(field_flag(f) if value else "--no-" + field_flag(f)[2:])
+        elif f.metadata.get("repeat"):
+            values += [f"{field_flag(f)} {shlex.quote(str(v))}" for v in value]
         elif "format" in f.metadata:
             switches.append(f"{field_flag(f)} {shlex.quote(f.metadata['format'](value))}")
         else:

@@ -263,8 +263,11 @@ def model_specs(repairs: Sequence[str]) -> list[ModelSpec]:
     return specs
 
 
-def _dataset_of(cfg: GridConfig, corruption: str, severity: int) -> Any:
-    """The KITTI dataset a cell reads: the clean one, or the KITTI-C copy of the corruption."""
+def dataset_of(cfg: Any, corruption: str, severity: int) -> Any:
+    """The KITTI dataset a cell reads: the clean one, or the KITTI-C copy of the corruption.
+
+    ``cfg``: a :class:`GridConfig`, or any config with its frame fields ``data``, ``split``, ``kittic``,
+    ``max_frames``, ``holdout`` and ``seed`` (``bfr diagnose`` reads frames the same way)."""
     from bfr.data.kitti import KittiDataset
 
     if corruption != CLEAN and cfg.kittic:
@@ -272,11 +275,19 @@ def _dataset_of(cfg: GridConfig, corruption: str, severity: int) -> Any:
     return KittiDataset(cfg.data, split=cfg.split)
 
 
-def _frames_of(cfg: GridConfig, corruption: str, severity: int) -> Iterable[Any]:
-    ds = _dataset_of(cfg, corruption, severity)
-    first = max(len(ds) - cfg.holdout, 0) if cfg.holdout else 0
-    n = len(ds) - first if not cfg.max_frames else min(cfg.max_frames, len(ds) - first)
-    for i in range(first, first + n):
+def frame_range(cfg: Any, n_frames: int) -> range:
+    """Which of a split's ``n_frames`` frames a cell scores: the ``holdout`` last, then the first
+    ``max_frames`` of those."""
+    first = max(n_frames - cfg.holdout, 0) if cfg.holdout else 0
+    n = n_frames - first if not cfg.max_frames else min(cfg.max_frames, n_frames - first)
+    return range(first, first + n)
+
+
+def frames_of(cfg: Any, corruption: str, severity: int, ds: Any = None) -> Iterable[Any]:
+    """The frames of a cell (``ds``: its :func:`dataset_of`, opened here when None), corrupted on the fly
+    with ``cfg.seed`` unless read from a KITTI-C copy."""
+    ds = dataset_of(cfg, corruption, severity) if ds is None else ds
+    for i in frame_range(cfg, len(ds)):
         frame = ds[i]
         if corruption != CLEAN and not cfg.kittic:
             frame = apply(frame, corruption, severity, seed=cfg.seed)
@@ -307,7 +318,7 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
 
     folder = cell_dir(cfg.out, corruption, severity)
     if inputs is not None and corruption != CLEAN and cfg.kittic:  # the cell reads its own KITTI-C files
-        data_fp = data_fingerprint(_dataset_of(cfg, corruption, severity))
+        data_fp = data_fingerprint(dataset_of(cfg, corruption, severity))
         inputs = {m: {**v, "data": data_fp} for m, v in inputs.items()}
     todo = [m for m in models if (_stale(folder / f"{m}.json", inputs[m]) if inputs is not None
                                   else not (folder / f"{m}.json").is_file())]
@@ -331,7 +342,7 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
 
     # the inner bar only on a terminal: nested bars write cursor-up escapes into redirected logs
     inner = progress and sys.stderr.isatty()
-    for frame in tqdm(_frames_of(cfg, corruption, severity), desc=label, leave=False, disable=not inner):
+    for frame in tqdm(frames_of(cfg, corruption, severity), desc=label, leave=False, disable=not inner):
         gts.append(frame_annos(frame))
         ids.append(frame.frame_id)
         batch_frames.append(frame)
@@ -399,7 +410,7 @@ def run_grid(cfg: GridConfig, shard: tuple[int, int] = (0, 1), progress: bool = 
     models = load_models(cfg)
     host = next(iter(models.values()))
     fingerprints = {"host": fingerprint(host.host if isinstance(host, bfr.RepairedHost) else host),
-                    "data": data_fingerprint(_dataset_of(cfg, CLEAN, 0))}
+                    "data": data_fingerprint(dataset_of(cfg, CLEAN, 0))}
     claim_run_folder(cfg, fingerprints)
     inputs = cell_inputs(cfg, models, fingerprints["host"], fingerprints["data"])
     i, n = shard

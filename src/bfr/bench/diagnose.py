@@ -1,0 +1,512 @@
+"""Repair diagnostics (``bfr diagnose``): what a trained repair does to the host's boundary tensors.
+
+Every repair and the bare host run the same frames clean and corrupted (read as ``bfr grid`` reads
+them: from a KITTI-C root with ``--kittic``, else corrupted on the fly with ``--seed``). Forward hooks
+read, at every boundary (each camera level of BFR-C, each LiDAR boundary of BFR-L), the host's tensor
+C and the repaired tensor C' that the host's suffix reads; delta = C' - C. Per frame:
+
+* ``ratio_clean`` / ``ratio``: ||delta|| / ||C|| on the clean and on the corrupted frame;
+* ``cos_offset``: cos(delta_clean, delta_corrupted); near 1 the residual does not depend on the
+  input (an offset);
+* ``cos_restore``: cos(delta_corrupted, C_clean - C_corrupted); above 0 the repair points back toward
+  the clean features;
+* ``mean_share_clean`` / ``mean_share``: the share of ||delta||^2 held by its per-channel mean over
+  positions (each image's H x W of a dense map, the sites of a sparse boundary); 1 for a constant offset;
+* ``shift``: ||C_clean - C_corrupted|| / ||C_clean||, how far the corruption moves the host's features.
+
+Cosines and norms flatten a frame's whole tensor at the boundary (all camera views of a level). A sparse
+boundary's sites (pillars) differ between the clean and the corrupted cloud: the paired quantities
+(``cos_offset``, ``cos_restore``, ``shift``) use the sites present in both, matched by their index rows,
+and ``shared`` is their share of the corrupted frame's sites. The frame means leave out frames where a
+quantity is undefined (a cosine of a zero delta); with none left it is ``None``.
+
+Per repair also: ``gamma`` (mean and max |gamma| per level / boundary, from the weights), and per BFR-L
+boundary the routing (:class:`~bfr.repair.gates.Routing`, read by a hook on the router): the mean weight
+of each source (anchor, then the candidates) and rho = [normalized entropy, w_0], each averaged over a
+frame's sites, per corruption; rho's AUROC for corrupted against clean frames (the corrupted frames are
+the positives, a higher rho scores "corrupted"; 0.5 is chance, below 0.5 the signal is inverted) per
+corruption and per family (``bfr.bench.report.GROUPS``, over the family's corruptions that change the
+LiDAR input).
+
+Writes ``OUT/diagnose.json`` (every number, the command, host and repair paths, the frames) and
+``OUT/diagnose.md`` (the tables :func:`render_markdown` makes); ``bfr report`` shows a run folder's.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import bfr
+from bfr.bench.grid import CLEAN, dataset_of, frame_range, frames_of, model_specs
+from bfr.cli_fields import add_config_arguments, command_line, config_field, config_from_args
+from bfr.corrupt import info, names
+from bfr.data._io import atomic_write_text, check_output_folder
+from bfr.host.selectors import Selector
+from bfr.repair.gates import Routing
+from bfr.sparse import is_sparse
+
+log = logging.getLogger(__name__)
+
+#: What ``bfr diagnose`` writes into ``--out`` (a grid run folder may hold them too).
+RESULT_FILE, TABLE_FILE = "diagnose.json", "diagnose.md"
+#: The rho components, in ``Routing.rho`` order.
+RHO_COMPONENTS = ("entropy", "w0")
+#: Per-frame statistics of a (boundary, corruption) pair, in table order.
+PAIRED_STATS = ("ratio", "cos_offset", "cos_restore", "mean_share", "shift", "shared")
+#: Per-frame statistics of a boundary on the clean frames.
+CLEAN_STATS = ("ratio_clean", "mean_share_clean")
+
+
+def _names(text: str) -> tuple[str, ...]:
+    return tuple(n for n in text.split(",") if n)
+
+
+@dataclasses.dataclass
+class DiagnoseConfig:
+    """What ``bfr diagnose`` measures (saved in ``diagnose.json``); the frame fields are those of
+    :class:`~bfr.bench.grid.GridConfig` and read frames the same way (:func:`bfr.bench.grid.frames_of`)."""
+
+    host: str = config_field(help="host checkpoint folder")
+    repair: tuple[str, ...] = config_field(help="a repair folder or training run, [NAME=]DIR (repeatable; NAME "
+                                           "defaults to BFR-<variant>)", repeat=True)
+    data: str = config_field(help="clean KITTI-layout root")
+    out: str = config_field(help="output folder (diagnose.json, diagnose.md); may be a `bfr grid` run folder")
+    split: str = config_field("dev", help="ImageSets split (diagnose on dev, never on val)")
+    kittic: str | None = config_field(None, help="read corrupted frames from this KITTI-C root (none: corrupt on "
+                                      "the fly with --seed)")
+    suite: str = config_field("kitti-c", help="corruption suite (bfr.corrupt.names)")
+    names: tuple[str, ...] | None = config_field(None, help="only these corruptions of the suite, comma "
+                                                 "separated (none: all)", parse=_names,
+                                                 format=lambda v: ",".join(v))
+    severity: int = config_field(2, help="corruption severity")
+    max_frames: int = config_field(0, help="first N frames only (0: all)")
+    holdout: int = config_field(0, help="only the last N frames of --split (0: all)")
+    seed: int = config_field(0, help="corruption seed (without --kittic)")
+    threads: int = config_field(2, help="torch CPU threads")
+
+    def __post_init__(self) -> None:
+        self.repair = tuple(self.repair)
+        if not self.repair:
+            raise ValueError("--repair: give at least one repair folder")
+        self.names = None if self.names is None else tuple(self.names)
+        suite = names(self.suite)
+        unknown = [c for c in self.names or () if c not in suite]
+        if unknown:
+            raise ValueError(f"--names: {unknown} are not in suite {self.suite!r}: {', '.join(suite)}")
+        if self.max_frames < 0 or self.holdout < 0:
+            raise ValueError("--max-frames and --holdout must be >= 0")
+
+    def corruptions(self) -> list[str]:
+        return list(self.names) if self.names is not None else names(self.suite)
+
+
+# --- statistics ------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Sites:
+    """One frame's tensor at a boundary as ``values`` (G, P, C) float64: G images (dense camera views)
+    or one sample, P positions, C channels; ``index`` (P, 1 + D) the index rows of a sparse boundary's
+    sites (None for a dense map, whose positions align by shape)."""
+
+    values: torch.Tensor
+    index: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, leaf: Any) -> "Sites":
+        """A dense (G, C, *S) tensor or a sparse container of one sample (``features`` (N, C))."""
+        if is_sparse(leaf):
+            return cls(leaf.features.detach().double().unsqueeze(0), leaf.indices.detach().cpu().numpy())
+        x = leaf.detach().double()
+        return cls(x.flatten(2).transpose(1, 2))
+
+
+def cosine(a: torch.Tensor, b: torch.Tensor) -> float:
+    """cos of the angle between the flattened tensors; NaN when either is zero."""
+    na, nb = float(a.norm()), float(b.norm())
+    return float((a * b).sum()) / (na * nb) if na > 0 and nb > 0 else float("nan")
+
+
+def norm_ratio(a: torch.Tensor, b: torch.Tensor) -> float:
+    """||a|| / ||b||; NaN when b is zero."""
+    nb = float(b.norm())
+    return float(a.norm()) / nb if nb > 0 else float("nan")
+
+
+def mean_share(delta: torch.Tensor) -> float:
+    """Share of ||delta||^2 in its per-channel mean over positions: for (G, P, C),
+    sum_g P ||mean_p delta_g||^2 / ||delta||^2, in [0, 1]; NaN for a zero delta."""
+    energy = float(delta.square().sum())
+    if energy == 0 or delta.shape[1] == 0:
+        return float("nan")
+    return float(delta.shape[1] * delta.mean(1).square().sum()) / energy
+
+
+def shared_sites(a: Sites, b: Sites) -> tuple[Any, Any]:
+    """Indexers (into dim 1) of the positions of ``a`` and ``b`` that are the same site, in one order."""
+    if a.index is None or b.index is None:
+        if a.values.shape != b.values.shape:
+            raise ValueError(f"dense boundary tensors of other shapes: {tuple(a.values.shape)} vs "
+                             f"{tuple(b.values.shape)}")
+        return slice(None), slice(None)
+    _, key = np.unique(np.concatenate([a.index, b.index]), axis=0, return_inverse=True)
+    key = key.reshape(-1)
+    _, ia, ib = np.intersect1d(key[:len(a.index)], key[len(a.index):], assume_unique=True, return_indices=True)
+    return torch.from_numpy(ia), torch.from_numpy(ib)
+
+
+def clean_stats(host: Sites, repaired: Sites) -> dict[str, float]:
+    """:data:`CLEAN_STATS` of one clean frame."""
+    delta = repaired.values - host.values
+    return {"ratio_clean": norm_ratio(delta, host.values), "mean_share_clean": mean_share(delta)}
+
+
+def paired_stats(host_clean: Sites, rep_clean: Sites, host_cor: Sites, rep_cor: Sites) -> dict[str, float]:
+    """:data:`PAIRED_STATS` of one frame, clean and corrupted (module docstring)."""
+    d_clean = rep_clean.values - host_clean.values
+    d_cor = rep_cor.values - host_cor.values
+    ia, ib = shared_sites(host_clean, host_cor)
+    c_clean, c_cor = host_clean.values[:, ia], host_cor.values[:, ib]
+    positions = host_cor.values.shape[1]
+    return {"ratio": norm_ratio(d_cor, host_cor.values),
+            "cos_offset": cosine(d_clean[:, ia], d_cor[:, ib]),
+            "cos_restore": cosine(d_cor[:, ib], c_clean - c_cor),
+            "mean_share": mean_share(d_cor),
+            "shift": norm_ratio(c_clean - c_cor, c_clean),
+            "shared": c_cor.shape[1] / positions if positions else float("nan")}
+
+
+def _mean(values: Sequence[float]) -> float | None:
+    """Mean over the finite values; None when there is none."""
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.mean(finite)) if finite else None
+
+
+# --- reading boundaries ----------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Probe:
+    """One diagnosed tensor of a repair: ``key`` (``"camera/L0"``, ``"lidar_0"``), the ``selector`` text
+    of its boundary, which selected ``leaf`` it is, and the branch that repairs it."""
+
+    key: str
+    selector: str
+    leaf: int
+    branch: bfr.Branch
+
+
+def probes(repaired: bfr.RepairedHost) -> list[Probe]:
+    """The camera levels, then the LiDAR boundaries, of a repaired host."""
+    out = []
+    cam = repaired.camera_branch
+    if cam is not None:
+        out += [Probe(f"camera/L{l}", cam.config.boundary, l, cam) for l in range(len(cam.config.channels))]
+    out += [Probe(b.name, b.config.boundary, 0, b) for b in repaired.lidar_branches]
+    return out
+
+
+class BoundaryReader:
+    """Forward hooks that keep the tensors selected by ``selectors`` at the last forward of ``host``
+    (registered after any repair hook of the same module, so on a repaired host they see the repaired
+    value the host's suffix reads). ``leaves[selector]``: the selected leaves."""
+
+    def __init__(self, host: torch.nn.Module, selectors: Sequence[str]) -> None:
+        self.leaves: dict[str, list[Any]] = {}
+        self.handles = []
+        for text in dict.fromkeys(selectors):
+            sel = Selector.parse(text)
+            module = sel.module(host)
+            if sel.on_input:
+                self.handles.append(module.register_forward_pre_hook(self._keep(sel, True)))
+            else:
+                self.handles.append(module.register_forward_hook(self._keep(sel, False)))
+
+    def _keep(self, sel: Selector, on_input: bool):
+        def hook(_m: Any, args: tuple, *output: Any) -> None:
+            self.leaves[sel.text] = sel.leaves(args if on_input else output[0])
+        return hook
+
+    def sites(self, probe: Probe) -> Sites:
+        return Sites.of(self.leaves[probe.selector][probe.leaf])
+
+
+class RoutingReader:
+    """Per BFR-L branch, the mean routing weight of each source and the mean rho of the last forward
+    (averaged over the sites), read from the :class:`~bfr.repair.gates.Routing` its router returns."""
+
+    def __init__(self, repaired: bfr.RepairedHost) -> None:
+        self.last: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.handles = [b.module.router.register_forward_hook(self._keep(b.name)) for b in repaired.lidar_branches]
+
+    def _keep(self, name: str):
+        def hook(_m: Any, _args: tuple, routing: Routing) -> None:
+            weights = routing.weights.detach().flatten(1).double().mean(1).numpy()
+            rho = routing.rho.detach().movedim(1, 0).flatten(1).double().mean(1).numpy()
+            self.last[name] = (weights, rho)
+        return hook
+
+
+def gamma_stats(probe: Probe) -> dict[str, float]:
+    """Mean and max |gamma| of a camera level's or a LiDAR boundary's write-back scale."""
+    module = probe.branch.module
+    gamma = module.gammas[probe.leaf] if probe.key.startswith("camera/") else module.gamma
+    g = gamma.detach().abs().double()
+    return {"mean_abs": float(g.mean()), "max_abs": float(g.max())}
+
+
+def auroc(positive: Sequence[float], negative: Sequence[float]) -> float | None:
+    """Area under the ROC curve of scores ``positive`` (class 1) against ``negative`` (class 0): the
+    Mann-Whitney U statistic over n_pos * n_neg, P(s_pos > s_neg) + P(s_pos = s_neg) / 2 (Hanley and
+    McNeil, Radiology 1982); None when a class is empty."""
+    pos, neg = np.asarray(positive, dtype=np.float64), np.asarray(negative, dtype=np.float64)
+    if not len(pos) or not len(neg):
+        return None
+    greater = (pos[:, None] > neg[None, :]).sum()
+    ties = (pos[:, None] == neg[None, :]).sum()
+    return float((greater + 0.5 * ties) / (len(pos) * len(neg)))
+
+
+def lidar_families(corruptions: Sequence[str]) -> dict[str, list[str]]:
+    """Family -> the given corruptions of it that change the LiDAR input (modality lidar or both)."""
+    from bfr.bench.report import GROUPS
+
+    out = {}
+    for family, members in GROUPS.items():
+        chosen = [c for c in members if c in corruptions and info(c).modality in ("lidar", "both")]
+        if chosen:
+            out[family] = chosen
+    return out
+
+
+# --- the run ---------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _Model:
+    """A repaired host being diagnosed, with its hooks and the per-frame values collected so far."""
+
+    name: str
+    path: str
+    repaired: bfr.RepairedHost
+    probes: list[Probe]
+    boundaries: BoundaryReader
+    routing: RoutingReader
+    clean: dict[str, dict[str, list[float]]] = dataclasses.field(default_factory=dict)
+    paired: dict[tuple[str, str], dict[str, list[float]]] = dataclasses.field(default_factory=dict)
+    weights: dict[tuple[str, str], list[np.ndarray]] = dataclasses.field(default_factory=dict)
+    rho: dict[tuple[str, str], list[np.ndarray]] = dataclasses.field(default_factory=dict)
+
+
+def _forward(model: torch.nn.Module, frame: Any) -> None:
+    with torch.no_grad():
+        model.predict(model.preprocess([frame]))
+
+
+def load_models(cfg: DiagnoseConfig) -> tuple[torch.nn.Module, BoundaryReader, list[_Model]]:
+    """The bare host with a reader at every diagnosed boundary, and each repair on its own host copy;
+    a repair of another host is refused by :func:`bfr.load_repair`."""
+    from bfr.models.checkpoint import load_host
+    from bfr.runs import resolve_repair_dir
+
+    models = []
+    for spec in model_specs(cfg.repair)[1:]:
+        folder = resolve_repair_dir(spec.repair)
+        repaired = bfr.load_repair(load_host(cfg.host), folder).eval()
+        found = probes(repaired)
+        models.append(_Model(spec.name, str(folder), repaired, found,
+                             BoundaryReader(repaired.host, [p.selector for p in found]), RoutingReader(repaired)))
+    host = load_host(cfg.host).eval()
+    return host, BoundaryReader(host, [p.selector for m in models for p in m.probes]), models
+
+
+def _frames(cfg: DiagnoseConfig, corruptions: Sequence[str]) -> tuple[list[str], Iterator[tuple[Any, dict[str, Any]]]]:
+    """The frame ids and an iterator of (clean frame, corruption -> corrupted frame). Every corrupted copy
+    is opened, and its files checked, before the first frame is read; a copy that lists other frames
+    than the clean split is refused."""
+    datasets = {c: dataset_of(cfg, c, cfg.severity) for c in [CLEAN, *corruptions]}
+    ids = {c: [ds.frame_ids[i] for i in frame_range(cfg, len(ds))] for c, ds in datasets.items()}
+    for c, listed in ids.items():
+        if listed != ids[CLEAN]:
+            raise ValueError(f"{datasets[c].imageset}: the {c} copy lists other frames of split {cfg.split!r} than "
+                             f"{datasets[CLEAN].imageset} ({len(listed)} vs {len(ids[CLEAN])} selected, first "
+                             f"{listed[:1]} vs {ids[CLEAN][:1]})")
+    streams = {c: frames_of(cfg, c, cfg.severity, ds) for c, ds in datasets.items()}
+
+    def pairs() -> Iterator[tuple[Any, dict[str, Any]]]:
+        for frames in zip(*streams.values()):
+            by_name = dict(zip(streams, frames))
+            yield by_name.pop(CLEAN), by_name
+    return ids[CLEAN], pairs()
+
+
+def _collect(model: _Model, clean: dict[str, Sites], corrupted: dict[str, dict[str, Sites]],
+             frame: Any, frames: dict[str, Any]) -> None:
+    """Run ``model`` on a frame clean and corrupted and add the frame's statistics to it; ``clean`` /
+    ``corrupted``: the bare host's boundary tensors on the same inputs."""
+    _forward(model.repaired, frame)
+    rep_clean = {p.key: model.boundaries.sites(p) for p in model.probes}
+    for name, (w, rho) in model.routing.last.items():
+        model.weights.setdefault((name, CLEAN), []).append(w)
+        model.rho.setdefault((name, CLEAN), []).append(rho)
+    for p in model.probes:
+        for k, v in clean_stats(clean[p.key], rep_clean[p.key]).items():
+            model.clean.setdefault(p.key, {}).setdefault(k, []).append(v)
+    for c, corrupted_frame in frames.items():
+        _forward(model.repaired, corrupted_frame)
+        for p in model.probes:
+            stats = paired_stats(clean[p.key], rep_clean[p.key], corrupted[c][p.key], model.boundaries.sites(p))
+            for k, v in stats.items():
+                model.paired.setdefault((p.key, c), {}).setdefault(k, []).append(v)
+        for name, (w, rho) in model.routing.last.items():
+            model.weights.setdefault((name, c), []).append(w)
+            model.rho.setdefault((name, c), []).append(rho)
+
+
+def _routing_result(model: _Model, corruptions: Sequence[str]) -> dict[str, Any]:
+    """Per BFR-L branch: the sources, per cell the mean weights, mean rho and rho's AUROC against the clean
+    frames, and per family the pooled AUROC."""
+    out = {}
+    families = lidar_families(corruptions)
+    for b in model.repaired.lidar_branches:
+        rho_clean = np.stack(model.rho[(b.name, CLEAN)])
+        cells = {}
+        for c in [CLEAN, *corruptions]:
+            rho = np.stack(model.rho[(b.name, c)])
+            cells[c] = {"weights": np.mean(model.weights[(b.name, c)], 0).tolist(), "rho": rho.mean(0).tolist(),
+                        "auroc": None if c == CLEAN else
+                        [auroc(rho[:, k], rho_clean[:, k]) for k in range(len(RHO_COMPONENTS))]}
+        pooled = {f: np.concatenate([np.stack(model.rho[(b.name, c)]) for c in members])
+                  for f, members in families.items()}
+        out[b.name] = {"boundary": b.config.boundary, "sources": ["anchor", *b.config.candidates],
+                       "rho_components": list(RHO_COMPONENTS), "cells": cells,
+                       "families": {f: {"corruptions": families[f],
+                                        "auroc": [auroc(r[:, k], rho_clean[:, k]) for k in range(len(RHO_COMPONENTS))]}
+                                    for f, r in pooled.items()}}
+    return out
+
+
+def _model_result(model: _Model, corruptions: Sequence[str]) -> dict[str, Any]:
+    boundaries = {}
+    for p in model.probes:
+        boundaries[p.key] = {
+            "selector": p.selector, "branch": p.branch.name, "gamma": gamma_stats(p),
+            "clean": {k: _mean(v) for k, v in model.clean[p.key].items()},
+            "corruptions": {c: {k: _mean(v) for k, v in model.paired[(p.key, c)].items()} for c in corruptions}}
+    return {"path": model.path, "variant": model.repaired.config.variant,
+            "boundaries": boundaries, "routing": _routing_result(model, corruptions)}
+
+
+def run_diagnose(cfg: DiagnoseConfig, command: str | None = None, progress: bool = True) -> dict[str, Any]:
+    """Measure every repair of ``cfg`` (module docstring); writes ``OUT/diagnose.{json,md}`` atomically and
+    returns the result."""
+    torch.set_num_threads(cfg.threads)
+    out = check_output_folder(cfg.out, [RESULT_FILE, "grid.json"], "bfr diagnose")
+    corruptions = cfg.corruptions()
+    host, reader, models = load_models(cfg)
+    frame_ids, pairs = _frames(cfg, corruptions)
+    if not frame_ids:
+        raise ValueError(f"split {cfg.split!r} of {cfg.data} selects no frame (--max-frames / --holdout)")
+    log.info("diagnose %d repair(s) (%s) on %d frames x (clean + %d corruptions at severity %d)", len(models),
+             ", ".join(m.name for m in models), len(frame_ids), len(corruptions), cfg.severity)
+    t0 = time.perf_counter()
+    selectors = {p.key: p for m in models for p in m.probes}
+    for frame, frames in tqdm(pairs, total=len(frame_ids), desc="diagnose", unit="frame", disable=not progress):
+        _forward(host, frame)
+        clean = {k: reader.sites(p) for k, p in selectors.items()}
+        corrupted = {}
+        for c, corrupted_frame in frames.items():
+            _forward(host, corrupted_frame)
+            corrupted[c] = {k: reader.sites(p) for k, p in selectors.items()}
+        for model in models:
+            _collect(model, clean, corrupted, frame, frames)
+    seconds = time.perf_counter() - t0
+    config = dataclasses.asdict(cfg)
+    result = {"command": command or command_line("bfr diagnose", cfg, always=COMMAND_FIELDS),
+              "config": {k: list(v) if isinstance(v, tuple) else v for k, v in config.items()},
+              "host": cfg.host, "frames": len(frame_ids), "frame_ids": frame_ids, "corruptions": corruptions,
+              "severity": cfg.severity, "seconds": seconds, "seconds_per_frame": seconds / len(frame_ids),
+              "repairs": {m.name: _model_result(m, corruptions) for m in models}}
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / RESULT_FILE, json.dumps(result, indent=2) + "\n")
+    atomic_write_text(out / TABLE_FILE, render_markdown(result) + "\n")
+    log.info("diagnostics of %d frames in %.1f s (%.2f s per frame) written to %s", len(frame_ids), seconds,
+             seconds / len(frame_ids), out / RESULT_FILE)
+    return result
+
+
+# --- tables ----------------------------------------------------------------------------------------
+
+
+def _f(value: float | None, digits: int = 3) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def render_markdown(result: dict[str, Any]) -> str:
+    """The tables of a :func:`run_diagnose` result: one row per (repair, boundary, corruption), then the
+    BFR-L routing per cell and rho's AUROC per family."""
+    lines = [f"Repair diagnostics on {result['frames']} frames at severity {result['severity']} "
+             f"(host {result['host']}).", "",
+             "| repair | boundary | corruption | ‖δ‖/‖C‖ clean | ‖δ‖/‖C‖ cor | cos(δ_clean, δ_cor) | "
+             "cos(δ_cor, C_clean − C_cor) | mean share clean | mean share cor | ‖ΔC‖/‖C‖ | shared sites | "
+             "mean |γ| | max |γ| |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for name, rep in result["repairs"].items():
+        for key, b in rep["boundaries"].items():
+            for c, s in b["corruptions"].items():
+                lines.append(f"| {name} | {key} | {c} | {_f(b['clean']['ratio_clean'])} | {_f(s['ratio'])} | "
+                             f"{_f(s['cos_offset'])} | {_f(s['cos_restore'])} | {_f(b['clean']['mean_share_clean'])} | "
+                             f"{_f(s['mean_share'])} | {_f(s['shift'])} | {_f(s['shared'], 2)} | "
+                             f"{_f(b['gamma']['mean_abs'], 4)} | {_f(b['gamma']['max_abs'], 4)} |")
+    routing = [(name, key, r) for name, rep in result["repairs"].items() for key, r in rep["routing"].items()]
+    if routing:
+        lines += ["", "| repair | boundary | corruption | mean weight (" +
+                  ", ".join(routing[0][2]["sources"]) + ") | ρ entropy | ρ w0 | AUROC entropy | AUROC w0 |",
+                  "|---|---|---|---|---:|---:|---:|---:|"]
+        for name, key, r in routing:
+            for c, cell in r["cells"].items():
+                au = cell["auroc"] or [None, None]
+                lines.append(f"| {name} | {key} | {c} | {', '.join(_f(w) for w in cell['weights'])} | "
+                             f"{_f(cell['rho'][0])} | {_f(cell['rho'][1])} | {_f(au[0])} | {_f(au[1])} |")
+        lines += ["", "| repair | boundary | family (LiDAR corruptions) | AUROC entropy | AUROC w0 |",
+                  "|---|---|---|---:|---:|"]
+        for name, key, r in routing:
+            for f, fam in r["families"].items():
+                lines.append(f"| {name} | {key} | {f} ({', '.join(fam['corruptions'])}) | {_f(fam['auroc'][0])} | "
+                             f"{_f(fam['auroc'][1])} |")
+    return "\n".join(lines)
+
+
+# --- CLI -------------------------------------------------------------------------------------------
+
+#: Flags written into the recorded command, changed from the default or not.
+COMMAND_FIELDS = ("host", "repair", "data", "split", "kittic", "severity", "max_frames", "out")
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "diagnose", help="measure what trained repairs do to the host's boundary tensors",
+        description="Run the host and each repair on the same frames clean and corrupted and measure, per camera "
+        "level and LiDAR boundary, the residual's size against the features, whether it depends on the input, "
+        "whether it points back toward the clean features, its per-channel mean share, gamma, the BFR-L routing "
+        "weights and rho with rho's AUROC as a corrupted-LiDAR detector. Writes OUT/diagnose.json and "
+        "OUT/diagnose.md and prints the tables.")
+    add_config_arguments(p, DiagnoseConfig)
+    p.set_defaults(func=run)
+
+
+def run(args: Any) -> int:
+    cfg = config_from_args(DiagnoseConfig, args)
+    command = shlex.join(["bfr"] + sys.argv[1:]) if sys.argv and sys.argv[0].endswith("bfr") else None
+    print(render_markdown(run_diagnose(cfg, command)))
+    return 0
