@@ -17,7 +17,7 @@ C and the repaired tensor C' that the host's suffix reads; delta = C' - C. Per f
 Cosines and norms flatten a frame's whole tensor at the boundary (all camera views of a level). A sparse
 boundary's sites (pillars) differ between the clean and the corrupted cloud: the paired quantities
 (``cos_offset``, ``cos_restore``, ``shift``) use the sites present in both, matched by their index rows,
-and ``shared`` is their share of the corrupted frame's sites. The frame means leave out frames where a
+and ``shared`` is their share of the sites of either (intersection over union; 1 for a dense map). The frame means leave out frames where a
 quantity is undefined (a cosine of a zero delta); with none left it is ``None``.
 
 Per repair also: ``gamma`` (mean and max |gamma| per level / boundary, from the weights), and per BFR-L
@@ -177,13 +177,13 @@ def paired_stats(host_clean: Sites, rep_clean: Sites, host_cor: Sites, rep_cor: 
     d_cor = rep_cor.values - host_cor.values
     ia, ib = shared_sites(host_clean, host_cor)
     c_clean, c_cor = host_clean.values[:, ia], host_cor.values[:, ib]
-    positions = host_cor.values.shape[1]
+    union = host_clean.values.shape[1] + host_cor.values.shape[1] - c_cor.shape[1]
     return {"ratio": norm_ratio(d_cor, host_cor.values),
             "cos_offset": cosine(d_clean[:, ia], d_cor[:, ib]),
             "cos_restore": cosine(d_cor[:, ib], c_clean - c_cor),
             "mean_share": mean_share(d_cor),
             "shift": norm_ratio(c_clean - c_cor, c_clean),
-            "shared": c_cor.shape[1] / positions if positions else float("nan")}
+            "shared": c_cor.shape[1] / union if union else float("nan")}
 
 
 def _mean(values: Sequence[float]) -> float | None:
@@ -452,45 +452,60 @@ def _f(value: float | None, digits: int = 3) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
-def render_markdown(result: dict[str, Any]) -> str:
-    """The tables of a :func:`run_diagnose` result: one row per (repair, boundary, corruption), then the
-    BFR-L routing per cell and rho's AUROC per family."""
-    lines = [f"Repair diagnostics on {result['frames']} frames at severity {result['severity']} "
-             f"(host {result['host']}).", "",
-             "| repair | boundary | corruption | ‖δ‖/‖C‖ clean | ‖δ‖/‖C‖ cor | cos(δ_clean, δ_cor) | "
-             "cos(δ_cor, C_clean − C_cor) | mean share clean | mean share cor | ‖ΔC‖/‖C‖ | shared sites | "
-             "mean |γ| | max |γ| |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+def markdown_tables(result: dict[str, Any]) -> list[tuple[str, str]]:
+    """(caption, Markdown table) of a :func:`run_diagnose` result: one row per (repair, boundary,
+    corruption); with BFR-L, the routing per cell and rho's AUROC per family."""
+    rows = ["| repair | boundary | corruption | ‖δ‖/‖C‖ clean | ‖δ‖/‖C‖ cor | cos(δ_clean, δ_cor) | "
+            "cos(δ_cor, C_clean − C_cor) | mean share clean | mean share cor | ‖ΔC‖/‖C‖ | shared sites | "
+            "mean abs γ | max abs γ |",
+            "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, rep in result["repairs"].items():
         for key, b in rep["boundaries"].items():
             for c, s in b["corruptions"].items():
-                lines.append(f"| {name} | {key} | {c} | {_f(b['clean']['ratio_clean'])} | {_f(s['ratio'])} | "
-                             f"{_f(s['cos_offset'])} | {_f(s['cos_restore'])} | {_f(b['clean']['mean_share_clean'])} | "
-                             f"{_f(s['mean_share'])} | {_f(s['shift'])} | {_f(s['shared'], 2)} | "
-                             f"{_f(b['gamma']['mean_abs'], 4)} | {_f(b['gamma']['max_abs'], 4)} |")
+                rows.append(f"| {name} | {key} | {c} | {_f(b['clean']['ratio_clean'])} | {_f(s['ratio'])} | "
+                            f"{_f(s['cos_offset'])} | {_f(s['cos_restore'])} | {_f(b['clean']['mean_share_clean'])} | "
+                            f"{_f(s['mean_share'])} | {_f(s['shift'])} | {_f(s['shared'], 2)} | "
+                            f"{_f(b['gamma']['mean_abs'], 4)} | {_f(b['gamma']['max_abs'], 4)} |")
+    tables = [(f"Residual delta = C' - C per boundary on {result['frames']} frames at severity {result['severity']}: "
+               "size against the features, cosine between the clean and corrupted residual of a frame (1: an "
+               "input-independent offset), cosine with the way back to the clean features, share of the "
+               "per-channel mean, the corruption's feature shift, shared sparse sites, gamma.", "\n".join(rows))]
     routing = [(name, key, r) for name, rep in result["repairs"].items() for key, r in rep["routing"].items()]
     if routing:
-        lines += ["", "| repair | boundary | corruption | mean weight (" +
-                  ", ".join(routing[0][2]["sources"]) + ") | ρ entropy | ρ w0 | AUROC entropy | AUROC w0 |",
-                  "|---|---|---|---|---:|---:|---:|---:|"]
+        rows = ["| repair | boundary | corruption | mean weight per source | ρ entropy | ρ w0 | AUROC entropy | "
+                "AUROC w0 |", "|---|---|---|---|---:|---:|---:|---:|"]
         for name, key, r in routing:
             for c, cell in r["cells"].items():
                 au = cell["auroc"] or [None, None]
-                lines.append(f"| {name} | {key} | {c} | {', '.join(_f(w) for w in cell['weights'])} | "
-                             f"{_f(cell['rho'][0])} | {_f(cell['rho'][1])} | {_f(au[0])} | {_f(au[1])} |")
-        lines += ["", "| repair | boundary | family (LiDAR corruptions) | AUROC entropy | AUROC w0 |",
-                  "|---|---|---|---:|---:|"]
+                weights = ", ".join(f"{s} {_f(w)}" for s, w in zip(r["sources"], cell["weights"]))
+                rows.append(f"| {name} | {key} | {c} | {weights} | {_f(cell['rho'][0])} | {_f(cell['rho'][1])} | "
+                            f"{_f(au[0])} | {_f(au[1])} |")
+        tables.append(("BFR-L routing: mean weight of each source and rho (normalized entropy, anchor weight w0), "
+                       "averaged over a frame's sites, and rho's AUROC for corrupted against clean frames (0.5: "
+                       "chance; below 0.5: inverted).", "\n".join(rows)))
+        rows = ["| repair | boundary | family | corruptions | AUROC entropy | AUROC w0 |", "|---|---|---|---|---:|---:|"]
         for name, key, r in routing:
             for f, fam in r["families"].items():
-                lines.append(f"| {name} | {key} | {f} ({', '.join(fam['corruptions'])}) | {_f(fam['auroc'][0])} | "
-                             f"{_f(fam['auroc'][1])} |")
-    return "\n".join(lines)
+                rows.append(f"| {name} | {key} | {f} | {', '.join(fam['corruptions'])} | {_f(fam['auroc'][0])} | "
+                            f"{_f(fam['auroc'][1])} |")
+        tables.append(("rho as a sensor-health signal: AUROC per corruption family, the family's LiDAR "
+                       "corruptions pooled against the clean frames.", "\n".join(rows)))
+    return tables
+
+
+def render_markdown(result: dict[str, Any]) -> str:
+    """``diagnose.md``: a title line, then each of :func:`markdown_tables` under its caption."""
+    parts = [f"Repair diagnostics on {result['frames']} frames of {result['config']['split']} at severity "
+             f"{result['severity']} (host {result['host']}; {result['seconds_per_frame']:.2f} s per frame)."]
+    for caption, table in markdown_tables(result):
+        parts += [caption, table]
+    return "\n\n".join(parts)
 
 
 # --- CLI -------------------------------------------------------------------------------------------
 
 #: Flags written into the recorded command, changed from the default or not.
-COMMAND_FIELDS = ("host", "repair", "data", "split", "kittic", "severity", "max_frames", "out")
+COMMAND_FIELDS = ("host", "repair", "data", "split", "severity", "max_frames", "out")
 
 
 def register(sub: Any) -> None:

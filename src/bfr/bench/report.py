@@ -758,6 +758,11 @@ def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, quali
                                         "summary_by_metric": {k: summary(run, k) for k in REPORTED_METRICS},
                                         "deltas": d, "notes": notes,
                                         "bootstrap": {"n": bootstrap, "seed": seed}}, indent=2)}
+    diagnostics = _diagnose_result(run)
+    if diagnostics is not None:
+        from bfr.bench.diagnose import render_markdown
+
+        files["diagnose.md"] = render_markdown(diagnostics)
     for name, text in files.items():
         atomic_write_text(out / name, text)
     figures = []
@@ -842,6 +847,14 @@ def render_html(run: Run, table_md: str, metrics_md: str, d: dict[str, dict[str,
                              "Efficiency of the host and its repairs (bfr profile, from profile.json in the run "
                              "folder): parameters, latency, FPS, peak memory, GFLOPs; compare with the paper's "
                              "Table 5.")]
+    diagnostics = _diagnose_result(run)
+    if diagnostics is not None:
+        from bfr.bench.diagnose import markdown_tables
+
+        page += ["<h2>Repair diagnostics</h2>",
+                 f"<p>From diagnose.json in the run folder (<code>{esc(diagnostics['command'])}</code>), "
+                 f"{diagnostics['frames']} frames.</p>"]
+        page += [_table_html(table, caption) for caption, table in markdown_tables(diagnostics)]
     if fig.get("diagnostics"):
         page += ["<h2>Diagnostics</h2>",
                  _figure_html(fig["diagnostics"], "Paper §4.4: BFR-C residual-to-feature amplitude per camera "
@@ -858,6 +871,12 @@ def render_html(run: Run, table_md: str, metrics_md: str, d: dict[str, dict[str,
     page += [f"<tr><th>{esc(k)}</th><td>{esc(v)}</td></tr>" for k, v in prov]
     page += ["</table>", "</body></html>"]
     return "\n".join(page) + "\n"
+
+
+def _diagnose_result(run: Run) -> dict[str, Any] | None:
+    """The run folder's ``diagnose.json`` (written by ``bfr diagnose --out RUN``), or None."""
+    path = run.folder / "diagnose.json"
+    return json.loads(path.read_text()) if path.is_file() else None
 
 
 def _figure_html(path: Path, caption: str) -> str:
@@ -939,7 +958,7 @@ def run(args: Any) -> int:
 def print_report(out: Path) -> None:
     """What ``bfr report`` and ``bfr demo`` print: Table 1, the three metrics, the deltas and the
     small-sample notes, as far as the report folder ``out`` holds them."""
-    for name in ("table.md", "metrics.md", "deltas.md"):
+    for name in ("table.md", "metrics.md", "deltas.md", "diagnose.md"):
         if (out / name).is_file():
             print((out / name).read_text())
     if (out / "report.json").is_file():
