@@ -1,8 +1,10 @@
-"""``bfr train-host`` (train a reference fusion host, :mod:`bfr.training.host`) and ``bfr repair``
-(train BFR-C / BFR-L / BFR-CL on a frozen host, :mod:`bfr.training.repair`).
+"""``bfr train-host`` (train a reference fusion host, :mod:`bfr.training.host`), ``bfr repair``
+(train BFR-C / BFR-L / BFR-CL on a frozen host, :mod:`bfr.training.repair`) and ``bfr finetune``
+(fine-tune every host parameter on the same corrupted frames, :mod:`bfr.training.finetune`).
 
 Every flag that sets a training hyperparameter is derived from a field of ``HostTrainConfig`` /
-``RepairTrainConfig`` (:mod:`bfr.cli_fields`): the name with dashes, the field's help and default.
+``RepairTrainConfig`` / ``FinetuneConfig`` (:mod:`bfr.cli_fields`): the name with dashes, the
+field's help and default.
 """
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import argparse
 import sys
 
 from bfr.cli_fields import add_config_arguments, command_line, config_from_args
+from bfr.training.finetune import FinetuneConfig
 from bfr.training.host import HostTrainConfig
 from bfr.training.repair import RepairTrainConfig
 
@@ -42,6 +45,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--no-resume", action="store_true", help="start over even if OUT has a checkpoint")
     r.set_defaults(func=run_repair)
 
+    f = sub.add_parser(
+        "finetune", help="fine-tune every host parameter on corrupted frames (the baseline to BFR)",
+        description="Fine-tune all parameters of a host through its detection loss on the corrupted frames "
+        "`bfr repair` trains on (same sampler, frames, batches and epochs), AdamW at a constant learning rate, "
+        "normalization layers in train mode. Writes a host checkpoint folder per epoch (`bfr eval`, "
+        "`bfr grid --host` / `--baseline` read it); a killed run resumes from its last epoch.")
+    add_config_arguments(f, FinetuneConfig)
+    f.add_argument("--no-resume", action="store_true", help="start over even if OUT has a checkpoint")
+    f.set_defaults(func=run_finetune)
+
 
 def host_command_line(cfg: HostTrainConfig) -> str:
     """The ``bfr train-host`` command that reproduces ``cfg`` (flags that differ from the defaults)."""
@@ -62,4 +75,12 @@ def run_repair(args: argparse.Namespace) -> int:
 
     cfg = config_from_args(RepairTrainConfig, args, out=args.out or f"runs/repair-{args.variant}")
     train_repair(cfg, resume=not args.no_resume, command="bfr " + " ".join(sys.argv[1:]))
+    return 0
+
+
+def run_finetune(args: argparse.Namespace) -> int:
+    from bfr.training.finetune import finetune_host
+
+    finetune_host(config_from_args(FinetuneConfig, args), resume=not args.no_resume,
+                  command="bfr " + " ".join(sys.argv[1:]))
     return 0

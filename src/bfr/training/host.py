@@ -83,12 +83,12 @@ def learning_rate(step: int, total: int, base: float, warmup: int) -> float:
     return base * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
 
 
-def make_optimizer(host: FusionHost, cfg: HostTrainConfig) -> torch.optim.AdamW:
-    """AdamW; no weight decay on biases and normalization parameters (1-D tensors)."""
+def make_optimizer(host: FusionHost, lr: float, weight_decay: float) -> torch.optim.AdamW:
+    """AdamW over every host parameter; no weight decay on biases and normalization parameters (1-D tensors)."""
     decay = [p for p in host.parameters() if p.ndim > 1]
     no_decay = [p for p in host.parameters() if p.ndim <= 1]
-    return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+    return torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=lr)
 
 
 def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None = None,
@@ -111,7 +111,7 @@ def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None =
 
     torch.manual_seed(cfg.seed)
     host = build_host(cfg.host_config())
-    opt = make_optimizer(host, cfg)
+    opt = make_optimizer(host, cfg.lr, cfg.weight_decay)
     state = FitState()
     if cfg.val_frames:
         import bfr.eval.kitti  # noqa: F401  (fail now, not after the first epoch, if it is missing)

@@ -2,13 +2,16 @@
 
 A trainer supplies what differs (the model, its batches, its loss, its optimizer, where it writes);
 ``fit`` owns what does not: zero_grad / backward / gradient clipping / optimizer step, the learning
-rate of each step, running means of the logged terms on a tqdm bar, the per-epoch history record, and
-the call that writes the epoch's checkpoint (``bfr.runs.save_checkpoint``). Host training
-(``bfr.training.host``) and repair training (``bfr.training.repair``) both run through it.
+rate of each step, running means of the logged terms on a tqdm bar, the per-epoch history record
+(with the process's peak memory, :func:`peak_memory_mb`), and the call that writes the epoch's
+checkpoint (``bfr.runs.save_checkpoint``). Host training (``bfr.training.host``), repair training
+(``bfr.training.repair``) and full fine-tuning (``bfr.training.finetune``) all run through it.
 """
 from __future__ import annotations
 
 import dataclasses
+import resource
+import sys
 import time
 from typing import Any, Callable, Iterable
 
@@ -16,10 +19,27 @@ import torch
 from tqdm import tqdm
 
 #: The fields of a history record besides the means of the logged terms.
-RECORD_FIELDS = ("epoch", "step", "steps", "seconds", "frames_per_s")
+RECORD_FIELDS = ("epoch", "step", "steps", "seconds", "frames_per_s", "peak_rss_mb", "peak_cuda_mb")
 
 #: ``step(batch) -> (loss to minimize, {name: scalar tensor to log})``.
 Step = Callable[[Any], "tuple[torch.Tensor, dict[str, torch.Tensor]]"]
+
+
+def peak_memory_mb() -> dict[str, float]:
+    """The process's peak memory so far in MiB: ``peak_rss_mb``, the resident set size
+    (``getrusage(RUSAGE_SELF).ru_maxrss``: the interpreter, data and every tensor on the CPU), and
+    ``peak_cuda_mb`` (``torch.cuda.max_memory_allocated``) when CUDA is in use."""
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux, bytes on macOS
+    out = {"peak_rss_mb": round(rss / (2 ** 20 if sys.platform == "darwin" else 2 ** 10), 1)}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        out["peak_cuda_mb"] = round(torch.cuda.max_memory_allocated() / 2 ** 20, 1)
+    return out
+
+
+def memory_line(record: dict[str, Any]) -> str:
+    """The peak memory of a history record as a log phrase: ``peak RSS 812.0 MiB[, CUDA 95.2 MiB]``."""
+    cuda = f", CUDA {record['peak_cuda_mb']} MiB" if "peak_cuda_mb" in record else ""
+    return f"peak RSS {record['peak_rss_mb']} MiB{cuda}"
 
 
 @dataclasses.dataclass
@@ -57,7 +77,8 @@ def fit(
         step: the loss of one batch and the terms to log (their epoch means go into the history).
         parameters: the trainable parameters (their gradient norm is clipped to ``grad_clip`` when > 0).
         end_epoch: ``end_epoch(state, record)`` after each epoch, once ``record`` (``epoch``, ``step``,
-            ``steps``, ``seconds``, ``frames_per_s`` when batches are lists, the term means) is in
+            ``steps``, ``seconds``, ``frames_per_s`` when batches are lists, the peak memory of
+            :func:`peak_memory_mb`, the term means) is in
             ``state.history``: validation, logging and the checkpoint. It may add fields to ``record``.
         lr_at: the learning rate of global step ``s`` for every parameter group (None: left as set).
         max_steps: stop after this many optimizer steps in all (0: no limit); the epoch in progress
@@ -107,6 +128,7 @@ def fit(
                                   "seconds": round(elapsed, 1)}
         if frames:
             record["frames_per_s"] = round(frames / max(elapsed, 1e-9), 2)
+        record.update(peak_memory_mb())
         record.update({k: v / max(steps, 1) for k, v in sums.items()})
         state.history.append(record)
         end_epoch(state, record)

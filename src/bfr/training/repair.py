@@ -34,16 +34,15 @@ from torch import nn
 
 import bfr
 from bfr.cli_fields import config_field
-from bfr.corrupt.registry import parse_severities
-from bfr.corrupt.sampler import CorruptionRecord, CorruptionSampler, EpochCorruption
+from bfr.corrupt.sampler import CorruptionRecord
 from bfr.data._io import atomic_write_text, state_dict_bytes
-from bfr.data.dataset import FrameDataset
 from bfr.data.frame import Frame
 from bfr.repair.losses import camera_residual_loss, lidar_losses
 from bfr.runs import (
     check_finite_loss, check_resumable, check_run_folder, latest_checkpoint, read_checkpoint, save_checkpoint,
 )
-from bfr.training.loop import RECORD_FIELDS, FitState, fit
+from bfr.training.corrupted import RESUME_MAY_CHANGE, CorruptedTrainingConfig, corrupted_batches
+from bfr.training.loop import RECORD_FIELDS, FitState, fit, memory_line
 
 log = logging.getLogger(__name__)
 
@@ -54,9 +53,10 @@ _LIDAR = {f.name: f.default for f in dataclasses.fields(bfr.LidarRepairConfig)}
 
 
 @dataclasses.dataclass
-class RepairTrainConfig:
+class RepairTrainConfig(CorruptedTrainingConfig):
     """Everything a repair training run depends on (saved in every checkpoint's ``state.json``); each
-    field's ``help`` (its ``bfr repair`` flag's help) says what it is.
+    field's ``help`` (its ``bfr repair`` flag's help) says what it is. The host, frames, sampler and
+    schedule fields are those of :class:`~bfr.training.corrupted.CorruptedTrainingConfig`.
 
     ``lr_camera``, ``lr_lidar``, ``camera_residual_weight`` and ``bottleneck`` replace that field of
     the host's recipe (``CameraRepairConfig.lr`` / ``residual_weight`` / ``bottleneck``,
@@ -64,36 +64,18 @@ class RepairTrainConfig:
     config, which is what ``repair.json`` saves.
     """
 
-    host: str = config_field(help="host checkpoint folder (from `bfr train-host`)")
-    data: str = config_field(help="KITTI-layout dataset root (training/, ImageSets/)")
-    variant: str = config_field("cl", help="c = BFR-C, l = BFR-L, cl = both", choices=VARIANTS)
     out: str = config_field("runs/repair", help="checkpoint folder")
-    epochs: int = config_field(6, help="passes over the training frames (6 as the paper)")
-    batch_size: int = config_field(4, help="frames per step and process")
+    variant: str = config_field("cl", help="c = BFR-C, l = BFR-L, cl = both", choices=VARIANTS)
     lr_camera: float | None = config_field(None, help=f"BFR-C learning rate (none: the recipe's, {_CAMERA['lr']})")
     lr_lidar: float | None = config_field(None, help=f"BFR-L learning rate (none: the recipe's, {_LIDAR['lr']})")
-    weight_decay: float = config_field(0.01, help="AdamW weight decay")
-    camera_p: float = config_field(0.8, help="probability of a camera corruption (paper §4.1)")
-    compose_p: float = config_field(0.3, help="probability of composing a second camera corruption")
-    lidar_p: float = config_field(0.5, help="probability of a LiDAR corruption")
-    severities: tuple[int, ...] = config_field((1, 2, 3), help="training severities, e.g. 1-3 or 1,2",
-                                               parse=parse_severities)
     camera_residual_weight: float | None = config_field(
         None, help=f"lambda_C of the clean-camera residual, eq. 8 (none: the recipe's, {_CAMERA['residual_weight']})")
     bottleneck: int | None = config_field(None, help=f"BFR-C bottleneck width (none: the recipe's, {_CAMERA['bottleneck']})")
-    split: str = config_field("train", help="ImageSets split to train on")
-    holdout: int = config_field(0, help="leave the last N frames of the split out (model selection)")
-    max_frames: int = config_field(0, help="train on the first N frames only (0: all)")
-    max_steps: int = config_field(0, help="stop after N optimizer steps (0: every epoch; smoke runs)")
-    seed: int = config_field(0, help="seed of corruptions, frame order and initialization")
-    threads: int = config_field(2, help="torch CPU threads per process")
-    workers: int = config_field(0, help="DataLoader worker processes")
-    grad_clip: float = config_field(10.0, help="gradient norm clip of the repair (0: off)")
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
-        self.severities = tuple(int(s) for s in self.severities)
+        super().__post_init__()
 
     def repair_config(self, host: nn.Module) -> bfr.RepairConfig:
         """The host's recipe for ``variant`` with this run's repair hyperparameters in it."""
@@ -159,13 +141,8 @@ def build_optimizer(repaired: bfr.RepairedHost, weight_decay: float) -> torch.op
     return torch.optim.AdamW(groups, weight_decay=weight_decay)
 
 
-#: Fields a resumed run may change: where it writes, how long it runs, how many cores it uses.
-RESUME_MAY_CHANGE = {"out", "epochs", "max_steps", "threads", "workers"}
-
-
 def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | None = None) -> bfr.RepairedHost:
     """Train (or resume) a repair on a frozen host; returns the repaired host after the last epoch."""
-    from bfr.data.kitti import KittiDataset
     from bfr.models.checkpoint import load_host
 
     torch.set_num_threads(cfg.threads)
@@ -186,18 +163,7 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
         if rank == 0:
             log.info("resuming %s from %s (epoch %d, step %d)", cfg.variant, last, state.epoch, state.step)
 
-    frames = KittiDataset(cfg.data, split=cfg.split)
-    n = len(frames) - cfg.holdout
-    if cfg.max_frames:
-        n = min(n, cfg.max_frames)
-    if n <= 0:
-        raise ValueError(f"{cfg.data}: split {cfg.split!r} leaves no training frame "
-                         f"({len(frames)} frames, holdout {cfg.holdout})")
-    sampler = CorruptionSampler(cfg.seed, camera_p=cfg.camera_p, compose_p=cfg.compose_p,
-                                lidar_p=cfg.lidar_p, severities=cfg.severities)
-    data = FrameDataset(frames, EpochCorruption(sampler), seed=cfg.seed, indices=range(n))
-    dist_sampler = (torch.utils.data.distributed.DistributedSampler(data, world, rank, seed=cfg.seed)
-                    if world > 1 else None)
+    n, batches = corrupted_batches(cfg, rank, world)
     objective: nn.Module = RepairObjective(repaired)
     if world > 1:
         objective = nn.parallel.DistributedDataParallel(
@@ -209,14 +175,6 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
                  "corruption p camera %.2f / lidar %.2f", cfg.variant.upper(), cfg.host, n, cfg.epochs,
                  trainable, world, cfg.camera_p, cfg.lidar_p)
 
-    def batches(epoch: int) -> torch.utils.data.DataLoader:
-        data.set_epoch(epoch)
-        if dist_sampler is not None:
-            dist_sampler.set_epoch(epoch)
-        return torch.utils.data.DataLoader(
-            data, batch_size=cfg.batch_size, shuffle=dist_sampler is None, sampler=dist_sampler,
-            num_workers=cfg.workers, collate_fn=list, generator=torch.Generator().manual_seed(cfg.seed * 1000 + epoch))
-
     def step(items: list[tuple[Frame, CorruptionRecord]]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         batch = host.preprocess([f for f, _ in items])
         camera_clean = torch.tensor([r.camera_clean for _, r in items], device=device)
@@ -225,8 +183,8 @@ def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | Non
 
     def end_epoch(state: FitState, record: dict[str, Any]) -> None:
         if rank == 0:
-            log.info("epoch %d: %s", state.epoch, ", ".join(
-                f"{k} {v:.4f}" for k, v in sorted(record.items()) if k not in RECORD_FIELDS))
+            log.info("epoch %d: %s; %s", state.epoch, ", ".join(
+                f"{k} {v:.4f}" for k, v in sorted(record.items()) if k not in RECORD_FIELDS), memory_line(record))
             saved = {**dataclasses.asdict(state), "config": dataclasses.asdict(cfg),
                      "command": command or " ".join(sys.argv)}
             final = save_checkpoint(out, saved, repaired.save_repair, opt)
