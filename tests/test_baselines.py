@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -80,3 +81,137 @@ def test_finetune_flags_match_the_repair_flags():
     assert (finetune["camera_p"], finetune["compose_p"], finetune["lidar_p"], finetune["severities"]) == \
         (0.8, 0.3, 0.5, (1, 2, 3))
     assert "--lr " in commands["finetune"].format_help() and finetune["lr"] == 2e-4
+
+
+# --- Tent ------------------------------------------------------------------------------------------
+
+
+def test_tent_step_follows_the_entropy_gradient_and_moves_only_norm_affine_params(tiny_world):
+    """The first Adam step is -lr g / (|g| + eps) for the gradient g of the heatmap's binary entropy
+    under batch statistics (computed here from the formula, on a host in train mode); it lowers the
+    entropy of that batch and changes nothing but the normalization layers' affine parameters."""
+    from bfr.baselines.tent import Tent, heatmap_entropy, norm_layers
+    from bfr.data.kitti import KittiDataset
+
+    data, host_dir = tiny_world
+    frames = [KittiDataset(data, split="val")[i] for i in range(2)]
+    reference = load_host(host_dir).train()  # train mode: BatchNorm normalizes with the batch's statistics
+    norms = norm_layers(reference)
+    affine = {f"{n}.{k}": p for n, m in reference.named_modules() if any(m is x for x in norms)
+              for k, p in (("weight", m.weight), ("bias", m.bias))}
+    batch = reference.preprocess(frames)
+    p = torch.sigmoid(reference(batch)["heatmap"].double())
+    entropy = -(p * torch.log(p) + (1 - p) * torch.log1p(-p)).mean()
+    grads = dict(zip(affine, torch.autograd.grad(entropy, list(affine.values()))))
+
+    tent = Tent(load_host(host_dir), lr=1e-3)
+    before = {k: v.clone() for k, v in tent.host.state_dict().items()}
+    _, measured = tent.adapt(batch)
+    assert float(measured) == pytest.approx(float(entropy), rel=1e-5)
+    after = tent.host.state_dict()
+    # only the affine parameters of the normalization layers moved (convolutions, heads: untouched)
+    assert {k for k in after if not torch.equal(after[k], before[k])} == set(affine)
+    for k, g in grads.items():
+        g = g.float()
+        strong = g.abs() > 1e-6
+        expected = -1e-3 * g / (g.abs() + 1e-8)  # Adam's bias-corrected first step
+        assert torch.allclose((after[k] - before[k])[strong], expected[strong], atol=2e-6), k
+    with torch.no_grad():
+        assert float(heatmap_entropy(tent.host(batch)["heatmap"])) < float(measured)
+
+
+def test_tent_carries_over_within_a_stream_and_resets_between_streams(tiny_world):
+    from bfr.baselines.tent import Tent
+    from bfr.data.kitti import KittiDataset
+
+    data, host_dir = tiny_world
+    frames = KittiDataset(data, split="val")
+    tent = Tent(load_host(host_dir))
+    a, b = tent.preprocess([frames[0]]), tent.preprocess([frames[1]])
+    first = tent.adapt(b)[0]["heatmap"]
+    tent.adapt(a)
+    carried = tent.adapt(b)[0]["heatmap"]  # after two updates
+    tent.reset()
+    again = tent.adapt(b)[0]["heatmap"]
+    fresh = Tent(load_host(host_dir)).adapt(b)[0]["heatmap"]
+    assert torch.equal(first, again) and torch.equal(again, fresh)
+    assert not torch.equal(carried, first)
+    # predict decodes the forward it adapts on: the detections of the reset state's first batch
+    tent.reset()
+    detections = tent.predict(b)
+    expected = load_host(host_dir).detections({"heatmap": first, "reg": Tent(load_host(host_dir)).adapt(b)[0]["reg"]}, b)
+    assert all(np.array_equal(detections[0][k], expected[0][k]) for k in expected[0])
+
+
+# --- the grid: baselines and Tent on identical inputs ---------------------------------------------
+
+
+def test_grid_scores_baselines_and_tent_beside_the_host(tiny_world, tmp_path):
+    from bfr.baselines.tent import TENT_LR, norm_layers
+    from bfr.bench.grid import TENT, GridConfig, cell_dir, model_specs, run_grid
+    from bfr.bench.report import grid_command, write_report
+
+    data, host_dir = tiny_world
+    finetune_host(finetune_config(tiny_world, tmp_path / "ft", epochs=1, max_steps=1), resume=False)
+
+    def grid(out, names, baselines=(f"self={host_dir}", f"ft={tmp_path / 'ft'}")):
+        cfg = GridConfig(host=str(host_dir), models=model_specs([], baselines, TENT_LR), data=str(data),
+                         severities=(2,), out=str(out), corruptions=names, batch_size=1)
+        run_grid(cfg, progress=False)
+        return cfg
+
+    cfg = grid(tmp_path / "run", ["fog", "gaussian_c"])
+    assert [m.name for m in cfg.models] == ["host", "self", "ft", TENT]
+    for cell in ("clean_s0", "fog_s2", "gaussian_c_s2"):
+        rows = {m: json.loads((tmp_path / "run" / "cells" / cell / f"{m}.json").read_text())
+                for m in ("host", "self", "ft", TENT)}
+        # the host passed as a baseline is the host row exactly; the others are other models
+        assert rows["self"]["detections"] == rows["host"]["detections"]
+        assert rows["self"]["metrics"] == rows["host"]["metrics"]
+        assert rows["ft"]["detections"] != rows["host"]["detections"]
+        assert rows[TENT]["detections"] != rows["host"]["detections"]
+    host = load_host(host_dir)
+    total = sum(p.numel() for p in host.parameters())
+    affine = sum(p.numel() for m in norm_layers(host) for p in (m.weight, m.bias))
+    params = {m: rows[m]["parameters"] for m in rows}
+    assert params == {"host": {"trained": 0, "total": total}, "self": {"trained": total, "total": total},
+                      "ft": {"trained": total, "total": total}, TENT: {"trained": affine, "total": total}}
+
+    # Tent restarts from the host in every cell: gaussian_c after clean and fog equals it after clean only
+    grid(tmp_path / "alone", ["gaussian_c"], baselines=())
+    ours, alone = (json.loads((cell_dir(d, "gaussian_c", 2) / f"{TENT}.json").read_text())
+                   for d in (tmp_path / "run", tmp_path / "alone"))
+    assert ours["detections"] == alone["detections"] and ours["metrics"] == alone["metrics"]
+
+    # a rerun resumes: nothing is recomputed
+    stamp = (cell_dir(tmp_path / "run", "fog", 2) / f"{TENT}.json").stat().st_mtime_ns
+    grid(tmp_path / "run", ["fog", "gaussian_c"])
+    assert (cell_dir(tmp_path / "run", "fog", 2) / f"{TENT}.json").stat().st_mtime_ns == stamp
+
+    # the report has their columns, their deltas and their parameter counts
+    out = write_report(tmp_path / "run", bootstrap=10, progress=False)
+    assert "| host | self | ft | Tent |" in (out / "table.md").read_text()
+    lines = (out / "parameters.md").read_text().splitlines()
+    assert f"| {TENT} | {affine:,d} | {total:,d} | {100 * affine / total:.2f}% |" in lines
+    assert f"| ft | {total:,d} | {total:,d} | 100.00% |" in lines and f"| host | 0 | {total:,d} | 0.00% |" in lines
+    report = json.loads((out / "report.json").read_text())
+    assert report["deltas"]["self"]["ap_cor"] == [0.0, 0.0, 0.0] and set(report["deltas"]) == {"self", "ft", TENT}
+    command = grid_command(json.loads((tmp_path / "run" / "grid.json").read_text())["config"])
+    assert f"--baseline 'ft={tmp_path / 'ft'}'" in command or f"--baseline ft={tmp_path / 'ft'}" in command
+    assert f"--tent --tent-lr {TENT_LR}" in command
+
+
+def test_a_baseline_must_detect_the_host_classes(tiny_world, tmp_path):
+    from bfr.bench.grid import GridConfig, model_specs, run_grid
+    from bfr.models.base import HostConfig
+    from bfr.models.checkpoint import build_host, save_host
+
+    from _world import TINY_HOST
+
+    data, host_dir = tiny_world
+    other = save_host(build_host(HostConfig.from_dict({**TINY_HOST, "classes": ["Car", "Pedestrian"]})), tmp_path / "o")
+    cfg = GridConfig(host=str(host_dir), models=model_specs([], [f"other={other}"]), data=str(data), out=str(tmp_path / "r"))
+    with pytest.raises(ValueError, match="other=.*detects \\['Car', 'Pedestrian'\\].*same classes"):
+        run_grid(cfg, progress=False)
+    with pytest.raises(ValueError, match="NAME=HOST_DIR"):
+        model_specs([], [str(other)])

@@ -55,17 +55,29 @@ def latest_checkpoint(out: str | os.PathLike) -> Path | None:
     return Path(out) / json.loads(pointer.read_text())["dir"]
 
 
+def _resolve_checkpoint_dir(path: str | os.PathLike, config_file: str, what: str, error: type[Exception]) -> Path:
+    """``path`` if it holds ``config_file``, else the latest epoch of the training run at ``path``."""
+    p = Path(path)
+    if (p / config_file).is_file():
+        return p
+    latest = latest_checkpoint(p)
+    if latest is None:
+        raise error(f"{p}: neither a {what} folder ({config_file}) nor a training run ({LATEST})")
+    return latest
+
+
 def resolve_repair_dir(path: str | os.PathLike) -> Path:
     """A repair folder (``repair.json``), or a repair training run's folder (its latest epoch)."""
     from bfr.attach import CONFIG_FILE, RepairCheckpointError
 
-    p = Path(path)
-    if (p / CONFIG_FILE).is_file():
-        return p
-    latest = latest_checkpoint(p)
-    if latest is None:
-        raise RepairCheckpointError(f"{p}: neither a repair folder ({CONFIG_FILE}) nor a training run ({LATEST})")
-    return latest
+    return _resolve_checkpoint_dir(path, CONFIG_FILE, "repair", RepairCheckpointError)
+
+
+def resolve_host_dir(path: str | os.PathLike) -> Path:
+    """A host checkpoint folder (``host.json``), or a host training or fine-tuning run's folder (its latest epoch)."""
+    from bfr.models.checkpoint import CONFIG
+
+    return _resolve_checkpoint_dir(path, CONFIG, "host checkpoint", FileNotFoundError)
 
 
 def check_run_folder(out: str | os.PathLike) -> Path:

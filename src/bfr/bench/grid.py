@@ -1,8 +1,12 @@
-"""The robustness grid runner (``bfr grid``): a host and its repaired variants on identical inputs.
+"""The robustness grid runner (``bfr grid``): a host, its repaired variants and the baselines they are
+weighed against, on identical inputs.
 
 For every cell (corruption, severity) of a suite, plus the clean cell, the frames are corrupted
 once (on the fly with fixed seeds through :func:`bfr.corrupt.apply`, or read from a KITTI-C-layout
-folder) and every model scores the *same* corrupted frames, so comparisons are paired. Each
+folder) and every model scores the *same* corrupted frames, so comparisons are paired. The models
+are the host, the host with each saved repair (``--repair``), other host checkpoints such as a
+fine-tuned host (``--baseline``), and the host adapted at test time by Tent (``--tent``,
+:mod:`bfr.baselines.tent`: the adaptation starts from the host's weights in every cell). Each
 (model, cell) result is written atomically to its own file; a rerun skips finished files, and
 ``--shard i/n`` (or the world size under torchrun) splits the cells over processes and machines.
 
@@ -49,13 +53,19 @@ PRIMARY_METRIC = "Car_3d/moderate_R40"
 
 @dataclasses.dataclass
 class ModelSpec:
-    """One scored model: the bare host (``repair=None``) or the host with a saved repair."""
+    """One scored model: the grid's host (all defaults), the host with a saved repair (``repair``),
+    another host checkpoint (``host``, a baseline such as a fine-tuned host), or the grid's host
+    adapted by Tent at this Adam learning rate (``tent_lr``)."""
 
     name: str
     repair: str | None = None
+    host: str | None = None
+    tent_lr: float | None = None
 
     def __post_init__(self) -> None:
         check_name(self.name, "model name")  # it names the model's result file in every cell
+        if sum(x is not None for x in (self.repair, self.host, self.tent_lr)) > 1:
+            raise ValueError(f"model {self.name!r}: give one of a repair, a baseline host or Tent")
 
 
 @dataclasses.dataclass
@@ -208,15 +218,39 @@ class Diagnostics:
 
 
 def load_models(cfg: GridConfig) -> dict[str, Any]:
-    """Name -> model (a fresh host per model, so every repair sits on its own host copy)."""
-    from bfr.models.checkpoint import load_host
-    from bfr.runs import resolve_repair_dir
+    """Name -> model (a fresh host per model, so every repair and Tent sits on its own host copy).
+    A baseline host must detect the grid host's classes, in the same heatmap order."""
+    from bfr.baselines.tent import Tent
+    from bfr.models.base import HostConfig
+    from bfr.models.checkpoint import load_host, read_host_meta
+    from bfr.runs import resolve_host_dir, resolve_repair_dir
 
     models: dict[str, Any] = {}
     for spec in cfg.models:
-        host = load_host(cfg.host).eval()
-        models[spec.name] = host if spec.repair is None else bfr.load_repair(host, resolve_repair_dir(spec.repair)).eval()
+        host = load_host(resolve_host_dir(spec.host) if spec.host else cfg.host).eval()
+        if spec.repair is not None:
+            models[spec.name] = bfr.load_repair(host, resolve_repair_dir(spec.repair)).eval()
+        elif spec.tent_lr is not None:
+            models[spec.name] = Tent(host, spec.tent_lr)
+        else:
+            models[spec.name] = host
+    reference = read_host_meta(cfg.host)["config"].get("classes", HostConfig.classes)
+    for spec in cfg.models:
+        if spec.host and tuple(models[spec.name].config.classes) != tuple(reference):
+            raise ValueError(f"--baseline {spec.name}={spec.host}: it detects {list(models[spec.name].config.classes)}, "
+                             f"the host {cfg.host} detects {list(reference)}; a baseline needs the same classes")
     return models
+
+
+def parameter_counts(spec: ModelSpec, model: Any) -> dict[str, int]:
+    """``{"trained", "total"}`` parameters of a scored model: 0 of the grid's host (frozen), the
+    repair's, every parameter of a baseline host (it was trained as a whole), the normalization
+    layers' affine parameters of Tent (adapted at test time)."""
+    if hasattr(model, "parameter_counts"):  # a repaired host, Tent
+        trained, total = model.parameter_counts()
+        return {"trained": trained, "total": total}
+    total = sum(p.numel() for p in model.parameters())
+    return {"trained": total if spec.host else 0, "total": total}
 
 
 def repair_fingerprint(repair: str | os.PathLike) -> str:
@@ -240,26 +274,52 @@ def data_fingerprint(ds: Any) -> str:
 
 
 def cell_inputs(cfg: GridConfig, models: Mapping[str, Any], host_fp: str, data_fp: str) -> dict[str, dict]:
-    """Model name -> the fingerprints its results are computed from (stored in each result file)."""
-    repairs = {s.name: s.repair for s in cfg.models}
-    return {m: {"host": host_fp, "repair": repair_fingerprint(repairs[m]) if repairs.get(m) else None,
-                "seed": cfg.seed, "data": data_fp} for m in models}
+    """Model name -> the fingerprints its results are computed from (stored in each result file):
+    a baseline's own host fingerprint, Tent's learning rate besides the host's."""
+    from bfr.host.freeze import fingerprint
+
+    inputs = {}
+    for s in cfg.models:
+        if s.name not in models:
+            continue
+        inputs[s.name] = {"host": fingerprint(models[s.name]) if s.host else host_fp,
+                          "repair": repair_fingerprint(s.repair) if s.repair else None,
+                          "seed": cfg.seed, "data": data_fp}
+        if s.tent_lr is not None:
+            inputs[s.name]["tent_lr"] = s.tent_lr
+    return inputs
 
 
-def model_specs(repairs: Sequence[str]) -> list[ModelSpec]:
-    """``["NAME=DIR" | "DIR", ...]`` -> specs, the bare host first; unnamed repairs are named by variant."""
+#: The model name of ``bfr grid --tent``.
+TENT = "Tent"
+
+
+def model_specs(repairs: Sequence[str], baselines: Sequence[str] = (), tent_lr: float | None = None) -> list[ModelSpec]:
+    """The bare host first, then ``repairs`` (``"NAME=DIR" | "DIR"``: unnamed repairs are named by
+    variant), ``baselines`` (``"NAME=HOST_DIR"``) and, when ``tent_lr`` is given, Tent."""
     from bfr.runs import resolve_repair_dir
 
     specs = [ModelSpec("host")]
+
+    def add(spec: ModelSpec) -> None:
+        if any(s.name == spec.name for s in specs):
+            raise ValueError(f"two models are named {spec.name!r}; name them with NAME=DIR")
+        specs.append(spec)
+
     for text in repairs:
         name, sep, path = text.partition("=")
         if not sep:
             path = name
             meta = json.loads((resolve_repair_dir(path) / "repair.json").read_text())
             name = "BFR-" + meta["variant"].upper()
-        if any(s.name == name for s in specs):
-            raise ValueError(f"two models are named {name!r}; name them with NAME=DIR")
-        specs.append(ModelSpec(name, path))
+        add(ModelSpec(name, repair=path))
+    for text in baselines:
+        name, sep, path = text.partition("=")
+        if not sep or not name or not path:
+            raise ValueError(f"--baseline {text!r}: expected NAME=HOST_DIR")
+        add(ModelSpec(name, host=path))
+    if tent_lr is not None:
+        add(ModelSpec(TENT, tent_lr=tent_lr))
     return specs
 
 
@@ -300,8 +360,10 @@ def _stale(path: Path, inputs: Mapping[str, Any]) -> bool:
 def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severity: int,
              progress: bool = True, inputs: Mapping[str, dict] | None = None) -> None:
     """Score every model that has no up-to-date result yet on the cell's (identically corrupted)
-    frames. ``inputs``: model -> fingerprints (:func:`cell_inputs`), stored with each result and
-    compared with a stored result's; ``None`` recomputes only missing results."""
+    frames, Tent from the host's weights. ``inputs``: model -> fingerprints (:func:`cell_inputs`),
+    stored with each result and compared with a stored result's; ``None`` recomputes only missing
+    results."""
+    from bfr.baselines.tent import Tent
     from bfr.eval.kitti import evaluate
     from bfr.data.kitti import frame_annos
 
@@ -313,6 +375,9 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
                                   else not (folder / f"{m}.json").is_file())]
     if not todo:
         return
+    for m in todo:
+        if isinstance(models[m], Tent):
+            models[m].reset()  # every cell adapts from the host's weights
     diags = {m: Diagnostics(models[m]) for m in todo if isinstance(models[m], bfr.RepairedHost)}
     dts: dict[str, list[dict[str, np.ndarray]]] = {m: [] for m in todo}
     seconds = {m: 0.0 for m in todo}
@@ -344,10 +409,11 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
     if not (folder / "gt.json").is_file() or (folder / "gt.json").read_text() != gt_text:
         atomic_write_text(folder / "gt.json", gt_text)
     scores = []
+    specs = {s.name: s for s in cfg.models}
     for m in todo:
         metrics = evaluate(gts, dts[m], classes=cfg.classes)
         record = {"model": m, "corruption": corruption, "severity": severity, "frame_ids": ids,
-                  "metrics": metrics, "seconds": seconds[m],
+                  "metrics": metrics, "seconds": seconds[m], "parameters": parameter_counts(specs[m], models[m]),
                   "diagnostics": diags[m].result() if m in diags else {},
                   "inputs": inputs[m] if inputs is not None else None,
                   "detections": [annos_to_json(d) for d in dts[m]]}
@@ -428,6 +494,15 @@ def register(sub: Any) -> None:
     p.add_argument("--host", required=True, help="host checkpoint folder")
     p.add_argument("--repair", action="append", default=[], metavar="[NAME=]DIR",
                    help="a repair folder or training run (repeatable); NAME defaults to BFR-<variant>")
+    p.add_argument("--baseline", action="append", default=[], metavar="NAME=HOST_DIR",
+                   help="another host checkpoint folder or training run scored as model NAME, e.g. a `bfr finetune` "
+                   "run (repeatable); it must detect the host's classes")
+    p.add_argument("--tent", action="store_true",
+                   help=f"also score the host adapted by Tent (model {TENT!r}: one Adam step per batch on the "
+                   "normalization layers' affine parameters against the heatmap entropy, reset in every cell; "
+                   "default: off)")
+    p.add_argument("--tent-lr", type=float, default=None, metavar="LR",
+                   help="Tent's Adam learning rate (default: 1e-3, the Tent paper's CIFAR setting)")
     p.add_argument("--data", required=True, help="clean KITTI-layout root")
     p.add_argument("--suite", default="kitti-c", help="corruption suite (default kitti-c)")
     p.add_argument("--severities", default="2", help="e.g. 2 or 1-5 (default 2)")
@@ -449,7 +524,13 @@ def register(sub: Any) -> None:
 
 def run(args: Any) -> int:
     torch.set_num_threads(args.threads)
-    cfg = GridConfig(host=args.host, models=model_specs(args.repair), data=args.data, suite=args.suite,
+    from bfr.baselines.tent import TENT_LR
+
+    if args.tent_lr is not None and not args.tent:
+        raise ValueError("--tent-lr: give --tent as well")
+    tent_lr = (TENT_LR if args.tent_lr is None else args.tent_lr) if args.tent else None
+    cfg = GridConfig(host=args.host, models=model_specs(args.repair, args.baseline, tent_lr), data=args.data,
+                     suite=args.suite,
                      severities=parse_severities(args.severities), out=args.out, split=args.split,
                      kittic=args.kittic, max_frames=args.max_frames, holdout=args.holdout, batch_size=args.batch_size,
                      seed=args.seed, classes=tuple(args.classes.split(",")),

@@ -8,7 +8,10 @@ Writes into ``RUN/report/``:
   value of a row in bold, the second best underlined (LaTeX, HTML) or in italics (Markdown);
 * ``metrics.md`` — AP_clean and AP_cor of every model in the three reported metrics
   (``REPORTED_METRICS``: 3D@0.7, BEV@0.7, 3D@0.5, moderate);
-* ``deltas.md`` — each repaired model against the host: delta AP_clean and delta AP_cor in each
+* ``parameters.md`` — per model the parameters its method trains and all it runs (the frozen host:
+  none; a repair: its own; a baseline host such as a fine-tuned one: all; Tent: the normalization
+  layers' affine parameters);
+* ``deltas.md`` — each other model (repairs and baselines) against the host: delta AP_clean and delta AP_cor in each
   reported metric with a 95 % paired bootstrap interval over frames (the same resampled frames in
   every cell); ``delta_matrix.md`` — the per-corruption deltas as a corruption x model matrix;
 * ``figures/*.png`` (matplotlib, sized for a paper column or page at ``PAPER_DPI``) — the delta-AP
@@ -661,6 +664,10 @@ def grid_command(config: dict[str, Any]) -> str:
     for m in config["models"]:
         if m.get("repair"):
             args += ["--repair", f"{m['name']}={m['repair']}"]
+        if m.get("host"):
+            args += ["--baseline", f"{m['name']}={m['host']}"]
+        if m.get("tent_lr") is not None:
+            args += ["--tent", "--tent-lr", str(m["tent_lr"])]
     args += ["--data", config["data"], "--suite", config["suite"],
              "--severities", ",".join(str(s) for s in config["severities"]), "--out", config["out"],
              "--split", config["split"], "--seed", str(config["seed"]), "--classes", ",".join(config["classes"])]
@@ -670,6 +677,34 @@ def grid_command(config: dict[str, Any]) -> str:
             value = config[key]
             args += [flag, ",".join(value) if isinstance(value, list) else str(value)]
     return shlex.join(args)
+
+
+def _baseline_provenance(path: str) -> str:
+    """Where a baseline host checkpoint came from: its folder, weights checksum and, for a fine-tuned
+    host, the host it was fine-tuned from."""
+    from bfr.models.checkpoint import WEIGHTS, read_host_meta
+    from bfr.runs import resolve_host_dir
+
+    try:
+        folder = resolve_host_dir(path)
+        source = read_host_meta(folder).get("finetuned_from")
+        made = f"; fine-tuned from {source['host']} ({source['fingerprint'][:12]})" if source else ""
+        return f"{folder}; weights sha256 {_sha256(folder / WEIGHTS)}{made}"
+    except Exception as err:
+        return f"{path} (not readable: {type(err).__name__}: {err})"
+
+
+def render_parameters(run: Run) -> str:
+    """Per model the parameters its method trains and all it runs (the grid's clean-cell records;
+    Markdown): 0 for the frozen host, the repair's, all of a baseline host, Tent's norm affine ones."""
+    lines = ["| model | trained parameters | all parameters | trained share |", "|---|---|---|---|"]
+    for m in run.models:
+        counts = next((c["parameters"] for (mm, _, _), c in run.cells.items() if mm == m and "parameters" in c), None)
+        if counts is None:
+            continue
+        share = 100 * counts["trained"] / max(counts["total"], 1)
+        lines.append(f"| {m} | {counts['trained']:,d} | {counts['total']:,d} | {share:.2f}% |")
+    return "\n".join(lines) + "\n" if len(lines) > 2 else ""
 
 
 def _sha256(path: Path) -> str:
@@ -714,6 +749,9 @@ def provenance(run: Run, bootstrap: int, seed: int, command: str | None,
             except Exception as err:
                 value = f"{m['repair']} (not readable: {type(err).__name__}: {err})"
             rows.append((f"repair {m['name']}", value))
+        for m in cfg["models"]:
+            if m.get("host"):
+                rows.append((f"baseline {m['name']}", _baseline_provenance(m["host"])))
         ids = next(iter(run.cells.values()))["frame_ids"] if run.cells else []
         span = f" ({ids[0]} .. {ids[-1]})" if ids else ""
         rows += [("data", f"{cfg['data']}, split {cfg['split']}, {len(ids)} frames{span}"),
@@ -747,12 +785,13 @@ def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, quali
     rows = table_rows(run, stats)
     tables = {fmt: render_table(run, rows, fmt) for fmt in ("markdown", "latex", "csv")}
     metrics_md = render_metrics(run)
+    parameters_md = render_parameters(run)
     notes = run.ceiling_notes()
     steps.update()
     d = deltas(run, bootstrap, seed, steps)
     target = qualitative or (run.models[-1] if len(run.models) > 1 else None)
     files = {"table.md": tables["markdown"], "table.tex": tables["latex"], "table.csv": tables["csv"],
-             "metrics.md": metrics_md, "deltas.md": render_deltas(d) if d else "",
+             "metrics.md": metrics_md, "parameters.md": parameters_md, "deltas.md": render_deltas(d) if d else "",
              "delta_matrix.md": render_delta_matrix(d) if d else "",
              "report.json": json.dumps({"metric": PRIMARY_METRIC, "metrics": list(REPORTED_METRICS), "summary": stats,
                                         "summary_by_metric": {k: summary(run, k) for k in REPORTED_METRICS},
@@ -770,7 +809,7 @@ def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, quali
         steps.update()
     prov = provenance(run, bootstrap, seed, command, (target, qualitative_selection, seed) if target else None)
     atomic_write_text(out / "index.html", render_html(run, tables["markdown"], metrics_md, d, figures, prov, notes,
-                                                      qualitative_selection, seed))
+                                                      qualitative_selection, seed, parameters_md))
     steps.update()
     steps.close()
     log.info("report written to %s", out)
@@ -788,7 +827,8 @@ _STYLE = ("body{font-family:sans-serif;max-width:1100px;margin:auto;padding:0 1e
 
 
 def render_html(run: Run, table_md: str, metrics_md: str, d: dict[str, dict[str, Any]], figures: list,
-                prov: list[tuple[str, str]], notes: list[str], selection: str, seed: int) -> str:
+                prov: list[tuple[str, str]], notes: list[str], selection: str, seed: int,
+                parameters_md: str = "") -> str:
     """The static report page: sections with titles, every table captioned, every figure in a
     ``<figure>`` with a caption, the run's provenance."""
     from bfr.eval.kitti import metric_label
@@ -818,6 +858,11 @@ def render_html(run: Run, table_md: str, metrics_md: str, d: dict[str, dict[str,
              "<h2>Three metrics</h2>",
              _table_html(metrics_md, "AP_clean and the mean over corruptions per model in Car 3D AP_R40 at IoU "
                          "0.7 (primary), BEV AP_R40 at IoU 0.7 and 3D AP_R40 at IoU 0.5, moderate difficulty.")]
+    if parameters_md:
+        page += ["<h2>Trained parameters</h2>",
+                 _table_html(parameters_md, "Parameters each model's method trains, of all it runs: none of the "
+                             "frozen host, the repair's, every parameter of a baseline host (e.g. fine-tuned), the "
+                             "normalization layers' affine parameters Tent adapts at test time.")]
     if d:
         page += ["<h2>Differences against the host</h2>",
                  _table_html(render_deltas(d), "Delta AP_clean and delta AP_cor of each repaired model against the "
@@ -939,7 +984,7 @@ def run(args: Any) -> int:
 def print_report(out: Path) -> None:
     """What ``bfr report`` and ``bfr demo`` print: Table 1, the three metrics, the deltas and the
     small-sample notes, as far as the report folder ``out`` holds them."""
-    for name in ("table.md", "metrics.md", "deltas.md"):
+    for name in ("table.md", "metrics.md", "parameters.md", "deltas.md"):
         if (out / name).is_file():
             print((out / name).read_text())
     if (out / "report.json").is_file():

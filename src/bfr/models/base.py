@@ -197,7 +197,13 @@ class FusionHost(nn.Module):
         """KITTI-format detections per frame (the dict ``bfr.data.kitti.read_label`` returns, plus
         ``boxes_lidar`` (M, 7)); boxes whose centre is behind the camera or whose 2D box is empty
         after clipping to the image are dropped (they cannot be scored by the KITTI protocol)."""
-        dets = decode(self(batch), self.grid, score_threshold=score_threshold)
+        return self.detections(self(batch), batch, score_threshold)
+
+    @torch.no_grad()
+    def detections(self, out: dict[str, torch.Tensor], batch: dict[str, Any],
+                   score_threshold: float = 0.1) -> list[dict[str, np.ndarray]]:
+        """:meth:`predict` of head outputs ``out`` (``forward``'s dict) already computed on ``batch``."""
+        dets = decode(out, self.grid, score_threshold=score_threshold)
         return [self._to_annos(d, calib, tuple(shape.tolist()))
                 for d, calib, shape in zip(dets, batch["calibs"], batch["image_shape"])]
 
