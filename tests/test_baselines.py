@@ -102,7 +102,10 @@ def test_tent_step_follows_the_entropy_gradient_and_moves_only_norm_affine_param
     batch = reference.preprocess(frames)
     p = torch.sigmoid(reference(batch)["heatmap"].double())
     entropy = -(p * torch.log(p) + (1 - p) * torch.log1p(-p)).mean()
-    grads = dict(zip(affine, torch.autograd.grad(entropy, list(affine.values()))))
+    grads = dict(zip(affine, torch.autograd.grad(entropy, list(affine.values()), allow_unused=True)))
+    # layers the heatmap does not depend on (the regression branch) get no gradient and no update
+    moving = {k for k, g in grads.items() if g is not None and bool(g.abs().max() > 0)}
+    assert moving and len(moving) > len(affine) // 2
 
     tent = Tent(load_host(host_dir), lr=1e-3)
     before = {k: v.clone() for k, v in tent.host.state_dict().items()}
@@ -110,9 +113,9 @@ def test_tent_step_follows_the_entropy_gradient_and_moves_only_norm_affine_param
     assert float(measured) == pytest.approx(float(entropy), rel=1e-5)
     after = tent.host.state_dict()
     # only the affine parameters of the normalization layers moved (convolutions, heads: untouched)
-    assert {k for k in after if not torch.equal(after[k], before[k])} == set(affine)
-    for k, g in grads.items():
-        g = g.float()
+    assert {k for k in after if not torch.equal(after[k], before[k])} == moving
+    for k in moving:
+        g = grads[k].float()
         strong = g.abs() > 1e-6
         expected = -1e-3 * g / (g.abs() + 1e-8)  # Adam's bias-corrected first step
         assert torch.allclose((after[k] - before[k])[strong], expected[strong], atol=2e-6), k
@@ -139,11 +142,28 @@ def test_tent_carries_over_within_a_stream_and_resets_between_streams(tiny_world
     # predict decodes the forward it adapts on: the detections of the reset state's first batch
     tent.reset()
     detections = tent.predict(b)
-    expected = load_host(host_dir).detections({"heatmap": first, "reg": Tent(load_host(host_dir)).adapt(b)[0]["reg"]}, b)
+    expected = load_host(host_dir).detections(Tent(load_host(host_dir)).adapt(b)[0], b)
+    assert detections[0].keys() == expected[0].keys()
     assert all(np.array_equal(detections[0][k], expected[0][k]) for k in expected[0])
 
 
 # --- the grid: baselines and Tent on identical inputs ---------------------------------------------
+
+
+def test_a_baseline_must_detect_the_host_classes(tiny_world, tmp_path):
+    from bfr.bench.grid import GridConfig, model_specs, run_grid
+    from bfr.models.base import HostConfig
+    from bfr.models.checkpoint import build_host, save_host
+
+    from _world import TINY_HOST
+
+    data, host_dir = tiny_world
+    other = save_host(build_host(HostConfig.from_dict({**TINY_HOST, "classes": ["Car", "Pedestrian"]})), tmp_path / "o")
+    cfg = GridConfig(host=str(host_dir), models=model_specs([], [f"other={other}"]), data=str(data), out=str(tmp_path / "r"))
+    with pytest.raises(ValueError, match="other=.*detects \\['Car', 'Pedestrian'\\].*same classes"):
+        run_grid(cfg, progress=False)
+    with pytest.raises(ValueError, match="NAME=HOST_DIR"):
+        model_specs([], [str(other)])
 
 
 def test_grid_scores_baselines_and_tent_beside_the_host(tiny_world, tmp_path):
@@ -199,19 +219,3 @@ def test_grid_scores_baselines_and_tent_beside_the_host(tiny_world, tmp_path):
     command = grid_command(json.loads((tmp_path / "run" / "grid.json").read_text())["config"])
     assert f"--baseline 'ft={tmp_path / 'ft'}'" in command or f"--baseline ft={tmp_path / 'ft'}" in command
     assert f"--tent --tent-lr {TENT_LR}" in command
-
-
-def test_a_baseline_must_detect_the_host_classes(tiny_world, tmp_path):
-    from bfr.bench.grid import GridConfig, model_specs, run_grid
-    from bfr.models.base import HostConfig
-    from bfr.models.checkpoint import build_host, save_host
-
-    from _world import TINY_HOST
-
-    data, host_dir = tiny_world
-    other = save_host(build_host(HostConfig.from_dict({**TINY_HOST, "classes": ["Car", "Pedestrian"]})), tmp_path / "o")
-    cfg = GridConfig(host=str(host_dir), models=model_specs([], [f"other={other}"]), data=str(data), out=str(tmp_path / "r"))
-    with pytest.raises(ValueError, match="other=.*detects \\['Car', 'Pedestrian'\\].*same classes"):
-        run_grid(cfg, progress=False)
-    with pytest.raises(ValueError, match="NAME=HOST_DIR"):
-        model_specs([], [str(other)])
