@@ -110,7 +110,7 @@ def test_tent_step_follows_the_entropy_gradient_and_moves_only_norm_affine_param
     tent = Tent(load_host(host_dir), lr=1e-3)
     before = {k: v.clone() for k, v in tent.host.state_dict().items()}
     _, measured = tent.adapt(batch)
-    assert float(measured) == pytest.approx(float(entropy), rel=1e-5)
+    assert float(measured) == pytest.approx(float(entropy.detach()), rel=1e-5)
     after = tent.host.state_dict()
     # only the affine parameters of the normalization layers moved (convolutions, heads: untouched)
     assert {k for k in after if not torch.equal(after[k], before[k])} == moving
