@@ -143,6 +143,16 @@ def test_average_row_is_ap_cor_only_for_the_whole_suite(tmp_path):
     assert "<u>" not in md and "AP_cor)" not in md.split("Average")[1].splitlines()[0]
 
 
+def test_a_model_with_missing_cells_is_left_out_not_fatal(tmp_path, caplog):
+    hand_made_run(tmp_path / "run")
+    (cell_dir(tmp_path / "run", "snow", 2) / "BFR-L.json").unlink()  # BFR-L's grid was interrupted
+    run = Run.load(tmp_path / "run")
+    assert run.models == ["host", "BFR-C"] and not any(k[0] == "BFR-L" for k in run.cells)
+    assert "left out of the report: BFR-L" in caplog.text
+    rows = table_rows(run, summary(run))
+    assert len(rows[0]) == 2 + 2  # group, corruption, host, BFR-C
+
+
 def test_qualitative_frames_are_random_with_a_seed_unless_recovery_is_asked(tmp_path):
     """Frame 7 is the only frame where the repair finds the host's missed car: "recovery" picks it,
     "random" draws a seeded sample that does not depend on recoveries."""

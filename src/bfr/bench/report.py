@@ -98,8 +98,14 @@ class Run:
                 else:
                     missing.append(f"{m}/{corruption}_s{severity}")
         if missing:
-            log.warning("%s: %d cell result(s) missing (run `bfr grid` again to finish), e.g. %s",
-                        folder, len(missing), ", ".join(missing[:3]))
+            incomplete = list(dict.fromkeys(m.split("/")[0] for m in missing))
+            log.warning("%s: %d cell result(s) missing (run `bfr grid` again to finish), e.g. %s; "
+                        "left out of the report: %s", folder, len(missing), ", ".join(missing[:3]),
+                        ", ".join(incomplete))
+            models = [m for m in models if m not in incomplete]
+            cells = {k: v for k, v in cells.items() if k[0] in models}
+            if not models:
+                raise ValueError(f"{folder}: no model has every cell yet (run `bfr grid` again to finish)")
         return cls(folder, spec["config"], models, cells)
 
     def corruptions(self) -> list[str]:
