@@ -10,7 +10,7 @@ import torch
 # over the same two cores made ops 3-5x slower; the Makefile runs two test processes instead (xdist).
 torch.set_num_threads(1)
 
-from _world import KITTI_FIXTURES, SHARED_DIR
+from _world import KITTI_FIXTURES, SHARED_DIR, fixture_dataset, tiny_host
 
 
 @pytest.fixture(scope="session")
@@ -25,6 +25,14 @@ def shared_dir() -> Path:
 def kitti_fixture_root(shared_dir: Path) -> Path:
     """Real KITTI frames 000000 and 000008 in the official layout (ImageSets/val.txt lists both)."""
     return KITTI_FIXTURES
+
+
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory, kitti_fixture_root):
+    """The two real KITTI fixture frames as a train split, and an untrained tiny host checkpoint
+    (``(data root, host folder)``, one pair per test module)."""
+    root = tmp_path_factory.mktemp("tiny_world")
+    return fixture_dataset(kitti_fixture_root, root / "data"), tiny_host(root / "host")
 
 
 @pytest.fixture(scope="session")

@@ -8,13 +8,6 @@ import pytest
 from bfr.bench.grid import GridConfig, ModelSpec, cell_dir, run_grid
 from bfr.training.repair import RepairTrainConfig, train_repair
 
-from _world import fixture_dataset, tiny_host
-
-
-@pytest.fixture(scope="module")
-def tiny_world(tmp_path_factory, kitti_fixture_root):
-    root = tmp_path_factory.mktemp("logs")
-    return fixture_dataset(kitti_fixture_root, root / "data"), tiny_host(root / "host")
 
 
 def test_checkpoint_log_names_the_final_folder_not_the_temporary_one(tiny_world, tmp_path, caplog):

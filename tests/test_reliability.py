@@ -20,13 +20,7 @@ from bfr.models.checkpoint import load_host
 from bfr.training.repair import RepairObjective, RepairTrainConfig, train_repair
 
 from _corrupt_frames import kitti_frame
-from _world import fixture_dataset, tiny_host
-
-
-@pytest.fixture(scope="module")
-def tiny_world(tmp_path_factory, kitti_fixture_root):
-    root = tmp_path_factory.mktemp("kitti")
-    return fixture_dataset(kitti_fixture_root, root / "data"), tiny_host(root / "host")
+from _world import tiny_host
 
 
 def repair_config(tiny_world, out, **kw) -> RepairTrainConfig:

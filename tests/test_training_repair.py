@@ -17,14 +17,6 @@ from bfr.models.checkpoint import load_host
 from bfr.runs import latest_checkpoint, resolve_repair_dir
 from bfr.training.repair import RepairTrainConfig, build_optimizer, train_repair
 
-from _world import fixture_dataset, tiny_host
-
-
-@pytest.fixture(scope="module")
-def tiny_world(tmp_path_factory, kitti_fixture_root):
-    """The two real KITTI fixture frames as a train split, and an untrained tiny host checkpoint."""
-    root = tmp_path_factory.mktemp("kitti")
-    return fixture_dataset(kitti_fixture_root, root / "data"), tiny_host(root / "host")
 
 
 def config(tiny_world, out: Path, **kw) -> RepairTrainConfig:
