@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import logging
 
-import pytest
 
 from bfr.bench.grid import GridConfig, ModelSpec, cell_dir, run_grid
 from bfr.training.repair import RepairTrainConfig, train_repair
