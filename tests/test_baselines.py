@@ -14,7 +14,6 @@ from bfr.runs import latest_checkpoint
 from bfr.training.finetune import FinetuneConfig, finetune_host
 
 
-
 def finetune_config(tiny_world, out, **kw) -> FinetuneConfig:
     data, host_dir = tiny_world
     base = dict(host=str(host_dir), data=str(data), out=str(out), epochs=2, batch_size=2, threads=1,

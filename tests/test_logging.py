@@ -3,10 +3,8 @@ from __future__ import annotations
 
 import logging
 
-
 from bfr.bench.grid import GridConfig, ModelSpec, cell_dir, run_grid
 from bfr.training.repair import RepairTrainConfig, train_repair
-
 
 
 def test_checkpoint_log_names_the_final_folder_not_the_temporary_one(tiny_world, tmp_path, caplog):

@@ -18,7 +18,6 @@ from bfr.runs import latest_checkpoint, resolve_repair_dir
 from bfr.training.repair import RepairTrainConfig, build_optimizer, train_repair
 
 
-
 def config(tiny_world, out: Path, **kw) -> RepairTrainConfig:
     data, host_dir = tiny_world
     base = dict(host=str(host_dir), data=str(data), variant="cl", out=str(out), epochs=1, batch_size=2,
