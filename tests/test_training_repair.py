@@ -112,3 +112,17 @@ def test_repair_flags_are_derived_from_the_config_fields():
 
     cfg = config_from_args(RepairTrainConfig, args, out="o")
     assert (cfg.batch_size, cfg.severities, cfg.lr_camera, cfg.lr_lidar, cfg.epochs) == (3, (2, 3), 1e-3, None, 6)
+
+
+def test_lidar_gate_override_builds_that_kernel(tiny_world):
+    _, host_dir = tiny_world
+    host = load_host(host_dir)
+    recipe = RepairTrainConfig(host=str(host_dir), data="", variant="l").repair_config(host)
+    assert recipe.lidar[0].gate == "polynomial"  # the paper's default kernel
+    cfg = RepairTrainConfig(host=str(host_dir), data="", variant="l", lidar_gate="laplace")
+    repaired = bfr.attach(host, cfg.repair_config(host))
+    from bfr.repair.gates import InnovationRouter, laplace_kernel
+
+    routers = [m for m in repaired.modules() if isinstance(m, InnovationRouter)]
+    assert routers and all(r.kernel is laplace_kernel for r in routers)
+    assert bfr.RepairConfig.from_dict(repaired.config.to_dict()).lidar[0].gate == "laplace"

@@ -34,7 +34,7 @@ from torch import nn
 
 import bfr
 from bfr.cli_fields import config_field
-from bfr.config import RESIDUAL_NORMS
+from bfr.config import GATES, RESIDUAL_NORMS
 from bfr.corrupt.sampler import CorruptionRecord
 from bfr.data._io import atomic_write_text, state_dict_bytes
 from bfr.data.frame import Frame
@@ -59,9 +59,9 @@ class RepairTrainConfig(CorruptedTrainingConfig):
     field's ``help`` (its ``bfr repair`` flag's help) says what it is. The host, frames, sampler and
     schedule fields are those of :class:`~bfr.training.corrupted.CorruptedTrainingConfig`.
 
-    ``lr_camera``, ``lr_lidar``, ``camera_residual_weight``, ``camera_residual_norm`` and ``bottleneck``
-    replace that field of the host's recipe (``CameraRepairConfig.lr`` / ``residual_weight`` /
-    ``residual_norm`` / ``bottleneck``, ``LidarRepairConfig.lr``); None keeps the recipe's. The optimizer reads them from the repair's
+    ``lr_camera``, ``lr_lidar``, ``lidar_gate``, ``camera_residual_weight``, ``camera_residual_norm`` and
+    ``bottleneck`` replace that field of the host's recipe (``CameraRepairConfig.lr`` / ``residual_weight`` /
+    ``residual_norm`` / ``bottleneck``, ``LidarRepairConfig.lr`` / ``gate``); None keeps the recipe's. The optimizer reads them from the repair's
     config, which is what ``repair.json`` saves.
     """
 
@@ -69,6 +69,9 @@ class RepairTrainConfig(CorruptedTrainingConfig):
     variant: str = config_field("cl", help="c = BFR-C, l = BFR-L, cl = both", choices=VARIANTS)
     lr_camera: float | None = config_field(None, help=f"BFR-C learning rate (none: the recipe's, {_CAMERA['lr']})")
     lr_lidar: float | None = config_field(None, help=f"BFR-L learning rate (none: the recipe's, {_LIDAR['lr']})")
+    lidar_gate: str | None = config_field(
+        None, help=f"BFR-L gate kernel, the paper's Table 4 ablation (none: the recipe's, {_LIDAR['gate']})",
+        choices=GATES)
     camera_residual_weight: float | None = config_field(
         None, help=f"lambda_C of the clean-camera residual, eq. 8 (none: the recipe's, {_CAMERA['residual_weight']})")
     camera_residual_norm: str | None = config_field(
@@ -91,7 +94,7 @@ class RepairTrainConfig(CorruptedTrainingConfig):
         config = recipe_for_host(host, self.variant, self.bottleneck, self.lidar_boundary)
         camera = {"lr": self.lr_camera, "residual_weight": self.camera_residual_weight,
                   "residual_norm": self.camera_residual_norm}
-        lidar = {"lr": self.lr_lidar}
+        lidar = {"lr": self.lr_lidar, "gate": self.lidar_gate}
         return bfr.RepairConfig(
             camera=config.camera and dataclasses.replace(
                 config.camera, **{k: v for k, v in camera.items() if v is not None}),
