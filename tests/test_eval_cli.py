@@ -90,14 +90,15 @@ def test_compare_with_itself(small, tmp_path, capsys):
 
 def test_command_runs_without_torch(kitti_eval_vectors):
     """``bfr eval kitti`` (the command, in a fresh interpreter) prints the reference table and never loads
-    torch: the package root, ``bfr.data``, the KITTI reader and the CLI import it only where tensors are made."""
+    torch: the package root, ``bfr.data``, the KITTI reader and the CLI import it only where tensors are made.
+    Nor does it load the other commands' modules (the corruption suite pulls in scipy)."""
     root = kitti_eval_vectors / "set_a"
     code = ("import sys; from bfr.cli import main\n"
             f"rc = main(['eval', 'kitti', '--gt', {str(root / 'gt')!r}, '--dt', {str(root / 'dt')!r}])\n"
-            "print('torch loaded:', 'torch' in sys.modules, 'rc:', rc)\n")
+            "print('torch loaded:', 'torch' in sys.modules, 'bfr.corrupt' in sys.modules, 'rc:', rc)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     table, status = out.rsplit("torch loaded:", 1)
-    assert status.split() == ["False", "rc:", "0"]
+    assert status.split() == ["False", "False", "rc:", "0"]
     assert table == (root / "expected.txt").read_text().split("\n\n{")[0] + "\n"
 
 

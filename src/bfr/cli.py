@@ -19,25 +19,26 @@ import sys
 #: message names the file, line, key or flag. Anything else is a bug and keeps its traceback.
 USER_ERRORS = (ValueError, KeyError, OSError)
 
-#: Modules that contribute sub-commands, in the order ``bfr --help`` lists them.
-COMMAND_MODULES = [
-    "bfr.demo",
-    "bfr.sim.cli",
-    "bfr.data.cli",
-    "bfr.corrupt.cli",
-    "bfr.eval.cli",
-    "bfr.training.cli",
-    "bfr.bench.grid",
-    "bfr.bench.report",
-    "bfr.bench.profile",
-    "bfr.bench.diagnose",
-]
+#: Modules that contribute sub-commands -> the sub-commands each adds, in the order ``bfr --help``
+#: lists them (``tests/test_cli_flags.py`` checks this table against what each module registers).
+COMMAND_MODULES = {
+    "bfr.demo": ("demo",),
+    "bfr.sim.cli": ("sim",),
+    "bfr.data.cli": ("data",),
+    "bfr.corrupt.cli": ("corrupt",),
+    "bfr.eval.cli": ("eval", "eval-host"),
+    "bfr.training.cli": ("train-host", "repair", "finetune"),
+    "bfr.bench.grid": ("grid",),
+    "bfr.bench.report": ("report",),
+    "bfr.bench.profile": ("profile",),
+    "bfr.bench.diagnose": ("diagnose",),
+}
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
-    """The ``bfr`` parser. With ``command`` (a sub-command's name) the modules after the one that adds it
-    are not imported, so a command loads only what it and the modules listed before it need
-    (``bfr eval kitti`` never imports torch); without it, or for an unknown name, every module is."""
+    """The ``bfr`` parser. With ``command`` (a sub-command's name) only the module that adds it is
+    imported, so a command loads only what it needs (``bfr eval kitti`` never imports torch or the
+    corruption suite); without it, or for an unknown name, every module is."""
     parser = argparse.ArgumentParser(
         prog="bfr",
         description="Boundary Feature Repair: make a frozen camera-LiDAR 3D detector robust "
@@ -47,10 +48,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true",
                         help="show the full traceback of an error instead of its one-line message (default: off)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
+    owners = [m for m, commands in COMMAND_MODULES.items() if command in commands] or list(COMMAND_MODULES)
+    for name in owners:
         importlib.import_module(name).register(sub)
-        if command in sub.choices:
-            break
     _accept_debug_everywhere(sub)
     return parser
 
