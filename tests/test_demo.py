@@ -42,6 +42,22 @@ def test_demo_runs_the_whole_pipeline_on_generated_frames(tiny_assets, capsys):
     assert len(report["summary"]["host"]["per_corruption"]) == 20
 
 
+def test_grid_workers_give_the_numbers_of_one_process(tiny_assets):
+    """Two worker processes (shards of the cells) write the same results as one process does."""
+    out = {}
+    for workers in (1, 2):
+        out[workers] = tiny_assets / f"w{workers}"
+        assert main(["demo", "--out", str(out[workers]), "--frames", "2", "--bootstrap", "5",
+                     "--workers", str(workers)]) == 0
+    one = sorted((out[1] / "grid" / "cells").glob("*/*.json"))
+    assert len(one) == 21 * 5  # 21 cells x (host, 3 repairs, ground truth)
+    for path in one:
+        mine = json.loads(path.read_text())
+        theirs = json.loads((out[2] / path.relative_to(out[1])).read_text())
+        for key in ("frame_ids", "metrics", "detections"):
+            assert mine.get(key) == theirs.get(key), (path, key)
+
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 BEGIN, END = "<!-- bfr demo output -->", "<!-- end of bfr demo output -->"
 
@@ -95,7 +111,7 @@ def test_demo_full_runs_the_five_severity_grid(tiny_assets, monkeypatch):
     monkeypatch.setattr(grid, "run_grid", fake_grid)
     monkeypatch.setattr(report, "write_report", fake_report)
     out = tiny_assets / "full"
-    assert main(["demo", "--out", str(out), "--frames", "1", "--full", "--threads", "1"]) == 0
+    assert main(["demo", "--out", str(out), "--frames", "1", "--full", "--threads", "1", "--workers", "1"]) == 0
     cfg = seen["cfg"]
     assert cfg.severities == (1, 2, 3, 4, 5) and Path(cfg.out) == out / "grid-full"
     assert len(cfg.cells()) == 1 + 20 * 5

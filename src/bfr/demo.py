@@ -17,22 +17,31 @@ from __future__ import annotations
 
 import argparse
 import logging
+import multiprocessing
+import time
+from concurrent.futures import ProcessPoolExecutor
 from importlib import resources
 from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
 
 import bfr
 
 log = logging.getLogger(__name__)
 
 #: The shipped reference host and its repairs (``bfr/assets``; see its README for how each was made).
-DEMO_HOST = "hosts/pointfusion-v3"
-#: Validation frames the demo generates and scores.
-DEMO_FRAMES = 16
-#: torch CPU threads. One is reproducible (more threads change the floating-point summation order of
-#: some kernels, and with it the last digit of a few APs) and the fastest on a machine whose other
-#: cores are busy; on an idle machine with 4+ cores, ``--threads`` up to the core count is faster.
+DEMO_HOST = "hosts/pointfusion"
+DEMO_REPAIRS = {"BFR-C": "repairs/pointfusion-c", "BFR-L": "repairs/pointfusion-l", "BFR-CL": "repairs/pointfusion-cl"}
+#: Validation frames the demo generates and scores: enough moderate Cars (> 40) for AP_R40 to reach
+#: 100 (``bfr.eval.kitti`` ceiling rule), few enough for about 5 minutes on 2 cores.
+DEMO_FRAMES = 40
+#: torch CPU threads per grid worker. One is reproducible (more threads change the floating-point
+#: summation order of some kernels, and with it the last digit of a few APs).
 DEMO_THREADS = 1
-DEMO_REPAIRS = {"BFR-C": "repairs/pointfusion-v3-c", "BFR-L": "repairs/pointfusion-v3-l", "BFR-CL": "repairs/pointfusion-v3-cl"}
+#: Grid worker processes, each scoring its share of the cells (``run_grid``'s shards) on one core.
+#: The results do not depend on it: every cell is computed the same way in whichever process.
+DEMO_WORKERS = 2
 
 
 def asset(relative: str) -> Path | None:
@@ -51,8 +60,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--full", action="store_true", help="run severities 1-5 instead of severity 2")
     p.add_argument("--bootstrap", type=int, default=500, help="bootstrap resamples of the report (default 500)")
     p.add_argument("--threads", type=int, default=DEMO_THREADS,
-                   help=f"torch CPU threads (default {DEMO_THREADS}: reproducible numbers, fastest on a busy machine; "
-                   "more only on idle cores, see the README)")
+                   help=f"torch CPU threads per worker (default {DEMO_THREADS}: reproducible numbers; see the README)")
+    p.add_argument("--workers", type=int, default=DEMO_WORKERS,
+                   help=f"processes that generate the frames and score the grid's cells, one core each "
+                   f"(default {DEMO_WORKERS}; the numbers do not depend on it)")
     p.set_defaults(func=run)
 
 
@@ -77,7 +88,7 @@ def attach_demo() -> bool:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from bfr.bench.grid import GridConfig, ModelSpec, run_grid
+    from bfr.bench.grid import GridConfig, ModelSpec
     from bfr.bench.report import print_report, write_report
     from bfr.sim.generate import write_dataset
 
@@ -88,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
     data = out / "data"
     print(f"[2/3] generating {args.frames} validation frames of the synthetic KITTI world (seed {args.world_seed}) "
           f"in {data}")
-    write_dataset(data, 0, args.frames, seed=args.world_seed)
+    write_dataset(data, 0, args.frames, seed=args.world_seed, workers=args.workers)
     host = asset(DEMO_HOST)
     repairs = {name: asset(rel) for name, rel in DEMO_REPAIRS.items()}
     if host is None:
@@ -100,6 +111,41 @@ def run(args: argparse.Namespace) -> int:
           f"{args.frames} frames (identical corrupted inputs for every model)")
     cfg = GridConfig(host=str(host), models=models, data=str(data), severities=severities,
                      out=str(out / ("grid-full" if args.full else "grid")))
-    run_grid(cfg)
+    run_grid_workers(cfg, args.workers, args.threads)
     print_report(write_report(cfg.out, bootstrap=args.bootstrap))
     return 0
+
+
+def _grid_shard(cfg: Any, shard: tuple[int, int], threads: int) -> None:
+    """One worker process: its shard of the grid's cells, ``threads`` torch threads, no progress bar."""
+    import torch
+
+    from bfr.bench.grid import run_grid
+
+    torch.set_num_threads(threads)
+    run_grid(cfg, shard, progress=False)
+
+
+def run_grid_workers(cfg: Any, workers: int, threads: int) -> None:
+    """``run_grid`` over ``workers`` processes (shards i/n of the cells; spawned, so no worker inherits
+    the parent's thread pools), with one progress bar over the finished cells."""
+    from bfr.bench.grid import cell_dir, run_grid
+
+    if workers <= 1:
+        run_grid(cfg)
+        return
+    cells = cfg.cells()
+    names = [m.name for m in cfg.models]
+
+    def finished() -> int:
+        return sum(all((cell_dir(cfg.out, c, s) / f"{m}.json").is_file() for m in names) for c, s in cells)
+
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool, \
+            tqdm(total=len(cells), desc="cells") as bar:
+        jobs = [pool.submit(_grid_shard, cfg, (i, workers), threads) for i in range(workers)]
+        while not all(job.done() for job in jobs):
+            time.sleep(1.0)
+            bar.update(finished() - bar.n)
+        for job in jobs:
+            job.result()  # a worker's exception ends the demo here
+        bar.update(finished() - bar.n)
