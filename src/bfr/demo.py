@@ -145,7 +145,8 @@ def run_grid_workers(cfg: Any, workers: int, threads: int) -> None:
         jobs = [pool.submit(_grid_shard, cfg, (i, workers), threads) for i in range(workers)]
         while not all(job.done() for job in jobs):
             time.sleep(1.0)
-            bar.update(finished() - bar.n)
+            if (n := finished()) != bar.n:  # redraw only on progress: a redirected log gets one line per cell
+                bar.update(n - bar.n)
         for job in jobs:
             job.result()  # a worker's exception ends the demo here
         bar.update(finished() - bar.n)
