@@ -131,12 +131,11 @@ def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _sunlit(scene: Scene, tri: np.ndarray, hit: np.ndarray, p: np.ndarray, n: np.ndarray,
-            facing: np.ndarray) -> np.ndarray:
+            facing: np.ndarray, w: int) -> np.ndarray:
     """(len(hit),) bool: hit pixels (flat indices ``hit``, points ``p``, normals ``n``) that face
     the sun and see it. Shadow rays are cast from the first pixel of each 2x2 block and from
     every pixel whose triangle differs from that pixel's; the others reuse its answer (a shadow
-    edge crossing one triangle is resolved to 2 px, then softened by the blur)."""
-    w = IMAGE_SHAPE[1]
+    edge crossing one triangle is resolved to 2 px, then softened by the blur). ``w``: image width."""
     slot = np.full(len(tri), -1)
     slot[hit] = np.arange(len(hit))
     leader_pixel = (hit // w & ~1) * w + (hit % w & ~1)
@@ -149,11 +148,14 @@ def _sunlit(scene: Scene, tri: np.ndarray, hit: np.ndarray, p: np.ndarray, n: np
     return visible & facing
 
 
-def render(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def render(scene: Scene, rng: np.random.Generator, rays: tuple[np.ndarray, np.ndarray] | None = None,
+           shape: tuple[int, int] = IMAGE_SHAPE) -> tuple[np.ndarray, np.ndarray]:
     """-> (image (H, W, 3) uint8 RGB, instance (H, W) int32: the object index seen by each
-    pixel, -1 for background and sky)."""
-    h, w = IMAGE_SHAPE
-    origin, dirs = camera_rays()
+    pixel, -1 for background and sky). ``rays``: (origin (3,), unit directions (H * W, 3),
+    row-major pixels) in the scene frame, of a camera with image ``shape`` (H, W); default: KITTI's
+    ``image_2`` (``camera_rays``)."""
+    h, w = shape
+    origin, dirs = camera_rays() if rays is None else rays
     tri, dist = scene.cast(origin, dirs)
     hit = np.flatnonzero(tri >= 0)
     instance = np.full(h * w, -1, np.int32)
@@ -173,7 +175,7 @@ def render(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarr
 
     sun = scene.sun.astype(np.float32)
     n_dot_l = n @ sun
-    diffuse = np.where(_sunlit(scene, tri, hit, p, n, n_dot_l > 0), n_dot_l, np.float32(0))
+    diffuse = np.where(_sunlit(scene, tri, hit, p, n, n_dot_l > 0, w), n_dot_l, np.float32(0))
     color = base * (0.32 + 0.14 * n[:, 2] + 1.1 * diffuse)[:, None]
 
     shiny = np.flatnonzero(SPECULAR[material] > 0)  # highlights and sky reflections

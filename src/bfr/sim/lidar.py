@@ -19,6 +19,7 @@ foliage) and more often for weak returns far away.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
@@ -44,6 +45,31 @@ SPECKLE_SIGMA = np.where(np.arange(len(MATERIALS)) == MATERIAL_ID["foliage"], 0.
 _LASER_OFFSETS = np.random.default_rng(64).normal(0.0, 0.05, 64)
 
 
+@dataclasses.dataclass(frozen=True)
+class ReturnModel:
+    """How a spinning LiDAR turns first hits into points: range limit, intensity ``gain`` and range
+    fall-off ``1 / (1 + (d / falloff_range) ** falloff_power)``, per-material log-normal
+    ``speckle_sigma`` (len(MATERIALS),), returns weaker than ``detection_floor`` reading 0, read-out
+    noise ``readout_sigma``, and the reading's rounding (``decimals``) and range
+    ``[intensity_min, intensity_max]``."""
+
+    max_range: float
+    gain: float
+    detection_floor: float
+    falloff_range: float
+    falloff_power: float
+    speckle_sigma: np.ndarray
+    readout_sigma: float
+    decimals: int
+    intensity_min: float
+    intensity_max: float
+
+
+#: The HDL-64E on KITTI's car: reflectance 0.01 .. 0.99 (see the module docstring).
+HDL64E = ReturnModel(MAX_RANGE, INTENSITY_GAIN, DETECTION_FLOOR, FALLOFF_RANGE, FALLOFF_POWER, SPECKLE_SIGMA,
+                     0.02, 2, 0.01, 0.99)
+
+
 @functools.lru_cache(maxsize=1)
 def ray_directions() -> np.ndarray:
     """(64 * A, 3) unit directions of one revolution, laser-major (A = 2083 azimuths)."""
@@ -53,29 +79,40 @@ def ray_directions() -> np.ndarray:
     return d.reshape(-1, 3)
 
 
-def scan(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """One revolution -> (points (N, 4) float32 x, y, z, intensity; instance (N,) int32 per point,
-    -1 for background)."""
-    dirs = ray_directions()
-    tri, dist = scene.cast(np.zeros(3), dirs)
-    hit = (tri >= 0) & (dist < MAX_RANGE)
-    tri, dist, dirs = tri[hit], dist[hit], dirs[hit]
+def returns(scene: Scene, origin: np.ndarray, dirs: np.ndarray, tri: np.ndarray, dist: np.ndarray,
+            rng: np.random.Generator, model: ReturnModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points of rays from ``origin`` (3,) along unit ``dirs`` (R, 3) (scene frame) whose first hits
+    are ``tri``, ``dist`` (R,) (``Scene.cast``) -> (ray index (N,) of each kept return, its noisy
+    range (N,) float32, its intensity (N,) float32)."""
+    origin = np.asarray(origin, dtype=np.float32)
+    ray = np.flatnonzero((tri >= 0) & (dist < model.max_range))
+    tri, dist, dirs = tri[ray], dist[ray], dirs[ray]
     material = scene.face_material[tri]
-    points = dirs * dist[:, None]
+    points = origin + dirs * dist[:, None]
 
     cos_inc = np.abs(np.einsum("ij,ij->i", scene.face_normals[tri], dirs))
     refl = scene.face_reflectivity[tri].copy()
     road = material == MATERIAL_ID["road"]
     refl[road] = np.where(lane_marking(scene.to_road(points[road]), scene.markings), 0.75, refl[road])
-    speckle = rng.lognormal(0.0, SPECKLE_SIGMA[material])  # return-to-return intensity scatter
-    falloff = 1.0 / (1.0 + (dist / FALLOFF_RANGE) ** FALLOFF_POWER)
-    strength = INTENSITY_GAIN * refl * incidence_factor(material, cos_inc) * falloff * speckle
-    detected = strength >= DETECTION_FLOOR
-    intensity = np.where(detected, np.clip(np.round(strength + rng.normal(0, 0.02, len(dist)), 2), 0.01, 0.99), 0.0)
+    speckle = rng.lognormal(0.0, model.speckle_sigma[material])  # return-to-return intensity scatter
+    falloff = 1.0 / (1.0 + (dist / model.falloff_range) ** model.falloff_power)
+    strength = model.gain * refl * incidence_factor(material, cos_inc) * falloff * speckle
+    detected = strength >= model.detection_floor
+    reading = np.round(strength + rng.normal(0, model.readout_sigma, len(dist)), model.decimals)
+    intensity = np.where(detected, np.clip(reading, model.intensity_min, model.intensity_max), 0.0)
 
     noisy = dist + rng.normal(0, 1, len(dist)) * (RANGE_SIGMA + RANGE_NOISE[material])
-    drop_p = BASE_DROPOUT + LIDAR_DROP[material] + 0.25 * ~detected * (dist / MAX_RANGE)
+    drop_p = BASE_DROPOUT + LIDAR_DROP[material] + 0.25 * ~detected * (dist / model.max_range)
     keep = rng.random(len(dist)) >= drop_p
-    xyz = dirs[keep] * noisy[keep, None]
-    points = np.column_stack([xyz, intensity[keep]]).astype(np.float32)
-    return points, scene.face_instance[tri[keep]]
+    return ray[keep], noisy[keep], intensity[keep].astype(np.float32)
+
+
+def scan(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """One revolution -> (points (N, 4) float32 x, y, z, intensity; instance (N,) int32 per point,
+    -1 for background)."""
+    dirs = ray_directions()
+    origin = np.zeros(3)
+    tri, dist = scene.cast(origin, dirs)
+    ray, noisy, intensity = returns(scene, origin, dirs, tri, dist, rng, HDL64E)
+    points = np.column_stack([dirs[ray] * noisy[:, None], intensity]).astype(np.float32)
+    return points, scene.face_instance[tri[ray]]

@@ -32,6 +32,26 @@ LABELLED_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Cyclist")
 #: Road-frame x extent in which objects are placed (beyond 70 m they become DontCare or unseen).
 X_RANGE = (-30.0, 95.0)
 
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """Where along the road (road-frame x, metres) objects are placed and how many people there are:
+    ``x_range`` for parked rows and traffic, ``walk_x`` / ``ride_x`` for pedestrians / cyclists, and
+    the Poisson means of pedestrian groups and cyclists per scene. ``KITTI_LAYOUT`` (the default) puts
+    most of them ahead of the ego, where KITTI's front camera looks; ``SURROUND_LAYOUT`` spreads them
+    around it for a 360-degree rig."""
+
+    x_range: tuple[float, float] = X_RANGE
+    walk_x: tuple[float, float] = (3.0, 60.0)
+    ride_x: tuple[float, float] = (4.0, 60.0)
+    pedestrians: float = 0.7
+    cyclists: float = 0.3
+
+
+KITTI_LAYOUT = Layout()
+SURROUND_LAYOUT = Layout(x_range=(-60.0, 60.0), walk_x=(-45.0, 45.0), ride_x=(-45.0, 45.0), pedestrians=2.0,
+                         cyclists=0.8)
+
 #: Car paint albedos (scaled by a brightness drawn from ``PAINT_BRIGHTNESS`` per car): white, black,
 #: silver, grey, blue, red, dark green, beige
 CAR_PAINTS = np.array([
@@ -44,11 +64,13 @@ PAINT_BRIGHTNESS = (0.85, 1.1)
 @dataclasses.dataclass
 class SimObject:
     """One instance: ``kind`` (a labelled class name or a clutter kind), ``box`` (7,) LiDAR frame
-    ``x, y, z, l, w, h, yaw`` with geometric-centre z, and its convex ``parts`` in the LiDAR frame."""
+    ``x, y, z, l, w, h, yaw`` with geometric-centre z, its convex ``parts`` in the LiDAR frame, and
+    whether it drives in a traffic lane (``in_traffic``; parked and lot vehicles do not)."""
 
     kind: str
     box: np.ndarray
     parts: list[Part]
+    in_traffic: bool = False
 
     @property
     def labelled(self) -> bool:
@@ -134,6 +156,7 @@ class _Builder:
         self.rng = rng
         self.static: list[Part] = []
         self.objects: list[tuple[str, np.ndarray, list[Part]]] = []
+        self.traffic: set[int] = set()  # indices into ``objects`` of the vehicles driving in the lanes
 
     def _size(self, cls: str) -> list[float]:
         """``l, w, h`` drawn from the class's size statistics (``meshes.SIZE_STATS``)."""
@@ -197,15 +220,15 @@ def _pick(rng: np.random.Generator, probs: dict[str, float]) -> str:
     return kinds[rng.choice(len(kinds), p=p / p.sum())]
 
 
-def _parked_row(b: _Builder, y_curb: float, side: int) -> None:
+def _parked_row(b: _Builder, y_curb: float, side: int, x_range: tuple[float, float]) -> None:
     """Vehicles and car-sized clutter parked along a curb (``side`` +1 left, -1 right)."""
     rng = b.rng
     density = rng.uniform(0.08, 0.5)  # some streets are lined with cars, some nearly empty
     mix = {"Car": 0.74 * density, "Van": 0.045 * density, "Truck": 0.01 * density, "trailer": 0.1 * density,
            "container": 0.02 * density, "dumpster": 0.085 * density, "decoy": 0.25 * density,
            "empty": 1.0 - density}
-    x = X_RANGE[0] + rng.uniform(0, 6)
-    while x < X_RANGE[1]:
+    x = x_range[0] + rng.uniform(0, 6)
+    while x < x_range[1]:
         kind = _pick(rng, mix)
         if kind == "empty":
             x += rng.uniform(3, 9)
@@ -217,33 +240,35 @@ def _parked_row(b: _Builder, y_curb: float, side: int) -> None:
         x += l + rng.uniform(0.6, 3.5)
 
 
-def _traffic(b: _Builder, lane_y: list[float], lane_dir: list[int], ego_lane: int) -> None:
+def _traffic(b: _Builder, lane_y: list[float], lane_dir: list[int], ego_lane: int,
+             x_range: tuple[float, float]) -> None:
     """Cars, vans and trucks driving in the lanes, with a safe gap to each other and to the ego car."""
     rng = b.rng
     for i, (y, d) in enumerate(zip(lane_y, lane_dir)):
-        xs = np.sort(rng.uniform(*X_RANGE, rng.poisson(1.1)))
+        xs = np.sort(rng.uniform(*x_range, rng.poisson(1.1)))
         last = -np.inf
         for x in xs:
             if x - last < 9.0 or (i == ego_lane and abs(x) < 9.0) or abs(x) < 3.0:
                 continue
             kind = _pick(rng, {"Car": 0.88, "Van": 0.07, "Truck": 0.05})
             b.add(kind, x, y + rng.normal(0, 0.2), (0.0 if d > 0 else np.pi) + rng.normal(0, 0.025))
+            b.traffic.add(len(b.objects) - 1)
             last = x + (10.0 if kind == "Truck" else 0.0)
 
 
-def _people(b: _Builder, walk_ranges: list[tuple[float, float]], y_bike: float) -> None:
+def _people(b: _Builder, walk_ranges: list[tuple[float, float]], y_bike: float, layout: Layout) -> None:
     """Pedestrians on the sidewalks (``walk_ranges``: y intervals of their centres, clear of the
     street trees and poles) and cyclists at the right road edge, never inside another object."""
     rng = b.rng
-    for _ in range(rng.poisson(0.7)):
+    for _ in range(rng.poisson(layout.pedestrians)):
         y0, y1 = walk_ranges[rng.integers(len(walk_ranges))]
-        x = rng.uniform(3, 60)
+        x = rng.uniform(*layout.walk_x)
         for j in range(1 + (rng.random() < 0.3)):  # sometimes a pair walking side by side
             y = rng.uniform(y0, y1)
             if b.is_free(x + 0.9 * j, y, 0.6):
                 b.add("Pedestrian", x + 0.9 * j, y, rng.uniform(-np.pi, np.pi), z0=-SENSOR_HEIGHT + 0.14)
-    for _ in range(rng.poisson(0.3)):
-        x, y = rng.uniform(4, 60), y_bike + rng.normal(0, 0.2)
+    for _ in range(rng.poisson(layout.cyclists)):
+        x, y = rng.uniform(*layout.ride_x), y_bike + rng.normal(0, 0.2)
         if b.is_free(x, y, 1.2):
             b.add("Cyclist", x, y, (0.0 if rng.random() < 0.7 else np.pi) + rng.normal(0, 0.05))
 
@@ -318,8 +343,9 @@ def _ground(b: _Builder, y_right: float, y_left: float, sidewalk: tuple[float, f
                      "grass", (0.25, 0.33, 0.14))
 
 
-def build_scene(rng: np.random.Generator) -> Scene:
-    """A random street; all randomness comes from ``rng`` (use ``default_rng([seed, k])``)."""
+def build_scene(rng: np.random.Generator, layout: Layout = KITTI_LAYOUT) -> Scene:
+    """A random street with objects placed by ``layout``; all randomness comes from ``rng`` (use
+    ``default_rng([seed, k])``)."""
     b = _Builder(rng)
     lane_w = rng.uniform(3.0, 3.7)
     n_right, n_left = int(rng.choice([1, 2], p=[0.6, 0.4])), int(rng.choice([1, 2], p=[0.7, 0.3]))
@@ -339,7 +365,7 @@ def build_scene(rng: np.random.Generator) -> Scene:
     _ground(b, y_right, y_left, sidewalk)
     for side, y_edge in ((-1, y_right), (1, y_left)):
         if (park_r if side < 0 else park_l) > 0:
-            _parked_row(b, y_edge, side)
+            _parked_row(b, y_edge, side, layout.x_range)
         y_out = y_edge + side * sidewalk[0 if side < 0 else 1]
         _roadside(b, y_out, side)
         x = -40 + rng.uniform(0, 15)
@@ -350,10 +376,10 @@ def build_scene(rng: np.random.Generator) -> Scene:
                 b.add_static(cylinder((x, y_out - side * 0.4, -SENSOR_HEIGHT + 3.5), 0.07, 7.0, "z", 8), "metal",
                              (0.45, 0.45, 0.47))
             x += rng.uniform(9, 25)
-    _traffic(b, lane_y, lane_dir, ego_lane)
+    _traffic(b, lane_y, lane_dir, ego_lane, layout.x_range)
     # pedestrian centres: 1.4 m in from the outer sidewalk edge (trees, poles), 0.4 m from the curb
     walk_ranges = [(y_right - sidewalk[0] + 1.4, y_right - 0.4), (y_left + 0.4, y_left + sidewalk[1] - 1.4)]
-    _people(b, walk_ranges, -n_right * lane_w + 0.75)
+    _people(b, walk_ranges, -n_right * lane_w + 0.75, layout)
 
     # road frame -> LiDAR frame: the ego drives in its lane, yawed slightly against the road
     theta = float(np.clip(rng.normal(0, 0.04), -0.1, 0.1))
@@ -364,12 +390,12 @@ def build_scene(rng: np.random.Generator) -> Scene:
     rot, trans = velo_from_road[:3, :3], velo_from_road[:3, 3]
 
     objects = []
-    for kind, bx, parts in b.objects:
+    for i, (kind, bx, parts) in enumerate(b.objects):
         vbox = bx.copy()
         vbox[:3] = rot @ bx[:3] + trans
         vbox[6] = wrap_angle(bx[6] + theta)
         objects.append(SimObject(kind, vbox, [dataclasses.replace(p, vertices=p.vertices @ rot.T + trans)
-                                              for p in parts]))
+                                              for p in parts], in_traffic=i in b.traffic))
     static = [dataclasses.replace(p, vertices=p.vertices @ rot.T + trans) for p in b.static]
     all_parts = static + [p for o in objects for p in o.parts]
     instance = np.concatenate([np.full(len(p.faces), -1, np.int32) for p in static]
