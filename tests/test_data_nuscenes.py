@@ -97,7 +97,7 @@ class FakeTables:
             self.tables["sample_annotation"][f"a{i}"] = {
                 "token": f"a{i}", "instance_token": f"i{i}", "translation": list((lidar2global @ [x, y, z, 1])[:3]),
                 "size": [width, length, height], "rotation": _wxyz(rot),
-                "num_lidar_pts": inst["num_lidar_pts"], "num_radar_pts": inst["num_radar_pts"]}
+                "num_lidar_pts": inst["num_lidar_pts"], "num_radar_pts": inst["num_radar_pts"], "attribute_tokens": []}
             self.velocity[f"a{i}"] = lidar2global[:3, :3] @ [*inst["velocity"], 0.0]
         self.tables["sample"][sample["token"]] = {
             "token": sample["token"], "timestamp": 1532402927647951, "anns": list(self.tables["sample_annotation"]),

@@ -313,3 +313,17 @@ def test_difficulty_split_200_frames():
     for d, (low, high) in KITTI_LIKE_SHARES.items():
         assert low <= counts[d] / counts["hard"] <= high, counts
     assert counts["labelled"] / 200 >= 3.0  # KITTI: about 3.8 Cars per frame
+
+
+def test_world_v4_frames_are_pinned():
+    """Two world-v4 frames hash to the digest the world-v4 generator produced (before the scene layouts,
+    the shared LiDAR return model and the any-camera renderer of the nuScenes world were added):
+    datasets on disk and the shipped hosts depend on these frames staying bit-identical."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for k in (0, 200_011):
+        frame = generate_frame(0, k).frame
+        for array in (frame.points, frame.images["image_2"], frame.boxes.tensor):
+            digest.update(array.tobytes())
+    assert digest.hexdigest() == "31d7c1e399fa1f85ba796cae3b140b11bdd50475acead5dab3293420a92ce2cf"

@@ -17,6 +17,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from bfr.data._io import atomic_write_text
 from bfr.data.boxes import Boxes3D
 from bfr.data.calib import NuScenesCalib, NuScenesCameraCalib
 from bfr.data.errors import DataFormatError
@@ -42,6 +43,12 @@ CATEGORY_TO_DETECTION = {
 }
 #: Class name given to boxes whose category is not a detection class (mmdet3d label -1).
 IGNORE = "ignore"
+#: The tables ``nuscenes.NuScenes`` loads from ``DATAROOT/<version>/<table>.json``.
+TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
+          "scene", "sample", "sample_data", "sample_annotation", "map")
+#: File at a dataset root naming the scenes of each split (``{"train": [scene name, ...], ...}``), for
+#: datasets whose scene names are not in the devkit's split lists (``bfr sim --format nuscenes``).
+SPLITS_FILE = "splits.json"
 
 
 def _field(record: Mapping[str, Any], key: str, path: Path, where: str) -> Any:
@@ -50,10 +57,13 @@ def _field(record: Mapping[str, Any], key: str, path: Path, where: str) -> Any:
     return record[key]
 
 
-def _labels(names: Any, bbox_label: Any, velocity: Any, num_lidar: Any, num_radar: Any, valid: Any) -> dict:
-    """The per-box label arrays of a nuScenes frame (M rows each)."""
+def _labels(names: Any, bbox_label: Any, velocity: Any, num_lidar: Any, num_radar: Any, valid: Any,
+            attribute: Any = None) -> dict:
+    """The per-box label arrays of a nuScenes frame (M rows each); ``attribute``: the nuScenes attribute
+    name of each box ('' where it has none or the source does not say)."""
     return {
         "name": np.array(names, dtype="<U32"),
+        "attribute": np.array([""] * len(names) if attribute is None else attribute, dtype="<U32"),
         "bbox_label": np.array(bbox_label, dtype=np.int64),
         "velocity": np.array(velocity, dtype=np.float64).reshape(-1, 2),
         "num_lidar_pts": np.array(num_lidar, dtype=np.int64),
@@ -68,8 +78,8 @@ def read_sample_info(
 ) -> Frame:
     """Read an mmdet3d v1.1-style info JSON (``{"metainfo": ..., "sample": {...}}``, the layout of the
     shared fixture) into a ``Frame``: points (N, 5), the six camera images, ``NuScenesCalib``, the
-    annotated boxes, ``labels`` (``name``, ``bbox_label``, ``velocity`` (M, 2) LiDAR frame,
-    ``num_lidar_pts``, ``num_radar_pts``, ``valid``) and ``meta`` (``forward_axis="y"``, token,
+    annotated boxes, ``labels`` (``name``, ``attribute`` (all '': info files carry none),
+    ``bbox_label``, ``velocity`` (M, 2) LiDAR frame, ``num_lidar_pts``, ``num_radar_pts``, ``valid``) and ``meta`` (``forward_axis="y"``, token,
     timestamps, ``cam_instances``). Files are looked up under ``data_root/samples/<sensor>/``
     (``data_root`` defaults to the JSON's folder)."""
     path = Path(path)
@@ -142,6 +152,34 @@ def pose_matrix(record: Mapping[str, Any]) -> np.ndarray:
     return matrix
 
 
+def matrix_to_quaternion(matrix: Any) -> np.ndarray:
+    """(4,) unit quaternion (w, x, y, z), w >= 0, of the rotation part of a (3, 3) or (4, 4) matrix;
+    the inverse of ``quaternion_to_matrix``. Shepperd's method (J. Guidance and Control 1(3), 1978):
+    the largest of the four squared components is taken from the diagonal, the others from the
+    off-diagonal sums and differences, which keeps it exact near 180-degree rotations."""
+    m = np.asarray(matrix, dtype=np.float64)[:3, :3]
+    trace = np.trace(m)
+    squares = [1 + trace, 1 + 2 * m[0, 0] - trace, 1 + 2 * m[1, 1] - trace, 1 + 2 * m[2, 2] - trace]
+    i = int(np.argmax(squares))
+    big = 0.5 * np.sqrt(squares[i])
+    f = 0.25 / big
+    if i == 0:
+        q = [big, (m[2, 1] - m[1, 2]) * f, (m[0, 2] - m[2, 0]) * f, (m[1, 0] - m[0, 1]) * f]
+    elif i == 1:
+        q = [(m[2, 1] - m[1, 2]) * f, big, (m[0, 1] + m[1, 0]) * f, (m[0, 2] + m[2, 0]) * f]
+    elif i == 2:
+        q = [(m[0, 2] - m[2, 0]) * f, (m[0, 1] + m[1, 0]) * f, big, (m[1, 2] + m[2, 1]) * f]
+    else:
+        q = [(m[1, 0] - m[0, 1]) * f, (m[0, 2] + m[2, 0]) * f, (m[1, 2] + m[2, 1]) * f, big]
+    q = np.asarray(q) / np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def yaw_quaternion(yaw: float) -> list[float]:
+    """(w, x, y, z) of a rotation by ``yaw`` about +z (an upright box's ``rotation``)."""
+    return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
+
+
 def load_nuscenes_sample(nusc: Any, sample_token: str, *, load_images: bool = True, nonfinite: str = "raise") -> Frame:
     """Read one sample of the official table layout into a ``Frame`` (same fields as
     ``read_sample_info``). ``nusc`` is a ``nuscenes.nuscenes.NuScenes`` (only its ``get``,
@@ -170,9 +208,10 @@ def load_nuscenes_sample(nusc: Any, sample_token: str, *, load_images: bool = Tr
         image_meta[cam] = {"path": image_path, "timestamp": sd["timestamp"] / 1e6, "sample_data_token": sd["token"],
                            "shape": images[cam].shape[:2] if load_images else read_image_shape(image_path)}
     global2lidar = np.linalg.inv(lidar2global)
-    rows, names, velocity, num_lidar, num_radar = [], [], [], [], []
+    rows, names, attributes, velocity, num_lidar, num_radar = [], [], [], [], [], []
     for ann_token in sample["anns"]:
         ann = nusc.get("sample_annotation", ann_token)
+        attributes.append(nusc.get("attribute", ann["attribute_tokens"][0])["name"] if ann["attribute_tokens"] else "")
         category = nusc.get("category", nusc.get("instance", ann["instance_token"])["category_token"])["name"]
         rotation = global2lidar[:3, :3] @ quaternion_to_matrix(ann["rotation"])
         center = global2lidar[:3, :3] @ np.asarray(ann["translation"]) + global2lidar[:3, 3]
@@ -184,7 +223,7 @@ def load_nuscenes_sample(nusc: Any, sample_token: str, *, load_images: bool = Tr
         num_radar.append(ann["num_radar_pts"])
     class_index = {name: i for i, name in enumerate(DETECTION_CLASSES)}
     labels = _labels(names, [class_index.get(n, -1) for n in names], velocity, num_lidar, num_radar,
-                     valid=np.add(num_lidar, num_radar, dtype=np.int64) > 0)
+                     valid=np.add(num_lidar, num_radar, dtype=np.int64) > 0, attribute=attributes)
     meta = {
         "dataset": "nuscenes", "forward_axis": "y", "token": sample_token, "timestamp": sample["timestamp"] / 1e6,
         "cameras": image_meta, "image_shape": {cam: m["shape"] for cam, m in image_meta.items()},
@@ -200,10 +239,13 @@ class NuScenesDataset(FrameSource):
 
     ``ds[i]`` or ``ds[sample_token]`` -> ``Frame`` (``load_nuscenes_sample``); ``frame_ids`` are the
     sample tokens, ``sample_tokens`` restricts and orders them (default: the ``sample`` table's order).
+    ``split`` keeps the samples of the scenes that ``DATAROOT/splits.json`` (``SPLITS_FILE``) lists
+    for it, scene by scene in that order, each scene's samples in time order.
     """
 
     def __init__(self, dataroot: str | os.PathLike, version: str = "v1.0-mini", *,
-                 sample_tokens: list[str] | None = None, load_images: bool = True, nusc: Any = None):
+                 sample_tokens: list[str] | None = None, load_images: bool = True, nusc: Any = None,
+                 split: str | None = None):
         if nusc is None:
             try:
                 from nuscenes.nuscenes import NuScenes
@@ -216,10 +258,57 @@ class NuScenesDataset(FrameSource):
             nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
         self.nusc = nusc
         self.load_images = load_images
-        tokens = list(sample_tokens) if sample_tokens is not None else [s["token"] for s in nusc.sample]
-        super().__init__(tokens, f"nuScenes {version} at {dataroot}")
+        if split is not None and sample_tokens is not None:
+            raise ValueError("NuScenesDataset: give split or sample_tokens, not both")
+        if split is not None:
+            tokens = split_sample_tokens(nusc, Path(dataroot) / SPLITS_FILE, split)
+        else:
+            tokens = list(sample_tokens) if sample_tokens is not None else [s["token"] for s in nusc.sample]
+        super().__init__(tokens, f"nuScenes {version} at {dataroot}" + (f" ({split})" if split else ""))
         log.info("nuScenes %s %s: %d samples", dataroot, version, len(self.frame_ids))
 
     def load(self, token: str) -> Frame:
         """The sample ``token`` (``ds[i]`` / ``ds[token]``)."""
         return load_nuscenes_sample(self.nusc, token, load_images=self.load_images)
+
+
+def read_splits(path: str | os.PathLike) -> dict[str, list[str]]:
+    """``SPLITS_FILE``: split name -> scene names."""
+    path = Path(path)
+    try:
+        splits = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DataFormatError(path, "no split file (split= needs one: {\"train\": [scene name, ...], ...})") from None
+    except json.JSONDecodeError as exc:
+        raise DataFormatError(path, f"not valid JSON: {exc.msg}", exc.lineno) from None
+    if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
+        raise DataFormatError(path, "expected an object of split name -> list of scene names")
+    return splits
+
+
+def split_sample_tokens(nusc: Any, path: str | os.PathLike, split: str) -> list[str]:
+    """Sample tokens of the scenes ``split`` lists in the split file ``path``, scene by scene, each
+    scene's samples in time order (its ``first_sample_token`` then ``next``)."""
+    splits = read_splits(path)
+    if split not in splits:
+        raise DataFormatError(path, f"no split {split!r} (it has {', '.join(sorted(splits)) or 'none'})")
+    scenes = {scene["name"]: scene for scene in nusc.scene}
+    tokens = []
+    for name in splits[split]:
+        if name not in scenes:
+            raise DataFormatError(path, f"split {split!r}: scene {name!r} is not in the scene table")
+        token = scenes[name]["first_sample_token"]
+        while token:
+            tokens.append(token)
+            token = nusc.get("sample", token)["next"]
+    return tokens
+
+
+def write_tables(root: str | os.PathLike, version: str, tables: Mapping[str, list[dict]]) -> dict[str, Path]:
+    """Write the ``TABLES`` of a nuScenes release as ``root/<version>/<table>.json``, each atomically."""
+    missing = [name for name in TABLES if name not in tables]
+    if missing:
+        raise ValueError(f"nuScenes tables missing: {', '.join(missing)}")
+    folder = Path(root) / version
+    return {name: atomic_write_text(folder / f"{name}.json", json.dumps(tables[name], indent=0) + "\n")
+            for name in TABLES}

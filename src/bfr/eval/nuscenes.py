@@ -18,13 +18,21 @@ Box dicts use the nuScenes submission format: ``translation`` (x, y, z global me
 ``size`` (w, l, h), ``rotation`` (w, x, y, z quaternion), ``velocity`` (vx, vy), ``detection_name``,
 ``detection_score`` (predictions), ``attribute_name`` ('' if none), ``num_pts`` (ground truth:
 lidar + radar points inside the box).
+
+``evaluate_frames`` scores host detections on ``Frame`` s (``bfr.data.nuscenes``): ``frame_gt_boxes``
+and ``detection_boxes`` move a frame's ground truth and a host's LiDAR-frame detections into these
+global-frame box dicts.
 """
 from __future__ import annotations
 
 import logging
-from typing import Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
+
+from bfr.data.boxes import Boxes3D
+from bfr.data.frame import Frame
+from bfr.data.nuscenes import DETECTION_CLASSES, yaw_quaternion
 
 log = logging.getLogger(__name__)
 
@@ -97,16 +105,24 @@ def _filter(dk, eval_boxes, class_range: Mapping[str, float], racks: Mapping[str
 def evaluate_nuscenes(gt: Mapping[str, Sequence[Mapping]], pred: Mapping[str, Sequence[Mapping]],
                       ego_positions: Mapping[str, Sequence[float]] | None = None,
                       bike_racks: Mapping[str, Sequence[Mapping]] | None = None,
-                      config: str = "detection_cvpr_2019") -> dict:
+                      config: str = "detection_cvpr_2019", classes: Sequence[str] | None = None) -> dict:
     """nuScenes detection metrics of ``pred`` against ``gt`` (both ``{sample_token: [box dict]}``).
 
     ``ego_positions``: ``{sample_token: (x, y, z)}`` of the LIDAR_TOP ego pose (None: translations
     are already ego-relative); ``bike_racks``: ``{sample_token: [box dict]}`` of the
-    ``static_object.bicycle_rack`` annotations. Returns the devkit's ``DetectionMetrics.serialize()``
-    (``mean_ap``, ``nd_score``, ``tp_errors``, ``label_aps``, ...).
+    ``static_object.bicycle_rack`` annotations; ``classes``: the detection classes that mAP and the
+    TP errors average over (default: the config's ten; a world without some classes scores only
+    those it has, as a class without ground truth scores AP 0). Returns the devkit's
+    ``DetectionMetrics.serialize()`` (``mean_ap``, ``nd_score``, ``mean_dist_aps`` (per-class AP),
+    ``tp_errors``, ``label_aps``, ...).
     """
     dk = _devkit()
     cfg = dk["config_factory"](config)
+    if classes is not None:
+        unknown = sorted(set(classes) - set(cfg.class_names))
+        if unknown or not classes:
+            raise ValueError(f"classes must be a non-empty subset of {list(cfg.class_names)}; unknown: {unknown}")
+        cfg.class_names = [name for name in cfg.class_names if name in set(classes)]
     if set(gt) != set(pred):
         missing, extra = sorted(set(gt) - set(pred)), sorted(set(pred) - set(gt))
         raise ValueError(f"prediction samples differ from ground-truth samples: missing {missing[:5]} "
@@ -136,3 +152,97 @@ def evaluate_nuscenes(gt: Mapping[str, Sequence[Mapping]], pred: Mapping[str, Se
     out = metrics.serialize()
     log.info("nuScenes evaluation of %d samples: mAP %.4f NDS %.4f", len(gt), out["mean_ap"], out["nd_score"])
     return out
+
+
+#: Speeds (m/s) above which ``default_attribute`` calls an object moving.
+MOVING_SPEED = 0.2
+
+
+def default_attribute(name: str, speed: float) -> str:
+    """The attribute a detection of class ``name`` moving at ``speed`` m/s gets when the detector
+    predicts none (the rule of mmdet3d's nuScenes result writer): vehicles moving or parked (a bus
+    stopped), cycles with a rider when moving and without when not, pedestrians moving or standing,
+    none for cones and barriers."""
+    moving = speed > MOVING_SPEED
+    if name in ("car", "truck", "bus", "trailer", "construction_vehicle"):
+        return "vehicle.moving" if moving else ("vehicle.stopped" if name == "bus" else "vehicle.parked")
+    if name in ("bicycle", "motorcycle"):
+        return "cycle.with_rider" if moving else "cycle.without_rider"
+    if name == "pedestrian":
+        return "pedestrian.moving" if moving else "pedestrian.standing"
+    return ""
+
+
+def _global_boxes(frame: Frame, boxes: Boxes3D, velocity: np.ndarray) -> list[dict]:
+    """Box dicts (translation, size, rotation, velocity) of LiDAR-frame ``boxes`` (M,) with LiDAR-frame
+    ``velocity`` (M, 2) in the global frame of ``frame``: upright, heading = the box's x axis moved
+    into the global frame."""
+    lidar2global = frame.calib.lidar2global
+    rot, shift = lidar2global[:3, :3], lidar2global[:3, 3]
+    box = np.asarray(boxes.tensor, dtype=np.float64).reshape(-1, 7)
+    centre = box[:, :3] @ rot.T + shift
+    heading = np.column_stack([np.cos(box[:, 6]), np.sin(box[:, 6]), np.zeros(len(box))]) @ rot.T
+    v = np.column_stack([np.asarray(velocity, dtype=np.float64).reshape(-1, 2), np.zeros(len(box))]) @ rot.T
+    return [{"translation": centre[i].tolist(), "size": [box[i, 4], box[i, 3], box[i, 5]],
+             "rotation": yaw_quaternion(np.arctan2(heading[i, 1], heading[i, 0])), "velocity": v[i, :2].tolist()}
+            for i in range(len(box))]
+
+
+def frame_gt_boxes(frame: Frame) -> list[dict]:
+    """Ground-truth box dicts of a nuScenes ``Frame`` (``bfr.data.nuscenes``): its detection-class
+    boxes in the global frame with ``detection_name``, ``attribute_name`` (labels ``attribute``, ''
+    where absent), ``velocity`` (labels ``velocity``, NaN where unknown) and ``num_pts`` (lidar +
+    radar points, -1 where unknown)."""
+    labels = frame.labels
+    names = np.asarray(labels["name"])
+    keep = np.flatnonzero(np.isin(names, DETECTION_CLASSES))
+    attributes = np.asarray(labels.get("attribute", [""] * len(names)))
+    points = np.asarray(labels.get("num_lidar_pts", np.full(len(names), -1)), dtype=np.int64)
+    radar = np.asarray(labels.get("num_radar_pts", np.zeros(len(names))), dtype=np.int64)
+    num_pts = np.where(points < 0, -1, points + np.maximum(radar, 0))
+    rows = _global_boxes(frame, frame.boxes[keep], np.asarray(labels["velocity"]).reshape(-1, 2)[keep])
+    return [{**row, "detection_name": str(names[i]), "attribute_name": str(attributes[i]), "num_pts": int(num_pts[i])}
+            for row, i in zip(rows, keep)]
+
+
+def detection_boxes(frame: Frame, detections: Mapping[str, Any]) -> list[dict]:
+    """Submission box dicts of a host's detections on ``frame``. ``detections``: ``boxes``
+    (``Boxes3D`` (M,), LiDAR frame, geometric-centre z), ``scores`` (M,), ``names`` (M,) detection
+    class names, ``velocity`` (M, 2) vx, vy in the LiDAR frame, and optionally ``attributes`` (M,)
+    (default: ``default_attribute`` of the class and speed)."""
+    for key in ("boxes", "scores", "names", "velocity"):
+        if key not in detections:
+            raise ValueError(f"frame {frame.frame_id}: detections lack {key!r}")
+    boxes, scores = detections["boxes"], np.asarray(detections["scores"], dtype=np.float64).reshape(-1)
+    names, velocity = np.asarray(detections["names"]).reshape(-1), np.asarray(detections["velocity"], dtype=np.float64)
+    m = len(boxes)
+    if len(scores) != m or len(names) != m or velocity.shape != (m, 2):
+        raise ValueError(f"frame {frame.frame_id}: {m} boxes but scores {scores.shape}, names {names.shape}, "
+                         f"velocity {velocity.shape} (expected ({m},), ({m},), ({m}, 2))")
+    unknown = sorted(set(names.tolist()) - set(DETECTION_CLASSES))
+    if unknown:
+        raise ValueError(f"frame {frame.frame_id}: detection names {unknown} are not nuScenes detection classes")
+    speed = np.hypot(velocity[:, 0], velocity[:, 1])
+    attributes = detections.get("attributes")
+    attributes = [default_attribute(n, s) for n, s in zip(names, speed)] if attributes is None else list(attributes)
+    return [{**row, "detection_name": str(names[i]), "detection_score": float(scores[i]),
+             "attribute_name": str(attributes[i])} for i, row in enumerate(_global_boxes(frame, boxes, velocity))]
+
+
+def evaluate_frames(frames: Sequence[Frame], detections: Sequence[Mapping[str, Any]],
+                    classes: Sequence[str] | None = None) -> dict:
+    """nuScenes mAP / NDS of ``detections`` (one ``detection_boxes`` dict per frame, in order) on
+    nuScenes ``frames``, through ``evaluate_nuscenes`` with each frame's LiDAR ego pose. ``classes``:
+    the classes averaged over (default: those with ground truth in ``frames``). Returns the devkit's
+    serialized metrics: ``mean_ap``, ``nd_score``, ``mean_dist_aps`` (per-class AP), ``tp_errors``, ..."""
+    if len(frames) != len(detections):
+        raise ValueError(f"{len(frames)} frames but {len(detections)} detection sets")
+    gt = {f.frame_id: frame_gt_boxes(f) for f in frames}
+    pred = {f.frame_id: detection_boxes(f, d) for f, d in zip(frames, detections)}
+    ego = {f.frame_id: f.calib.ego2global[:3, 3].tolist() for f in frames}
+    if classes is None:
+        present = {b["detection_name"] for rows in gt.values() for b in rows}
+        classes = [name for name in DETECTION_CLASSES if name in present]
+        if not classes:
+            raise ValueError("no ground-truth box of a detection class in these frames; pass classes=")
+    return evaluate_nuscenes(gt, pred, ego_positions=ego, classes=classes)

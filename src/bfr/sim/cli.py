@@ -1,45 +1,78 @@
-"""``bfr sim``: write the synthetic KITTI-format world (the project's embedded default dataset)."""
+"""``bfr sim``: write the synthetic world (the project's embedded default dataset) in the KITTI layout or
+as a nuScenes release."""
 from __future__ import annotations
 
 import argparse
 import logging
+
+from bfr.sim import NUSCENES_IMAGE_SCALE as IMAGE_SCALE
+from bfr.sim import NUSCENES_SAMPLES_PER_SCENE as SAMPLES_PER_SCENE
 
 log = logging.getLogger(__name__)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "sim", help="generate the synthetic KITTI-format dataset",
+        "sim", help="generate the synthetic dataset (KITTI layout or nuScenes tables)",
         description="Generate a synthetic street world in the exact KITTI object layout "
         "(training/{velodyne,image_2,calib,label_2}, ImageSets/{train,dev,val,trainval}.txt): an "
         "HDL-64E-like ray-cast LiDAR scan and a 1242x375 image_2 render of the same scene per frame, "
         "with KITTI labels. Each split has its own frame stream (ids 0xxxxx train, 1xxxxx dev, 2xxxxx "
         "val), so no dev or val frame is ever a training frame, whatever the sizes; frame i of a split "
         "depends only on (seed, split, i). Finished frames are skipped, so an interrupted run resumes "
-        "where it stopped.",
+        "where it stopped. With --format nuscenes the same streets are seen by a nuScenes rig (six cameras "
+        "with nuScenes' intrinsics and extrinsics at --image-scale, a 32-beam roof LiDAR, objects all "
+        "around, moving at constant velocity) and written as nuScenes tables (v1.0-bfr-sim/*.json, "
+        "samples/, splits.json) that nuscenes-devkit loads; --train/--dev/--val then count scenes of "
+        "--samples-per-scene samples at 2 Hz.",
     )
     p.add_argument("--out", required=True, help="dataset root to write (created if missing)")
-    p.add_argument("--train", type=int, required=True, help="number of training frames (ids 000000 ..)")
-    p.add_argument("--val", type=int, required=True, help="number of validation frames (ids 200000 ..)")
+    p.add_argument("--format", choices=("kitti", "nuscenes"), default="kitti",
+                   help="dataset layout: KITTI object layout or nuScenes tables (default: kitti)")
+    p.add_argument("--train", type=int, required=True,
+                   help="number of training frames (ids 000000 ..; nuscenes: scenes sim-000000 ..)")
+    p.add_argument("--val", type=int, required=True,
+                   help="number of validation frames (ids 200000 ..; nuscenes: scenes sim-200000 ..)")
     p.add_argument("--dev", type=int, default=0,
                    help="number of dev frames for model selection, in neither train nor val (ids 100000 ..; "
-                   "default: 0)")
+                   "nuscenes: scenes sim-100000 ..; default: 0)")
+    p.add_argument("--samples-per-scene", type=int, default=None,
+                   help=f"nuscenes only: key frames per scene, 2 Hz (default: {SAMPLES_PER_SCENE})")
+    p.add_argument("--image-scale", type=float, default=None,
+                   help=f"nuscenes only: image size as a share of nuScenes' 1600x900 (default: {IMAGE_SCALE}, "
+                   f"{round(1600 * IMAGE_SCALE)}x{round(900 * IMAGE_SCALE)})")
     p.add_argument("--seed", type=int, default=0, help="world seed; same seed, same files (default: 0)")
     p.add_argument("--workers", type=int, default=1,
-                   help="parallel worker processes (default: 1; each frame is independent)")
+                   help="parallel worker processes (default: 1; each frame / scene is independent)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    try:
-        from bfr.sim.generate import write_dataset  # heavy imports (embreex, trimesh) only when used
+    try:  # heavy imports (embreex, trimesh) only when used
+        from bfr.sim.generate import write_dataset
+        from bfr.sim.nuscenes import write_nuscenes_dataset
     except ImportError as exc:
         raise SystemExit(f"bfr sim needs the 'sim' extra (trimesh, embreex): pip install 'bfr[sim]' ({exc})") from exc
 
     if min(args.train, args.val, args.dev) < 0 or args.workers < 1:
         raise SystemExit("bfr sim: --train, --dev and --val must be >= 0 and --workers >= 1")
-    stats = write_dataset(args.out, args.train, args.val, seed=args.seed, workers=args.workers,
-                          progress=not args.no_progress, n_dev=args.dev)
-    log.info("bfr sim: %d frames generated, %d already present, in %s", stats["generated"], stats["skipped"], args.out)
+    common = dict(seed=args.seed, workers=args.workers, progress=not args.no_progress, n_dev=args.dev)
+    if args.format == "kitti":
+        given = [flag for flag, value in (("--samples-per-scene", args.samples_per_scene),
+                                          ("--image-scale", args.image_scale)) if value is not None]
+        if given:
+            raise SystemExit(f"bfr sim: {', '.join(given)} only apply to --format nuscenes")
+        stats = write_dataset(args.out, args.train, args.val, **common)
+        unit = "frames"
+    else:
+        samples = SAMPLES_PER_SCENE if args.samples_per_scene is None else args.samples_per_scene
+        scale = IMAGE_SCALE if args.image_scale is None else args.image_scale
+        if samples < 1 or not 0 < scale <= 1:
+            raise SystemExit("bfr sim: --samples-per-scene must be >= 1 and --image-scale in (0, 1]")
+        stats = write_nuscenes_dataset(args.out, args.train, args.val, samples_per_scene=samples,
+                                       image_scale=scale, **common)
+        unit = "samples"
+    log.info("bfr sim: %d %s generated, %d already present, in %s", stats["generated"], unit, stats["skipped"],
+             args.out)
     return 0

@@ -98,21 +98,24 @@ def _make(job: tuple[str, int, int]) -> int:
 _ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
-def _check_manifest(root: Path, seed: int) -> None:
-    """Refuse to resume into a folder generated with another seed or world version (the frames
-    would mix worlds), and to write into a folder that holds anything but a world of this tool (e.g. a
-    real KITTI root)."""
+#: Manifest fields that manifests of older worlds lack, and the values those worlds had.
+MANIFEST_DEFAULTS = {"world": 3, "format": "kitti"}
+
+
+def check_manifest(root: Path, wanted: dict) -> None:
+    """Refuse to resume into a folder generated with other ``wanted`` manifest values (seed, world
+    version, format, ...: the frames would mix worlds), and to write into a folder that holds anything
+    but a world of this tool (e.g. a real KITTI root). A new folder gets the manifest."""
     path = root / MANIFEST
-    wanted = {"seed": seed, "world": WORLD_VERSION}
     if path.is_file():
         try:
             recorded = json.loads(path.read_text())
-            recorded = {key: recorded.get(key, 3 if key == "world" else None) for key in wanted}
+            recorded = {key: recorded.get(key, MANIFEST_DEFAULTS.get(key)) for key in wanted}
         except (ValueError, AttributeError) as exc:
             raise DataFormatError(path, f"not a bfr sim manifest ({exc}); remove it or choose another --out") from exc
         for key, value in wanted.items():
             if recorded[key] != value:
-                flag = "--seed" if key == "seed" else "this bfr's world version"
+                flag = "this bfr's world version" if key == "world" else "--" + key.replace("_", "-")
                 raise DataFormatError(path, f"field {key!r} is {recorded[key]}, but {flag} is {value}: "
                                       "frames of two worlds would mix; choose another --out")
     else:
@@ -120,25 +123,13 @@ def _check_manifest(root: Path, seed: int) -> None:
         atomic_write_text(path, json.dumps({**wanted, "generator": "bfr.sim"}) + "\n")
 
 
-def write_dataset(root: str | os.PathLike, n_train: int, n_val: int, seed: int = 0, workers: int = 1,
-                  progress: bool = True, n_dev: int = 0) -> dict[str, int]:
-    """Write the first ``n_train`` / ``n_dev`` / ``n_val`` frames of the train / dev / val streams of
-    world ``seed`` under ``root`` in the KITTI layout with ``ImageSets/{train,dev,val,trainval}.txt``
-    (trainval = train + val, as in KITTI; dev is for model selection and is in neither). Finished
-    frames are skipped, so an interrupted run resumes. Returns ``{"generated": ..., "skipped": ...}``."""
-    root = Path(root)
-    _check_manifest(root, seed)
-    splits = {"train": stream_frames("train", n_train), "dev": stream_frames("dev", n_dev),
-              "val": stream_frames("val", n_val)}
-    frames = [k for ks in splits.values() for k in ks]
-    todo = [k for k in frames if not is_done(root, k)]
-    log.info("bfr sim: world v%d seed %d -> %s: %d frames (%d train, %d dev, %d val), %d already done, %d workers",
-             WORLD_VERSION, seed, root, len(frames), n_train, n_dev, n_val, len(frames) - len(todo), workers)
-    jobs = [(str(root), seed, k) for k in todo]
-    bar = tqdm(total=len(todo), desc="bfr sim", unit="frame", disable=not progress)
+def run_jobs(make, jobs: list, workers: int, progress: bool, unit: str) -> None:
+    """``make(job)`` for every job, in ``workers`` spawned processes (one BLAS thread each) when
+    ``workers > 1``, with a progress bar counting ``unit`` s."""
+    bar = tqdm(total=len(jobs), desc="bfr sim", unit=unit, disable=not progress)
     if workers <= 1 or len(jobs) <= 1:
         for job in jobs:
-            _make(job)
+            make(job)
             bar.update()
     else:
         # one BLAS thread per worker (the workers already fill the cores); children read it at start
@@ -153,9 +144,26 @@ def write_dataset(root: str | os.PathLike, n_train: int, n_val: int, seed: int =
                 else:
                     os.environ[key] = value
         with pool:
-            for _ in pool.imap_unordered(_make, jobs):
+            for _ in pool.imap_unordered(make, jobs):
                 bar.update()
     bar.close()
+
+
+def write_dataset(root: str | os.PathLike, n_train: int, n_val: int, seed: int = 0, workers: int = 1,
+                  progress: bool = True, n_dev: int = 0) -> dict[str, int]:
+    """Write the first ``n_train`` / ``n_dev`` / ``n_val`` frames of the train / dev / val streams of
+    world ``seed`` under ``root`` in the KITTI layout with ``ImageSets/{train,dev,val,trainval}.txt``
+    (trainval = train + val, as in KITTI; dev is for model selection and is in neither). Finished
+    frames are skipped, so an interrupted run resumes. Returns ``{"generated": ..., "skipped": ...}``."""
+    root = Path(root)
+    check_manifest(root, {"seed": seed, "world": WORLD_VERSION, "format": "kitti"})
+    splits = {"train": stream_frames("train", n_train), "dev": stream_frames("dev", n_dev),
+              "val": stream_frames("val", n_val)}
+    frames = [k for ks in splits.values() for k in ks]
+    todo = [k for k in frames if not is_done(root, k)]
+    log.info("bfr sim: world v%d seed %d -> %s: %d frames (%d train, %d dev, %d val), %d already done, %d workers",
+             WORLD_VERSION, seed, root, len(frames), n_train, n_dev, n_val, len(frames) - len(todo), workers)
+    run_jobs(_make, [(str(root), seed, k) for k in todo], workers, progress, "frame")
     ids = {split: [frame_id(k) for k in ks] for split, ks in splits.items()}
     write_imagesets(root, {**ids, "trainval": ids["train"] + ids["val"]})
     return {"generated": len(todo), "skipped": len(frames) - len(todo)}
