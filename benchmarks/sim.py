@@ -1,6 +1,6 @@
 """Speed of the synthetic world at full resolution (1242 x 375 image, 64 x 2083 LiDAR rays).
 
-    .venv/bin/python benchmarks/sim.py [--frames 8] [--difficulty 200]
+    .venv/bin/python benchmarks/sim.py [--frames 8] [--difficulty 200] [--nuscenes 8]
 
 Prints, per stage, CPU seconds per frame (``time.process_time``: this process only, so the figure is
 per core and does not count other jobs on a shared machine) and wall seconds, the resulting frames/s
@@ -9,7 +9,9 @@ camera rays cast through trimesh's ``RayMeshIntersector.intersects_first`` (its 
 versus this package's direct ``embreex`` call. ``--difficulty N`` also prints the Car easy /
 moderate / hard counts of frames 0..N-1 of seed 0; ``--separability N`` fits logistic regressions
 that tell Cars from car-sized clutter with simple LiDAR-only, camera-only and joint per-object
-features (a proxy for whether the camera is needed, not a detector).
+features (a proxy for whether the camera is needed, not a detector). ``--nuscenes N`` times N samples
+of the nuScenes world (``bfr sim --format nuscenes``: six views plus the 32-beam sweep and the
+annotations, then the jpg / pcd.bin / record writes) at the default image scale and at twice it.
 """
 from __future__ import annotations
 
@@ -92,6 +94,22 @@ def speed(n_frames: int) -> None:
           f"same triangle for {100 * agree:.2f} % of rays")
 
 
+def nuscenes_speed(n_samples: int) -> None:
+    from bfr.sim import nuscenes
+
+    print(f"bfr sim --format nuscenes, {n_samples} samples per scale (2 per scene), 6 views + 32x"
+          f"{nuscenes.AZIMUTH_STEPS} rays (load avg {os.getloadavg()[0]:.1f})")
+    print(f"{'scale':<6} {'image':>9} {'cpu s/sample':>13} {'wall s/sample':>14}")
+    for scale in (nuscenes.IMAGE_SCALE, 2 * nuscenes.IMAGE_SCALE):
+        clock = Clock()
+        with tempfile.TemporaryDirectory() as tmp:
+            for k in range(0, n_samples, 2):
+                clock("write", nuscenes.write_scene, (tmp, 0, k, min(2, n_samples - k), scale))
+        h, w = nuscenes.image_shape(scale)
+        print(f"{scale:<6.2f} {f'{w}x{h}':>9} {clock.cpu['write'] / n_samples:>13.3f} "
+              f"{clock.wall['write'] / n_samples:>14.3f}")
+
+
 def difficulty(n_frames: int) -> None:
     counts = difficulty_counts(generate_frame(0, k).frame.labels for k in range(n_frames))
     print(f"Car difficulty counts over {n_frames} frames (seed 0), cumulative as KITTI's evaluator: {counts}")
@@ -168,6 +186,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=8, help="frames to time (default: 8; 0 skips)")
     parser.add_argument("--difficulty", type=int, default=0, help="also count Car difficulties over N frames")
+    parser.add_argument("--nuscenes", type=int, default=0, help="also time N samples of the nuScenes world (default: 0)")
     parser.add_argument("--separability", type=int, default=0,
                         help="also fit Car-vs-clutter classifiers on LiDAR / camera features of N frames")
     args = parser.parse_args(argv)
@@ -175,6 +194,8 @@ def main(argv=None) -> int:
         speed(args.frames)
     if args.difficulty:
         difficulty(args.difficulty)
+    if args.nuscenes:
+        nuscenes_speed(args.nuscenes)
     if args.separability:
         separability(args.separability)
     return 0

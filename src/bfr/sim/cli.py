@@ -62,14 +62,14 @@ def run(args: argparse.Namespace) -> int:
         given = [flag for flag, value in (("--samples-per-scene", args.samples_per_scene),
                                           ("--image-scale", args.image_scale)) if value is not None]
         if given:
-            raise SystemExit(f"bfr sim: {', '.join(given)} only apply to --format nuscenes")
+            raise ValueError(f"bfr sim: {', '.join(given)} only apply to --format nuscenes")
         stats = write_dataset(args.out, args.train, args.val, **common)
         unit = "frames"
     else:
         samples = SAMPLES_PER_SCENE if args.samples_per_scene is None else args.samples_per_scene
         scale = IMAGE_SCALE if args.image_scale is None else args.image_scale
         if samples < 1 or not 0 < scale <= 1:
-            raise SystemExit("bfr sim: --samples-per-scene must be >= 1 and --image-scale in (0, 1]")
+            raise ValueError("bfr sim: --samples-per-scene must be >= 1 and --image-scale in (0, 1]")
         stats = write_nuscenes_dataset(args.out, args.train, args.val, samples_per_scene=samples,
                                        image_scale=scale, **common)
         unit = "samples"

@@ -46,8 +46,9 @@ depends only on ``(seed, k)``. Each sample writes its seven files then its recor
 (``sim_records/<scene>/<j>.json``); a sample whose records exist is complete and is skipped on
 resume, and the tables are assembled from the records of all the requested scenes at the end.
 
-Cost (one thread, ``OMP_NUM_THREADS=1``, this machine's 2 shared cores): about 2 s per sample at the
-default 352 x 198 (six views plus the sweep), and 5-6 s at 704 x 396; see the README.
+Cost per sample on one thread (``benchmarks/sim.py --frames 0 --nuscenes 6``: CPU seconds of this
+process for six views, the sweep, the annotations and the writes): 0.42 s at the default 352 x 198,
+1.2 s at 704 x 396 (wall 0.73 s and 2.8 s on a shared 2-core machine at load 5.7).
 """
 from __future__ import annotations
 
