@@ -362,9 +362,16 @@ def render_sample(scene0: Scene, motion: Motion, j: int, rng: np.random.Generato
     return SimSample(scene, global_from_ego, points, images, instance, annotations)
 
 
+#: Last entropy word of the nuScenes world's generators: ``default_rng([seed, k, STREAM_KEY])`` for scene
+#: ``k`` and ``[seed, k, STREAM_KEY, j + 1]`` for its sample ``j``. Nonzero, because ``SeedSequence``
+#: pads the entropy with zeros ([s, k] and [s, k, 0] are one stream); so no nuScenes stream is a KITTI
+#: frame's ``[seed, k]`` or another nuScenes stream.
+STREAM_KEY = 0x6E75
+
+
 def plan_scene(seed: int, k: int) -> tuple[Scene, Motion]:
     """Scene ``k`` of world ``seed`` at time 0 (global frame) and its motion."""
-    scene_rng, motion_rng = np.random.default_rng([seed, 1, k]).spawn(2)
+    scene_rng, motion_rng = np.random.default_rng([seed, k, STREAM_KEY]).spawn(2)
     scene = build_scene(scene_rng, SURROUND_LAYOUT)
     world = to_global(scene)
     return world, draw_motion(world, scene.road_from_velo[:2, 3], motion_rng)
@@ -373,7 +380,7 @@ def plan_scene(seed: int, k: int) -> tuple[Scene, Motion]:
 def sample_rng(seed: int, k: int, j: int) -> np.random.Generator:
     """The noise stream of sample ``j`` of scene ``k`` (independent of the scene's and of how many
     samples the scene has)."""
-    return np.random.default_rng([seed, 1, k, j])
+    return np.random.default_rng([seed, k, STREAM_KEY, j + 1])
 
 
 # ----- records and files --------------------------------------------------------------------------

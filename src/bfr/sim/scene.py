@@ -35,9 +35,9 @@ X_RANGE = (-30.0, 95.0)
 
 @dataclasses.dataclass(frozen=True)
 class Layout:
-    """Where along the road (road-frame x, metres) objects are placed and how many people there are:
-    ``x_range`` for parked rows and traffic, ``walk_x`` / ``ride_x`` for pedestrians / cyclists, and
-    the Poisson means of pedestrian groups and cyclists per scene. ``KITTI_LAYOUT`` (the default) puts
+    """Where along the road (road-frame x, metres) objects are placed and how many there are:
+    ``x_range`` for parked rows and traffic, ``walk_x`` / ``ride_x`` for pedestrians / cyclists, the
+    Poisson means of pedestrian groups and cyclists per scene, and the class shares of the traffic. ``KITTI_LAYOUT`` (the default) puts
     most of them ahead of the ego, where KITTI's front camera looks; ``SURROUND_LAYOUT`` spreads them
     around it for a 360-degree rig."""
 
@@ -46,11 +46,12 @@ class Layout:
     ride_x: tuple[float, float] = (4.0, 60.0)
     pedestrians: float = 0.7
     cyclists: float = 0.3
+    traffic_mix: tuple[tuple[str, float], ...] = (("Car", 0.88), ("Van", 0.07), ("Truck", 0.05))
 
 
 KITTI_LAYOUT = Layout()
 SURROUND_LAYOUT = Layout(x_range=(-60.0, 60.0), walk_x=(-45.0, 45.0), ride_x=(-45.0, 45.0), pedestrians=2.0,
-                         cyclists=0.8)
+                         cyclists=2.0, traffic_mix=(("Car", 0.7), ("Van", 0.1), ("Truck", 0.2)))
 
 #: Car paint albedos (scaled by a brightness drawn from ``PAINT_BRIGHTNESS`` per car): white, black,
 #: silver, grey, blue, red, dark green, beige
@@ -240,17 +241,16 @@ def _parked_row(b: _Builder, y_curb: float, side: int, x_range: tuple[float, flo
         x += l + rng.uniform(0.6, 3.5)
 
 
-def _traffic(b: _Builder, lane_y: list[float], lane_dir: list[int], ego_lane: int,
-             x_range: tuple[float, float]) -> None:
+def _traffic(b: _Builder, lane_y: list[float], lane_dir: list[int], ego_lane: int, layout: Layout) -> None:
     """Cars, vans and trucks driving in the lanes, with a safe gap to each other and to the ego car."""
     rng = b.rng
     for i, (y, d) in enumerate(zip(lane_y, lane_dir)):
-        xs = np.sort(rng.uniform(*x_range, rng.poisson(1.1)))
+        xs = np.sort(rng.uniform(*layout.x_range, rng.poisson(1.1)))
         last = -np.inf
         for x in xs:
             if x - last < 9.0 or (i == ego_lane and abs(x) < 9.0) or abs(x) < 3.0:
                 continue
-            kind = _pick(rng, {"Car": 0.88, "Van": 0.07, "Truck": 0.05})
+            kind = _pick(rng, dict(layout.traffic_mix))
             b.add(kind, x, y + rng.normal(0, 0.2), (0.0 if d > 0 else np.pi) + rng.normal(0, 0.025))
             b.traffic.add(len(b.objects) - 1)
             last = x + (10.0 if kind == "Truck" else 0.0)
@@ -376,7 +376,7 @@ def build_scene(rng: np.random.Generator, layout: Layout = KITTI_LAYOUT) -> Scen
                 b.add_static(cylinder((x, y_out - side * 0.4, -SENSOR_HEIGHT + 3.5), 0.07, 7.0, "z", 8), "metal",
                              (0.45, 0.45, 0.47))
             x += rng.uniform(9, 25)
-    _traffic(b, lane_y, lane_dir, ego_lane, layout.x_range)
+    _traffic(b, lane_y, lane_dir, ego_lane, layout)
     # pedestrian centres: 1.4 m in from the outer sidewalk edge (trees, poles), 0.4 m from the curb
     walk_ranges = [(y_right - sidewalk[0] + 1.4, y_right - 0.4), (y_left + 0.4, y_left + sidewalk[1] - 1.4)]
     _people(b, walk_ranges, -n_right * lane_w + 0.75, layout)
