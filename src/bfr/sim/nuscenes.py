@@ -266,7 +266,8 @@ def ego_pose(motion: Motion, t: float) -> np.ndarray:
 
 
 def moved(scene: Scene, motion: Motion, t: float) -> Scene:
-    """``scene`` (global, time 0) with every object moved by its velocity times ``t`` seconds."""
+    """``scene`` (global, time 0) with every object moved by its velocity times ``t`` seconds (the
+    objects keep their boxes and drop their parts: the scene's mesh is what the sensors see)."""
     shift = np.zeros((len(scene.objects) + 1, 3))  # last row: the background (instance -1)
     shift[:-1, :2] = motion.velocity * t
     vertex_instance = np.full(len(scene.vertices), -1)

@@ -258,7 +258,8 @@ def _traffic(b: _Builder, lane_y: list[float], lane_dir: list[int], ego_lane: in
 
 def _people(b: _Builder, walk_ranges: list[tuple[float, float]], y_bike: float, layout: Layout) -> None:
     """Pedestrians on the sidewalks (``walk_ranges``: y intervals of their centres, clear of the
-    street trees and poles) and cyclists at the right road edge, never inside another object."""
+    street trees and poles) and cyclists at the right road edge, never inside another object or
+    within 4 m of the ego."""
     rng = b.rng
     for _ in range(rng.poisson(layout.pedestrians)):
         y0, y1 = walk_ranges[rng.integers(len(walk_ranges))]
@@ -269,7 +270,7 @@ def _people(b: _Builder, walk_ranges: list[tuple[float, float]], y_bike: float, 
                 b.add("Pedestrian", x + 0.9 * j, y, rng.uniform(-np.pi, np.pi), z0=-SENSOR_HEIGHT + 0.14)
     for _ in range(rng.poisson(layout.cyclists)):
         x, y = rng.uniform(*layout.ride_x), y_bike + rng.normal(0, 0.2)
-        if b.is_free(x, y, 1.2):
+        if abs(x) >= 4.0 and b.is_free(x, y, 1.2):  # not beside the ego (road x = 0), nor in another object
             b.add("Cyclist", x, y, (0.0 if rng.random() < 0.7 else np.pi) + rng.normal(0, 0.05))
 
 
