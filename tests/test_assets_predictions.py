@@ -30,8 +30,8 @@ HOSTS = {
                                 "c94d810503e8abe39d195fbfb515719af53f18b1d722d87b29cf3c409039ca15"),
     "hosts/pointfusion-v3": ("6ea5013f87ccbe28",
                              "4ac757c0430e99e24e8c16dcc86b203421de49c4ae310cdfc7a7468e8e5555f4"),
-    "hosts/bevfusion": ("47a6ea609d7d7d94",
-                        "614930776c24552feb6ccb3a356c2e6e23b3062cdf617da96f587ddf2b1360d8"),
+    "hosts/bevfusion-v3": ("47a6ea609d7d7d94",
+                           "614930776c24552feb6ccb3a356c2e6e23b3062cdf617da96f587ddf2b1360d8"),
 }
 #: repair folder -> (host folder, digest of the repaired host's outputs).
 REPAIRS = {
@@ -47,8 +47,8 @@ REPAIRS = {
         ("hosts/pointfusion-v3", "8cd0eab35536067d47bbb0f3d4c744dd2ac777d3691f9412cff890feb42e8252"),
     "repairs/pointfusion-v3-cl":
         ("hosts/pointfusion-v3", "9067f9d767beb56a27613c02ae493833e218b54c2b8711c3738ba753c1c1ef6a"),
-    "repairs/bevfusion-c":
-        ("hosts/bevfusion", "f86a8033bcce48f6c4c8a597a68a4e1b3fbe20d9f07f0d71f53e9d1f57bae1b8"),
+    "repairs/bevfusion-v3-c":
+        ("hosts/bevfusion-v3", "f86a8033bcce48f6c4c8a597a68a4e1b3fbe20d9f07f0d71f53e9d1f57bae1b8"),
 }
 
 
