@@ -194,16 +194,56 @@ def load_nuscenes_sample(nusc: Any, sample_token: str, *, load_images: bool = Tr
                  boxes=Boxes3D(np.array(rows, dtype=np.float64).reshape(-1, 7)), labels=labels, meta=meta)
 
 
+#: Optional file of a dataset root naming the scenes of each split: ``{"train": ["scene-0001", ...], ...}``.
+SPLITS_FILE = "splits.json"
+
+
+def split_scenes(dataroot: str | os.PathLike, split: str) -> list[str]:
+    """Scene names of ``split``: from ``DATAROOT/splits.json`` when the root has one, else the
+    devkit's official splits (``nuscenes.utils.splits.create_splits_scenes``: train, val, test,
+    mini_train, mini_val, ...)."""
+    path = Path(dataroot) / SPLITS_FILE
+    if path.is_file():
+        try:
+            splits = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise DataFormatError(path, f"not valid JSON: {exc.msg}", exc.lineno) from None
+        source = str(path)
+    else:
+        from nuscenes.utils.splits import create_splits_scenes
+
+        splits, source = create_splits_scenes(), "the devkit's official splits"
+    if split not in splits:
+        raise ValueError(f"unknown nuScenes split {split!r} in {source}; valid: {', '.join(sorted(splits))}")
+    return list(splits[split])
+
+
+def scene_sample_tokens(nusc: Any, scenes: list[str]) -> list[str]:
+    """Sample tokens of the named scenes, in ``scene`` table order, each scene's samples in time order."""
+    wanted, tokens = set(scenes), []
+    for scene in nusc.scene:
+        if scene["name"] in wanted:
+            token = scene["first_sample_token"]
+            while token:
+                tokens.append(token)
+                token = nusc.get("sample", token)["next"]
+    return tokens
+
+
 class NuScenesDataset(FrameSource):
     """Samples of a nuScenes release in the official table layout (``DATAROOT/<version>/*.json``,
     ``DATAROOT/samples/``) through ``nuscenes-devkit`` (optional extra ``bfr[nuscenes]``).
 
     ``ds[i]`` or ``ds[sample_token]`` -> ``Frame`` (``load_nuscenes_sample``); ``frame_ids`` are the
-    sample tokens, ``sample_tokens`` restricts and orders them (default: the ``sample`` table's order).
+    sample tokens, ``sample_tokens`` restricts and orders them (default: the ``sample`` table's order),
+    or ``split`` picks the samples of that split's scenes (:func:`split_scenes`).
     """
 
     def __init__(self, dataroot: str | os.PathLike, version: str = "v1.0-mini", *,
-                 sample_tokens: list[str] | None = None, load_images: bool = True, nusc: Any = None):
+                 sample_tokens: list[str] | None = None, split: str | None = None, load_images: bool = True,
+                 nusc: Any = None):
+        if split is not None and sample_tokens is not None:
+            raise ValueError("NuScenesDataset: give sample_tokens or split, not both")
         if nusc is None:
             try:
                 from nuscenes.nuscenes import NuScenes
@@ -216,8 +256,12 @@ class NuScenesDataset(FrameSource):
             nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
         self.nusc = nusc
         self.load_images = load_images
+        if split is not None:
+            sample_tokens = scene_sample_tokens(nusc, split_scenes(dataroot, split))
+            if not sample_tokens:
+                raise ValueError(f"nuScenes {version} at {dataroot}: no scene of split {split!r} is in this release")
         tokens = list(sample_tokens) if sample_tokens is not None else [s["token"] for s in nusc.sample]
-        super().__init__(tokens, f"nuScenes {version} at {dataroot}")
+        super().__init__(tokens, f"nuScenes {version} at {dataroot}" + (f" ({split})" if split else ""))
         log.info("nuScenes %s %s: %d samples", dataroot, version, len(self.frame_ids))
 
     def load(self, token: str) -> Frame:

@@ -95,12 +95,16 @@ FOCALSCONV = HostRecipe(
     ),
 )
 
+#: The paper's MoME BFR-C setting: the clean-camera residual with lambda_C = 1 (§3.4; 0 on the other hosts).
+MOME_CAMERA = {"residual_weight": 1.0}
+
+
 #: MoME (konyul/MoME): both CPFPN levels of ``img_neck`` (256 ch, shared over the 6 views) and the
 #: BEV map entering the frozen router, i.e. positional input 0 of ``pts_bbox_head.transformer``
 #: (B, 256, 180, 180) after ``shared_conv``; dense BFR-L with adapter, point and range candidates.
 MOME = HostRecipe(
     name="mome",
-    camera=CameraRepairConfig(boundary="img_neck", channels=[256, 256], bottleneck=64, residual_weight=1.0),
+    camera=CameraRepairConfig(boundary="img_neck", channels=[256, 256], bottleneck=64, **MOME_CAMERA),
     lidar=(
         LidarRepairConfig(boundary="pts_bbox_head.transformer:input[0]", channels=256, kind="dense",
                           candidates=["adapter"], grid=BevGrid((-54.0, 54.0), (-54.0, 54.0), None, 0.6)),
@@ -140,12 +144,17 @@ def reference_recipe(host_config: Any, bottleneck: int | None = None, lidar_boun
     :data:`POINTFUSION_LIDAR_BOUNDARIES`).
     BEVFusionHost: BFR-C on its two ``img_neck`` levels (read by ``camera_bev``) and dense BFR-L on
     the ``lidar_bev`` map before the ``fuser``, with the point / range routes on the raw points.
+    MoMEHost: the same boundaries (BFR-C shared over the six views on both ``img_neck`` levels, which the
+    lift samples, so both reach the head; dense BFR-L on ``lidar_bev`` before the experts and their
+    router, whose per-cell weights share the grid of BFR-L's rho), with the paper's MoME setting
+    lambda_C = 1 (§3.4).
     """
     n_levels = 3 if host_config.model == "pointfusion" else 2
     camera = None
     if host_config.use_camera:
         camera = CameraRepairConfig(boundary="img_neck", channels=[host_config.fpn_channels] * n_levels,
-                                    **({} if bottleneck is None else {"bottleneck": bottleneck}))
+                                    **({} if bottleneck is None else {"bottleneck": bottleneck}),
+                                    **(MOME_CAMERA if host_config.model == "mome" else {}))
     if lidar_boundary not in POINTFUSION_LIDAR_BOUNDARIES:
         raise ValueError(f"lidar_boundary {lidar_boundary!r}: expected one of {list(POINTFUSION_LIDAR_BOUNDARIES)}")
     if lidar_boundary != "pillars" and host_config.model != "pointfusion":
@@ -156,7 +165,7 @@ def reference_recipe(host_config: Any, bottleneck: int | None = None, lidar_boun
                                   channels=host_config.pillar_channels, kind="sparse",
                                   candidates=["neighbour", "mlp"] if lidar_boundary == "pillars" else ["mlp"],
                                   hidden=16, sparse_dims=2)
-    elif host_config.model == "bevfusion":
+    elif host_config.model in ("bevfusion", "mome"):
         lidar = LidarRepairConfig(
             boundary="lidar_bev", channels=host_config.pillar_channels, kind="dense",
             candidates=["adapter", "point", "range"], points=REFERENCE_POINTS,
@@ -188,5 +197,5 @@ def recipe(name: str, variant: str = "cl", *, camera_boundary: str | None = None
 
 def recipe_for_host(host: Any, variant: str = "cl", bottleneck: int | None = None,
                     lidar_boundary: str = "pillars") -> RepairConfig:
-    """``RepairConfig`` of a ``bfr.models`` host (PointFusionHost / BEVFusionHost) for ``variant``."""
+    """``RepairConfig`` of a ``bfr.models`` host (PointFusionHost / BEVFusionHost / MoMEHost) for ``variant``."""
     return reference_recipe(host.config, bottleneck, lidar_boundary).config(variant)

@@ -43,7 +43,8 @@ def transform_matrix(flip: bool, angle: float, scale: float) -> np.ndarray:
 
 
 def transform_frame(frame: Frame, flip: bool, angle: float, scale: float) -> Frame:
-    """The frame with points and boxes transformed and ``meta["lidar_aug"]`` updated."""
+    """The frame with points, boxes and box velocities (``labels["velocity"]`` (M, 2), nuScenes) transformed
+    and ``meta["lidar_aug"]`` updated."""
     mat = transform_matrix(flip, angle, scale)
     points = frame.points.copy()
     points[:, :3] = (points[:, :3].astype(np.float64) @ mat[:3, :3].T).astype(np.float32)
@@ -55,6 +56,9 @@ def transform_frame(frame: Frame, flip: bool, angle: float, scale: float) -> Fra
         yaw = -b[:, 6] if flip else b[:, 6]
         b[:, 6] = wrap_angle(yaw + angle)
         boxes = Boxes3D(b)
+    labels = frame.labels
+    if isinstance(labels, dict) and "velocity" in labels:
+        labels = {**labels, "velocity": np.asarray(labels["velocity"], dtype=np.float64) @ mat[:2, :2].T}
     meta = dict(frame.meta)
     meta["lidar_aug"] = mat @ np.asarray(frame.meta.get("lidar_aug", np.eye(4)))
-    return frame.replace(points=points, boxes=boxes, meta=meta)
+    return frame.replace(points=points, boxes=boxes, labels=labels, meta=meta)

@@ -41,17 +41,19 @@ class HostConfig:
     """Hyperparameters of a reference host (saved with its checkpoint).
 
     Attributes:
-        model: ``"pointfusion"`` or ``"bevfusion"``.
+        model: ``"pointfusion"``, ``"bevfusion"`` or ``"mome"`` (each host class's ``CONFIG_DEFAULTS``
+            replace this class's defaults where a config is built for it, ``HostConfig.for_model``).
         classes: detected classes, in heatmap order.
         grid: the LiDAR BEV grid (a ``BevGrid``; its ``to_dict()`` form is accepted and saved).
         image_size: (H, W) the camera image is resized to.
         use_camera: False builds the LiDAR-only twin (no image branch at all).
-        camera: camera name in ``Frame.images``.
+        camera: camera name in ``Frame.images`` (the single-camera hosts).
+        cameras: the camera rig, names in ``Frame.images`` (MoMEHost: ``bfr.data.nuscenes.CAMERAS``).
         image_channels: per-stage widths of the image backbone; fpn_channels: FPN output width.
         pillar_channels: pillar feature width; bev_channels, bev_depth: widths and conv depth of the
             two BEV blocks; head_channels: width of the head's shared conv.
-        lift_heights: LiDAR-frame z samples of the camera-to-BEV lifting (BEVFusionHost).
-        camera_bev_channels: width of the lifted camera BEV map (BEVFusionHost).
+        lift_heights: LiDAR-frame z samples of the camera-to-BEV lifting (BEVFusionHost, MoMEHost).
+        camera_bev_channels: width of the lifted camera BEV map (BEVFusionHost, MoMEHost).
         fov_only: keep only the points that project into the camera image (OpenPCDet's KITTI
             ``FOV_POINTS_ONLY``; the labels only cover that view).
         point_intensity: how the pillar stage reads the intensity channel (``pillars.POINT_INTENSITY``:
@@ -64,6 +66,7 @@ class HostConfig:
     image_size: tuple[int, int] = (96, 320)
     use_camera: bool = True
     camera: str = "image_2"
+    cameras: tuple[str, ...] = ()
     image_channels: tuple[int, ...] = (16, 32, 64, 96)
     fpn_channels: int = 32
     pillar_channels: int = 32
@@ -77,6 +80,16 @@ class HostConfig:
 
     def __post_init__(self) -> None:
         self.grid = BevGrid.from_dict(self.grid, "HostConfig.grid")
+
+    @classmethod
+    def for_model(cls, model: str, **overrides: Any) -> "HostConfig":
+        """The config of host ``model`` (``bfr.models.HOSTS``): its class's ``CONFIG_DEFAULTS``, then
+        ``overrides`` (lists are accepted for tuple fields)."""
+        from bfr.models.checkpoint import HOSTS
+
+        if model not in HOSTS:
+            raise ValueError(f"unknown host model {model!r}; valid: {', '.join(HOSTS)}")
+        return cls.from_dict({**HOSTS[model].CONFIG_DEFAULTS, **overrides, "model": model})
 
     def to_dict(self) -> dict[str, Any]:
         d = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -100,11 +113,49 @@ def frame_class_names(frame: Any) -> np.ndarray:
     return names
 
 
+def camera_image(frame: Any, camera: str) -> np.ndarray:
+    """The frame's (H, W, 3) uint8 image of ``camera`` (a clear error when missing or misshapen)."""
+    if camera not in frame.images:
+        raise ValueError(f"frame {frame.frame_id}: no camera image {camera!r} (has {sorted(frame.images)})")
+    img = frame.images[camera]
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"frame {frame.frame_id}: image {camera!r} has shape {img.shape}, expected (H, W, 3)")
+    return img
+
+
+def resize_image(img: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
+    """(H, W, 3) uint8 -> (1, 3, h, w) float in [0, 1], antialiased bilinear resize to ``size`` (h, w)."""
+    t = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().unsqueeze(0) / 255.0
+    return F.interpolate(t, size=tuple(size), mode="bilinear", align_corners=False, antialias=True)
+
+
+def resize_matrix(image_hw: tuple[int, int], size: tuple[int, int]) -> np.ndarray:
+    """(3, 3) pixel map of resizing an ``image_hw`` image to ``size`` (h, w): pixel u goes to
+    ``(u + 0.5) s - 0.5`` (pixel centres at integers)."""
+    h, w = size
+    sy, sx = h / image_hw[0], w / image_hw[1]
+    return np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
+
+
+def lidar_augmentation(frame: Any) -> np.ndarray:
+    """(4, 4) global augmentation applied to the frame's LiDAR data (``meta["lidar_aug"]``, identity if none)."""
+    return np.asarray(frame.meta.get("lidar_aug", np.eye(4)), dtype=np.float64)
+
+
 class FusionHost(nn.Module):
     """Base of the reference hosts. Subclasses build the encoders and ``bev_features(batch)``; this
-    class owns the BEV backbone + centre head suffix, preprocessing, loss and prediction."""
+    class owns the BEV backbone + centre head suffix, preprocessing, loss and prediction.
 
-    def __init__(self, config: HostConfig, bev_in_channels: int):
+    ``CONFIG_DEFAULTS``: ``HostConfig`` fields whose defaults differ for this host (``HostConfig.for_model``);
+    ``DETECTIONS``: the format of ``predict``'s detections.
+    ``velocity=True`` gives the head its velocity branch (trained where ``batch["gt"]`` has ``"velocity"``).
+    """
+
+    CONFIG_DEFAULTS: dict[str, Any] = {}
+    #: What ``predict`` returns: ``"kitti"`` annos (``bfr.eval.kitti``) or ``"nuscenes"`` detections.
+    DETECTIONS = "kitti"
+
+    def __init__(self, config: HostConfig, bev_in_channels: int, velocity: bool = False):
         super().__init__()
         self.config = config
         self.grid = config.grid
@@ -115,7 +166,7 @@ class FusionHost(nn.Module):
         self.bev_backbone = BEVBackbone(bev_in_channels, tuple(config.bev_channels), config.bev_depth,
                                         up=config.bev_channels[0])
         self.head = CenterHead(self.bev_backbone.out_channels, len(config.classes), hidden=config.head_channels,
-                               branch=config.head_channels // 2)
+                               branch=config.head_channels // 2, velocity=velocity)
         self.register_buffer("image_mean", torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("image_std", torch.tensor(IMAGE_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -134,16 +185,9 @@ class FusionHost(nn.Module):
         h, w = self.config.image_size
         images, lidar2img, shapes = [], [], []
         for f in frames:
-            if self.config.camera not in f.images:
-                raise ValueError(f"frame {f.frame_id}: no camera image {self.config.camera!r} "
-                                 f"(has {sorted(f.images)})")
-            img = f.images[self.config.camera]
-            if img.ndim != 3 or img.shape[2] != 3:
-                raise ValueError(f"frame {f.frame_id}: image {self.config.camera!r} has shape {img.shape}, "
-                                 "expected (H, W, 3)")
+            img = camera_image(f, self.config.camera)
             shapes.append(img.shape[:2])
-            t = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().unsqueeze(0) / 255.0
-            images.append(F.interpolate(t, size=(h, w), mode="bilinear", align_corners=False, antialias=True))
+            images.append(resize_image(img, (h, w)))
             lidar2img.append(self.projection(f, img.shape[:2]))
         imgs = (torch.cat(images) - self.image_mean) / self.image_std
         points = [torch.from_numpy(np.ascontiguousarray(f.points[:, :4], dtype=np.float32)) for f in frames]
@@ -170,25 +214,19 @@ class FusionHost(nn.Module):
         return batch
 
     def projection(self, frame: Any, image_hw: tuple[int, int]) -> torch.Tensor:
-        """(3, 4) float32 LiDAR (augmented frame) -> resized-image projection for a KITTI calib.
-
-        Resizing maps pixel u to ``(u + 0.5) s - 0.5`` (pixel centres at integers)."""
+        """(3, 4) float32 LiDAR (augmented frame) -> resized-image projection for a KITTI calib."""
         calib = frame.calib
-        h, w = self.config.image_size
-        sy, sx = h / image_hw[0], w / image_hw[1]
-        resize = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1]])
-        aug = np.asarray(frame.meta.get("lidar_aug", np.eye(4)), dtype=np.float64)
-        mat = resize @ calib.P2 @ calib.lidar_to_rect_matrix @ np.linalg.inv(aug)
-        return torch.from_numpy(mat.astype(np.float32))
+        mat = resize_matrix(image_hw, self.config.image_size) @ calib.P2 @ calib.lidar_to_rect_matrix
+        return torch.from_numpy((mat @ np.linalg.inv(lidar_augmentation(frame))).astype(np.float32))
 
     def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """CenterPoint detection loss: ``(total, {"heatmap": focal, "reg": 0.25 L1})``; calls
+        """CenterPoint detection loss: ``(total, {"heatmap": focal, "reg": 0.25 L1[, "vel": 0.05 L1]})``; calls
         ``self(batch)`` so hooks installed by ``bfr.attach`` are active."""
         if "gt" not in batch:
             raise ValueError("loss needs a batch with ground truth ('gt'): frames without boxes")
         out = self(batch)
         targets = build_targets(batch["gt"]["boxes"], batch["gt"]["classes"], len(self.config.classes),
-                                self.grid, tuple(out["heatmap"].shape[-2:]))
+                                self.grid, tuple(out["heatmap"].shape[-2:]), velocities=batch["gt"].get("velocity"))
         terms = head_loss(out, targets)
         return sum(terms.values()), terms
 

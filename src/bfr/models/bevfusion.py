@@ -19,7 +19,7 @@ from bfr.data.bev import BevGrid
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.layers import FPN, ImageBackbone, conv_bn_relu
 from bfr.models.pillars import PillarStage
-from bfr.models.projection import MIN_DEPTH, project, sample_at
+from bfr.models.projection import MIN_DEPTH, project, sample_at, visible
 
 
 class LidarBEV(nn.Module):
@@ -34,11 +34,19 @@ class LidarBEV(nn.Module):
 
 
 class CameraToBEV(nn.Module):
-    """Lift camera levels to the BEV grid: sample each level at the projection of every cell centre
-    at ``heights`` (LiDAR z), average over the heights that project in front of the camera, then a
-    1x1 conv-BN-ReLU. ``forward(levels, lidar2img (B, 3, 4), image_size) -> (B, out, ny, nx)``."""
+    """Lift camera levels to the BEV grid: sample each level of each view at the projection of every
+    cell centre at ``heights`` (LiDAR z), average over the (view, height) samples that count, then a
+    1x1 conv-BN-ReLU.
 
-    def __init__(self, grid: BevGrid, heights: tuple[float, ...], in_channels: int, out_channels: int):
+    ``forward(levels, lidar2img, image_size) -> (B, out, ny, nx)``: ``levels`` are (B * V, C_l, h_l, w_l)
+    maps, view-major within a sample (mmdet3d's ``img.view(B * N, ...)``), ``lidar2img`` is (B, V, 3, 4)
+    or (B, 3, 4) for one view. A sample counts when it lies in front of the camera, and with
+    ``in_image_only`` also inside the image (a multi-view rig, where most views see a cell from behind
+    or beside their frustum); without it, samples outside the image read zeros (the single-view host).
+    """
+
+    def __init__(self, grid: BevGrid, heights: tuple[float, ...], in_channels: int, out_channels: int,
+                 in_image_only: bool = False):
         super().__init__()
         centres = grid.cell_centres()  # (ny, nx, 2)
         ny, nx = centres.shape[:2]
@@ -48,19 +56,50 @@ class CameraToBEV(nn.Module):
         ], dim=-1)
         self.register_buffer("points", pts.reshape(-1, 3), persistent=False)  # (Z*ny*nx, 3)
         self.shape = (len(heights), ny, nx)
+        self.in_image_only = in_image_only
         self.reduce = conv_bn_relu(in_channels, out_channels, kernel=1)
 
     def forward(self, levels: tuple[torch.Tensor, ...], lidar2img: torch.Tensor,
                 image_size: tuple[int, int]) -> torch.Tensor:
-        z, ny, nx = self.shape
-        maps = []
-        for b in range(lidar2img.shape[0]):
-            uv, depth = project(self.points, lidar2img[b])
-            valid = (depth > MIN_DEPTH).to(uv.dtype).view(z, 1, ny, nx)
-            feats = torch.cat([sample_at(f[b], uv, image_size) for f in levels], dim=1)  # (Z*ny*nx, C)
-            feats = feats.T.reshape(-1, z, ny, nx).transpose(0, 1) * valid  # (Z, C, ny, nx)
-            maps.append(feats.sum(0) / valid.sum(0).clamp(min=1))
+        if lidar2img.dim() == 3:
+            lidar2img = lidar2img.unsqueeze(1)
+        lift = self._mean_visible if self.in_image_only else self._mean_in_front
+        views = lidar2img.shape[1]
+        maps = [lift([f[b * views:(b + 1) * views] for f in levels], lidar2img[b], image_size)
+                for b in range(lidar2img.shape[0])]
         return self.reduce(torch.stack(maps))
+
+    def _mean_in_front(self, levels: list[torch.Tensor], lidar2img: torch.Tensor,
+                       image_size: tuple[int, int]) -> torch.Tensor:
+        """(C, ny, nx) mean over the (view, height) samples in front of the camera, every cell sampled
+        densely; ``levels`` (V, C_l, h, w) and ``lidar2img`` (V, 3, 4) of one frame."""
+        z, ny, nx = self.shape
+        total = count = None
+        for v in range(lidar2img.shape[0]):
+            uv, depth = project(self.points, lidar2img[v])
+            valid = (depth > MIN_DEPTH).to(uv.dtype).view(z, 1, ny, nx)
+            feats = torch.cat([sample_at(f[v], uv, image_size) for f in levels], dim=1)  # (Z*ny*nx, C)
+            feats = feats.T.reshape(-1, z, ny, nx).transpose(0, 1) * valid  # (Z, C, ny, nx)
+            total = feats.sum(0) if total is None else total + feats.sum(0)
+            count = valid.sum(0) if count is None else count + valid.sum(0)
+        return total / count.clamp(min=1)
+
+    def _mean_visible(self, levels: list[torch.Tensor], lidar2img: torch.Tensor,
+                      image_size: tuple[int, int]) -> torch.Tensor:
+        """(C, ny, nx) mean over the (view, height) samples inside an image; only those are sampled
+        (a cell is inside about one of six views)."""
+        _, ny, nx = self.shape
+        channels = sum(f.shape[1] for f in levels)
+        total = levels[0].new_zeros(ny * nx, channels)
+        count = levels[0].new_zeros(ny * nx)
+        for v in range(lidar2img.shape[0]):
+            uv, depth = project(self.points, lidar2img[v])
+            index = torch.nonzero(visible(uv, depth, image_size), as_tuple=True)[0]
+            feats = torch.cat([sample_at(f[v], uv[index], image_size) for f in levels], dim=1)  # (n, C)
+            cell = index % (ny * nx)
+            total = total.index_add(0, cell, feats)
+            count = count.index_add(0, cell, torch.ones_like(cell, dtype=count.dtype))
+        return (total / count.clamp(min=1)[:, None]).T.reshape(channels, ny, nx)
 
 
 class BEVFusionHost(FusionHost):

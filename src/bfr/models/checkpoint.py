@@ -15,12 +15,13 @@ from torch import nn
 from bfr.data._io import atomic_write_bytes, atomic_write_text, state_dict_bytes
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.bevfusion import BEVFusionHost
+from bfr.models.mome import MoMEHost
 from bfr.models.pointfusion import PointFusionHost
 
 log = logging.getLogger(__name__)
 
 #: Model name (``HostConfig.model``) -> host class.
-HOSTS: dict[str, type[FusionHost]] = {"pointfusion": PointFusionHost, "bevfusion": BEVFusionHost}
+HOSTS: dict[str, type[FusionHost]] = {"pointfusion": PointFusionHost, "bevfusion": BEVFusionHost, "mome": MoMEHost}
 
 WEIGHTS = "host.safetensors"
 CONFIG = "host.json"

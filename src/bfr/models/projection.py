@@ -65,7 +65,12 @@ def sample_levels(levels: tuple[torch.Tensor, ...], xyz: list[torch.Tensor], lid
 def in_view(xyz: torch.Tensor, lidar2img: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
     """(N,) bool: points in front of the camera that project inside the (H, W) image (OpenPCDet's
     ``get_fov_flag`` on the network's input image)."""
-    uv, depth = project(xyz, lidar2img)
+    return visible(*project(xyz, lidar2img), image_size)
+
+
+def visible(uv: torch.Tensor, depth: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+    """(N,) bool: projections (``project``'s uv (N, 2), depth (N,)) in front of the camera and inside
+    the (H, W) image."""
     h, w = image_size
     return ((depth > MIN_DEPTH) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5)
             & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5))

@@ -23,14 +23,14 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 import torch
 
 from bfr.cli_fields import config_field, parse_json_object
 from bfr.data.frame import Frame
-from bfr.data.kitti import KittiDataset
+from bfr.data.layout import open_split
 from bfr.eval.hosts import evaluate_host
 from bfr.models.augment import GlobalAugment
 from bfr.models.base import FusionHost, HostConfig
@@ -49,7 +49,8 @@ class HostTrainConfig:
     field's ``help`` (its ``bfr train-host`` flag's help) says what it is. The cosine schedule spans
     all ``epochs``; the optimization defaults follow OpenPCDet."""
 
-    data: str = config_field(help="KITTI-layout dataset root (training/, ImageSets/)")
+    data: str = config_field(help="dataset root: KITTI layout (training/, ImageSets/) or a nuScenes release "
+                                  "(v1.0-*/ tables, samples/; the mome host)")
     model: str = config_field("pointfusion", help="which host to train", choices=tuple(HOSTS))
     epochs: int = config_field(10, help="total epochs of the schedule")
     out: str = config_field("runs/host", help="checkpoint folder")
@@ -60,10 +61,12 @@ class HostTrainConfig:
     weight_decay: float = config_field(0.01, help="AdamW weight decay")
     warmup_steps: int = config_field(200, help="linear warm-up steps")
     grad_clip: float = config_field(10.0, help="gradient norm clip (0: off)")
-    train_split: str = config_field("train", help="ImageSets split to train on")
-    val_split: str = config_field("val", help="ImageSets split to validate on")
+    train_split: str = config_field("train", help="split to train on (KITTI: ImageSets/<split>.txt; nuScenes: "
+                                                  "the scenes splits.json or the devkit's splits name)")
+    val_split: str = config_field("val", help="split to validate on (as --train-split)")
     max_train_frames: int = config_field(0, help="use only the first N train frames (0: all)")
-    val_frames: int = config_field(200, help="evaluate on the first N val frames after each epoch (0: never)")
+    val_frames: int = config_field(200, help="evaluate on the first N val frames after each epoch (0: never): "
+                                             "KITTI R40 AP, or the mean detection loss for the nuScenes host")
     threads: int = config_field(2, help="torch CPU threads")
     augment: bool = config_field(True, help="flip / rotation / scaling augmentation")
     host: dict[str, Any] = config_field(
@@ -71,8 +74,7 @@ class HostTrainConfig:
         default_factory=dict, parse=parse_json_object, format=lambda d: json.dumps(d, sort_keys=True))
 
     def host_config(self) -> HostConfig:
-        fields = {"model": self.model, "use_camera": not self.lidar_only, **self.host}
-        return HostConfig.from_dict(fields)
+        return HostConfig.for_model(self.model, use_camera=not self.lidar_only, **self.host)
 
 
 def learning_rate(step: int, total: int, base: float, warmup: int) -> float:
@@ -91,17 +93,37 @@ def make_optimizer(host: FusionHost, lr: float, weight_decay: float) -> torch.op
                               {"params": no_decay, "weight_decay": 0.0}], lr=lr)
 
 
+def validation_metrics(host: FusionHost, frames: Sequence[Frame], batch_size: int) -> dict[str, float]:
+    """A host's validation record: KITTI R40 APs (``evaluate_host``) for the KITTI hosts, the mean
+    detection loss (``loss`` and its terms, averaged over batches) for the nuScenes host."""
+    if host.DETECTIONS == "kitti":
+        metrics = evaluate_host(host, frames, classes=tuple(host.config.classes))
+        return {k: float(v) for k, v in metrics.items() if k.endswith("_R40")}
+    host.eval()
+    sums: dict[str, float] = {}
+    chunks = [frames[i:i + batch_size] for i in range(0, len(frames), batch_size)]
+    with torch.no_grad():
+        for chunk in chunks:
+            loss, terms = host.loss(host.preprocess(list(chunk)))
+            for k, v in {"loss": loss, **terms}.items():
+                sums[k] = sums.get(k, 0.0) + float(v)
+    return {k: v / len(chunks) for k, v in sums.items()}
+
+
 def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None = None,
-               stop_after_epoch: int | None = None, resume_from: str | os.PathLike | None = None) -> FusionHost:
+               stop_after_epoch: int | None = None, resume_from: str | os.PathLike | None = None,
+               train_set: Sequence[Frame] | None = None, val_set: Sequence[Frame] | None = None) -> FusionHost:
     """Train (or resume) a host; returns it after the last epoch. See the module docstring.
 
     ``stop_after_epoch`` ends this run (after its checkpoint) once that many epochs of the
     ``cfg.epochs`` schedule are done, as if killed there; ``resume=True`` continues from the newest
-    checkpoint in ``cfg.out``, ``resume_from`` from a given epoch folder (e.g. a shipped one)."""
+    checkpoint in ``cfg.out``, ``resume_from`` from a given epoch folder (e.g. a shipped one).
+    ``train_set`` / ``val_set`` (a ``FrameSource`` or a list of frames) replace the splits of ``cfg.data``."""
     torch.set_num_threads(cfg.threads)
     out = check_run_folder(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    train_set = KittiDataset(cfg.data, split=cfg.train_split)
+    if train_set is None:
+        train_set = open_split(cfg.data, cfg.train_split)
     n = len(train_set) if not cfg.max_train_frames else min(cfg.max_train_frames, len(train_set))
     if n < cfg.batch_size:
         raise ValueError(f"{cfg.data}: split {cfg.train_split!r} has {n} frames, fewer than batch size {cfg.batch_size}")
@@ -113,7 +135,7 @@ def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None =
     host = build_host(cfg.host_config())
     opt = make_optimizer(host, cfg.lr, cfg.weight_decay)
     state = FitState()
-    if cfg.val_frames:
+    if cfg.val_frames and host.DETECTIONS == "kitti":
         import bfr.eval.kitti  # noqa: F401  (fail now, not after the first epoch, if it is missing)
     ckpt = Path(resume_from) if resume_from else latest_checkpoint(out) if resume else None
     if ckpt is not None:
@@ -130,7 +152,8 @@ def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None =
              cfg.batch_size, sum(p.numel() for p in host.parameters()))
 
     augment = GlobalAugment() if cfg.augment else None
-    val_set = KittiDataset(cfg.data, split=cfg.val_split) if cfg.val_frames else None
+    if val_set is None and cfg.val_frames:
+        val_set = open_split(cfg.data, cfg.val_split)
     def batches(epoch: int) -> Iterator[list[Frame]]:
         """The epoch's frame order and, per batch k, one augmentation generator (see the module doc)."""
         order = np.random.default_rng([cfg.seed, epoch]).permutation(n)
@@ -144,10 +167,9 @@ def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None =
         return loss, {"loss": loss, **terms}
 
     def end_epoch(state: FitState, record: dict[str, Any]) -> None:
-        if val_set is not None:
+        if val_set is not None and cfg.val_frames:
             val = [val_set[i] for i in range(min(cfg.val_frames, len(val_set)))]
-            metrics = evaluate_host(host, val, classes=tuple(host.config.classes))
-            record["val"] = {k: float(v) for k, v in metrics.items() if k.endswith("_R40")}
+            record["val"] = validation_metrics(host, val, cfg.batch_size)
         log.info("epoch %d: %s", state.epoch, json.dumps(record))
         saved = {**dataclasses.asdict(state), "train_config": dataclasses.asdict(cfg)}
         provenance = {"seed": cfg.seed, "command": command, "epoch": state.epoch, "history": state.history}

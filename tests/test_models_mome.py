@@ -1,0 +1,292 @@
+"""MoMEHost (bfr.models.mome) on the real nuScenes fixture keyframe: batch layout and projection,
+the expert router, encode / decode of a hand-made box with velocity, both modalities live, overfitting,
+the BFR recipes (identity, both camera levels reach the head, the repair objective), checkpoints and
+``bfr train-host --model mome`` on a nuScenes-layout root."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import bfr
+from bfr.data.nuscenes import CAMERAS, NuScenesDataset, read_sample_info
+from bfr.eval.hosts import zero_camera
+from bfr.host.freeze import fingerprint
+from bfr.host.recipes import recipe_for_host
+from bfr.host.selectors import Selector
+from bfr.models import HOSTS, HostConfig, MoMEHost, load_host, save_host
+from bfr.models.augment import transform_frame
+from bfr.models.heads import build_targets, decode
+from bfr.models.mome import EXPERTS
+
+#: A MoMEHost small enough for CPU tests: +-25.6 m at 0.8 m (64 x 64 cells), six 64 x 176 views.
+TINY = {"grid": {"x_range": [-25.6, 25.6], "y_range": [-25.6, 25.6], "z_range": [-5.0, 3.0], "cell": 0.8},
+        "image_size": [64, 176], "image_channels": [8, 16, 16, 32], "fpn_channels": 16, "pillar_channels": 16,
+        "camera_bev_channels": 16, "bev_channels": [16, 32], "head_channels": 32}
+
+
+def tiny_host(seed: int = 0) -> MoMEHost:
+    torch.manual_seed(seed)
+    return MoMEHost(HostConfig.for_model("mome", **TINY))
+
+
+@pytest.fixture(scope="module")
+def frame(nuscenes_fixture_root):
+    return read_sample_info(nuscenes_fixture_root / "sample_info.json")
+
+
+@pytest.fixture(scope="module")
+def host():
+    return tiny_host().eval()
+
+
+def test_defaults_and_the_kitti_hosts_configs_unchanged():
+    cfg = HostConfig.for_model("mome")
+    assert cfg.cameras == CAMERAS and cfg.fov_only is False
+    assert cfg.grid.shape == (128, 128) and cfg.grid.x_range == (-51.2, 51.2) and cfg.grid.y_range == (-51.2, 51.2)
+    assert {"car", "truck", "pedestrian", "bicycle"} <= set(cfg.classes)
+    for model in ("pointfusion", "bevfusion"):
+        assert HostConfig.for_model(model) == HostConfig(model=model)
+    assert HOSTS["mome"] is MoMEHost
+    with pytest.raises(ValueError, match="use_camera"):
+        MoMEHost(HostConfig.for_model("mome", use_camera=False))
+    with pytest.raises(ValueError, match="nuScenes detection classes"):
+        MoMEHost(HostConfig.for_model("mome", classes=["Car"]))
+
+
+def test_batch_layout_projection_and_intensity(host, frame):
+    batch = host.preprocess([frame, frame])
+    assert batch["images"].shape == (12, 3, 64, 176)
+    assert batch["lidar2img"].shape == (2, 6, 3, 4)
+    # Intensity 0-255 read as [0, 1]; x, y, z untouched; ring dropped.
+    pts = batch["points"][0]
+    assert pts.shape == (frame.points.shape[0], 4)
+    assert np.array_equal(pts[:, :3].numpy(), frame.points[:, :3])
+    assert np.allclose(pts[:, 3].numpy(), frame.points[:, 3] / 255.0) and float(pts[:, 3].max()) <= 1.0
+    # lidar2img of view v maps a LiDAR point to the calibration's pixel, resized: u' = (u + 0.5) s - 0.5.
+    xyz = np.asarray(frame.boxes)[:5, :3]
+    for v, cam in enumerate(CAMERAS):
+        uv, depth = frame.calib.lidar_to_img(xyz, cam)
+        h, w = frame.images[cam].shape[:2]
+        expect = np.stack([(uv[:, 0] + 0.5) * 176 / w - 0.5, (uv[:, 1] + 0.5) * 64 / h - 0.5], 1)
+        hom = torch.from_numpy(xyz).float() @ batch["lidar2img"][0, v, :, :3].T + batch["lidar2img"][0, v, :, 3]
+        assert np.allclose(hom[:, 2].numpy(), depth, rtol=1e-5, atol=1e-4)
+        front = depth > 1
+        assert np.allclose((hom[:, :2] / hom[:, 2:]).numpy()[front], expect[front], atol=1e-2)
+    # Ground truth: the detection classes the host knows, with their (NaN-able) velocities.
+    names = frame.labels["name"]
+    keep = np.isin(names, host.config.classes)
+    assert len(batch["gt"]["boxes"][0]) == keep.sum() > 0
+    assert np.allclose(batch["gt"]["velocity"][0].numpy(), frame.labels["velocity"][keep], equal_nan=True)
+    with pytest.raises(ValueError, match="CAM_BACK"):
+        host.preprocess([frame.replace(images={k: v for k, v in frame.images.items() if k != "CAM_BACK"})])
+
+
+def test_shapes_and_router_weights(host, frame):
+    seen = {}
+    hooks = [host.img_neck.register_forward_hook(lambda m, a, o: seen.__setitem__("neck", o)),
+             host.lidar_bev.register_forward_hook(lambda m, a, o: seen.__setitem__("lidar", o))]
+    out = host(host.preprocess([frame]))
+    for h in hooks:
+        h.remove()
+    assert [tuple(x.shape) for x in seen["neck"]] == [(6, 16, 8, 22), (6, 16, 4, 11)]
+    assert seen["lidar"].shape == (1, 16, 64, 64)
+    assert out["heatmap"].shape == (1, 4, 32, 32) and out["reg"].shape == (1, 8, 32, 32)
+    assert out["vel"].shape == (1, 2, 32, 32)
+    w = out["router_weights"]
+    assert w.shape == (1, len(EXPERTS), 64, 64) and (w >= 0).all()
+    assert torch.allclose(w.sum(1), torch.ones(1, 64, 64))
+
+
+def test_a_box_with_velocity_round_trips_through_encode_and_decode(host, frame):
+    """Head outputs made from the training targets of hand-chosen boxes decode to those boxes,
+    velocities and class names."""
+    gt = torch.tensor([[10.3, -7.9, -0.8, 4.5, 1.9, 1.6, 0.7], [-3.1, 12.2, -1.0, 0.7, 0.6, 1.8, -2.5]])
+    vel = torch.tensor([[3.0, -1.5], [0.4, 0.2]])
+    classes = torch.tensor([host.config.classes.index("car"), host.config.classes.index("pedestrian")])
+    t = build_targets([gt], [classes], len(host.config.classes), host.grid, (32, 32), velocities=[vel])
+    heat = torch.full((1, 4, 32, 32), -10.0)
+    reg, vmap = torch.zeros(1, 8, 32 * 32), torch.zeros(1, 2, 32 * 32)
+    for j in range(2):
+        heat.view(1, 4, -1)[0, classes[j], t["index"][0, j]] = 10.0
+        reg[0, :, t["index"][0, j]] = t["reg"][0, j]
+        vmap[0, :, t["index"][0, j]] = t["vel"][0, j]
+    out = {"heatmap": heat, "reg": reg.view(1, 8, 32, 32), "vel": vmap.view(1, 2, 32, 32)}
+    (det,) = host.detections(out, {})
+    order = np.argsort(det["boxes"].tensor[:, 0])[::-1]  # the car (x = 10.3) first
+    assert np.allclose(det["boxes"].tensor[order], gt.numpy(), atol=1e-4)
+    assert np.allclose(det["velocity"][order], vel.numpy(), atol=1e-6)
+    assert det["names"][order].tolist() == ["car", "pedestrian"]
+    assert det["scores"].shape == (2,) and det["velocity"].shape == (2, 2)
+    assert t["vel_mask"][0, :2].all()
+    unknown = build_targets([gt], [classes], 4, host.grid, (32, 32), velocities=[torch.full((2, 2), float("nan"))])
+    assert not unknown["vel_mask"].any() and torch.equal(unknown["vel"], torch.zeros_like(unknown["vel"]))
+
+
+def test_per_class_nms_radius():
+    """Two peaks 1 m apart per class: a 4 m radius merges them, a 0.175 m radius keeps both."""
+    grid = bfr.BevGrid(x_range=(0.0, 4.0), y_range=(0.0, 4.0), z_range=None, cell=0.5)
+    heat = torch.full((1, 2, 8, 8), -10.0)
+    heat[0, :, 3, 2] = 3.0
+    heat[0, :, 3, 4] = 2.0
+    out = {"heatmap": heat, "reg": torch.zeros(1, 8, 8, 8)}
+    (det,) = decode(out, grid, nms_radius=[4.0, 0.175])
+    assert sorted(det["labels"].tolist()) == [0, 1, 1]
+    with pytest.raises(ValueError, match="2 classes"):
+        decode(out, grid, nms_radius=[1.0])
+
+
+def test_camera_and_lidar_paths_are_both_live(frame):
+    """Black images or an empty cloud move the fused BEV map by a sizeable fraction, and the head's
+    outputs (train-mode normalization: an untrained network's eval-mode statistics shrink activations)."""
+    host = tiny_host(seed=3).train()
+
+    def run(f):
+        batch = host.preprocess([f])
+        with torch.no_grad():
+            return host.fuse(batch)[0], host(batch)
+
+    (fused, out) = run(frame)
+    for off in (zero_camera(frame), frame.replace(points=frame.points[:0])):
+        fused_off, out_off = run(off)
+        assert float((fused_off - fused).abs().mean()) > 0.05 * float(fused.abs().mean())
+        assert not torch.equal(out_off["heatmap"], out["heatmap"]) and not torch.equal(out_off["vel"], out["vel"])
+
+
+def test_velocity_augmentation_by_hand(frame):
+    v = frame.labels["velocity"]
+    rotated = transform_frame(frame, False, np.pi / 2, 1.0).labels["velocity"]
+    assert np.allclose(rotated, np.stack([-v[:, 1], v[:, 0]], 1), equal_nan=True, atol=1e-12)
+    flipped = transform_frame(frame, True, 0.0, 2.0).labels["velocity"]
+    assert np.allclose(flipped, np.stack([2 * v[:, 0], -2 * v[:, 1]], 1), equal_nan=True)
+    assert np.array_equal(frame.labels["velocity"], v, equal_nan=True)  # the input frame is untouched
+
+
+def test_overfits_one_frame(frame):
+    host = tiny_host(seed=1).train()
+    batch = host.preprocess([frame])
+    opt = torch.optim.AdamW(host.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(12):
+        loss, terms = host.loss(batch)
+        assert set(terms) == {"heatmap", "reg", "vel"}
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert losses[-1] < 0.6 * losses[0], losses
+    # The router has learned non-uniform weights that still sum to one in every cell.
+    w = host.eval()(batch)["router_weights"]
+    assert torch.allclose(w.sum(1), torch.ones_like(w[:, 0])) and float(w.std()) > 1e-3
+
+
+def test_recipe_selectors_and_attach_identity(host, frame):
+    batch = host.preprocess([frame])
+    cfg = recipe_for_host(host, "cl")
+    assert cfg.camera.boundary == "img_neck" and cfg.camera.channels == [16, 16]
+    assert cfg.camera.residual_weight == 1.0  # the paper's MoME lambda_C
+    (lidar,) = cfg.lidar
+    assert lidar.boundary == "lidar_bev" and lidar.kind == "dense" and lidar.channels == 16
+    assert lidar.grid.x_range == host.grid.x_range and lidar.grid.shape == host.grid.shape
+    for sel in (cfg.camera.boundary, lidar.boundary, lidar.points):
+        Selector.parse(sel).module(host)
+    bare = host.predict(batch)
+    repaired = bfr.attach(host, cfg)
+    try:
+        assert repaired.verify_identity(batch).ok and repaired.verify_identity(batch, method="loss").ok
+        (got,), (want,) = repaired.predict(batch), bare
+        assert len(want["scores"]) > 0
+        for key in ("scores", "velocity", "names"):
+            assert np.array_equal(got[key], want[key])
+        assert np.array_equal(got["boxes"].tensor, want["boxes"].tensor)
+        # rho: [normalized entropy, w_0] per cell of the router's grid.
+        assert repaired.lidar_branches[0].module.rho.shape == (1, 2, 64, 64)
+    finally:
+        repaired.detach()
+
+
+def test_both_camera_levels_reach_the_head(host, frame):
+    """Unlike MoME's CPFPN level 1 (specs/hosts.md §1c), a repair of either level moves predictions."""
+    batch = host.preprocess([frame])
+    base = host(batch)["heatmap"]
+    for level in (0, 1):
+        repaired = bfr.attach(host, recipe_for_host(host, "c"))
+        try:
+            with torch.no_grad():
+                repaired.camera_branch.module.gammas[level].fill_(1.0)
+            assert not torch.allclose(repaired(batch)["heatmap"], base, atol=1e-5), level
+        finally:
+            repaired.detach()
+
+
+def test_repair_objective_trains_only_the_repair(frame):
+    from bfr.training.repair import RepairObjective, build_optimizer
+
+    host = tiny_host(seed=2).eval()
+    before = fingerprint(host)
+    repaired = bfr.attach(host, recipe_for_host(host, "cl")).train()
+    objective = RepairObjective(repaired)
+    opt = build_optimizer(repaired, weight_decay=0.0)
+    start = [p.detach().clone() for p in repaired.trainable_parameters()]
+    total, terms = objective(host.preprocess([frame]), torch.tensor([True]), torch.tensor([False]))
+    assert torch.isfinite(total)
+    assert {"det", "det/heatmap", "det/reg", "det/vel", "camera_residual"} <= set(terms)
+    opt.zero_grad()
+    total.backward()
+    opt.step()
+    assert all(p.grad is None for p in host.parameters())
+    assert any(not torch.equal(a, p) for a, p in zip(start, repaired.trainable_parameters()))
+    repaired.detach()
+    assert fingerprint(host) == before
+
+
+def test_save_load_gives_identical_predictions(host, frame, tmp_path):
+    batch = host.preprocess([frame])
+    save_host(host, tmp_path, seed=0)
+    meta = json.loads((tmp_path / "host.json").read_text())
+    assert meta["config"]["model"] == "mome" and meta["config"]["cameras"] == list(CAMERAS)
+    loaded = load_host(tmp_path)
+    assert isinstance(loaded, MoMEHost)
+    a, b = host(batch), loaded(batch)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    (p,), (q,) = host.predict(batch), loaded.predict(batch)
+    assert np.array_equal(p["boxes"].tensor, q["boxes"].tensor) and np.array_equal(p["velocity"], q["velocity"])
+
+
+# ----- bfr train-host --model mome on a nuScenes-layout root ----------------------------------------
+@pytest.fixture(scope="module")
+def nuscenes_root(nuscenes_fixture_root, tmp_path_factory):
+    """The fixture keyframe as a one-scene release (tables read by the real devkit), both splits."""
+    pytest.importorskip("nuscenes.nuscenes")
+    from test_data_nuscenes import FakeTables
+
+    root = tmp_path_factory.mktemp("nuscenes_world")
+    FakeTables(nuscenes_fixture_root).write(root)
+    (root / "splits.json").write_text(json.dumps({"train": ["scene-0"], "val": ["scene-0"], "empty": []}))
+    return root
+
+
+def test_dataset_split_reads_the_splits_file(nuscenes_root, frame):
+    ds = NuScenesDataset(nuscenes_root, split="train")
+    assert ds.frame_ids == [frame.frame_id]
+    with pytest.raises(ValueError, match="unknown nuScenes split 'dev'.*valid: empty, train, val"):
+        NuScenesDataset(nuscenes_root, split="dev")
+    with pytest.raises(ValueError, match="no scene of split 'empty'"):
+        NuScenesDataset(nuscenes_root, split="empty")
+
+
+def test_cli_trains_mome_on_a_nuscenes_root(nuscenes_root, tmp_path):
+    from bfr.cli import main
+
+    out = tmp_path / "run"
+    rc = main(["train-host", "--model", "mome", "--data", str(nuscenes_root), "--epochs", "1", "--out", str(out),
+               "--batch-size", "1", "--val-frames", "1", "--threads", "1", "--warmup-steps", "1",
+               "--host-config", json.dumps(TINY)])
+    assert rc == 0
+    host = load_host(out / "epoch_001")
+    assert isinstance(host, MoMEHost) and host.grid.shape == (64, 64)
+    state = json.loads((out / "epoch_001" / "state.json").read_text())
+    val = state["history"][-1]["val"]
+    assert set(val) == {"loss", "heatmap", "reg", "vel"} and np.isfinite(val["loss"])
