@@ -1,10 +1,11 @@
 """Reference-host throughput: training and inference frames/s of PointFusionHost, its LiDAR-only
-twin and BEVFusionHost (default configs), measured in one run with interleaved repeats so the
+twin, BEVFusionHost and MoMEHost (default configs), measured in one run with interleaved repeats so the
 ratios against the LiDAR-only baseline are comparable on a shared machine.
 
     .venv/bin/python benchmarks/hosts.py [--data DIR --split S] [--repeats 5] [--batch 4] [--threads 2]
 
-Frames come from a KITTI-layout dataset (default: the shared fixture frame 000008, repeated).
+Frames come from a KITTI-layout dataset (default: the shared fixture frame 000008, repeated); MoMEHost
+reads the shared nuScenes fixture keyframe (six 1600x900 views, resized to the host's 352x128), repeated.
 "train CPU s/frame" is process CPU time (all threads), which a busy shared machine does not inflate.
 """
 from __future__ import annotations
@@ -17,13 +18,17 @@ from pathlib import Path
 import torch
 
 from bfr.data.kitti import KittiDataset
+from bfr.data.nuscenes import read_sample_info
 from bfr.models import HostConfig, build_host
 
-KITTI = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+KITTI = SHARED / "kitti"
+NUSCENES = SHARED / "nuscenes" / "sample_info.json"
 VARIANTS = {
     "pointfusion (lidar-only twin)": HostConfig(model="pointfusion", use_camera=False),
     "pointfusion": HostConfig(model="pointfusion"),
     "bevfusion": HostConfig(model="bevfusion"),
+    "mome (6 views)": HostConfig.for_model("mome"),
 }
 
 
@@ -38,9 +43,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     ds = KittiDataset(args.data, args.split)
     frames = [ds[i % len(ds)] for i in range(args.batch)] if args.data != str(KITTI) else [ds["000008"]] * args.batch
+    multi_view = [read_sample_info(NUSCENES)] * args.batch
     torch.manual_seed(0)
     hosts = {name: build_host(cfg) for name, cfg in VARIANTS.items()}
-    batches = {name: h.preprocess(frames) for name, h in hosts.items()}
+    batches = {name: h.preprocess(multi_view if h.DETECTIONS == "nuscenes" else frames) for name, h in hosts.items()}
     opts = {name: torch.optim.AdamW(h.parameters(), lr=1e-4) for name, h in hosts.items()}
     train_t = {n: [] for n in hosts}
     infer_t = {n: [] for n in hosts}

@@ -290,3 +290,10 @@ def test_cli_trains_mome_on_a_nuscenes_root(nuscenes_root, tmp_path):
     state = json.loads((out / "epoch_001" / "state.json").read_text())
     val = state["history"][-1]["val"]
     assert set(val) == {"loss", "heatmap", "reg", "vel"} and np.isfinite(val["loss"])
+
+
+def test_kitti_scoring_refuses_the_nuscenes_host(host, frame):
+    from bfr.eval.hosts import evaluate_host
+
+    with pytest.raises(ValueError, match="predicts nuscenes"):
+        evaluate_host(host, [frame], progress=False)

@@ -22,6 +22,8 @@ def evaluate_host(host: Any, frames: Sequence[Frame], batch_size: int = 8,
     ``bfr.models`` host or a ``RepairedHost``) on ``frames``, with black camera images when ``camera_off``."""
     from bfr.eval.kitti import evaluate
 
+    if getattr(host, "DETECTIONS", "kitti") != "kitti":
+        raise ValueError(f"evaluate_host scores KITTI detections; this host predicts {host.DETECTIONS} ones")
     host.eval()
     dts, gts = [], []
     for i in tqdm(range(0, len(frames), batch_size), desc="eval", disable=not progress, leave=False):

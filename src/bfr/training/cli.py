@@ -22,8 +22,9 @@ HOST_COMMAND_FIELDS = ("data", "model", "epochs", "out", "seed")
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "train-host", help="train a reference camera-LiDAR fusion host (PointFusionHost / BEVFusionHost)",
-        description="Train PointFusionHost (MVX-Net analogue) or BEVFusionHost (BEVFusion/MoME analogue) with "
+        "train-host", help="train a reference camera-LiDAR fusion host (PointFusionHost / BEVFusionHost / MoMEHost)",
+        description="Train PointFusionHost (MVX-Net analogue), BEVFusionHost (BEVFusion analogue) on a KITTI-layout "
+        "root or MoMEHost (six-view MoME analogue) on a nuScenes release with "
         "AdamW + cosine schedule and flip/rotation/scaling augmentation; writes an atomic checkpoint "
         "(safetensors + JSON) after every epoch and resumes from the newest one with --resume.")
     add_config_arguments(p, HostTrainConfig)
