@@ -54,6 +54,10 @@ def test_defaults_and_the_kitti_hosts_configs_unchanged():
         MoMEHost(HostConfig.for_model("mome", use_camera=False))
     with pytest.raises(ValueError, match="nuScenes detection classes"):
         MoMEHost(HostConfig.for_model("mome", classes=["Car"]))
+    with pytest.raises(ValueError, match="overrides name 'bevfusion'"):
+        HostConfig.for_model("mome", model="bevfusion")
+    with pytest.raises(ValueError, match="unknown host model"):
+        HostConfig.for_model("pointpillars")
 
 
 def test_batch_layout_projection_and_intensity(host, frame):
@@ -175,10 +179,11 @@ def test_overfits_one_frame(frame):
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(loss.item())
     assert losses[-1] < 0.6 * losses[0], losses
     # The router has learned non-uniform weights that still sum to one in every cell.
-    w = host.eval()(batch)["router_weights"]
+    with torch.no_grad():
+        w = host.eval()(batch)["router_weights"]
     assert torch.allclose(w.sum(1), torch.ones_like(w[:, 0])) and float(w.std()) > 1e-3
 
 

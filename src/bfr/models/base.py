@@ -82,13 +82,15 @@ class HostConfig:
         self.grid = BevGrid.from_dict(self.grid, "HostConfig.grid")
 
     @classmethod
-    def for_model(cls, model: str, **overrides: Any) -> "HostConfig":
+    def for_model(cls, model: str, /, **overrides: Any) -> "HostConfig":
         """The config of host ``model`` (``bfr.models.HOSTS``): its class's ``CONFIG_DEFAULTS``, then
         ``overrides`` (lists are accepted for tuple fields)."""
         from bfr.models.checkpoint import HOSTS
 
         if model not in HOSTS:
             raise ValueError(f"unknown host model {model!r}; valid: {', '.join(HOSTS)}")
+        if overrides.get("model", model) != model:
+            raise ValueError(f"HostConfig.model: overrides name {overrides['model']!r} for a {model!r} host")
         return cls.from_dict({**HOSTS[model].CONFIG_DEFAULTS, **overrides, "model": model})
 
     def to_dict(self) -> dict[str, Any]:
