@@ -104,6 +104,37 @@ def test_shapes_and_router_weights(host, frame):
     assert torch.allclose(w.sum(1), torch.ones(1, 64, 64))
 
 
+def test_multi_view_lift_averages_the_views_that_see_each_cell(host, frame):
+    """Constant maps c_v per view: each BEV cell gets the mean c_v over the (view, height) samples that
+    fall inside view v's image, computed here from the calibration in numpy."""
+    from bfr.models.bevfusion import CameraToBEV
+
+    grid = bfr.BevGrid(x_range=(-25.6, 25.6), y_range=(-25.6, 25.6), z_range=None, cell=3.2)
+    heights = (-1.0, 0.5)
+    lift = CameraToBEV(grid, heights, 2, 2, in_image_only=True)
+    lift.reduce = torch.nn.Identity()
+    values = torch.arange(1.0, 7.0)  # view v reads v + 1 on level 0 and 10 (v + 1) on level 1
+    levels = (values.view(6, 1, 1, 1).expand(6, 1, 4, 11).clone(), 10 * values.view(6, 1, 1, 1).expand(6, 1, 2, 6).clone())
+    lidar2img = host.preprocess([frame])["lidar2img"]
+    got = lift(levels, lidar2img, (64, 176))[0]  # (2, ny, nx)
+
+    centres = grid.cell_centres().reshape(-1, 2).numpy().astype(np.float64)
+    total, count = np.zeros(len(centres)), np.zeros(len(centres))
+    for z in heights:
+        xyz = np.concatenate([centres, np.full((len(centres), 1), z)], 1)
+        for v, cam in enumerate(CAMERAS):
+            uv, depth = frame.calib.lidar_to_img(xyz, cam)
+            h, w = frame.images[cam].shape[:2]
+            seen = (depth > 0.1) & (uv[:, 0] >= -0.5) & (uv[:, 0] < w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < h - 0.5)
+            total += seen * (v + 1)
+            count += seen
+    expect = (total / np.maximum(count, 1)).reshape(grid.ny, grid.nx)
+    assert (count >= 1).mean() > 0.9  # the six views cover the grid (but the cells around the ego car)
+    assert np.allclose(got[0].numpy(), expect, atol=1e-4)
+    assert np.allclose(got[1].numpy(), 10 * expect, atol=1e-3)
+    assert len(np.unique(np.round(expect, 3))) > 6  # overlaps between views average two of them
+
+
 def test_a_box_with_velocity_round_trips_through_encode_and_decode(host, frame):
     """Head outputs made from the training targets of hand-chosen boxes decode to those boxes,
     velocities and class names."""

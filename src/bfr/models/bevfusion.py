@@ -87,7 +87,8 @@ class CameraToBEV(nn.Module):
     def _mean_visible(self, levels: list[torch.Tensor], lidar2img: torch.Tensor,
                       image_size: tuple[int, int]) -> torch.Tensor:
         """(C, ny, nx) mean over the (view, height) samples inside an image; only those are sampled
-        (a cell is inside about one of six views)."""
+        (a cell is inside about one of six views), each at full weight up to the image border (a
+        sample between the outermost feature-pixel centre and the border reads the border value)."""
         _, ny, nx = self.shape
         channels = sum(f.shape[1] for f in levels)
         total = levels[0].new_zeros(ny * nx, channels)
@@ -95,7 +96,7 @@ class CameraToBEV(nn.Module):
         for v in range(lidar2img.shape[0]):
             uv, depth = project(self.points, lidar2img[v])
             index = torch.nonzero(visible(uv, depth, image_size), as_tuple=True)[0]
-            feats = torch.cat([sample_at(f[v], uv[index], image_size) for f in levels], dim=1)  # (n, C)
+            feats = torch.cat([sample_at(f[v], uv[index], image_size, "border") for f in levels], dim=1)  # (n, C)
             cell = index % (ny * nx)
             total = total.index_add(0, cell, feats)
             count = count.index_add(0, cell, torch.ones_like(cell, dtype=count.dtype))

@@ -29,17 +29,19 @@ def project(xyz: torch.Tensor, lidar2img: torch.Tensor) -> tuple[torch.Tensor, t
     return uv, depth
 
 
-def sample_at(feature: torch.Tensor, uv: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
+def sample_at(feature: torch.Tensor, uv: torch.Tensor, image_size: tuple[int, int],
+              padding_mode: str = "zeros") -> torch.Tensor:
     """Bilinearly sample a (C, h, w) map at pixel coordinates of the (H, W) input image.
 
     The map covers the image exactly (stride H / h), so pixel u maps to normalized
-    ``2 (u + 0.5) / W - 1`` with ``align_corners=False``. Outside the image: zeros.
-    Returns (N, C).
+    ``2 (u + 0.5) / W - 1`` with ``align_corners=False``. Outside the map's pixel centres:
+    ``padding_mode`` of ``grid_sample`` (``"zeros"``: blends towards zero within half a map pixel of the
+    border and reads zero beyond; ``"border"``: the nearest border value). Returns (N, C).
     """
     h_img, w_img = image_size
     grid = torch.stack([2 * (uv[:, 0] + 0.5) / w_img - 1, 2 * (uv[:, 1] + 0.5) / h_img - 1], dim=-1)
     out = F.grid_sample(feature.unsqueeze(0), grid.view(1, 1, -1, 2), mode="bilinear",
-                        padding_mode="zeros", align_corners=False)
+                        padding_mode=padding_mode, align_corners=False)
     return out[0, :, 0].T
 
 
