@@ -333,3 +333,15 @@ def test_kitti_scoring_refuses_the_nuscenes_host(host, frame):
 
     with pytest.raises(ValueError, match="predicts nuscenes"):
         evaluate_host(host, [frame], progress=False)
+
+
+def test_train_host_takes_a_frame_source(frame, tmp_path):
+    """Frames given directly (here the keyframe twice, batch 2, augmented) replace the splits of --data."""
+    from bfr.training.host import HostTrainConfig, train_host
+
+    cfg = HostTrainConfig(data="(frames given)", model="mome", epochs=1, out=str(tmp_path), batch_size=2,
+                          val_frames=1, warmup_steps=1, threads=1, host=TINY)
+    host = train_host(cfg, train_set=[frame, frame], val_set=[frame])
+    assert isinstance(host, MoMEHost)
+    state = json.loads((tmp_path / "epoch_001" / "state.json").read_text())
+    assert state["step"] == 1 and np.isfinite(state["history"][0]["val"]["loss"])
