@@ -345,3 +345,17 @@ def test_train_host_takes_a_frame_source(frame, tmp_path):
     assert isinstance(host, MoMEHost)
     state = json.loads((tmp_path / "epoch_001" / "state.json").read_text())
     assert state["step"] == 1 and np.isfinite(state["history"][0]["val"]["loss"])
+
+
+def test_cli_repairs_mome_on_a_nuscenes_root(nuscenes_root, tmp_path):
+    """``bfr repair`` (BFR-CL, the host's recipe) runs on corrupted six-view frames of a nuScenes root;
+    the saved repair loads back onto the host."""
+    from bfr.cli import main
+
+    save_host(tiny_host(seed=4).eval(), tmp_path / "host")
+    rc = main(["repair", "--host", str(tmp_path / "host"), "--data", str(nuscenes_root), "--split", "train",
+               "--variant", "cl", "--epochs", "1", "--batch-size", "1", "--threads", "1", "--max-steps", "1",
+               "--out", str(tmp_path / "repair")])
+    assert rc == 0
+    repaired = bfr.load_repair(load_host(tmp_path / "host"), tmp_path / "repair" / "epoch_001")
+    assert repaired.config.camera.residual_weight == 1.0 and repaired.config.lidar[0].boundary == "lidar_bev"

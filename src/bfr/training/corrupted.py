@@ -17,6 +17,7 @@ from bfr.cli_fields import config_field
 from bfr.corrupt.registry import parse_severities
 from bfr.corrupt.sampler import CorruptionSampler, EpochCorruption
 from bfr.data.dataset import FrameDataset
+from bfr.data.layout import open_split
 
 #: Fields a resumed run may change: where it writes, how long it runs, how many cores it uses.
 RESUME_MAY_CHANGE = {"out", "epochs", "max_steps", "threads", "workers"}
@@ -28,7 +29,7 @@ class CorruptedTrainingConfig:
     (each field's ``help`` is its flag's help); the trainings add what they optimize."""
 
     host: str = config_field(help="host checkpoint folder (from `bfr train-host`)")
-    data: str = config_field(help="KITTI-layout dataset root (training/, ImageSets/)")
+    data: str = config_field(help="dataset root: KITTI layout (training/, ImageSets/) or a nuScenes release (v1.0-*/)")
     out: str = config_field("runs/train", help="checkpoint folder")
     epochs: int = config_field(6, help="passes over the training frames (6 as the paper)")
     batch_size: int = config_field(4, help="frames per step and process")
@@ -38,7 +39,7 @@ class CorruptedTrainingConfig:
     lidar_p: float = config_field(0.5, help="probability of a LiDAR corruption")
     severities: tuple[int, ...] = config_field((1, 2, 3), help="training severities, e.g. 1-3 or 1,2",
                                                parse=parse_severities)
-    split: str = config_field("train", help="ImageSets split to train on")
+    split: str = config_field("train", help="split to train on (KITTI: ImageSets/<split>.txt; nuScenes: a scene split)")
     holdout: int = config_field(0, help="leave the last N frames of the split out (model selection)")
     max_frames: int = config_field(0, help="train on the first N frames only (0: all)")
     max_steps: int = config_field(0, help="stop after N optimizer steps (0: every epoch; smoke runs)")
@@ -56,9 +57,7 @@ def corrupted_batches(cfg: CorruptedTrainingConfig, rank: int = 0, world: int = 
     """(number of training frames, ``batches(epoch)``): the epoch's DataLoader of lists of
     ``(corrupted frame, CorruptionRecord)``, shuffled with a generator seeded by (seed, epoch), or
     split over ``world`` processes by a ``DistributedSampler``."""
-    from bfr.data.kitti import KittiDataset
-
-    frames = KittiDataset(cfg.data, split=cfg.split)
+    frames = open_split(cfg.data, cfg.split)
     n = len(frames) - cfg.holdout
     if cfg.max_frames:
         n = min(n, cfg.max_frames)
