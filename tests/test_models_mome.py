@@ -313,6 +313,20 @@ def test_dataset_split_reads_the_splits_file(nuscenes_root, frame):
         NuScenesDataset(nuscenes_root, split="empty")
 
 
+def test_open_split_picks_the_reader_by_layout(nuscenes_root, kitti_fixture_root, tmp_path):
+    from bfr.data.kitti import KittiDataset
+    from bfr.data.layout import nuscenes_version, open_split
+
+    assert nuscenes_version(nuscenes_root) == "v1.0-mini" and nuscenes_version(kitti_fixture_root) is None
+    assert isinstance(open_split(nuscenes_root, "val"), NuScenesDataset)
+    assert isinstance(open_split(kitti_fixture_root, "val"), KittiDataset)
+    for version in ("v1.0-mini", "v1.0-trainval"):
+        (tmp_path / version).mkdir()
+        (tmp_path / version / "sample.json").write_text("[]")
+    with pytest.raises(ValueError, match=r"several nuScenes releases \['v1.0-mini', 'v1.0-trainval'\]"):
+        open_split(tmp_path, "train")
+
+
 def test_cli_trains_mome_on_a_nuscenes_root(nuscenes_root, tmp_path):
     from bfr.cli import main
 
