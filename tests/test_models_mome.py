@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import bfr
+from bfr.data.boxes import Boxes3D
 from bfr.data.nuscenes import CAMERAS, NuScenesDataset, read_sample_info
 from bfr.eval.hosts import zero_camera
 from bfr.host.freeze import fingerprint
@@ -373,3 +374,23 @@ def test_cli_repairs_mome_on_a_nuscenes_root(nuscenes_root, tmp_path):
     assert rc == 0
     repaired = bfr.load_repair(load_host(tmp_path / "host"), tmp_path / "repair" / "epoch_001")
     assert repaired.config.camera.residual_weight == 1.0 and repaired.config.lidar[0].boundary == "lidar_bev"
+
+
+def test_the_loss_supervises_every_object_of_a_crowded_frame(host, frame):
+    """A 360-degree frame can hold more than the KITTI hosts' 64 objects: 100 boxes on the grid all
+    become heatmap centres of the loss."""
+    from bfr.models.heads import head_loss
+
+    xs, ys = np.meshgrid(np.linspace(-22, 22, 10), np.linspace(-22, 22, 10))
+    boxes = np.stack([xs.ravel(), ys.ravel(), np.full(100, -1.0), np.full(100, 4.0), np.full(100, 1.8),
+                      np.full(100, 1.5), np.zeros(100)], 1)
+    labels = {"name": np.array(["car"] * 100), "velocity": np.zeros((100, 2))}
+    batch = host.preprocess([frame.replace(boxes=Boxes3D(boxes), labels=labels)])
+    with torch.no_grad():
+        out = host(batch)
+        _, terms = host.loss(batch)
+        gt = batch["gt"]
+        for n, same in ((500, True), (64, False)):
+            t = build_targets(gt["boxes"], gt["classes"], 4, host.grid, (32, 32), n, velocities=gt["velocity"])
+            assert torch.equal(head_loss(out, t)["heatmap"], terms["heatmap"]) == same
+            assert int(t["mask"].sum()) == min(n, 100)

@@ -156,6 +156,8 @@ class FusionHost(nn.Module):
     CONFIG_DEFAULTS: dict[str, Any] = {}
     #: What ``predict`` returns: ``"kitti"`` annos (``bfr.eval.kitti``) or ``"nuscenes"`` detections.
     DETECTIONS = "kitti"
+    #: Ground-truth objects per frame the loss supervises (``build_targets``' ``max_objects``).
+    MAX_OBJECTS = 64
 
     def __init__(self, config: HostConfig, bev_in_channels: int, velocity: bool = False):
         super().__init__()
@@ -228,7 +230,8 @@ class FusionHost(nn.Module):
             raise ValueError("loss needs a batch with ground truth ('gt'): frames without boxes")
         out = self(batch)
         targets = build_targets(batch["gt"]["boxes"], batch["gt"]["classes"], len(self.config.classes),
-                                self.grid, tuple(out["heatmap"].shape[-2:]), velocities=batch["gt"].get("velocity"))
+                                self.grid, tuple(out["heatmap"].shape[-2:]), self.MAX_OBJECTS,
+                                velocities=batch["gt"].get("velocity"))
         terms = head_loss(out, targets)
         return sum(terms.values()), terms
 

@@ -101,6 +101,8 @@ class MoMEHost(FusionHost):
         "fov_only": False,
     }
     DETECTIONS = "nuscenes"
+    #: A 360-degree nuScenes sample holds tens of objects (CenterPoint's nuScenes ``max_objs`` is 500).
+    MAX_OBJECTS = 500
 
     def __init__(self, config: HostConfig | None = None):
         config = config or HostConfig.for_model("mome")
