@@ -233,19 +233,65 @@ def load_nuscenes_sample(nusc: Any, sample_token: str, *, load_images: bool = Tr
                  boxes=Boxes3D(np.array(rows, dtype=np.float64).reshape(-1, 7)), labels=labels, meta=meta)
 
 
+
+def read_splits(path: str | os.PathLike) -> dict[str, list[str]]:
+    """``SPLITS_FILE``: split name -> scene names."""
+    path = Path(path)
+    try:
+        splits = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise DataFormatError(path, f"not valid JSON: {exc.msg}", exc.lineno) from None
+    if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
+        raise DataFormatError(path, "expected an object of split name -> list of scene names")
+    return splits
+
+
+def split_scenes(dataroot: str | os.PathLike, split: str) -> list[str]:
+    """Scene names of ``split``: from ``DATAROOT/splits.json`` (``SPLITS_FILE``, :func:`read_splits`) when
+    the root has one, else the devkit's official splits (``nuscenes.utils.splits.create_splits_scenes``:
+    train, val, test, mini_train, mini_val, ...)."""
+    path = Path(dataroot) / SPLITS_FILE
+    if path.is_file():
+        splits = read_splits(path)
+        if split not in splits:
+            raise DataFormatError(path, f"unknown nuScenes split {split!r}; valid: {', '.join(sorted(splits))}")
+    else:
+        from nuscenes.utils.splits import create_splits_scenes
+
+        splits = create_splits_scenes()
+        if split not in splits:
+            raise ValueError(f"unknown nuScenes split {split!r} in the devkit's official splits; "
+                             f"valid: {', '.join(sorted(splits))}")
+    return list(splits[split])
+
+
+def scene_sample_tokens(nusc: Any, scenes: list[str]) -> list[str]:
+    """Sample tokens of the named scenes, scene by scene in the order given, each scene's samples in time
+    order (its ``first_sample_token`` then ``next``). Scenes the release does not hold are skipped: an
+    official split names the scenes of every release (v1.0-mini holds 10 of them)."""
+    by_name, tokens = {scene["name"]: scene for scene in nusc.scene}, []
+    for name in scenes:
+        token = by_name[name]["first_sample_token"] if name in by_name else ""
+        while token:
+            tokens.append(token)
+            token = nusc.get("sample", token)["next"]
+    return tokens
+
+
 class NuScenesDataset(FrameSource):
     """Samples of a nuScenes release in the official table layout (``DATAROOT/<version>/*.json``,
     ``DATAROOT/samples/``) through ``nuscenes-devkit`` (optional extra ``bfr[nuscenes]``).
 
     ``ds[i]`` or ``ds[sample_token]`` -> ``Frame`` (``load_nuscenes_sample``); ``frame_ids`` are the
-    sample tokens, ``sample_tokens`` restricts and orders them (default: the ``sample`` table's order).
-    ``split`` keeps the samples of the scenes that ``DATAROOT/splits.json`` (``SPLITS_FILE``) lists
-    for it, scene by scene in that order, each scene's samples in time order.
+    sample tokens, ``sample_tokens`` restricts and orders them (default: the ``sample`` table's order),
+    or ``split`` picks the samples of that split's scenes (:func:`split_scenes`).
     """
 
     def __init__(self, dataroot: str | os.PathLike, version: str = "v1.0-mini", *,
-                 sample_tokens: list[str] | None = None, load_images: bool = True, nusc: Any = None,
-                 split: str | None = None):
+                 sample_tokens: list[str] | None = None, split: str | None = None, load_images: bool = True,
+                 nusc: Any = None):
+        if split is not None and sample_tokens is not None:
+            raise ValueError("NuScenesDataset: give sample_tokens or split, not both")
         if nusc is None:
             try:
                 from nuscenes.nuscenes import NuScenes
@@ -258,50 +304,17 @@ class NuScenesDataset(FrameSource):
             nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
         self.nusc = nusc
         self.load_images = load_images
-        if split is not None and sample_tokens is not None:
-            raise ValueError("NuScenesDataset: give split or sample_tokens, not both")
         if split is not None:
-            tokens = split_sample_tokens(nusc, Path(dataroot) / SPLITS_FILE, split)
-        else:
-            tokens = list(sample_tokens) if sample_tokens is not None else [s["token"] for s in nusc.sample]
+            sample_tokens = scene_sample_tokens(nusc, split_scenes(dataroot, split))
+            if not sample_tokens:
+                raise ValueError(f"nuScenes {version} at {dataroot}: no scene of split {split!r} is in this release")
+        tokens = list(sample_tokens) if sample_tokens is not None else [s["token"] for s in nusc.sample]
         super().__init__(tokens, f"nuScenes {version} at {dataroot}" + (f" ({split})" if split else ""))
         log.info("nuScenes %s %s: %d samples", dataroot, version, len(self.frame_ids))
 
     def load(self, token: str) -> Frame:
         """The sample ``token`` (``ds[i]`` / ``ds[token]``)."""
         return load_nuscenes_sample(self.nusc, token, load_images=self.load_images)
-
-
-def read_splits(path: str | os.PathLike) -> dict[str, list[str]]:
-    """``SPLITS_FILE``: split name -> scene names."""
-    path = Path(path)
-    try:
-        splits = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DataFormatError(path, "no split file (split= needs one: {\"train\": [scene name, ...], ...})") from None
-    except json.JSONDecodeError as exc:
-        raise DataFormatError(path, f"not valid JSON: {exc.msg}", exc.lineno) from None
-    if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
-        raise DataFormatError(path, "expected an object of split name -> list of scene names")
-    return splits
-
-
-def split_sample_tokens(nusc: Any, path: str | os.PathLike, split: str) -> list[str]:
-    """Sample tokens of the scenes ``split`` lists in the split file ``path``, scene by scene, each
-    scene's samples in time order (its ``first_sample_token`` then ``next``)."""
-    splits = read_splits(path)
-    if split not in splits:
-        raise DataFormatError(path, f"no split {split!r} (it has {', '.join(sorted(splits)) or 'none'})")
-    scenes = {scene["name"]: scene for scene in nusc.scene}
-    tokens = []
-    for name in splits[split]:
-        if name not in scenes:
-            raise DataFormatError(path, f"split {split!r}: scene {name!r} is not in the scene table")
-        token = scenes[name]["first_sample_token"]
-        while token:
-            tokens.append(token)
-            token = nusc.get("sample", token)["next"]
-    return tokens
 
 
 def write_tables(root: str | os.PathLike, version: str, tables: Mapping[str, list[dict]]) -> dict[str, Path]:
