@@ -1,7 +1,115 @@
-"""One flag vocabulary across commands: ``--batch-size`` for frames per call, the old spellings still parse."""
+"""One flag vocabulary across commands: flags derived from the config dataclasses, ``--max-frames`` for a
+frame count, ``--batch-size``, ``--threads``, ``--names`` comma separated, and every option's default in
+its ``--help``."""
 from __future__ import annotations
 
+import argparse
+import re
+
+import pytest
+
+from bfr.bench.grid import GridConfig, ModelSpec
+from bfr.bench.profile import ProfileConfig
 from bfr.cli import build_parser
+from bfr.cli_fields import config_from_args
+from bfr.corrupt.cli import CorruptConfig
+from bfr.sim.cli import SimConfig
+
+#: Actions that take no value: their help needs no default.
+SWITCHES = (argparse._HelpAction, argparse._StoreTrueAction, argparse._StoreFalseAction, argparse._VersionAction)
+
+
+def subcommands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ("bfr",)):
+    """(command path, parser) of ``parser`` and every sub-command below it, at any depth."""
+    yield path, parser
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from subcommands(sub, path + (name,))
+
+
+def without_default(parser: argparse.ArgumentParser) -> tuple[int, list[str]]:
+    """(options checked, those that are neither required nor a switch and whose help says no default)."""
+    checked, missing = 0, []
+    for path, sub in subcommands(parser):
+        for action in sub._actions:
+            if not action.option_strings or action.required or isinstance(action, SWITCHES):
+                continue
+            checked += 1
+            if not re.search(r"\bdefault\b", action.help or ""):
+                missing.append(f"{' '.join(path)} {action.option_strings[0]}")
+    return checked, missing
+
+
+def test_every_option_of_every_command_shows_its_default():
+    checked, missing = without_default(build_parser())
+    assert checked > 100 and not missing, missing
+
+
+def test_the_walk_sees_a_missing_default():
+    """The check above flags an option whose help has no default, at any depth (it is no vacuous walk)."""
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
+    sub = parser.add_subparsers().add_parser("y")
+    sub.add_argument("--frames", type=int, default=3, help="frames to use; NAME defaults to frames")
+    sub.add_argument("--out", required=True, help="output")
+    assert without_default(parser) == (2, ["bfr y --frames"])
+
+
+def _options(*command: str) -> set[str]:
+    parser = dict(subcommands(build_parser()))[("bfr", *command)]
+    return {s for a in parser._actions for s in a.option_strings}
+
+
+@pytest.mark.parametrize("command", [("train-host",), ("repair",), ("finetune",), ("grid",), ("diagnose",),
+                                     ("eval-host",)])
+def test_a_frame_count_is_max_frames(command):
+    assert "--max-frames" in _options(*command)
+    assert not {"--max-train-frames", "--frames"} & _options(*command)
+
+
+@pytest.mark.parametrize("command", [("train-host",), ("repair",), ("finetune",), ("grid",), ("profile",)])
+def test_batch_size_and_threads(command):
+    assert {"--batch-size", "--threads"} <= _options(*command)
+
+
+def test_names_are_comma_separated_in_every_command():
+    parser = build_parser()
+    grid = parser.parse_args(["grid", "--host", "h", "--data", "d", "--names", "fog,snow"])
+    corrupt = parser.parse_args(["corrupt", "--data", "d", "--out", "o", "--names", "fog,snow"])
+    diagnose = parser.parse_args(["diagnose", "--host", "h", "--repair", "r", "--data", "d", "--out", "o",
+                                  "--names", "fog,snow"])
+    assert grid.corruptions == corrupt.names == diagnose.names == ("fog", "snow")
+    with pytest.raises(SystemExit):  # space separated is no longer a second spelling
+        parser.parse_args(["corrupt", "--data", "d", "--out", "o", "--names", "fog", "snow"])
+
+
+def test_grid_flags_build_the_grid_config():
+    parser = build_parser()
+    args = parser.parse_args(["grid", "--host", "h", "--data", "d", "--out", "o", "--severities", "1-3",
+                              "--classes", "Car,Cyclist", "--names", "fog", "--kittic", "k", "--max-frames", "5",
+                              "--holdout", "2", "--batch-size", "3", "--seed", "4", "--split", "dev"])
+    cfg = config_from_args(GridConfig, args, models=[ModelSpec("host")])
+    assert cfg == GridConfig(host="h", models=[ModelSpec("host")], data="d", suite="kitti-c", severities=(1, 2, 3),
+                             out="o", split="dev", kittic="k", max_frames=5, holdout=2, batch_size=3, seed=4,
+                             classes=("Car", "Cyclist"), corruptions=["fog"])
+    defaults = config_from_args(GridConfig, parser.parse_args(["grid", "--host", "h", "--data", "d"]), models=[])
+    assert (defaults.severities, defaults.classes, defaults.corruptions, defaults.batch_size) == ((2,), ("Car",), None, 8)
+
+
+def test_corrupt_profile_and_sim_flags_build_their_configs():
+    parser = build_parser()
+    corrupt = config_from_args(CorruptConfig, parser.parse_args(
+        ["corrupt", "--data", "d", "--out", "o", "--frame-ids", "000000,000008", "--severities", "1-2,5",
+         "--workers", "1"]))
+    assert (corrupt.frame_ids, list(corrupt.severities), corrupt.workers) == (("000000", "000008"), [1, 2, 5], 1)
+    assert corrupt.names is None and corrupt.suite == "kitti-c" and not corrupt.overwrite
+    profile = config_from_args(ProfileConfig, parser.parse_args(
+        ["profile", "--host", "h", "--data", "d", "--repair", "a", "--repair", "B=b"]))
+    assert list(profile.repair) == ["a", "B=b"] and profile.batch_size == 1 and profile.json is None
+    sim = config_from_args(SimConfig, parser.parse_args(["sim", "--out", "o", "--train", "2", "--val", "1",
+                                                         "--no-progress"]))
+    assert sim == SimConfig(out="o", train=2, val=1, dev=0, seed=0, workers=1, progress=False)
 
 
 def test_profile_batch_size_flag_and_old_spelling():

@@ -22,7 +22,7 @@ def _run(fixture, out, *extra: str) -> int:
 @pytest.fixture(scope="module")
 def written(kitti_fixture_root, tmp_path_factory):
     out = tmp_path_factory.mktemp("kittic")
-    assert _run(kitti_fixture_root, out, "--names", "gaussian_c", "density", "--severities", "1-2",
+    assert _run(kitti_fixture_root, out, "--names", "gaussian_c,density", "--severities", "1-2",
                 "--seed", "4") == 0
     return out
 
@@ -58,8 +58,8 @@ def test_copy_reads_back_as_the_registry_output(written, kitti_fixture_root):
 
 
 def test_names_comma_separated_like_grid(written, kitti_fixture_root):
-    """``--names a,b`` (the grid's spelling) plans the same jobs as ``--names a b``: both removed outputs come
-    back, byte for byte, and nothing else is rewritten."""
+    """``--names a,b`` (the grid's spelling) plans a job per name: both removed outputs come back, byte for
+    byte."""
     victims = [kittic_frame_dir(written, "gaussian_c", 1) / "image_2" / "000008.png",
                kittic_frame_dir(written, "density", 1) / "velodyne" / "000008.bin"]
     before = {v: v.read_bytes() for v in victims}
@@ -75,7 +75,7 @@ def test_resume_skips_finished_and_redoes_missing(written, kitti_fixture_root):
     stamps = {p: p.stat().st_mtime_ns for p in files}
     victim = kittic_frame_dir(written, "density", 2) / "velodyne" / "000008.bin"
     victim.unlink()  # as if the run had been killed before this file
-    assert _run(kitti_fixture_root, written, "--names", "gaussian_c", "density", "--severities", "1-2",
+    assert _run(kitti_fixture_root, written, "--names", "gaussian_c,density", "--severities", "1-2",
                 "--seed", "4") == 0
     assert victim.is_file()
     redone = kittic_frame_dir(written, "density", 2)
@@ -94,7 +94,7 @@ def test_another_seed_is_refused_unless_overwrite(written, kitti_fixture_root):
 
 def test_workers_give_the_same_bytes(kitti_fixture_root, tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
-    args = ["--names", "uniform_c", "crosstalk", "--severities", "3"]
+    args = ["--names", "uniform_c,crosstalk", "--severities", "3"]
     assert _run(kitti_fixture_root, a, *args) == 0
     assert main(["corrupt", "--data", str(kitti_fixture_root), "--out", str(b), "--workers", "2", *args]) == 0
     fa = sorted(p.relative_to(a) for p in (a / "kitti_c").rglob("*") if p.is_file())
@@ -104,7 +104,7 @@ def test_workers_give_the_same_bytes(kitti_fixture_root, tmp_path):
 
 
 def test_moved_boxes_rewrite_the_labels(kitti_fixture_root, tmp_path):
-    assert _run(kitti_fixture_root, tmp_path, "--names", "rotation", "--severities", "5", "--frames", "000008") == 0
+    assert _run(kitti_fixture_root, tmp_path, "--names", "rotation", "--severities", "5", "--frame-ids", "000008") == 0
     clean = KittiDataset(kitti_fixture_root, split="val")["000008"]
     expect = apply(clean, "rotation", 5, seed=0)
     folder = kittic_frame_dir(tmp_path, "rotation", 5) / "label_2" / "000008.txt"
@@ -133,7 +133,7 @@ def test_a_failing_corruption_names_frame_and_entry(kitti_fixture_root, tmp_path
 
 def test_unknown_frame_and_name(kitti_fixture_root, tmp_path):
     with pytest.raises(KeyError, match="val.txt"):
-        _run(kitti_fixture_root, tmp_path, "--names", "gaussian_c", "--frames", "999999")
+        _run(kitti_fixture_root, tmp_path, "--names", "gaussian_c", "--frame-ids", "999999")
     with pytest.raises(KeyError, match="unknown corruption"):
         _run(kitti_fixture_root, tmp_path, "--names", "no_such_corruption")
 

@@ -33,7 +33,7 @@ def test_shipped_checkpoint_loads_and_records_its_provenance(ckpt):
     if (ckpt / "state.json").is_file():  # a resumable (work in progress) checkpoint
         state = json.loads((ckpt / "state.json").read_text())
         assert state["epoch"] == meta["epoch"]
-        cfg = HostTrainConfig(**state["train_config"])
+        cfg = HostTrainConfig.from_dict(state["train_config"])
         assert host_command_line(cfg) == meta["command"] and cfg.seed == meta["seed"]
         assert cfg.host_config() == host.config
     out = host(host.preprocess([KittiDataset(KITTI, "val")["000008"]]))

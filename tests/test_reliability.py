@@ -234,7 +234,7 @@ def test_multicorrupt_suite_finishes_on_kitti(kitti_fixture_root, tmp_path, capl
     and writes the other nine; asked for by name, it fails naming what it needs."""
     out = tmp_path / "mc"
     assert main(["corrupt", "--data", str(kitti_fixture_root), "--out", str(out), "--suite", "multicorrupt",
-                 "--severities", "1", "--frames", "000000", "--workers", "1"]) == 0
+                 "--severities", "1", "--frame-ids", "000000", "--workers", "1"]) == 0
     written = json.loads((out / "kitti_c" / "manifest.json").read_text())["corruptions"]
     assert len(written) == 9 and "mc_temporal_misalignment" not in written
     assert "mc_temporal_misalignment needs the previous sample" in caplog.text

@@ -54,6 +54,22 @@ def test_resume_refuses_a_different_config(tmp_path):
         train_host(tiny(tmp_path, seed=0, lr=1e-4), resume=True)
 
 
+def test_a_run_saved_with_the_old_frame_count_name_resumes(tmp_path):
+    """``max_frames`` was saved as ``max_train_frames``: such a run still loads its config and resumes."""
+    cfg = tiny(tmp_path, max_frames=1)
+    train_host(cfg, stop_after_epoch=1)
+    state_file = latest_checkpoint(tmp_path) / "state.json"
+    state = json.loads(state_file.read_text())
+    saved = state["train_config"]
+    saved["max_train_frames"] = saved.pop("max_frames")
+    state_file.write_text(json.dumps(state))
+    assert HostTrainConfig.from_dict(saved) == cfg
+    train_host(cfg, resume=True, stop_after_epoch=2)
+    assert json.loads((tmp_path / "latest.json").read_text())["epoch"] == 2
+    with pytest.raises(ValueError, match="config differs.*max_frames"):
+        train_host(tiny(tmp_path, max_frames=2), resume=True)
+
+
 def test_cli_trains_lidar_only_bevfusion(tmp_path):
     rc = main(["train-host", "--data", str(KITTI), "--model", "bevfusion", "--lidar-only", "--epochs", "1",
                "--out", str(tmp_path), "--batch-size", "2", "--train-split", "val", "--val-frames", "0",

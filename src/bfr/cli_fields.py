@@ -3,8 +3,9 @@
 A field is declared once, with its help in ``dataclasses.field(metadata={"help": ...})``; its flag
 is the field name with dashes (``batch_size`` -> ``--batch-size``), its type the annotation's, its
 default the field's, and ``--help`` prints that default. Booleans get ``--x`` / ``--no-x``. Metadata
-``parse`` (a function of the flag's text), ``choices`` and ``flag`` (another name) refine a field;
-``repeat`` makes a tuple field a repeatable flag (``--repair A --repair B``).
+``parse`` (a function of the flag's text), ``choices``, ``flag`` (another name) and ``aliases`` (more
+option strings, e.g. an old spelling) refine a field; ``repeat`` makes a tuple field a repeatable flag
+(``--repair A --repair B``).
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ from typing import Any, Iterable
 
 def config_field(default: Any = dataclasses.MISSING, *, help: str, **metadata: Any) -> Any:
     """A dataclass field with its command-line ``help`` (and optional ``parse`` / ``choices`` /
-    ``flag`` / ``format`` / ``repeat`` metadata); ``default_factory`` is passed through."""
+    ``flag`` / ``aliases`` / ``format`` / ``repeat`` metadata); ``default_factory`` is passed through."""
     factory = metadata.pop("default_factory", dataclasses.MISSING)
     return dataclasses.field(default=default, default_factory=factory, metadata={"help": help, **metadata})
 
@@ -32,6 +33,11 @@ def parse_json_object(text: str) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise argparse.ArgumentTypeError(f"expected a JSON object, got {text!r}")
     return value
+
+
+def parse_names(text: str) -> tuple[str, ...]:
+    """A comma-separated list of names (``"fog,snow"``) as a tuple; empty items are dropped."""
+    return tuple(n for n in text.split(",") if n)
 
 
 def field_flag(f: dataclasses.Field) -> str:
@@ -68,8 +74,11 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, skip: Itera
         default = _default(f)
         text = f.metadata.get("help", "")
         kw: dict[str, Any] = {"dest": f.name, "help": text}
+        if "flag" in f.metadata:
+            kw["metavar"] = f.metadata["flag"].lstrip("-").replace("-", "_").upper()
+        flags = (field_flag(f), *f.metadata.get("aliases", ()))
         if hints[f.name] is bool:
-            parser.add_argument(field_flag(f), action=argparse.BooleanOptionalAction, default=default,
+            parser.add_argument(*flags, action=argparse.BooleanOptionalAction, default=default,
                                 help=f"{text} (default: {'on' if default else 'off'})")
             continue
         if f.metadata.get("repeat"):
@@ -85,9 +94,9 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, skip: Itera
         if default is dataclasses.MISSING:
             kw["required"] = True
         else:
-            kw["default"] = default
+            kw["default"] = list(default) if f.metadata.get("repeat") else default  # append copies a list
             kw["help"] = f"{text} (default: {shown.get(f.name, _show(default))})"
-        parser.add_argument(field_flag(f), **kw)
+        parser.add_argument(*flags, **kw)
 
 
 def _show(value: Any) -> str:

@@ -18,7 +18,7 @@ import math
 import os
 import shutil
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import torch
 from safetensors.torch import load as load_safetensors, save as save_safetensors
@@ -106,10 +106,12 @@ def check_finite_loss(loss: torch.Tensor, step: int, out: str | os.PathLike) -> 
                                  "lower the learning rate or check the data")
 
 
-def check_resumable(folder: Path, key: str, config: Any, may_change: set[str]) -> None:
+def check_resumable(folder: Path, key: str, config: Any, may_change: set[str],
+                    renamed: Mapping[str, str] | None = None) -> None:
     """Refuse to resume from ``folder`` when its ``state.json[key]`` differs from the dataclass ``config``
-    in any field outside ``may_change`` (where the run writes, how long it runs, how many cores)."""
-    saved = json.loads((folder / STATE).read_text())[key]
+    in any field outside ``may_change`` (where the run writes, how long it runs, how many cores);
+    ``renamed`` maps older saved field names to the config's."""
+    saved = {(renamed or {}).get(k, k): v for k, v in json.loads((folder / STATE).read_text())[key].items()}
     diff = {k: (saved.get(k), v) for k, v in dataclasses.asdict(config).items()
             if k not in may_change and saved.get(k) != (list(v) if isinstance(v, tuple) else v)}
     if diff:

@@ -48,7 +48,7 @@ from tqdm import tqdm
 
 import bfr
 from bfr.bench.grid import CLEAN, dataset_of, frame_range, frames_of, model_specs
-from bfr.cli_fields import add_config_arguments, command_line, config_field, config_from_args
+from bfr.cli_fields import add_config_arguments, command_line, config_field, config_from_args, parse_names
 from bfr.corrupt import info, names
 from bfr.data._io import atomic_write_text, check_output_folder
 from bfr.host.selectors import Selector
@@ -67,10 +67,6 @@ PAIRED_STATS = ("ratio", "cos_offset", "cos_restore", "mean_share", "shift", "sh
 CLEAN_STATS = ("ratio_clean", "mean_share_clean")
 
 
-def _names(text: str) -> tuple[str, ...]:
-    return tuple(n for n in text.split(",") if n)
-
-
 @dataclasses.dataclass
 class DiagnoseConfig:
     """What ``bfr diagnose`` measures (saved in ``diagnose.json``); the frame fields are those of
@@ -86,7 +82,7 @@ class DiagnoseConfig:
                                       "the fly with --seed)")
     suite: str = config_field("kitti-c", help="corruption suite (bfr.corrupt.names)")
     names: tuple[str, ...] | None = config_field(None, help="only these corruptions of the suite, comma "
-                                                 "separated (none: all)", parse=_names,
+                                                 "separated (none: all)", parse=parse_names,
                                                  format=lambda v: ",".join(v))
     severity: int = config_field(2, help="corruption severity")
     max_frames: int = config_field(0, help="first N frames only (0: all)")

@@ -40,6 +40,7 @@ import torch
 from tqdm import tqdm
 
 import bfr
+from bfr.cli_fields import add_config_arguments, config_field, config_from_args, parse_names
 from bfr.corrupt import apply, names, parse_severities
 from bfr.data._io import atomic_write_text, check_name, check_output_folder
 from bfr.repair.gates import Routing
@@ -70,33 +71,31 @@ class ModelSpec:
 
 @dataclasses.dataclass
 class GridConfig:
-    """What a grid run scores (saved to ``RUN/grid.json``; a rerun must match it).
+    """What a grid run scores (saved to ``RUN/grid.json``; a rerun must match it); each field's ``help``
+    is its ``bfr grid`` flag's help. ``models`` (the host, repaired variants and baselines) comes from
+    ``--repair`` / ``--baseline`` / ``--tent``."""
 
-    Attributes:
-        host: host checkpoint folder. models: the host and repaired variants. data: KITTI root.
-        suite: corruption suite (``bfr.corrupt.names``). severities: severities to run.
-        out: run folder. split: ImageSets split. kittic: read corrupted frames from this KITTI-C
-        root instead of corrupting on the fly. max_frames: first N frames only (0: all).
-        holdout: score only the last N frames of the split, the ones ``bfr repair --holdout N`` left
-        out of training for model selection (0: all).
-        batch_size: frames per forward. seed: corruption seed. classes: evaluated classes.
-        corruptions: only these corruptions of the suite (None: all).
-    """
+    host: str = config_field(help="host checkpoint folder")
+    models: list[ModelSpec] = config_field(help="the scored models")
+    data: str = config_field(help="clean KITTI-layout root")
+    suite: str = config_field("kitti-c", help="corruption suite (`bfr corrupt list`)")
+    severities: tuple[int, ...] = config_field((2,), help="severities, e.g. 2 or 1-5", parse=parse_severities)
+    out: str = config_field("runs/grid", help="run folder (RUN)")
+    split: str = config_field("val", help="ImageSets split")
+    kittic: str | None = config_field(None, help="read corrupted frames from this KITTI-C root (none: corrupt on "
+                                      "the fly with --seed)")
+    max_frames: int = config_field(0, help="first N frames only (0: all)")
+    holdout: int = config_field(0, help="score only the last N frames of --split: the frames `bfr repair "
+                                "--holdout N` left out (model selection on the training side; 0: all)")
+    batch_size: int = config_field(8, help="frames per forward")
+    seed: int = config_field(0, help="corruption seed")
+    classes: tuple[str, ...] = config_field(("Car",), help="evaluated classes, comma separated", parse=parse_names)
+    corruptions: list[str] | None = config_field(None, help="only these corruptions of the suite, comma separated "
+                                                 "(none: all)", flag="--names", parse=parse_names)
 
-    host: str
-    models: list[ModelSpec]
-    data: str
-    suite: str = "kitti-c"
-    severities: tuple[int, ...] = (2,)
-    out: str = "runs/grid"
-    split: str = "val"
-    kittic: str | None = None
-    max_frames: int = 0
-    holdout: int = 0
-    batch_size: int = 8
-    seed: int = 0
-    classes: tuple[str, ...] = ("Car",)
-    corruptions: list[str] | None = None
+    def __post_init__(self) -> None:
+        self.severities, self.classes = tuple(int(s) for s in self.severities), tuple(self.classes)
+        self.corruptions = None if self.corruptions is None else list(self.corruptions)
 
     def cells(self) -> list[tuple[str, int]]:
         """The clean cell first, then every (corruption, severity) of the suite."""
@@ -114,9 +113,7 @@ class GridConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "GridConfig":
-        fields = {**d, "models": [ModelSpec(**m) for m in d["models"]],
-                  "severities": tuple(d["severities"]), "classes": tuple(d["classes"])}
-        return cls(**fields)
+        return cls(**{**d, "models": [ModelSpec(**m) for m in d["models"]]})
 
 
 #: Settings a run folder may grow in: a rerun adds models, corruptions or severities.
@@ -502,34 +499,20 @@ def register(sub: Any) -> None:
         description="Score the frozen host and every repaired variant on identical corrupted inputs, one "
         "result file per (model, corruption, severity); a rerun resumes. Under torchrun each rank takes "
         "its share of the cells.")
-    p.add_argument("--host", required=True, help="host checkpoint folder")
+    add_config_arguments(p, GridConfig, skip=("models",))
     p.add_argument("--repair", action="append", default=[], metavar="[NAME=]DIR",
-                   help="a repair folder or training run (repeatable); NAME defaults to BFR-<variant>")
+                   help="a repair folder or training run (repeatable; NAME defaults to BFR-<variant>; default: none)")
     p.add_argument("--baseline", action="append", default=[], metavar="NAME=HOST_DIR",
                    help="another host checkpoint folder or training run scored as model NAME, e.g. a `bfr finetune` "
-                   "run (repeatable); it must detect the host's classes")
+                   "run (repeatable); it must detect the host's classes (default: none)")
     p.add_argument("--tent", action="store_true",
                    help=f"also score the host adapted by Tent (model {TENT!r}: one Adam step per batch on the "
                    "normalization layers' affine parameters against the heatmap entropy, reset in every cell; "
                    "default: off)")
     p.add_argument("--tent-lr", type=float, default=None, metavar="LR",
                    help="Tent's Adam learning rate (default: 1e-3, the Tent paper's CIFAR setting)")
-    p.add_argument("--data", required=True, help="clean KITTI-layout root")
-    p.add_argument("--suite", default="kitti-c", help="corruption suite (default kitti-c)")
-    p.add_argument("--severities", default="2", help="e.g. 2 or 1-5 (default 2)")
-    p.add_argument("--names", default=None, help="only these corruptions of the suite, comma separated")
-    p.add_argument("--out", required=True, help="run folder (RUN)")
-    p.add_argument("--split", default="val", help="ImageSets split (default val)")
-    p.add_argument("--kittic", default=None, help="read corrupted frames from this KITTI-C root")
-    p.add_argument("--max-frames", type=int, default=0, help="first N frames only (default: all)")
-    p.add_argument("--holdout", type=int, default=0,
-                   help="score only the last N frames of --split: the frames `bfr repair --holdout N` left out "
-                   "(model selection on the training side; default 0: all)")
-    p.add_argument("--batch-size", type=int, default=8, help="frames per forward (default 8)")
-    p.add_argument("--seed", type=int, default=0, help="corruption seed (default 0)")
-    p.add_argument("--classes", default="Car", help="evaluated classes, comma separated (default Car)")
     p.add_argument("--shard", default=None, metavar="i/n", help="run only cells i, i+n, ... (default: torchrun rank)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: 2)")
     p.set_defaults(func=run)
 
 
@@ -540,12 +523,7 @@ def run(args: Any) -> int:
     if args.tent_lr is not None and not args.tent:
         raise ValueError("--tent-lr: give --tent as well")
     tent_lr = (TENT_LR if args.tent_lr is None else args.tent_lr) if args.tent else None
-    cfg = GridConfig(host=args.host, models=model_specs(args.repair, args.baseline, tent_lr), data=args.data,
-                     suite=args.suite,
-                     severities=parse_severities(args.severities), out=args.out, split=args.split,
-                     kittic=args.kittic, max_frames=args.max_frames, holdout=args.holdout, batch_size=args.batch_size,
-                     seed=args.seed, classes=tuple(args.classes.split(",")),
-                     corruptions=args.names.split(",") if args.names else None)
+    cfg = config_from_args(GridConfig, args, models=model_specs(args.repair, args.baseline, tent_lr))
     run_grid(cfg, parse_shard(args.shard))
     if cfg.suite == "kitti-c" and 2 in cfg.severities:
         print_profile(cfg.out)

@@ -10,6 +10,7 @@ size above the resident size after set-up, measured in a fresh subprocess per mo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import resource
 import statistics
@@ -20,6 +21,22 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import torch
+
+from bfr.cli_fields import add_config_arguments, config_field, config_from_args
+
+
+@dataclasses.dataclass
+class ProfileConfig:
+    """What ``bfr profile`` measures; each field's ``help`` is its flag's help."""
+
+    host: str = config_field(help="host checkpoint folder")
+    data: str = config_field(help="KITTI-layout root whose frames are fed")
+    repair: tuple[str, ...] = config_field((), help="repair folder, [NAME=]DIR (repeatable)", repeat=True)
+    split: str = config_field("val", help="ImageSets split")
+    batch_size: int = config_field(1, help="frames per call (--batch is the old spelling)", aliases=("--batch",))
+    repeats: int = config_field(20, help="timed repeats")
+    threads: int = config_field(2, help="torch CPU threads")
+    json: str | None = config_field(None, help="also write the rows to this JSON file (none: print only)")
 
 
 def median_ms(fns: Sequence[Callable[[], Any]], repeats: int, bar: Any = None) -> list[float]:
@@ -79,7 +96,7 @@ def _frames(data: str, split: str, n: int) -> list[Any]:
 
     ds = KittiDataset(data, split=split)
     if len(ds) < n:
-        raise ValueError(f"{data}: split {split!r} has {len(ds)} frames, fewer than --batch {n}")
+        raise ValueError(f"{data}: split {split!r} has {len(ds)} frames, fewer than --batch-size {n}")
     return [ds[i] for i in range(n)]
 
 
@@ -152,26 +169,19 @@ def format_rows(rows: list[dict[str, Any]]) -> str:
 def register(sub: Any) -> None:
     p = sub.add_parser("profile", help="parameters, latency, FPS, memory and GFLOPs of a host and its repairs",
                        description=__doc__.split("\n\n")[1], formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--host", required=True, help="host checkpoint folder")
-    p.add_argument("--repair", action="append", default=[], metavar="[NAME=]DIR", help="repair folder (repeatable)")
-    p.add_argument("--data", required=True, help="KITTI-layout root whose frames are fed")
-    p.add_argument("--split", default="val", help="ImageSets split (default val)")
-    p.add_argument("--batch-size", "--batch", dest="batch_size", type=int, default=1,
-                   help="frames per call (default 1; --batch is the old spelling)")
-    p.add_argument("--repeats", type=int, default=20, help="timed repeats (default 20)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
-    p.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    add_config_arguments(p, ProfileConfig)
     p.set_defaults(func=run)
 
 
 def run(args: Any) -> int:
-    torch.set_num_threads(args.threads)
-    rows = profile(args.host, args.repair, args.data, args.split, args.batch_size, args.repeats, progress=True)
+    cfg = config_from_args(ProfileConfig, args)
+    torch.set_num_threads(cfg.threads)
+    rows = profile(cfg.host, cfg.repair, cfg.data, cfg.split, cfg.batch_size, cfg.repeats, progress=True)
     print(format_rows(rows))
-    if args.json:
+    if cfg.json:
         from bfr.data._io import atomic_write_text
 
-        atomic_write_text(Path(args.json), json.dumps(rows, indent=2))
+        atomic_write_text(Path(cfg.json), json.dumps(rows, indent=2))
     return 0
 
 

@@ -16,6 +16,7 @@ be resumed with the same seed; ``--overwrite`` rewrites).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import multiprocessing as mp
@@ -25,6 +26,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from bfr.cli_fields import add_config_arguments, config_field, config_from_args, parse_names
 from bfr.corrupt.registry import apply, info, names
 from bfr.data import Frame
 from bfr.data._io import atomic_write_bytes, atomic_write_text, check_output_folder
@@ -55,6 +57,57 @@ def parse_severities(text: str) -> list[int]:
     if not out:
         raise argparse.ArgumentTypeError(f"--severities {text!r} selects nothing")
     return sorted(out)
+
+
+DATA_HELP = ("KITTI root holding ImageSets/ and training/ (the clean frames); for 'show' also a nuScenes "
+             "sample info JSON or its folder")
+
+
+@dataclasses.dataclass(kw_only=True)
+class CorruptSource:
+    """The clean frames a ``bfr corrupt`` command reads and the corruption seed (each field's ``help``
+    is its flag's help)."""
+
+    data: str | None = config_field(None, help=DATA_HELP + "; needed unless 'show' or 'list'")
+    split: str = config_field("val", help="ImageSets split to read")
+    seed: int = config_field(0, help="corruption seed; same seed, same bytes, in any process and frame order")
+
+
+@dataclasses.dataclass(kw_only=True)
+class CorruptConfig(CorruptSource):
+    """What ``bfr corrupt`` writes (``data`` and ``out`` are required; they are optional flags only so
+    that ``bfr corrupt show`` / ``list`` parse without them)."""
+
+    out: str | None = config_field(None, help="output root (may be the --data root itself)")
+    suite: str = config_field("kitti-c", help="registry suite to write (`bfr corrupt list` shows the suites); "
+                              "ignored when --names is given")
+    names: tuple[str, ...] | None = config_field(
+        None, help="comma-separated corruption names instead of a whole suite, as in 'bfr grid --names' "
+        "(none: the whole --suite)", parse=parse_names)
+    severities: tuple[int, ...] = config_field(
+        (1, 2, 3, 4, 5), help="severities, e.g. 1-5, 1,3,5 or 2; a corruption is written at those of them it has",
+        parse=parse_severities)
+    frame_ids: tuple[str, ...] | None = config_field(
+        None, help="only these frame ids, comma separated (none: the whole split)", parse=parse_names)
+    workers: int = config_field(help="worker processes; 1 runs in this process",
+                                default_factory=lambda: max(1, os.cpu_count() or 1))
+    overwrite: bool = config_field(False, help="rewrite outputs that exist, and accept a different seed than "
+                                   "the manifest's")
+
+
+@dataclasses.dataclass(kw_only=True)
+class ShowConfig(CorruptSource):
+    """What ``bfr corrupt show`` renders."""
+
+    data: str = config_field(help=DATA_HELP)
+    frame: str | None = config_field(None, help="KITTI frame id, e.g. 000008 (required for a KITTI root; for a "
+                                     "nuScenes info JSON, or a folder holding sample_info.json, the sample it holds)")
+    name: str = config_field(help="corruption name (see 'bfr corrupt list')")
+    severity: int = config_field(3, help="severity")
+    out: str = config_field(help="output image file, e.g. fog.png")
+    camera: str | None = config_field(None, help="camera to show (none: CAM_FRONT on nuScenes, image_2 on KITTI)")
+    range: float = config_field(40.0, help="bird's-eye half-width in metres")
+    dpi: int = config_field(110, help="output resolution")
 
 
 def plan_jobs(corruptions: Iterable[str], severities: Iterable[int], named: bool = False) -> list[tuple[str, int]]:
@@ -181,15 +234,15 @@ def _check_manifest(out: Path, data: Path, seed: int, split: str, jobs: list[tup
     return path, {"seed": seed, "split": split, "corruptions": entries}
 
 
-def run_corrupt(args: argparse.Namespace) -> int:
+def run_corrupt(args: CorruptConfig) -> int:
     from tqdm import tqdm
 
     data, out = Path(args.data), Path(args.out)
-    named = [n for token in args.names or [] for n in token.split(",") if n]
+    named = list(args.names or ())
     corruptions = named or names(args.suite)
     jobs = plan_jobs(corruptions, args.severities, named=bool(named))
     ds = KittiDataset(data, split=args.split)
-    fids = list(args.frames) if args.frames else list(ds.frame_ids)
+    fids = list(args.frame_ids) if args.frame_ids else list(ds.frame_ids)
     for fid in fids:
         ds.paths(fid)  # unknown ids fail here, naming the ImageSets file
     manifest_path, manifest = _check_manifest(out, data, args.seed, args.split, jobs, args.overwrite)
@@ -268,6 +321,7 @@ def _load_frame(data: Path, split: str, frame_id: str | None) -> Frame:
 
 
 def run_show(args: argparse.Namespace) -> int:
+    args = config_from_args(ShowConfig, args)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -314,52 +368,20 @@ def run_show(args: argparse.Namespace) -> int:
 # ----- parser ---------------------------------------------------------------------------------------
 
 
-def _common(p: argparse.ArgumentParser, data_required: bool) -> None:
-    p.add_argument("--data", required=data_required, metavar="ROOT",
-                   help="KITTI root holding ImageSets/ and training/ (the clean frames); for 'show' also "
-                   "a nuScenes sample info JSON or its folder")
-    p.add_argument("--split", default="val", help="ImageSets split to read (default: val)")
-    p.add_argument("--seed", type=int, default=0,
-                   help="corruption seed; same seed, same bytes, in any process and frame order (default: 0)")
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "corrupt", help="write a KITTI-C-layout corrupted copy of a KITTI split",
         description="Corrupt every frame of a KITTI split with each corruption of a suite at each "
         "severity and write the result in the KITTI-C layout (OUT/kitti_c/<name>/<severity>/...). "
         "Parallel over frames, resumable (finished frames are skipped), atomic writes. "
-        "'bfr corrupt show ...' renders one corruption instead.")
-    _common(p, data_required=False)
-    p.add_argument("--suite", default="kitti-c",
-                   help="registry suite to write (kitti-c, kitti-c-extra, nuscenes-c, nuscenes-r, "
-                   "multicorrupt, image-mix; default: kitti-c); ignored when --names is given")
-    p.add_argument("--names", nargs="+", metavar="NAMES",
-                   help="comma-separated corruption names instead of a whole suite, as in 'bfr grid --names' "
-                   "(space-separated names are accepted too; default: the whole --suite)")
-    p.add_argument("--severities", type=parse_severities, default=parse_severities("1-5"),
-                   help="severities, e.g. 1-5, 1,3,5 or 2 (default: 1-5); a corruption is written at "
-                   "those of them it has")
-    p.add_argument("--out", metavar="ROOT_C", help="output root (may be the --data root itself)")
-    p.add_argument("--frames", nargs="+", metavar="ID", help="only these frame ids (default: the whole split)")
-    p.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 1)),
-                   help="worker processes (default: one per CPU core); 1 runs in this process")
-    p.add_argument("--overwrite", action="store_true",
-                   help="rewrite outputs that exist, and accept a different seed than the manifest's")
+        "'bfr corrupt show ...' renders one corruption instead; 'bfr corrupt list' lists the names.")
+    add_config_arguments(p, CorruptConfig, defaults={"workers": "one per CPU core"})
     p.set_defaults(func=run)
     actions = p.add_subparsers(dest="corrupt_action", metavar="ACTION")
     s = actions.add_parser("show", help="render one corruption of one frame to an image",
                            description="Render the camera image and a bird's-eye view of the points, "
                            "clean beside corrupted, for one corruption at one severity.")
-    _common(s, data_required=True)
-    s.add_argument("--frame", metavar="ID", help="KITTI frame id, e.g. 000008 (required for a KITTI root; "
-                   "for a nuScenes info JSON, or a folder holding sample_info.json, the sample it holds)")
-    s.add_argument("--name", required=True, help="corruption name (see 'bfr corrupt list')")
-    s.add_argument("--severity", type=int, default=3, help="severity (default: 3)")
-    s.add_argument("--out", required=True, metavar="PNG", help="output image file, e.g. fog.png")
-    s.add_argument("--camera", help="camera to show (default: CAM_FRONT on nuScenes, image_2 on KITTI)")
-    s.add_argument("--range", type=float, default=40.0, help="bird's-eye half-width in metres (default: 40)")
-    s.add_argument("--dpi", type=int, default=110, help="output resolution (default: 110)")
+    add_config_arguments(s, ShowConfig)
     s.set_defaults(func=run_show)
     ls = actions.add_parser("list", help="list the corruption names with modality, severities and suites",
                             description="List every registered corruption (or those of --suite): name, "
@@ -379,9 +401,10 @@ def run_list(args: argparse.Namespace) -> int:
 
 def run(args: argparse.Namespace) -> int:
     """``bfr corrupt`` (the writer); ``bfr corrupt show`` dispatches to :func:`run_show`."""
-    if args.data is None or args.out is None:
+    cfg = config_from_args(CorruptConfig, args)
+    if cfg.data is None or cfg.out is None:
         raise SystemExit("error: bfr corrupt: --data and --out are required (or use 'bfr corrupt show ...')")
-    if args.workers < 1:
-        raise SystemExit(f"error: bfr corrupt: --workers must be >= 1, got {args.workers}")
-    return run_corrupt(args)
+    if cfg.workers < 1:
+        raise SystemExit(f"error: bfr corrupt: --workers must be >= 1, got {cfg.workers}")
+    return run_corrupt(cfg)
 

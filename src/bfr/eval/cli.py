@@ -47,9 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     k.add_argument("--classes", default="Car,Pedestrian,Cyclist",
                    help="comma-separated classes to evaluate (Car, Pedestrian, Cyclist, Van, "
                    "Person_sitting, Truck); default Car,Pedestrian,Cyclist")
-    k.add_argument("--json", type=Path, default=None, help="write the result dict (ret_dict) here as JSON")
+    k.add_argument("--json", type=Path, default=None, help="write the result dict (ret_dict) here as JSON (default: print only)")
     k.add_argument("--compare", type=Path, default=None,
-                   help="a second result folder: report the paired-bootstrap AP difference (compare - dt)")
+                   help="a second result folder: report the paired-bootstrap AP difference (compare - dt; default: none)")
     k.add_argument("--key", default="Car_3d/moderate_R40",
                    help="metric compared with --compare (default Car_3d/moderate_R40; also e.g. "
                    "Pedestrian_bev/hard_AP11, or Car_3d@0.5/moderate_R40 for the loose 0.5 IoU threshold)")

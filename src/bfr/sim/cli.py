@@ -2,9 +2,26 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 
+from bfr.cli_fields import add_config_arguments, config_field, config_from_args
+
 log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class SimConfig:
+    """What ``bfr sim`` writes; each field's ``help`` is its flag's help."""
+
+    out: str = config_field(help="dataset root to write (created if missing)")
+    train: int = config_field(help="number of training frames (ids 000000 ..)")
+    val: int = config_field(help="number of validation frames (ids 200000 ..)")
+    dev: int = config_field(0, help="number of dev frames for model selection, in neither train nor val "
+                            "(ids 100000 ..)")
+    seed: int = config_field(0, help="world seed; same seed, same files")
+    workers: int = config_field(1, help="parallel worker processes (each frame is independent)")
+    progress: bool = config_field(True, help="show the progress bar")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,16 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "depends only on (seed, split, i). Finished frames are skipped, so an interrupted run resumes "
         "where it stopped.",
     )
-    p.add_argument("--out", required=True, help="dataset root to write (created if missing)")
-    p.add_argument("--train", type=int, required=True, help="number of training frames (ids 000000 ..)")
-    p.add_argument("--val", type=int, required=True, help="number of validation frames (ids 200000 ..)")
-    p.add_argument("--dev", type=int, default=0,
-                   help="number of dev frames for model selection, in neither train nor val (ids 100000 ..; "
-                   "default: 0)")
-    p.add_argument("--seed", type=int, default=0, help="world seed; same seed, same files (default: 0)")
-    p.add_argument("--workers", type=int, default=1,
-                   help="parallel worker processes (default: 1; each frame is independent)")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_config_arguments(p, SimConfig)
     p.set_defaults(func=run)
 
 
@@ -37,9 +45,10 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise SystemExit(f"bfr sim needs the 'sim' extra (trimesh, embreex): pip install 'bfr[sim]' ({exc})") from exc
 
-    if min(args.train, args.val, args.dev) < 0 or args.workers < 1:
+    cfg = config_from_args(SimConfig, args)
+    if min(cfg.train, cfg.val, cfg.dev) < 0 or cfg.workers < 1:
         raise SystemExit("bfr sim: --train, --dev and --val must be >= 0 and --workers >= 1")
-    stats = write_dataset(args.out, args.train, args.val, seed=args.seed, workers=args.workers,
-                          progress=not args.no_progress, n_dev=args.dev)
-    log.info("bfr sim: %d frames generated, %d already present, in %s", stats["generated"], stats["skipped"], args.out)
+    stats = write_dataset(cfg.out, cfg.train, cfg.val, seed=cfg.seed, workers=cfg.workers,
+                          progress=cfg.progress, n_dev=cfg.dev)
+    log.info("bfr sim: %d frames generated, %d already present, in %s", stats["generated"], stats["skipped"], cfg.out)
     return 0

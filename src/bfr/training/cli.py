@@ -30,9 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     p.add_argument("--resume-from", default=None, metavar="DIR",
                    help="continue from this epoch folder (e.g. a shipped src/bfr/assets/hosts/*-wip) instead of "
-                   "the newest in --out; the training config must match the one saved there")
+                   "the newest in --out; the training config must match the one saved there (default: none)")
     p.add_argument("--stop-after-epoch", type=int, default=None,
-                   help="end this run after that many epochs of the schedule (resume later with --resume)")
+                   help="end this run after that many epochs of the schedule (resume later with --resume; default: "
+                   "run the whole schedule)")
     p.set_defaults(func=run_train_host)
 
     r = sub.add_parser(

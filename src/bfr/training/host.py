@@ -23,7 +23,7 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, ClassVar, Iterator
 
 import numpy as np
 import torch
@@ -62,13 +62,21 @@ class HostTrainConfig:
     grad_clip: float = config_field(10.0, help="gradient norm clip (0: off)")
     train_split: str = config_field("train", help="ImageSets split to train on")
     val_split: str = config_field("val", help="ImageSets split to validate on")
-    max_train_frames: int = config_field(0, help="use only the first N train frames (0: all)")
+    max_frames: int = config_field(0, help="use only the first N train frames (0: all)")
     val_frames: int = config_field(200, help="evaluate on the first N val frames after each epoch (0: never)")
     threads: int = config_field(2, help="torch CPU threads")
     augment: bool = config_field(True, help="flip / rotation / scaling augmentation")
     host: dict[str, Any] = config_field(
         help='JSON object of HostConfig overrides, e.g. \'{"image_size": [96, 320]}\'', flag="--host-config",
         default_factory=dict, parse=parse_json_object, format=lambda d: json.dumps(d, sort_keys=True))
+
+    #: Field names of older saved configs (``state.json``'s ``train_config``) -> their name now.
+    RENAMED: ClassVar[dict[str, str]] = {"max_train_frames": "max_frames"}
+
+    @classmethod
+    def from_dict(cls, saved: dict[str, Any]) -> "HostTrainConfig":
+        """The config a checkpoint's ``train_config`` saved, older field names included (:attr:`RENAMED`)."""
+        return cls(**{cls.RENAMED.get(k, k): v for k, v in saved.items()})
 
     def host_config(self) -> HostConfig:
         fields = {"model": self.model, "use_camera": not self.lidar_only, **self.host}
@@ -102,7 +110,7 @@ def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None =
     out = check_run_folder(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     train_set = KittiDataset(cfg.data, split=cfg.train_split)
-    n = len(train_set) if not cfg.max_train_frames else min(cfg.max_train_frames, len(train_set))
+    n = len(train_set) if not cfg.max_frames else min(cfg.max_frames, len(train_set))
     if n < cfg.batch_size:
         raise ValueError(f"{cfg.data}: split {cfg.train_split!r} has {n} frames, fewer than batch size {cfg.batch_size}")
     steps_per_epoch = n // cfg.batch_size
@@ -118,7 +126,7 @@ def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None =
     ckpt = Path(resume_from) if resume_from else latest_checkpoint(out) if resume else None
     if ckpt is not None:
         # a resumed run may change where it writes, what it reports and how many cores it uses
-        check_resumable(ckpt, "train_config", cfg, {"out", "val_frames", "threads"})
+        check_resumable(ckpt, "train_config", cfg, {"out", "val_frames", "threads"}, renamed=cfg.RENAMED)
         host.load_state_dict(load_host(ckpt).state_dict())
         saved = read_checkpoint(ckpt, opt)
         state = FitState(saved["epoch"], saved["step"], saved["history"])
