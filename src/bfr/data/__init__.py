@@ -18,7 +18,6 @@ _EXPORTS = {
     "NuScenesCalib": "bfr.data.calib",
     "NuScenesCameraCalib": "bfr.data.calib",
     "FrameDataset": "bfr.data.dataset",
-    "collate_frames": "bfr.data.dataset",
     "DataFormatError": "bfr.data.errors",
     "Frame": "bfr.data.frame",
     "RangeImageSpec": "bfr.data.range_image",
@@ -30,7 +29,7 @@ if TYPE_CHECKING:
     from bfr.data.bev import BevGrid
     from bfr.data.boxes import Boxes3D, points_in_boxes
     from bfr.data.calib import KittiCalib, NuScenesCalib, NuScenesCameraCalib
-    from bfr.data.dataset import FrameDataset, collate_frames
+    from bfr.data.dataset import FrameDataset
     from bfr.data.errors import DataFormatError
     from bfr.data.frame import Frame
     from bfr.data.range_image import RangeImageSpec

@@ -1,5 +1,5 @@
-"""Frames for PyTorch: a ``torch`` Dataset with
-per-sample deterministic randomness, and ``collate_frames`` for variable point / box counts.
+"""Frames for PyTorch: a ``torch`` Dataset with per-sample deterministic randomness. A batch is a list of
+frames (``DataLoader(collate_fn=list)``); a host's ``preprocess`` turns it into tensors.
 
 Seeding: the generator a transform receives depends only on ``(seed, epoch, index)``
 (``numpy.random.default_rng([seed, epoch, index])``), never on which worker process loads the
@@ -59,50 +59,3 @@ def seed_worker(worker_id: int) -> None:
     seed = torch.initial_seed() % 2**32
     random.seed(seed)
     np.random.seed(seed)
-
-
-def collate_frames(frames: Sequence[Frame]) -> dict[str, Any]:
-    """Batch B frames with different point and box counts.
-
-    Returns:
-        ``points``: (sum N_b, 1 + C) float32, column 0 the frame's index in the batch (OpenPCDet layout);
-        ``num_points``: (B,) int64;
-        ``images``: camera -> (B, 3, H_max, W_max) uint8, each image at the top-left, zero padding below
-        and right (so pixel coordinates and calibration stay valid); ``image_shape``: camera -> (B, 2)
-        int64 original (H, W). Every frame must have the same cameras.
-        ``boxes``: (B, M_max, 7) float32 zero-padded, ``box_mask``: (B, M_max) bool, ``num_boxes``: (B,);
-        ``frame_ids``: list of str; ``frames``: the frames (calibration, labels, meta).
-    """
-    if not frames:
-        raise ValueError("collate_frames needs at least one frame")
-    widths = {f.points.shape[1] for f in frames}
-    if len(widths) != 1:
-        raise ValueError(f"frames have different point widths {sorted(widths)}: "
-                         + ", ".join(f"{f.frame_id}: C={f.points.shape[1]}" for f in frames))
-    points = torch.cat([
-        torch.cat([torch.full((len(f.points), 1), float(b)), torch.from_numpy(np.asarray(f.points, np.float32))], 1)
-        for b, f in enumerate(frames)
-    ])
-    cameras = list(frames[0].images)
-    for f in frames:
-        if list(f.images) != cameras:
-            raise ValueError(f"frame {f.frame_id} has cameras {list(f.images)}, the batch has {cameras}")
-    images, image_shape = {}, {}
-    for cam in cameras:
-        shapes = np.array([f.images[cam].shape[:2] for f in frames], dtype=np.int64)
-        batch = torch.zeros((len(frames), 3, *shapes.max(axis=0)), dtype=torch.uint8)
-        for b, f in enumerate(frames):
-            h, w = shapes[b]
-            batch[b, :, :h, :w] = torch.from_numpy(np.ascontiguousarray(f.images[cam])).permute(2, 0, 1)
-        images[cam], image_shape[cam] = batch, torch.from_numpy(shapes)
-    box_arrays = [np.zeros((0, 7), np.float32) if f.boxes is None else np.asarray(f.boxes, np.float32) for f in frames]
-    num_boxes = torch.tensor([len(b) for b in box_arrays], dtype=torch.int64)
-    boxes = torch.zeros((len(frames), int(num_boxes.max()), 7), dtype=torch.float32)
-    for b, array in enumerate(box_arrays):
-        boxes[b, : len(array)] = torch.from_numpy(array)
-    return {
-        "points": points, "num_points": torch.tensor([len(f.points) for f in frames], dtype=torch.int64),
-        "images": images, "image_shape": image_shape,
-        "boxes": boxes, "box_mask": torch.arange(boxes.shape[1])[None, :] < num_boxes[:, None], "num_boxes": num_boxes,
-        "frame_ids": [f.frame_id for f in frames], "frames": list(frames),
-    }
