@@ -6,6 +6,7 @@ import functools
 
 import numpy as np
 
+from bfr.corrupt import apply
 from bfr.data import Boxes3D, Frame, points_in_boxes
 from bfr.data.kitti import KittiDataset, read_calib
 from bfr.data.nuscenes import read_sample_info
@@ -73,3 +74,16 @@ def first_box(points: np.ndarray, boxes) -> np.ndarray:
     """(N,) index of the first box containing each point, -1 outside all (for checking the corruptions)."""
     mask = points_in_boxes(points[:, :3], boxes)
     return np.where(mask.any(1), mask.argmax(1), -1)
+
+
+def apply_pure(frame: Frame, name: str, severity: int, seed: int) -> Frame:
+    """``apply(frame, name, severity, seed)``, checking the contract every corruption keeps: the input
+    frame is not modified and a second call gives the same points and images, byte for byte."""
+    points, images = frame.points.copy(), {k: v.copy() for k, v in frame.images.items()}
+    out = apply(frame, name, severity, seed=seed)
+    assert np.array_equal(frame.points, points), f"{name}: input points were modified"
+    assert all(np.array_equal(frame.images[k], v) for k, v in images.items()), f"{name}: input images were modified"
+    again = apply(frame, name, severity, seed=seed)
+    assert again.points.tobytes() == out.points.tobytes()
+    assert all(again.images[k].tobytes() == out.images[k].tobytes() for k in out.images)
+    return out

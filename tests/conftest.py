@@ -1,4 +1,5 @@
-"""Shared pytest fixtures: paths of the reference material in ``../shared`` (read-only)."""
+"""Shared pytest fixtures: paths of the reference material in ``../shared`` (read-only), the toy host the
+attach tests repair, and the check that a repaired boundary is live."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -45,3 +46,36 @@ def nuscenes_fixture_root(shared_dir: Path) -> Path:
 def kitti_eval_vectors(shared_dir: Path) -> Path:
     """KITTI evaluator test vectors (``set_a``, ``set_b`` label / result files, expected AP)."""
     return shared_dir / "testvectors" / "kitti_eval"
+
+
+@pytest.fixture
+def toy_host():
+    """``toy_host(seed=0)``: a ``ToyFusionHost`` (width 8, FPN 16/16/8) with non-trivial BatchNorm running
+    statistics, as a trained host has, in eval mode."""
+    from bfr.host.toy import ToyFusionHost, toy_batch
+
+    def make(seed: int = 0) -> ToyFusionHost:
+        torch.manual_seed(seed)
+        host = ToyFusionHost(width=8, fpn_channels=[16, 16, 8]).train()
+        with torch.no_grad():
+            for s in range(3):
+                host(toy_batch(host, seed=100 + s))
+        return host.eval()
+
+    return make
+
+
+@pytest.fixture
+def assert_live():
+    """``assert_live(repaired, batch, ref)``: a repair moved off its identity start changes the host's
+    output ``ref`` on ``batch``, and ``verify_identity`` says so."""
+    import bfr
+
+    def check(repaired, batch, ref) -> None:
+        with torch.no_grad():
+            changed = repaired(batch)
+        assert not torch.equal(changed["heatmap"], ref["heatmap"])
+        with pytest.raises(bfr.IdentityError):
+            repaired.verify_identity(batch)
+
+    return check

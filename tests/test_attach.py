@@ -16,17 +16,6 @@ from bfr.sparse import SparseTensor
 FPN = [16, 16, 8]
 
 
-def make_host(seed: int = 0) -> ToyFusionHost:
-    torch.manual_seed(seed)
-    host = ToyFusionHost(width=8, fpn_channels=FPN)
-    # Give BatchNorm non-trivial running statistics, as a trained host has.
-    host.train()
-    with torch.no_grad():
-        for s in range(3):
-            host(toy_batch(host, seed=100 + s))
-    return host.eval()
-
-
 def camera(boundary: str, channels: list[int]) -> bfr.RepairConfig:
     return bfr.RepairConfig(camera=bfr.CameraRepairConfig(boundary, channels, bottleneck=16, groups=4))
 
@@ -58,8 +47,8 @@ def perturb(repaired: bfr.RepairedHost) -> None:
 
 
 @pytest.mark.parametrize("kind", list(SELECTORS))
-def test_identity_at_init_for_every_selector_kind(kind):
-    host = make_host()
+def test_identity_at_init_for_every_selector_kind(kind, toy_host, assert_live):
+    host = toy_host()
     batch = toy_batch(host)
     with torch.no_grad():
         ref = host(batch)
@@ -72,11 +61,7 @@ def test_identity_at_init_for_every_selector_kind(kind):
     assert all(torch.equal(ref[k], out[k]) for k in ref)
     # The boundary really is live: a non-zero repair changes the output.
     perturb(repaired)
-    with torch.no_grad():
-        changed = repaired(batch)
-    assert not torch.equal(changed["heatmap"], ref["heatmap"])
-    with pytest.raises(bfr.IdentityError):
-        repaired.verify_identity(batch)
+    assert_live(repaired, batch, ref)
 
 
 def test_selector_reads_sparse_and_tuple_first_element_without_touching_indices():
@@ -92,7 +77,7 @@ def test_selector_reads_sparse_and_tuple_first_element_without_touching_indices(
     assert value[0].features is feats  # the input container is not mutated
 
 
-def test_selector_parsing_and_errors():
+def test_selector_parsing_and_errors(toy_host):
     s = Selector.parse("pts_bbox_head.transformer:input[0,1]")
     assert (s.path, s.on_input, s.keys) == ("pts_bbox_head.transformer", True, ((0, 1),))
     assert Selector.parse("a.b['k']").keys == ("k",)
@@ -100,7 +85,7 @@ def test_selector_parsing_and_errors():
     for bad in ("img_neck:output", "img_neck[a]", "img_neck[0]x", "m[0,1][2]"):
         with pytest.raises(SelectorError):
             Selector.parse(bad)
-    host = make_host()
+    host = toy_host()
     with pytest.raises(SelectorError, match="img_neck"):
         bfr.attach(host, camera("img_nek", FPN))
     # Attaching failed: the host is left as it was.
@@ -108,16 +93,16 @@ def test_selector_parsing_and_errors():
     batch = toy_batch(host)
     with pytest.raises(SelectorError, match=r"valid indices are 0\.\.2"):
         bfr.attach(host, camera("img_neck[0,5]", [16, 8]), check_identity=batch)
-    host = make_host()
+    host = toy_host()
     with pytest.raises(SelectorError, match="'layer1_feat2d'"):
         bfr.attach(host, camera("backbone_3d.semseg['layer2']", [8]), check_identity=batch)
-    host = make_host()
+    host = toy_host()
     with pytest.raises(ValueError, match=r"configured for 2 level"):
         bfr.attach(host, camera("img_neck", [16, 16]), check_identity=batch)
 
 
-def test_training_changes_only_the_repair():
-    host = make_host()
+def test_training_changes_only_the_repair(toy_host):
+    host = toy_host()
     before = snapshot(host)
     batch = toy_batch(host)
     with torch.no_grad():
@@ -148,8 +133,8 @@ def test_training_changes_only_the_repair():
     assert not torch.equal(out["heatmap"], ref["heatmap"])
 
 
-def test_disabled_and_detach_restore_the_bare_host():
-    host = make_host()
+def test_disabled_and_detach_restore_the_bare_host(toy_host):
+    host = toy_host()
     host.img_backbone.stem[0].weight.requires_grad_(True)
     flags = {n: p.requires_grad for n, p in host.named_parameters()}
     before = snapshot(host)
@@ -170,8 +155,8 @@ def test_disabled_and_detach_restore_the_bare_host():
     assert all(torch.equal(ref[k], out[k]) for k in ref)
 
 
-def test_print_trainable_parameters(capsys):
-    host = make_host()
+def test_print_trainable_parameters(capsys, toy_host):
+    host = toy_host()
     repaired = bfr.attach(host, camera("img_neck", FPN))
     line = repaired.print_trainable_parameters()
     t = sum(p.numel() for p in repaired.repairs.parameters())
@@ -217,8 +202,8 @@ def test_camera_residual_loss_relative_divides_by_feature_energy():
     assert scaled.item() == pytest.approx(4.0)
 
 
-def test_camera_repair_records_feature_energy():
-    host = make_host()
+def test_camera_repair_records_feature_energy(toy_host):
+    host = toy_host()
     repaired = bfr.attach(host, camera("img_neck", FPN))
     levels = []
     hook = host.img_neck.register_forward_hook(lambda m, i, o: levels.extend(o))
@@ -231,8 +216,8 @@ def test_camera_repair_records_feature_energy():
         assert torch.allclose(e, (x ** 2).mean(dim=(1, 2, 3)))
 
 
-def test_repair_exposes_deltas_after_forward():
-    host = make_host()
+def test_repair_exposes_deltas_after_forward(toy_host):
+    host = toy_host()
     repaired = bfr.attach(host, camera("img_neck", FPN))
     with torch.no_grad():
         repaired(toy_batch(host))
@@ -249,8 +234,8 @@ def test_config_json_round_trip():
         bfr.RepairConfig()
 
 
-def test_save_load_reproduces_outputs_and_refuses_bad_checkpoints(tmp_path):
-    host = make_host()
+def test_save_load_reproduces_outputs_and_refuses_bad_checkpoints(tmp_path, toy_host):
+    host = toy_host()
     batch = toy_batch(host)
     repaired = bfr.attach(host, camera("img_neck", FPN))
     perturb(repaired)
@@ -262,17 +247,17 @@ def test_save_load_reproduces_outputs_and_refuses_bad_checkpoints(tmp_path):
     n_repair = sum(p.numel() for p in repaired.repairs.parameters())
     assert (out_dir / "repair.safetensors").stat().st_size < 4 * n_repair + 4096  # the repair only
 
-    same_host = make_host()
+    same_host = toy_host()
     loaded = bfr.load_repair(same_host, out_dir)
     with torch.no_grad():
         again = loaded(batch)
     assert all(torch.equal(ref[k], again[k]) for k in ref)
 
-    other = make_host(seed=5)  # same architecture, other weights
+    other = toy_host(seed=5)  # same architecture, other weights
     with pytest.raises(bfr.RepairCheckpointError, match="different weight values"):
         bfr.load_repair(other, out_dir)
     with pytest.warns(UserWarning, match="another host"):
-        bfr.load_repair(make_host(seed=5), out_dir, strict=False)
+        bfr.load_repair(toy_host(seed=5), out_dir, strict=False)
     wider = ToyFusionHost(width=8, fpn_channels=[16, 16, 16])
     with pytest.raises(bfr.RepairCheckpointError, match="other shapes"):
         bfr.load_repair(wider, out_dir)
@@ -283,19 +268,19 @@ def test_save_load_reproduces_outputs_and_refuses_bad_checkpoints(tmp_path):
     data = (out_dir / "repair.safetensors").read_bytes()
     (broken / "repair.safetensors").write_bytes(data[: len(data) // 2])
     with pytest.raises(bfr.RepairCheckpointError, match="truncated"):
-        bfr.load_repair(make_host(), broken)
+        bfr.load_repair(toy_host(), broken)
     (broken / "repair.safetensors").unlink()
     with pytest.raises(bfr.RepairCheckpointError, match="repair.safetensors: missing"):
-        bfr.load_repair(make_host(), broken)
+        bfr.load_repair(toy_host(), broken)
     with pytest.raises(bfr.RepairCheckpointError, match="repair.json: missing"):
-        bfr.load_repair(make_host(), tmp_path / "nowhere")
+        bfr.load_repair(toy_host(), tmp_path / "nowhere")
 
     bad_boundary = copy.deepcopy(meta)
     bad_boundary["config"]["camera"]["boundary"] = "img_head"
     (broken / "repair.json").write_text(json.dumps(bad_boundary))
     (broken / "repair.safetensors").write_bytes(data)
     with pytest.raises(SelectorError, match="no module 'img_head'"):
-        bfr.load_repair(make_host(), broken)
+        bfr.load_repair(toy_host(), broken)
 
 
 def test_camera_repair_recomputes_in_training_with_the_same_gradients():

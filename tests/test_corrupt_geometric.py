@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _corrupt_frames import first_box, kitti_frame, nuscenes_frame, synthetic_frame
+from _corrupt_frames import apply_pure, first_box, kitti_frame, nuscenes_frame, synthetic_frame
 
 from bfr.corrupt import apply, info, names
 from bfr.corrupt.geometric import tps_apply, tps_fit, warp_objects
@@ -30,10 +30,7 @@ def test_suite_membership():
 @pytest.mark.parametrize("name", GEOMETRIC)
 def test_contract(name):
     frame = synthetic_frame()
-    before = frame.points.copy()
-    out = apply(frame, name, 5, seed=0)
-    assert np.array_equal(frame.points, before)
-    assert apply(frame, name, 5, seed=0).points.tobytes() == out.points.tobytes()
+    out = apply_pure(frame, name, 5, seed=0)
     # the LiDAR half draws from its own stream: the same with or without images
     assert apply(frame.replace(images={}), name, 5, seed=0).points.tobytes() == out.points.tobytes()
     assert apply(frame, name, 5, seed=1).points.tobytes() != out.points.tobytes()

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _corrupt_frames import kitti_frame, nuscenes_frame, same_rows, synthetic_frame
+from _corrupt_frames import apply_pure, kitti_frame, nuscenes_frame, same_rows, synthetic_frame
 
 from bfr.corrupt import apply, info, names
 from bfr.corrupt.lidar import elevation_deg, estimate_beams
@@ -34,14 +34,10 @@ def test_suite_membership():
 @pytest.mark.parametrize("name", LIDAR_ENTRIES)
 def test_contract_images_seed_empty_noboxes(name):
     frame = synthetic_frame()
-    before = frame.points.copy()
     severities = sorted(info(name).severities)
-    out = apply(frame, name, severities[-1], seed=3)
-    assert np.array_equal(frame.points, before), "input points were modified"
+    out = apply_pure(frame, name, severities[-1], seed=3)
     assert out.images["image_2"].tobytes() == frame.images["image_2"].tobytes()
     assert out.points.dtype == np.float32 and out.points.shape[1] == 4
-    again = apply(frame, name, severities[-1], seed=3)
-    assert again.points.tobytes() == out.points.tobytes()
     if name not in DETERMINISTIC and name != "object_failure":
         assert apply(frame, name, severities[-1], seed=4).points.tobytes() != out.points.tobytes()
     empty = apply(frame.replace(points=frame.points[:0]), name, severities[0], seed=0)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _corrupt_frames import kitti_frame, nuscenes_frame, same_rows, synthetic_frame
+from _corrupt_frames import apply_pure, kitti_frame, nuscenes_frame, same_rows, synthetic_frame
 
 from bfr.corrupt import apply, info, names
 
@@ -30,12 +30,7 @@ def test_suite_has_ten_modes_at_three_levels():
 @pytest.mark.parametrize("name", MC)
 def test_contract(name):
     frame = _with_prev(synthetic_frame(), synthetic_frame(seed=9))
-    before = frame.points.copy()
-    out = apply(frame, name, 3, seed=0)
-    assert np.array_equal(frame.points, before)
-    again = apply(frame, name, 3, seed=0)
-    assert again.points.tobytes() == out.points.tobytes()
-    assert again.images["image_2"].tobytes() == out.images["image_2"].tobytes()
+    out = apply_pure(frame, name, 3, seed=0)
     if MODALITY.get(name) == "camera":
         assert out.points.tobytes() == frame.points.tobytes()
     if MODALITY.get(name) == "lidar":

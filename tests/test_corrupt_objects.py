@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _corrupt_frames import first_box, kitti_frame, nuscenes_frame, same_rows, synthetic_frame
+from _corrupt_frames import apply_pure, first_box, kitti_frame, nuscenes_frame, same_rows, synthetic_frame
 
 from bfr.corrupt import apply, info, names
 from bfr.data import Boxes3D
@@ -31,10 +31,7 @@ def test_suite_membership():
 @pytest.mark.parametrize("name", OBJECT_ENTRIES)
 def test_contract(name):
     frame = synthetic_frame()
-    before = frame.points.copy()
-    out = apply(frame, name, 5, seed=1)
-    assert np.array_equal(frame.points, before)
-    assert apply(frame, name, 5, seed=1).points.tobytes() == out.points.tobytes()
+    out = apply_pure(frame, name, 5, seed=1)
     if name != "moving_object":
         assert out.images["image_2"].tobytes() == frame.images["image_2"].tobytes()
         assert apply(frame, name, 5, seed=2).points.tobytes() != out.points.tobytes()

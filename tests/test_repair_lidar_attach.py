@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import bfr
-from bfr.host.toy import ToyFusionHost, toy_batch
+from bfr.host.toy import toy_batch
 from bfr.repair.losses import lidar_losses
 
 POINTS = ":input[0]['points']"
@@ -27,24 +27,15 @@ VARIANTS = {
 }
 
 
-def test_repairs_are_addressed_as_branches():
+def test_repairs_are_addressed_as_branches(toy_host):
     config = bfr.RepairConfig(camera=CAMERA, lidar=[SPARSE, DENSE])
-    repaired = bfr.attach(trained_looking_host(), config)
+    repaired = bfr.attach(toy_host(), config)
     assert [b.name for b in repaired.branches] == ["camera", "lidar_0", "lidar_1"]  # the saved weights' prefixes
     assert repaired.camera_branch.config is config.camera and repaired.camera_branch.lr == CAMERA.lr
     assert [b.config for b in repaired.lidar_branches] == [SPARSE, DENSE]
     assert all(b.module is repaired.repairs[b.name] for b in repaired.branches)
     routing = repaired.lidar_branches[0].module.router(torch.zeros(3, 32), [torch.ones(3, 32)] * 2)
     assert routing.weights.shape == (3, 3) and routing.rho.shape == (3, 2) and torch.equal(routing.out, routing[0])
-
-
-def trained_looking_host(seed: int = 0) -> ToyFusionHost:
-    """The toy host with non-trivial BatchNorm statistics, in eval mode."""
-    torch.manual_seed(seed)
-    host = ToyFusionHost(width=8, fpn_channels=[16, 16, 8]).train()
-    with torch.no_grad():
-        host(toy_batch(host, seed=7))
-    return host.eval()
 
 
 def scale_lidar_gammas(repaired: bfr.RepairedHost, value: float) -> None:
@@ -54,8 +45,8 @@ def scale_lidar_gammas(repaired: bfr.RepairedHost, value: float) -> None:
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
-def test_identity_at_init_and_live_boundary(variant):
-    host = trained_looking_host()
+def test_identity_at_init_and_live_boundary(variant, toy_host, assert_live):
+    host = toy_host()
     batch = toy_batch(host)
     with torch.no_grad():
         ref = host(batch)
@@ -68,15 +59,11 @@ def test_identity_at_init_and_live_boundary(variant):
         assert branch.module.aux and branch.module.rho is not None
     repaired.eval()
     scale_lidar_gammas(repaired, 0.5)
-    with torch.no_grad():
-        changed = repaired(batch)
-    assert not torch.equal(changed["heatmap"], ref["heatmap"])
-    with pytest.raises(bfr.IdentityError):
-        repaired.verify_identity(batch)
+    assert_live(repaired, batch, ref)
 
 
-def test_training_step_reaches_repair_only():
-    host = trained_looking_host()
+def test_training_step_reaches_repair_only(toy_host):
+    host = toy_host()
     batch = toy_batch(host)
     host_state = {k: v.clone() for k, v in host.state_dict().items()}
     repaired = bfr.attach(host, bfr.RepairConfig(camera=CAMERA, lidar=[SPARSE, DENSE]))
@@ -98,15 +85,15 @@ def test_training_step_reaches_repair_only():
     assert all(torch.equal(host_state[k], v) for k, v in host.state_dict().items())
 
 
-def test_save_load_round_trip_with_lidar(tmp_path):
-    host = trained_looking_host()
+def test_save_load_round_trip_with_lidar(tmp_path, toy_host):
+    host = toy_host()
     batch = toy_batch(host)
     repaired = bfr.attach(host, bfr.RepairConfig(lidar=[SPARSE, DENSE]))
     scale_lidar_gammas(repaired, 0.3)
     with torch.no_grad():
         ref = repaired(batch)
     out_dir = repaired.save_repair(tmp_path / "bfr_l")
-    loaded = bfr.load_repair(trained_looking_host(), out_dir)
+    loaded = bfr.load_repair(toy_host(), out_dir)
     with torch.no_grad():
         again = loaded(batch)
     assert all(torch.equal(ref[k], again[k]) for k in ref)
@@ -114,9 +101,9 @@ def test_save_load_round_trip_with_lidar(tmp_path):
 
 
 @pytest.mark.parametrize("lidar", [[SPARSE], [DENSE]], ids=["sparse", "dense"])
-def test_short_training_lowers_the_detection_loss(lidar):
+def test_short_training_lowers_the_detection_loss(lidar, toy_host):
     """From the exact-identity start, a few AdamW steps through the frozen host's own loss help."""
-    host = trained_looking_host()
+    host = toy_host()
     batch = toy_batch(host, seed=3)
     repaired = bfr.attach(host, bfr.RepairConfig(lidar=lidar)).train()
     opt = torch.optim.AdamW(repaired.trainable_parameters(), lr=3e-2)
