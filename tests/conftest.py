@@ -66,6 +66,23 @@ def toy_host():
 
 
 @pytest.fixture
+def attach_at_identity(toy_host):
+    """``attach_at_identity(config) -> (repaired, batch, ref)``: ``config`` attached to a fresh toy host with
+    its exact-identity check on a toy ``batch``, and the bare host's output ``ref`` on it."""
+    import bfr
+    from bfr.host.toy import toy_batch
+
+    def attach(config):
+        host = toy_host()
+        batch = toy_batch(host)
+        with torch.no_grad():
+            ref = host(batch)
+        return bfr.attach(host, config, check_identity=batch), batch, ref
+
+    return attach
+
+
+@pytest.fixture
 def assert_live():
     """``assert_live(repaired, batch, ref)``: a repair moved off its identity start changes the host's
     output ``ref`` on ``batch``, and ``verify_identity`` says so."""

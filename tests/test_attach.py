@@ -47,13 +47,8 @@ def perturb(repaired: bfr.RepairedHost) -> None:
 
 
 @pytest.mark.parametrize("kind", list(SELECTORS))
-def test_identity_at_init_for_every_selector_kind(kind, toy_host, assert_live):
-    host = toy_host()
-    batch = toy_batch(host)
-    with torch.no_grad():
-        ref = host(batch)
-    boundary, channels = SELECTORS[kind]
-    repaired = bfr.attach(host, camera(boundary, channels), check_identity=batch)
+def test_identity_at_init_for_every_selector_kind(kind, attach_at_identity, assert_live):
+    repaired, batch, ref = attach_at_identity(camera(*SELECTORS[kind]))
     report = repaired.verify_identity(batch)
     assert report.ok and report.tensors == 2
     with torch.no_grad():

@@ -45,12 +45,8 @@ def scale_lidar_gammas(repaired: bfr.RepairedHost, value: float) -> None:
 
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
-def test_identity_at_init_and_live_boundary(variant, toy_host, assert_live):
-    host = toy_host()
-    batch = toy_batch(host)
-    with torch.no_grad():
-        ref = host(batch)
-    repaired = bfr.attach(host, VARIANTS[variant], check_identity=batch)
+def test_identity_at_init_and_live_boundary(variant, attach_at_identity, assert_live):
+    repaired, batch, ref = attach_at_identity(VARIANTS[variant])
     assert repaired.verify_identity(batch).ok
     repaired.train()  # training mode too (aux terms computed) leaves the output bitwise unchanged
     out = repaired(batch)
