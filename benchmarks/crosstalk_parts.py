@@ -17,7 +17,8 @@ import dataclasses
 import numpy as np
 import torch
 
-from bfr.corrupt.lidar import CROSSTALK, random_rows
+from bfr.corrupt.entries.lidar import CROSSTALK
+from bfr.corrupt.lidar import random_rows
 from bfr.corrupt.registry import apply
 from bfr.data.kitti import KittiDataset
 from bfr.eval.hosts import evaluate_host

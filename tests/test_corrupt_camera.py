@@ -9,6 +9,7 @@ import pytest
 import scipy.ndimage as ndi
 
 from bfr.corrupt import apply, camera, info, names
+from bfr.corrupt.entries import camera as camera_entries
 from bfr.data import Frame
 from bfr.data.kitti import read_image
 
@@ -283,7 +284,7 @@ def test_moving_object_blurs_only_inside_the_mask(kitti_image):
 # ----- every camera entry: uint8 shape kept, change grows with severity, on the real image --------
 
 
-@pytest.mark.parametrize("name", [n for n in names() if info(n).fn.__module__ == camera.__name__])
+@pytest.mark.parametrize("name", [n for n in names() if info(n).fn.__module__ == camera_entries.__name__])
 def test_camera_entry_changes_more_with_severity(name, kitti_image):
     img = kitti_image[100:228, 300:556]  # a 128 x 256 crop keeps the test fast
     frame = Frame("000008", np.zeros((5, 4), np.float32), {"image_2": img})

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from bfr.corrupt import weather
+from bfr.corrupt.entries import weather as weather_entries
 
 from _corrupt_frames import kitti_frame
 
@@ -27,7 +28,7 @@ def test_rain_camera_brightness_matches_the_official_on_000008():
     drawn from U(110, 240) gave -2.4 % and -8.1 %."""
     image = kitti_frame("000008").images["image_2"]
     for severity, official in ((1, 95.4), (5, 111.0)):
-        p = weather.RAIN_SEVERITIES[severity]
+        p = weather_entries.RAIN_SEVERITIES[severity]
         values = [weather.kittic_tone(weather.rain_image(image, p["rain_density"], np.random.default_rng(seed)),
                                       p["gray"], p["value"]).max(axis=2).mean() for seed in range(8)]
         assert abs(np.mean(values) - official) < 0.05 * official, (severity, np.mean(values))

@@ -187,8 +187,9 @@ def test_kittic_on_the_real_frame(name, real):
     assert _changed(name, real, out), f"{name}: no change on the real frame 000008"
 
 
-def test_corrupt_modules_import_without_a_circle():
-    """The registry imports no corruption module, and the modules' imports form no cycle."""
+def _corrupt_import_graph() -> dict[str, set[str]]:
+    """``bfr.corrupt`` module -> the ``bfr.corrupt`` modules it imports (``from`` imports, any depth), read
+    from the sources of the package and of ``bfr.corrupt.entries``."""
     import ast
     from pathlib import Path
 
@@ -196,18 +197,27 @@ def test_corrupt_modules_import_without_a_circle():
 
     folder = Path(package.__file__).parent
     graph = {}
-    for path in folder.glob("*.py"):
+    for path in [*folder.glob("*.py"), *folder.glob("entries/*.py")]:
+        name = ".".join(["bfr", *path.relative_to(folder.parent).with_suffix("").parts]).removesuffix(".__init__")
         deps = set()
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("bfr.corrupt"):
-                deps |= ({node.module.split(".")[2]} if node.module != "bfr.corrupt" else {a.name for a in node.names})
-        graph[path.stem] = deps - {"__init__"}
-    assert not {d for d in graph["registry"] if d in graph}
+                deps |= {node.module} if node.module not in ("bfr.corrupt", "bfr.corrupt.entries") else \
+                    {f"{node.module}.{a.name}" for a in node.names}
+        graph[name] = deps
+    return graph
+
+
+def test_corrupt_modules_import_without_a_circle():
+    """The registry imports no corruption module, and the modules' imports form no cycle."""
+    graph = _corrupt_import_graph()
+    assert "bfr.corrupt.entries.lidar" in graph and "bfr.corrupt.lidar" in graph
+    assert not {d for d in graph["bfr.corrupt.registry"] if d in graph}
     done, active = set(), []
 
     def visit(m):
         assert m not in active, f"import cycle: {' -> '.join(active + [m])}"
-        if m in done or m == "__init__":
+        if m in done or m == "bfr.corrupt":
             return
         active.append(m)
         for d in graph.get(m, ()):
@@ -217,3 +227,16 @@ def test_corrupt_modules_import_without_a_circle():
 
     for module in graph:
         visit(module)
+
+
+def test_primitives_register_nothing():
+    """Registration lives in ``bfr.corrupt.entries`` only: no primitive module imports the registry or an
+    entry module, and every registered function is defined in an entry module."""
+    graph = _corrupt_import_graph()
+    primitives = [m for m in graph if not m.startswith("bfr.corrupt.entries") and m.rsplit(".", 1)[-1]
+                  not in ("__init__", "corrupt", "registry", "sampler", "cli")]
+    assert {"bfr.corrupt.camera", "bfr.corrupt.weather", "bfr.corrupt.multicorrupt"} <= set(primitives)
+    offending = {m: sorted(d for d in graph[m] if d == "bfr.corrupt.registry" or d.startswith("bfr.corrupt.entries"))
+                 for m in primitives}
+    assert not any(offending.values()), offending
+    assert {info(n).fn.__module__.rsplit(".", 1)[0] for n in names()} == {"bfr.corrupt.entries"}

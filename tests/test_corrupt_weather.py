@@ -14,6 +14,7 @@ import pytest
 
 import bfr.corrupt as corrupt
 from bfr.corrupt import frames, weather
+from bfr.corrupt.entries import weather as weather_entries
 from bfr.corrupt.fog_model import backscatter_ratio, simulate_fog, soft_target_table
 from bfr.corrupt.lisa import (LOST, MARSHALL_GUNN, MARSHALL_PALMER, OBJECT, SCATTERED, LidarParams,
                               extinction_backscatter, fresnel, lisa)
@@ -118,7 +119,7 @@ def test_mie_matches_published_water_table():
     far = x > 1e4
     assert np.all(np.abs(q_ext[far] - 2.0) < 3 * x[far] ** (-2 / 3))
     # what LISA uses: the extinction coefficient of each KITTI-C rain rate
-    for rate in weather.RATES:
+    for rate in weather_entries.RATES:
         n_d = MARSHALL_PALMER.size_distribution(d, rate)
         alpha_ref = 1e-6 * np.pi / 4 * np.trapezoid(d**2 * ref["qext"] * n_d, d)
         assert extinction_backscatter(MARSHALL_PALMER, rate)[0] == pytest.approx(alpha_ref, rel=1e-3)
@@ -170,7 +171,7 @@ def test_fog_point_rule_by_hand():
 def test_fog_returns_move_closer_and_dim_as_alpha_grows(synthetic_frame, kitti_frame):
     for pts in (synthetic_frame.points, kitti_frame.points):
         ranges, means, fog_fracs = [], [], []
-        for alpha in weather.FOG_ALPHA:
+        for alpha in weather_entries.FOG_ALPHA:
             out, mask = simulate_fog(pts, alpha, np.random.default_rng(1))
             assert out.shape == pts.shape and out.dtype == np.float32
             ranges.append(np.linalg.norm(out[:, :3], axis=1).mean())
@@ -260,7 +261,7 @@ def test_lisa_matches_direct_monte_carlo(model):
 
 
 def test_lisa_lost_fraction_rises_with_rate(synthetic_frame, kitti_frame):
-    rates = weather.RATES
+    rates = weather_entries.RATES
     for model in (MARSHALL_PALMER, MARSHALL_GUNN):
         synthetic = [np.mean(lisa(synthetic_frame.points, r, model, np.random.default_rng(0))[1] == LOST)
                      for r in rates]
@@ -299,8 +300,8 @@ def test_lisa_degenerate_points():
 
 def test_camera_parts_reject_non_uint8_images():
     bad = np.zeros((64, 64, 3), np.float32)
-    for fn, arg in ((weather.snow_image, weather.SNOW_LAYER[0]), (weather.rain_image, weather.RAIN_DENSITY[0]),
-                    (weather.fog_image, weather.FOG_FRACTAL[0]), (weather.sun_flare, 30)):
+    for fn, arg in ((weather.snow_image, weather_entries.SNOW_LAYER[0]), (weather.rain_image, weather_entries.RAIN_DENSITY[0]),
+                    (weather.fog_image, weather_entries.FOG_FRACTAL[0]), (weather.sun_flare, 30)):
         with pytest.raises(ValueError, match="uint8"):
             fn(bad, arg, np.random.default_rng(0))
 
@@ -346,7 +347,7 @@ def test_plasma_fractal_level_by_hand_and_range():
 
 def test_sun_flare_disc_and_brightening():
     image = np.full((375, 1242, 3), 80, np.uint8)
-    for sigma in weather.SUN_SIGMA:
+    for sigma in weather_entries.SUN_SIGMA:
         out, centre, radius = weather.sun_flare(image, sigma, np.random.default_rng(sigma))
         assert abs(radius - sigma * np.sqrt(2 * np.log(1.5 / 0.8))) <= 1.0  # weight 1.5 g > 0.8
         u, v = np.round(centre).astype(int)
@@ -357,7 +358,7 @@ def test_sun_flare_disc_and_brightening():
 
 def test_rain_image_blends_toward_drops_only():
     image = np.zeros((120, 400, 3), np.uint8)
-    out = weather.rain_image(image, weather.RAIN_DENSITY[4], np.random.default_rng(0))
+    out = weather.rain_image(image, weather_entries.RAIN_DENSITY[4], np.random.default_rng(0))
     assert out.max() <= 240 and (out > 0).mean() > 0.05
     assert np.all(out[..., 0] == out[..., 1])  # gray drops
 
@@ -414,9 +415,9 @@ def test_fog_camera_keeps_the_predicted_contrast():
     image = _checkerboard((256, 256))
     m = 190 / 255
     for s in range(1, 6):
-        c, _ = weather.FOG_FRACTAL[s - 1]
-        g = weather.FOG_GRAY[s - 1]
-        out = weather.kittic_tone(weather.fog_image(image, weather.FOG_FRACTAL[s - 1], np.random.default_rng(s)), g, None)
+        c, _ = weather_entries.FOG_FRACTAL[s - 1]
+        g = weather_entries.FOG_GRAY[s - 1]
+        out = weather.kittic_tone(weather.fog_image(image, weather_entries.FOG_FRACTAL[s - 1], np.random.default_rng(s)), g, None)
         assert 1 - _contrast_lost(image, out) == pytest.approx((1 - g) * m / (m + c), abs=0.01)
 
 
@@ -470,7 +471,7 @@ def test_sunlight_removes_exactly_the_points_under_the_disc(wall_frame):
 
 def test_sunlight_lidar_only_variant_touches_the_stated_share(synthetic_frame):
     frame = synthetic_frame.replace(images={}, calib=None)
-    for severity, ratio in zip(range(1, 6), weather.GLARE_RATIO):
+    for severity, ratio in zip(range(1, 6), weather_entries.GLARE_RATIO):
         out = corrupt.apply(frame, "strong_sunlight", severity, seed=1)
         changed = np.any(out.points != frame.points, axis=1)
         assert changed.sum() == int(ratio * len(frame.points))

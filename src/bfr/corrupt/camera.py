@@ -15,6 +15,8 @@ Sources (re-implemented from the descriptions in ``specs/corruptions.md``; no co
   Like the reference ``corrupt()``, the float result in [0, 255] is cast to uint8 by truncation.
 * KITTI-C ``Camera_corruptions.py`` (Dong et al., CVPR 2023), spec §2.11-2.15.
 * nuScenes-R (Yu et al., 2023) and MetaBEV (Ge et al., 2023), spec §3.5-3.6.
+
+The registered entries built from these primitives are in :mod:`bfr.corrupt.entries.camera`.
 """
 from __future__ import annotations
 
@@ -22,22 +24,17 @@ import functools
 import io
 import os
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Mapping
+from typing import Callable
 
 import numpy as np
 import scipy.fft
 import scipy.ndimage as ndi
 from PIL import Image
 
-from bfr.corrupt.registry import register
 from bfr.data import Frame
 
-ImageFn = Callable[[np.ndarray, np.random.Generator], np.ndarray]
 
-KITTI_C = ("kitti-c", "nuscenes-c")
-#: Suite of the imagecorruptions families that only the training image mix uses.
-IMAGE_MIX = "image-mix"
-IMAGECORRUPTIONS = "imagecorruptions (Michaelis et al. 2019), spec §5"
+ImageFn = Callable[[np.ndarray, np.random.Generator], np.ndarray]
 
 #: nuScenes camera order of view drop: front first, then front sides, back sides, back (spec §3.5
 #: leaves the choice open and recommends a deterministic list starting at the front).
@@ -49,7 +46,8 @@ VIEW_DROP_ORDER = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK_L
 # helpers
 
 
-def _check_image(image: np.ndarray, where: str = "") -> None:
+def check_image(image: np.ndarray, where: str = "") -> None:
+    """Raise ``ValueError`` unless ``image`` is an (H, W, 3) uint8 array (``where`` starts the message)."""
     if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         got = f"{image.dtype} array of shape {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
         raise ValueError(f"{where}camera corruption expects an (H, W, 3) uint8 image, got {got}")
@@ -57,7 +55,7 @@ def _check_image(image: np.ndarray, where: str = "") -> None:
 
 def to_unit(image: np.ndarray) -> np.ndarray:
     """uint8 (H, W, 3) -> float32 in [0, 1]."""
-    _check_image(image)
+    check_image(image)
     return image.astype(np.float32) / np.float32(255.0)
 
 
@@ -71,28 +69,9 @@ def map_images(frame: Frame, image_fn: ImageFn, rng: np.random.Generator,
     """Apply ``image_fn(image, rng)`` to each camera (sorted names, or ``cameras``) of ``frame``."""
     images = dict(frame.images)
     for cam in sorted(images) if cameras is None else cameras:
-        _check_image(images[cam], f"frame {frame.frame_id}, camera {cam!r}: ")
+        check_image(images[cam], f"frame {frame.frame_id}, camera {cam!r}: ")
         images[cam] = image_fn(images[cam], rng)
     return frame.replace(images=images)
-
-
-def _register_image(name: str, severities: Mapping[int, object], reference: str,
-                    suites: tuple[str, ...] = (IMAGE_MIX,), deviation: str = ""):
-    """Register ``image_fn(image, param, rng)`` as a camera entry applying ``severities[s]``; its
-    docstring (plus ``deviation``, the departures from the reference) documents the entry."""
-
-    def deco(image_fn: Callable[..., np.ndarray]) -> Callable[..., np.ndarray]:
-        def corrupt(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
-            param = severities[severity]
-            return map_images(frame, lambda img, g: image_fn(img, param, g), rng)
-
-        corrupt.__name__ = corrupt.__qualname__ = name
-        corrupt.__doc__ = (image_fn.__doc__ or "") + (f"\n\n    Deviation: {deviation}" if deviation else "")
-        register(name, modality="camera", suites=suites, severities=severities,
-                 reference=reference)(corrupt)
-        return image_fn
-
-    return deco
 
 
 def _filter_image(image: np.ndarray, kernel: np.ndarray, pad_mode: str) -> np.ndarray:
@@ -102,7 +81,7 @@ def _filter_image(image: np.ndarray, kernel: np.ndarray, pad_mode: str) -> np.nd
     ``pad_mode`` is a ``numpy.pad`` mode for the border ("reflect" = OpenCV BORDER_REFLECT_101,
     "edge" = replicate).
     """
-    _check_image(image)
+    check_image(image)
     kh, kw = kernel.shape
     x = image.astype(np.float32)
     padded = np.pad(x, ((kh // 2, kh // 2), (kw // 2, kw // 2), (0, 0)), mode=pad_mode)
@@ -175,7 +154,7 @@ def shot_noise(image: np.ndarray, scale: float, rng: np.random.Generator) -> np.
     possible rates of a uint8 image (a few vectorized steps instead of numpy's per-value
     rejection sampler; same distribution, another realization than ``Generator.poisson``).
     """
-    _check_image(image)
+    check_image(image)
     cdf, guide = _poisson_tables(float(scale))
     v = image.reshape(-1)
     u = rng.random(v.size)
@@ -319,7 +298,7 @@ def zoom_blur(image: np.ndarray, factors, rng=None) -> np.ndarray:
 
     Deviation: layers resampled in 8-bit fixed point by Pillow (:func:`_zoom_sum`), at most one
     grey level from the float reference."""
-    _check_image(image)
+    check_image(image)
     factors = np.asarray(factors, dtype=np.float64)
     # Pillow releases the GIL while resampling: two threads each sum every other layer (the
     # integer sums are exact, so the result does not depend on the split)
@@ -369,7 +348,7 @@ def contrast(image: np.ndarray, factor: float, rng=None) -> np.ndarray:
 
 def pixelate(image: np.ndarray, factor: float, rng=None) -> np.ndarray:
     """Box-downsample by ``factor`` and box-upsample back with Pillow (imagecorruptions)."""
-    _check_image(image)
+    check_image(image)
     h, w = image.shape[:2]
     small = Image.fromarray(image).resize((max(int(w * factor), 1), max(int(h * factor), 1)), Image.Resampling.BOX)
     return np.asarray(small.resize((w, h), Image.Resampling.BOX), dtype=np.uint8).copy()
@@ -377,7 +356,7 @@ def pixelate(image: np.ndarray, factor: float, rng=None) -> np.ndarray:
 
 def jpeg_compression(image: np.ndarray, quality: int, rng=None) -> np.ndarray:
     """Round trip through a JPEG of ``quality`` with Pillow (imagecorruptions)."""
-    _check_image(image)
+    check_image(image)
     buf = io.BytesIO()
     Image.fromarray(image).save(buf, format="JPEG", quality=int(quality))
     buf.seek(0)
@@ -444,7 +423,7 @@ def occlusion_mask(mask_id: int, shape: tuple[int, int]) -> np.ndarray:
 
 def occlude(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """alpha = (mask/255)^3 per pixel and channel; alpha*image + (1-alpha)*mask (spec §3.6)."""
-    _check_image(image)
+    check_image(image)
     m = mask.astype(np.float32)
     alpha = (m / np.float32(255.0)) ** 3
     return (alpha * image + (1 - alpha) * m).astype(np.uint8)
@@ -497,115 +476,8 @@ def moving_object_image(image: np.ndarray, mask: np.ndarray, extent: float) -> n
     Factors: linspace(1, 1+c, 4) if c > 0.02 else arange(1, 1+c, 0.005) (KITTI-C
     ``ImageBBoxMotionBlurFrontBack``, spec §2.14); the zoom is about the image centre.
     """
-    _check_image(image)
+    check_image(image)
     if not mask.any():
         return image.copy()
     factors = kittic_zoom_factors(extent, 4 if extent > 0.02 else None)
     return np.where(mask[:, :, None], zoom_blur(image, factors), image)
-
-
-# --------------------------------------------------------------------------------------------
-# registry entries: KITTI-C / nuScenes-C
-
-
-_KITTIC_NOISE = {1: 0.08, 2: 0.12, 3: 0.18, 4: 0.26, 5: 0.38}
-
-_register_image("gaussian_c", _KITTIC_NOISE, "KITTI-C ImageAddGaussianNoise = imagecorruptions "
-                "gaussian_noise, spec §2.11", KITTI_C + (IMAGE_MIX,),
-                deviation="noise from the frame's generator (the reference: imgaug's temporary "
-                "global numpy seed, the same realization for every image of a run)")(gaussian_noise)
-_register_image("uniform_c", _KITTIC_NOISE, "KITTI-C ImageAddUniformNoise, spec §2.12", KITTI_C + (IMAGE_MIX,),
-                deviation="noise from the frame's generator; the reference drew from the global numpy "
-                "RNG and its OpenPCDet path crashed ([BUG] TypeError on the seed argument)")(uniform_noise)
-_register_image("impulse_c", {1: 0.03, 2: 0.06, 3: 0.09, 4: 0.17, 5: 0.27},
-                "KITTI-C ImageAddImpulseNoise = imagecorruptions impulse_noise, spec §2.13", KITTI_C + (IMAGE_MIX,),
-                deviation="a fresh realization per frame from the frame's generator (the OpenPCDet "
-                "path re-seeded with 2023 for every image, so all images got the same noise)")(impulse_noise)
-
-_MOTION_EXTENT = {1: 0.02, 2: 0.04, 3: 0.06, 4: 0.08, 5: 0.10}
-
-
-def _side_camera(name: str) -> bool:
-    return "LEFT" in name.upper() or "RIGHT" in name.upper()
-
-
-@register("motion_blur", modality="camera", suites=KITTI_C, severities=_MOTION_EXTENT,
-          reference="KITTI-C ImageMotionBlurFrontBack / ImageMotionBlurLeftRight, spec §2.15")
-def motion_blur(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
-    """Ego-motion blur with extent c = 0.02 * severity.
-
-    Front / back cameras (KITTI image_2, nuScenes CAM_FRONT / CAM_BACK): zoom blur about the image
-    centre, factors arange(1, 1+c, 0.005) (5/9/13/17/21 layers with the original). Side cameras
-    (names with LEFT / RIGHT): horizontal line blur of k = int(c * W / 2) pixels.
-    Deviation: zoom layers in 8-bit fixed point (:func:`zoom_blur`, at most one grey level off).
-    [AMBIG] resolved as the spec recommends: the MMDet3D path swapped the two classes' names and
-    gave KITTI a linear blur; here KITTI's front camera gets the zoom blur, as in OpenPCDet.
-    """
-    c = _MOTION_EXTENT[severity]
-
-    def blur(img: np.ndarray, cam: str) -> np.ndarray:
-        _check_image(img, f"frame {frame.frame_id}, camera {cam!r}: ")
-        if _side_camera(cam):
-            return horizontal_motion_blur(img, int(c * img.shape[1] / 2))
-        return zoom_blur(img, kittic_zoom_factors(c))
-
-    return frame.replace(images={cam: blur(img, cam) for cam, img in frame.images.items()})
-
-
-# --------------------------------------------------------------------------------------------
-# registry entries: nuScenes-R
-
-
-@register("camera_view_drop", modality="camera", suites=("nuscenes-r",),
-          severities={k: {"views": k} for k in range(1, 7)},
-          reference="nuScenes-R LoadMultiViewImageFromFiles(drop_camera) / MetaBEV View Drop, spec §3.5")
-def camera_view_drop(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
-    """Replace the first k = severity views of :func:`view_drop_order` by black images.
-
-    Which k views MetaBEV drops is unverified (spec §3.5); this project drops a fixed list, front
-    camera first, so every frame loses the same views. A frame with fewer cameras loses them all.
-    The generator is unused (the corruption is deterministic). Calibration is unchanged.
-    """
-    images = dict(frame.images)
-    for cam in view_drop_order(images)[:severity]:
-        images[cam] = np.zeros_like(images[cam])
-    return frame.replace(images=images)
-
-
-@register("occlusion", modality="camera", suites=("nuscenes-r",), severities={1: {"masks": N_OCCLUSION_MASKS}},
-          reference="nuScenes-R LoadMaskMultiViewImageFromFiles, spec §3.6 (procedural masks)")
-def occlusion(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
-    """Lens occlusion: each camera gets mask id ~ U{1..16}, blended as alpha = (mask/255)^3.
-
-    Deviation: the official 16 mask photographs (``Occlusion_mask.zip``) are unavailable, so the
-    16 masks are procedural lens dirt (:func:`_canonical_mask`: mud splashes and leaves), resized
-    to each image (the reference also rotated its photographs by 90 degrees before resizing; ours
-    are generated upright). Mask ids are drawn from the frame's generator instead of a seed-0 list.
-    """
-    def occlude_one(img: np.ndarray, g: np.random.Generator) -> np.ndarray:
-        mask_id = int(g.integers(1, N_OCCLUSION_MASKS + 1))
-        return occlude(img, occlusion_mask(mask_id, img.shape[:2]))
-
-    return map_images(frame, occlude_one, rng)
-
-
-# --------------------------------------------------------------------------------------------
-# registry entries: imagecorruptions families of the training mix (suite "image-mix")
-
-
-_register_image("shot_noise", {1: 60, 2: 25, 3: 12, 4: 5, 5: 3}, IMAGECORRUPTIONS)(shot_noise)
-_register_image("defocus_blur", {1: (3, 0.1), 2: (4, 0.5), 3: (6, 0.5), 4: (8, 0.5), 5: (10, 0.5)},
-                IMAGECORRUPTIONS)(defocus_blur)
-_register_image("glass_blur", {1: (0.7, 1, 2), 2: (0.9, 2, 1), 3: (1.0, 2, 3), 4: (1.1, 3, 2),
-                               5: (1.5, 4, 2)},
-                "imagecorruptions glass_blur (Hendrycks & Dietterich 2019 table)")(glass_blur)
-_register_image("linear_motion_blur", {1: (10, 3), 2: (15, 5), 3: (15, 8), 4: (15, 12), 5: (20, 15)},
-                IMAGECORRUPTIONS + " motion_blur")(linear_motion_blur)
-_register_image("zoom_blur", {s: tuple(np.arange(1.0, stop, step)) for s, (stop, step) in
-                              enumerate([(1.11, .01), (1.16, .01), (1.21, .02), (1.26, .02),
-                                         (1.31, .03)], start=1)},
-                IMAGECORRUPTIONS)(zoom_blur)
-_register_image("brightness", {1: 0.1, 2: 0.2, 3: 0.3, 4: 0.4, 5: 0.5}, IMAGECORRUPTIONS)(brightness)
-_register_image("contrast", {1: 0.4, 2: 0.3, 3: 0.2, 4: 0.1, 5: 0.05}, IMAGECORRUPTIONS)(contrast)
-_register_image("pixelate", {1: 0.6, 2: 0.5, 3: 0.4, 4: 0.3, 5: 0.25}, IMAGECORRUPTIONS)(pixelate)
-_register_image("jpeg_compression", {1: 25, 2: 18, 3: 15, 4: 10, 5: 7}, IMAGECORRUPTIONS)(jpeg_compression)

@@ -116,7 +116,7 @@ def plan_jobs(corruptions: Iterable[str], severities: Iterable[int], named: bool
     KITTI object frames are no sequence, so a corruption that needs the previous sample
     (``NEEDS_PREVIOUS_FRAME``) is left out of a suite with a warning; asked for by name (``named``),
     it is kept and fails on the first frame, naming what it needs."""
-    from bfr.corrupt.multicorrupt import NEEDS_PREVIOUS_FRAME
+    from bfr.corrupt.entries.multicorrupt import NEEDS_PREVIOUS_FRAME
 
     jobs = []
     for name in corruptions:
