@@ -118,3 +118,22 @@ def test_profile_batch_size_flag_and_old_spelling():
     for flag in ("--batch-size", "--batch"):
         args = parser.parse_args(["profile", "--host", "h", "--data", "d", flag, "3"])
         assert args.batch_size == 3
+
+
+def test_the_reports_grid_command_parses_back_to_the_run_config():
+    """``bfr report``'s "grid command (equivalent)" is the ``GridConfig`` again when ``bfr grid`` parses it."""
+    import shlex
+
+    from bfr.bench.grid import TENT, model_specs
+    from bfr.bench.report import grid_command
+
+    saved = {"host": "/h", "data": "/d", "suite": "kitti-c", "severities": [1, 2], "out": "/o dir", "split": "dev",
+             "kittic": "/k", "max_frames": 5, "holdout": 3, "batch_size": 2, "seed": 4, "classes": ["Car", "Cyclist"],
+             "corruptions": ["fog", "snow"],
+             "models": [{"name": "host"}, {"name": "BFR-C", "repair": "/r c"}, {"name": "ft", "host": "/f"},
+                        {"name": TENT, "tent_lr": 0.01}]}
+    words = shlex.split(grid_command(saved))
+    assert words[:2] == ["bfr", "grid"]
+    args = build_parser().parse_args(words[1:])
+    models = model_specs(args.repair, args.baseline, args.tent_lr)
+    assert config_from_args(GridConfig, args, models=models) == GridConfig.from_dict(saved)

@@ -111,11 +111,12 @@ def config_from_args(cls: type, args: argparse.Namespace, **changes: Any) -> Any
     return cls(**{**values, **changes})
 
 
-def command_line(command: str, config: Any, always: Iterable[str] = ()) -> str:
+def command_line(command: str, config: Any, always: Iterable[str] = (), skip: Iterable[str] = ()) -> str:
     """``command`` with the flags that rebuild ``config``: the fields in ``always``, then every other
-    field that differs from its default (booleans and ``metadata["format"]`` fields last)."""
+    field that differs from its default (booleans and ``metadata["format"]`` fields last), except ``skip``
+    (fields that are no flag)."""
     always = list(always)
-    fields = {f.name: f for f in dataclasses.fields(config)}
+    fields = {f.name: f for f in dataclasses.fields(config) if f.name not in skip}
     values, switches = [], []
     for name in always + [n for n in fields if n not in always]:
         f, value = fields[name], getattr(config, name)

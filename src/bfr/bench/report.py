@@ -39,7 +39,8 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from bfr.bench.grid import CLEAN, PRIMARY_METRIC, annos_from_json, cell_dir
+from bfr.bench.grid import CLEAN, PRIMARY_METRIC, GridConfig, annos_from_json, cell_dir
+from bfr.cli_fields import command_line
 from bfr.data._io import atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -660,9 +661,15 @@ def _draw_boxes(ax: Any, boxes: np.ndarray, color: str) -> None:
 # --- the report ------------------------------------------------------------------------------------
 
 
+#: ``bfr grid`` flags the report's command always writes, changed from the default or not.
+GRID_COMMAND_FIELDS = ("host", "data", "suite", "severities", "out", "split", "seed", "classes")
+
+
 def grid_command(config: dict[str, Any]) -> str:
-    """A ``bfr grid`` command line that reproduces the run's configuration."""
-    args = ["bfr", "grid", "--host", config["host"]]
+    """A ``bfr grid`` command line that reproduces the run's configuration (``RUN/grid.json``'s ``config``):
+    the :class:`~bfr.bench.grid.GridConfig` flags (:func:`bfr.cli_fields.command_line`), then one
+    ``--repair`` / ``--baseline`` / ``--tent`` per scored model."""
+    args = []
     for m in config["models"]:
         if m.get("repair"):
             args += ["--repair", f"{m['name']}={m['repair']}"]
@@ -670,15 +677,9 @@ def grid_command(config: dict[str, Any]) -> str:
             args += ["--baseline", f"{m['name']}={m['host']}"]
         if m.get("tent_lr") is not None:
             args += ["--tent", "--tent-lr", str(m["tent_lr"])]
-    args += ["--data", config["data"], "--suite", config["suite"],
-             "--severities", ",".join(str(s) for s in config["severities"]), "--out", config["out"],
-             "--split", config["split"], "--seed", str(config["seed"]), "--classes", ",".join(config["classes"])]
-    for key, flag in (("corruptions", "--names"), ("kittic", "--kittic"), ("max_frames", "--max-frames"),
-                      ("holdout", "--holdout")):
-        if config.get(key):
-            value = config[key]
-            args += [flag, ",".join(value) if isinstance(value, list) else str(value)]
-    return shlex.join(args)
+    cfg = GridConfig.from_dict(config)
+    flags = command_line("bfr grid", cfg, always=GRID_COMMAND_FIELDS, skip=("models",))
+    return " ".join([flags, *map(shlex.quote, args)])
 
 
 def _baseline_provenance(path: str) -> str:
