@@ -32,6 +32,8 @@ def low_light(image: np.ndarray, params: tuple[float, float, float], rng: np.ran
     lo, hi = float(x.min()), float(x.max())
     x = ((x - lo) / (hi - lo)) ** 2 * np.float32(top) if hi > lo else np.zeros_like(x)
     return gaussian_noise(shot_noise(to_uint8(x), peak, rng), sigma, rng)
+
+
 #: Per-point jitter of ``pts_motion`` as fractions of s on x, y, z (the reference's 0.15, 0.2, 0.12).
 MOTION_JITTER = np.array([0.15, 0.20, 0.12])
 
@@ -51,6 +53,8 @@ def lisa_snow_rate(snowfall_mm_h: float, terminal_velocity_m_s: float) -> float:
     density = flux / fall speed, and Marshall-Gunn's law assumes a fall speed of about 1 m/s, so
     ``R = snowfall / v`` (v in m/s)."""
     return snowfall_mm_h / terminal_velocity_m_s
+
+
 #: MultiCorrupt camera fog constants: fractal decay, attenuation / backscatter map strengths, airlight.
 FOG_DECAY, FOG_ATTENUATION, FOG_BACKSCATTER, FOG_AIRLIGHT = 1.7, 0.8, 0.5, 0.5
 
