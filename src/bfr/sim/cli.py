@@ -3,12 +3,35 @@ as a nuScenes release."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 
 from bfr.sim import NUSCENES_IMAGE_SCALE as IMAGE_SCALE
 from bfr.sim import NUSCENES_SAMPLES_PER_SCENE as SAMPLES_PER_SCENE
+from bfr.cli_fields import add_config_arguments, config_field, config_from_args
 
 log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class SimConfig:
+    """What ``bfr sim`` writes; each field's ``help`` is its flag's help."""
+
+    out: str = config_field(help="dataset root to write (created if missing)")
+    train: int = config_field(help="number of training frames (ids 000000 ..; nuscenes: scenes sim-000000 ..)")
+    val: int = config_field(help="number of validation frames (ids 200000 ..; nuscenes: scenes sim-200000 ..)")
+    dev: int = config_field(0, help="number of dev frames for model selection, in neither train nor val "
+                            "(ids 100000 ..; nuscenes: scenes sim-100000 ..)")
+    format: str = config_field("kitti", help="dataset layout: KITTI object layout or nuScenes tables",
+                               choices=("kitti", "nuscenes"))
+    samples_per_scene: int | None = config_field(
+        None, help=f"nuscenes only: key frames per scene, 2 Hz (none: {SAMPLES_PER_SCENE})")
+    image_scale: float | None = config_field(
+        None, help=f"nuscenes only: image size as a share of nuScenes' 1600x900 (none: {IMAGE_SCALE}, "
+                   f"{round(1600 * IMAGE_SCALE)}x{round(900 * IMAGE_SCALE)})")
+    seed: int = config_field(0, help="world seed; same seed, same files")
+    workers: int = config_field(1, help="parallel worker processes (each frame / scene is independent)")
+    progress: bool = config_field(True, help="show the progress bar")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -26,25 +49,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "samples/, splits.json) that nuscenes-devkit loads; --train/--dev/--val then count scenes of "
         "--samples-per-scene samples at 2 Hz.",
     )
-    p.add_argument("--out", required=True, help="dataset root to write (created if missing)")
-    p.add_argument("--format", choices=("kitti", "nuscenes"), default="kitti",
-                   help="dataset layout: KITTI object layout or nuScenes tables (default: kitti)")
-    p.add_argument("--train", type=int, required=True,
-                   help="number of training frames (ids 000000 ..; nuscenes: scenes sim-000000 ..)")
-    p.add_argument("--val", type=int, required=True,
-                   help="number of validation frames (ids 200000 ..; nuscenes: scenes sim-200000 ..)")
-    p.add_argument("--dev", type=int, default=0,
-                   help="number of dev frames for model selection, in neither train nor val (ids 100000 ..; "
-                   "nuscenes: scenes sim-100000 ..; default: 0)")
-    p.add_argument("--samples-per-scene", type=int, default=None,
-                   help=f"nuscenes only: key frames per scene, 2 Hz (default: {SAMPLES_PER_SCENE})")
-    p.add_argument("--image-scale", type=float, default=None,
-                   help=f"nuscenes only: image size as a share of nuScenes' 1600x900 (default: {IMAGE_SCALE}, "
-                   f"{round(1600 * IMAGE_SCALE)}x{round(900 * IMAGE_SCALE)})")
-    p.add_argument("--seed", type=int, default=0, help="world seed; same seed, same files (default: 0)")
-    p.add_argument("--workers", type=int, default=1,
-                   help="parallel worker processes (default: 1; each frame / scene is independent)")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_config_arguments(p, SimConfig)
     p.set_defaults(func=run)
 
 
@@ -55,24 +60,25 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise SystemExit(f"bfr sim needs the 'sim' extra (trimesh, embreex): pip install 'bfr[sim]' ({exc})") from exc
 
-    if min(args.train, args.val, args.dev) < 0 or args.workers < 1:
+    cfg = config_from_args(SimConfig, args)
+    if min(cfg.train, cfg.val, cfg.dev) < 0 or cfg.workers < 1:
         raise SystemExit("bfr sim: --train, --dev and --val must be >= 0 and --workers >= 1")
-    common = dict(seed=args.seed, workers=args.workers, progress=not args.no_progress, n_dev=args.dev)
-    if args.format == "kitti":
-        given = [flag for flag, value in (("--samples-per-scene", args.samples_per_scene),
-                                          ("--image-scale", args.image_scale)) if value is not None]
+    common = dict(seed=cfg.seed, workers=cfg.workers, progress=cfg.progress, n_dev=cfg.dev)
+    if cfg.format == "kitti":
+        given = [flag for flag, value in (("--samples-per-scene", cfg.samples_per_scene),
+                                          ("--image-scale", cfg.image_scale)) if value is not None]
         if given:
             raise ValueError(f"bfr sim: {', '.join(given)} only apply to --format nuscenes")
-        stats = write_dataset(args.out, args.train, args.val, **common)
+        stats = write_dataset(cfg.out, cfg.train, cfg.val, **common)
         unit = "frames"
     else:
-        samples = SAMPLES_PER_SCENE if args.samples_per_scene is None else args.samples_per_scene
-        scale = IMAGE_SCALE if args.image_scale is None else args.image_scale
+        samples = SAMPLES_PER_SCENE if cfg.samples_per_scene is None else cfg.samples_per_scene
+        scale = IMAGE_SCALE if cfg.image_scale is None else cfg.image_scale
         if samples < 1 or not 0 < scale <= 1:
             raise ValueError("bfr sim: --samples-per-scene must be >= 1 and --image-scale in (0, 1]")
-        stats = write_nuscenes_dataset(args.out, args.train, args.val, samples_per_scene=samples,
+        stats = write_nuscenes_dataset(cfg.out, cfg.train, cfg.val, samples_per_scene=samples,
                                        image_scale=scale, **common)
         unit = "samples"
     log.info("bfr sim: %d %s generated, %d already present, in %s", stats["generated"], unit, stats["skipped"],
-             args.out)
+             cfg.out)
     return 0
