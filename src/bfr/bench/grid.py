@@ -3,7 +3,15 @@ weighed against, on identical inputs.
 
 For every cell (corruption, severity) of a suite, plus the clean cell, the frames are corrupted
 once (on the fly with fixed seeds through :func:`bfr.corrupt.apply`, or read from a KITTI-C-layout
-folder) and every model scores the *same* corrupted frames, so comparisons are paired. The models
+folder) and every model scores the *same* corrupted frames, so comparisons are paired.
+
+The data is a KITTI-layout root (Car AP_R40, ``bfr.eval.kitti``) or a nuScenes release in the table
+layout (``bfr sim --format nuscenes``; mAP / NDS / per-class AP through the devkit,
+``bfr.eval.nuscenes``): :func:`data_format` tells them apart from the root's ``bfr_sim.json`` manifest
+or its layout, and a :class:`KittiFormat` / :class:`NuScenesFormat` reads the frames, writes the ground
+truth and detections and scores a cell. Suite ``nuscenes-c`` runs the paper's Table 2 subset of 21
+corruptions and ``nuscenes-r`` the six failures of Table 3 at their table settings
+(``bfr.bench.paper``). The models
 are the host, the host with each saved repair (``--repair``), other host checkpoints such as a
 fine-tuned host (``--baseline``), and the host adapted at test time by Tent (``--tent``,
 :mod:`bfr.baselines.tent`: the adaptation starts from the host's weights in every cell). Each
@@ -22,10 +30,15 @@ Run folder::
     RUN/cells/<corruption>_s<severity>/gt.json     ground truth of the cell's frames
     RUN/cells/<corruption>_s<severity>/<model>.json  metrics, per-frame detections (KITTI annos plus
                                                    ``boxes_lidar``), timing, diagnostics, inputs
+
+On nuScenes data ``gt.json`` holds per frame the devkit ground-truth box dicts (global frame) and the
+LiDAR ego position, a result's ``detections`` the devkit submission box dicts and its ``metrics`` the
+devkit's serialized ``DetectionMetrics`` (``mean_ap``, ``nd_score``, ``mean_dist_aps``, ...).
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import logging
@@ -40,6 +53,8 @@ import torch
 from tqdm import tqdm
 
 import bfr
+from bfr.bench.paper import PAPER_SUITES, paper_cells
+from bfr.cli_fields import config_field
 from bfr.corrupt import apply, names, parse_severities
 from bfr.data._io import atomic_write_text, check_name, check_output_folder
 from bfr.repair.gates import Routing
@@ -49,6 +64,8 @@ log = logging.getLogger(__name__)
 CLEAN = "clean"
 #: The metric the paper's KITTI-C tables report: Car 3D AP_R40 at moderate difficulty.
 PRIMARY_METRIC = "Car_3d/moderate_R40"
+#: The classes a KITTI grid evaluates by default.
+KITTI_CLASSES = ("Car",)
 
 
 @dataclasses.dataclass
@@ -80,7 +97,10 @@ class GridConfig:
         holdout: score only the last N frames of the split, the ones ``bfr repair --holdout N`` left
         out of training for model selection (0: all).
         batch_size: frames per forward. seed: corruption seed. classes: evaluated classes.
-        corruptions: only these corruptions of the suite (None: all).
+        corruptions: only these corruptions of the suite (None: all; on ``nuscenes-c`` / ``nuscenes-r`` the
+        paper's Table 2 / 3 corruptions, ``bfr.bench.paper.PAPER_SUITES``).
+        format: ``"kitti"`` or ``"nuscenes"`` (None: :func:`data_format` of ``data``). version: the
+        nuScenes table folder (None: the one folder of ``data`` holding ``sample.json``).
     """
 
     host: str
@@ -95,21 +115,30 @@ class GridConfig:
     holdout: int = 0
     batch_size: int = 8
     seed: int = 0
-    classes: tuple[str, ...] = ("Car",)
+    classes: tuple[str, ...] = KITTI_CLASSES
     corruptions: list[str] | None = None
+    format: str | None = config_field(
+        None, help="dataset format of --data: kitti or nuscenes (default: from its bfr_sim.json manifest or layout)")
+    version: str | None = config_field(
+        None, help="nuScenes table folder under --data (default: the one folder holding sample.json)")
 
     def cells(self) -> list[tuple[str, int]]:
-        """The clean cell first, then every (corruption, severity) of the suite."""
+        """The clean cell first, then every (corruption, severity) of the suite; the paper's suites
+        (``nuscenes-c``, ``nuscenes-r``) default to its tables' corruptions, ``nuscenes-r`` at the
+        severity of each failure's table setting (``severities`` does not apply to it)."""
         suite = names(self.suite)
-        chosen = suite if self.corruptions is None else list(self.corruptions)
+        chosen = list(PAPER_SUITES.get(self.suite, suite)) if self.corruptions is None else list(self.corruptions)
         unknown = [c for c in chosen if c not in suite]
         if unknown:
             raise ValueError(f"corruption(s) {unknown} are not in suite {self.suite!r}: {', '.join(suite)}")
-        return [(CLEAN, 0)] + [(n, s) for n in chosen for s in self.severities]
+        return [(CLEAN, 0)] + paper_cells(self.suite, chosen, self.severities)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["severities"], d["classes"] = list(self.severities), list(self.classes)
+        for key in ("format", "version"):  # a KITTI grid's grid.json keeps the keys it always had
+            if d[key] is None:
+                del d[key]
         return d
 
     @classmethod
@@ -263,8 +292,11 @@ def repair_fingerprint(repair: str | os.PathLike) -> str:
 
 
 def data_fingerprint(ds: Any) -> str:
-    """SHA-256 over a KITTI dataset's frame ids and the size and modification time of each of their
-    files (a quick check as rsync's: the files are not read again on every rerun)."""
+    """SHA-256 over a dataset's frame ids and the size and modification time of each of their files
+    (a quick check as rsync's: the files are not read again on every rerun): a KITTI dataset's split
+    file and frame files, a ``NuScenesDataset``'s tables, split file and the sample data of its samples."""
+    if hasattr(ds, "nusc"):
+        return NuScenesFormat.fingerprint(ds)
     h = hashlib.sha256(str(ds.imageset.resolve()).encode())
     for fid in ds.frame_ids:
         for part, path in sorted(ds.paths(fid).items()):
@@ -324,15 +356,179 @@ def model_specs(repairs: Sequence[str], baselines: Sequence[str] = (), tent_lr: 
 
 
 def dataset_of(cfg: Any, corruption: str, severity: int) -> Any:
-    """The KITTI dataset a cell reads: the clean one, or the KITTI-C copy of the corruption.
+    """The dataset a cell reads: the clean one, or the KITTI-C copy of the corruption.
 
     ``cfg``: a :class:`GridConfig`, or any config with its frame fields ``data``, ``split``, ``kittic``,
     ``max_frames``, ``holdout`` and ``seed`` (``bfr diagnose`` reads frames the same way)."""
-    from bfr.data.kitti import KittiDataset
+    return format_of(cfg).dataset(cfg, corruption, severity)
 
-    if corruption != CLEAN and cfg.kittic:
-        return KittiDataset(cfg.kittic, split=cfg.split, corruption=corruption, severity=severity)
-    return KittiDataset(cfg.data, split=cfg.split)
+
+class KittiFormat:
+    """KITTI layout: ``KittiDataset`` frames (or a KITTI-C copy), KITTI annos, ``bfr.eval.kitti.evaluate``
+    (the grid's ``classes``, default Car; the log shows ``PRIMARY_METRIC``)."""
+
+    name = "kitti"
+    primary_metric = PRIMARY_METRIC
+
+    @staticmethod
+    def dataset(cfg: Any, corruption: str, severity: int) -> Any:
+        from bfr.data.kitti import KittiDataset
+
+        if corruption != CLEAN and cfg.kittic:
+            return KittiDataset(cfg.kittic, split=cfg.split, corruption=corruption, severity=severity)
+        return KittiDataset(cfg.data, split=cfg.split)
+
+    @staticmethod
+    def ground_truth(frame: Any) -> dict[str, np.ndarray]:
+        from bfr.data.kitti import frame_annos
+
+        return frame_annos(frame)
+
+    @staticmethod
+    def detections(frame: Any, prediction: Mapping[str, np.ndarray]) -> Mapping[str, np.ndarray]:
+        return prediction
+
+    to_json = staticmethod(annos_to_json)
+
+    @staticmethod
+    def evaluate(cfg: Any, gts: Sequence[Any], dts: Sequence[Any], ids: Sequence[str]) -> dict[str, Any]:
+        from bfr.eval.kitti import evaluate
+
+        return evaluate(gts, dts, classes=cfg.classes)
+
+
+class NuScenesFormat:
+    """nuScenes table layout: ``NuScenesDataset`` frames of ``cfg.split`` (``splits.json``), corrupted on
+    the fly; per frame the devkit ground-truth boxes (``frame_gt_boxes``) with the LiDAR ego position,
+    a host's detections (the nuScenes host contract: ``boxes``, ``scores``, ``names``, ``velocity``) as
+    submission boxes (``detection_boxes``); devkit mAP / NDS (``evaluate_nuscenes``) over ``cfg.classes``
+    (empty: the detection classes with ground truth in the frames)."""
+
+    name = "nuscenes"
+    primary_metric = "mean_ap"
+
+    @staticmethod
+    def dataset(cfg: Any, corruption: str, severity: int) -> Any:
+        if getattr(cfg, "kittic", None):
+            raise ValueError(f"--kittic {cfg.kittic}: a KITTI-C copy cannot hold nuScenes frames; nuScenes "
+                             "cells are corrupted on the fly")
+        return _nuscenes_dataset(str(Path(cfg.data).resolve()), nuscenes_version(cfg.data, cfg.version), cfg.split)
+
+    @staticmethod
+    def fingerprint(ds: Any) -> str:
+        nusc = ds.nusc
+        root, version = Path(nusc.dataroot), nusc.version
+        h = hashlib.sha256(f"{root.resolve()}|{version}".encode())
+        from bfr.data.nuscenes import SPLITS_FILE
+
+        paths = sorted((root / version).glob("*.json")) + [root / SPLITS_FILE]
+        for token in ds.frame_ids:
+            sample = nusc.get("sample", token)
+            paths += [Path(nusc.get_sample_data_path(sd)) for _, sd in sorted(sample["data"].items())]
+        for path in paths:
+            st = path.stat()
+            h.update(f"|{path.resolve()}|{st.st_size}|{st.st_mtime_ns}".encode())
+        return h.hexdigest()
+
+    @staticmethod
+    def ground_truth(frame: Any) -> dict[str, Any]:
+        from bfr.eval.nuscenes import frame_gt_boxes
+
+        return {"boxes": frame_gt_boxes(frame), "ego": frame.calib.ego2global[:3, 3].tolist()}
+
+    @staticmethod
+    def detections(frame: Any, prediction: Mapping[str, Any]) -> list[dict]:
+        from bfr.eval.nuscenes import detection_boxes
+
+        return detection_boxes(frame, prediction)
+
+    @staticmethod
+    def to_json(record: Any) -> Any:
+        return record
+
+    @staticmethod
+    def evaluate(cfg: Any, gts: Sequence[dict], dts: Sequence[list], ids: Sequence[str]) -> dict[str, Any]:
+        return nuscenes_metrics(ids, gts, dts, cfg.classes)
+
+
+def nuscenes_metrics(ids: Sequence[str], gts: Sequence[dict], dts: Sequence[list], classes: Sequence[str] = (),
+                     evaluator: bool = False) -> Any:
+    """Devkit metrics of one cell from its stored records (``NuScenesFormat``): ``evaluate_nuscenes``'s
+    serialized metrics, or with ``evaluator`` a ``NuScenesEvaluator`` (re-weightable, a bootstrap's).
+    ``classes``: empty for those with ground truth in ``gts``."""
+    from bfr.data.nuscenes import DETECTION_CLASSES
+    from bfr.eval.nuscenes import NuScenesEvaluator, evaluate_nuscenes
+
+    if not classes:
+        present = {b["detection_name"] for g in gts for b in g["boxes"]}
+        classes = [name for name in DETECTION_CLASSES if name in present]
+        if not classes:
+            raise ValueError("no ground-truth box of a detection class in these frames; give --classes")
+    gt = {i: g["boxes"] for i, g in zip(ids, gts)}
+    pred = dict(zip(ids, dts))
+    ego = {i: g["ego"] for i, g in zip(ids, gts)}
+    return (NuScenesEvaluator if evaluator else evaluate_nuscenes)(gt, pred, ego_positions=ego, classes=classes)
+
+
+@functools.lru_cache(maxsize=4)
+def _nuscenes_dataset(root: str, version: str, split: str) -> Any:
+    """One ``NuScenesDataset`` per (root, version, split) and process: the devkit reads the tables once."""
+    from bfr.data.nuscenes import NuScenesDataset
+
+    return NuScenesDataset(root, version, split=split)
+
+
+#: Dataset formats a grid reads, by ``GridConfig.format``.
+FORMATS = {"kitti": KittiFormat, "nuscenes": NuScenesFormat}
+
+
+def data_format(root: str | os.PathLike) -> str:
+    """The format of a dataset root: its ``bfr_sim.json`` manifest's ``format`` when it has one, else
+    ``"nuscenes"`` when a folder under it holds a nuScenes ``sample.json`` table, else ``"kitti"``."""
+    from bfr.sim import MANIFEST
+
+    root = Path(root)
+    manifest = root / MANIFEST
+    if manifest.is_file():
+        try:
+            return str(json.loads(manifest.read_text()).get("format", "kitti"))
+        except (ValueError, AttributeError) as exc:
+            raise ValueError(f"{manifest}: not a bfr sim manifest ({exc})") from None
+    if root.is_dir() and any((p / "sample.json").is_file() for p in root.iterdir() if p.is_dir()):
+        return "nuscenes"
+    return "kitti"
+
+
+def format_of(cfg: Any) -> type:
+    """The :data:`FORMATS` entry of a config's data (its ``format``, else :func:`data_format`)."""
+    name = getattr(cfg, "format", None) or data_format(cfg.data)
+    if name not in FORMATS:
+        raise ValueError(f"format {name!r}: expected one of {', '.join(FORMATS)}")
+    return FORMATS[name]
+
+
+def nuscenes_version(root: str | os.PathLike, version: str | None) -> str:
+    """``version``, else the one folder of ``root`` that holds a ``sample.json`` table."""
+    if version:
+        return version
+    found = sorted(p.name for p in Path(root).iterdir() if (p / "sample.json").is_file()) if Path(root).is_dir() else []
+    if len(found) != 1:
+        raise ValueError(f"{root}: {'no folder' if not found else 'several folders (' + ', '.join(found) + ')'} "
+                         "with nuScenes tables (sample.json); give the table folder with --version")
+    return found[0]
+
+
+def resolve_format(cfg: GridConfig) -> GridConfig:
+    """``cfg`` with its data format settled: a KITTI grid as it always was (format and version None, so
+    its ``grid.json`` keeps its keys), a nuScenes grid with ``format``, ``version`` and ``classes`` (the
+    KITTI default Car becomes empty: the classes with ground truth) recorded."""
+    fmt = format_of(cfg)
+    if fmt is KittiFormat:
+        if cfg.version is not None:
+            raise ValueError(f"--version {cfg.version}: only nuScenes data has table folders")
+        return dataclasses.replace(cfg, format=None)
+    classes = () if tuple(cfg.classes) == KITTI_CLASSES else tuple(cfg.classes)
+    return dataclasses.replace(cfg, format=fmt.name, version=nuscenes_version(cfg.data, cfg.version), classes=classes)
 
 
 def frame_range(cfg: Any, n_frames: int) -> range:
@@ -375,9 +571,8 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
     stored with each result and compared with a stored result's; ``None`` recomputes only missing
     results."""
     from bfr.baselines.tent import Tent
-    from bfr.eval.kitti import evaluate
-    from bfr.data.kitti import frame_annos
 
+    fmt = format_of(cfg)
     folder = cell_dir(cfg.out, corruption, severity)
     if inputs is not None and corruption != CLEAN and cfg.kittic:  # the cell reads its own KITTI-C files
         data_fp = data_fingerprint(dataset_of(cfg, corruption, severity))
@@ -390,7 +585,7 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
         if isinstance(models[m], Tent):
             models[m].reset()  # every cell adapts from the host's weights
     diags = {m: Diagnostics(models[m]) for m in todo if isinstance(models[m], bfr.RepairedHost)}
-    dts: dict[str, list[dict[str, np.ndarray]]] = {m: [] for m in todo}
+    dts: dict[str, list[Any]] = {m: [] for m in todo}
     seconds = {m: 0.0 for m in todo}
     gts, ids, batch_frames = [], [], []
     label = f"{corruption} s{severity}" if corruption != CLEAN else CLEAN
@@ -402,13 +597,13 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
             with torch.no_grad():
                 preds = model.predict(model.preprocess(batch_frames))
             seconds[m] += time.perf_counter() - t0
-            dts[m] += preds
+            dts[m] += [fmt.detections(f, p) for f, p in zip(batch_frames, preds)]
         batch_frames.clear()
 
     # the inner bar only on a terminal: nested bars write cursor-up escapes into redirected logs
     inner = progress and sys.stderr.isatty()
     for frame in tqdm(frames_of(cfg, corruption, severity), desc=label, leave=False, disable=not inner):
-        gts.append(frame_annos(frame))
+        gts.append(fmt.ground_truth(frame))
         ids.append(frame.frame_id)
         batch_frames.append(frame)
         if len(batch_frames) == cfg.batch_size:
@@ -416,21 +611,21 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
     if batch_frames:
         flush()
     folder.mkdir(parents=True, exist_ok=True)
-    gt_text = json.dumps({"frame_ids": ids, "gt": [annos_to_json(g) for g in gts]})
+    gt_text = json.dumps({"frame_ids": ids, "gt": [fmt.to_json(g) for g in gts]})
     if not (folder / "gt.json").is_file() or (folder / "gt.json").read_text() != gt_text:
         atomic_write_text(folder / "gt.json", gt_text)
     scores = []
     specs = {s.name: s for s in cfg.models}
     for m in todo:
-        metrics = evaluate(gts, dts[m], classes=cfg.classes)
+        metrics = fmt.evaluate(cfg, gts, dts[m], ids)
         record = {"model": m, "corruption": corruption, "severity": severity, "frame_ids": ids,
                   "metrics": metrics, "seconds": seconds[m], "parameters": parameter_counts(specs[m], models[m]),
                   "diagnostics": diags[m].result() if m in diags else {},
                   "inputs": inputs[m] if inputs is not None else None,
-                  "detections": [annos_to_json(d) for d in dts[m]]}
+                  "detections": [fmt.to_json(d) for d in dts[m]]}
         atomic_write_text(folder / f"{m}.json", json.dumps(record))
-        scores.append(f"{m} {metrics.get(PRIMARY_METRIC, float('nan')):.2f}")
-    log.info("%s (%d frames), %s: %s", label, len(ids), PRIMARY_METRIC, ", ".join(scores))
+        scores.append(f"{m} {metrics.get(fmt.primary_metric, float('nan')):.2f}")
+    log.info("%s (%d frames), %s: %s", label, len(ids), fmt.primary_metric, ", ".join(scores))
 
 
 def _grid_spec(cfg: GridConfig, fingerprints: Mapping[str, str]) -> dict[str, Any]:
@@ -467,13 +662,18 @@ def claim_run_folder(cfg: GridConfig, fingerprints: Mapping[str, str]) -> None:
         atomic_write_text(spec_path, json.dumps(spec, indent=2))
 
 
-def run_grid(cfg: GridConfig, shard: tuple[int, int] = (0, 1), progress: bool = True) -> Path:
+def run_grid(cfg: GridConfig, shard: tuple[int, int] = (0, 1), progress: bool = True,
+             models: Mapping[str, Any] | None = None) -> Path:
     """Run (or resume, or extend) this shard's cells; returns the run folder. Ctrl-C ends it with a
-    ``KeyboardInterrupt`` saying how many of its cells are done."""
+    ``KeyboardInterrupt`` saying how many of its cells are done. ``models``: name -> model in the order
+    of ``cfg.models``, the host first (default: :func:`load_models`), for hosts built in code."""
     from bfr.host.freeze import fingerprint
 
+    cfg = resolve_format(cfg)
     cells = cfg.cells()
-    models = load_models(cfg)
+    models = load_models(cfg) if models is None else dict(models)
+    if list(models) != [s.name for s in cfg.models]:
+        raise ValueError(f"models {list(models)} do not match the grid's models {[s.name for s in cfg.models]}")
     host = next(iter(models.values()))
     fingerprints = {"host": fingerprint(host.host if isinstance(host, bfr.RepairedHost) else host),
                     "data": data_fingerprint(dataset_of(cfg, CLEAN, 0))}
@@ -514,12 +714,17 @@ def register(sub: Any) -> None:
                    "default: off)")
     p.add_argument("--tent-lr", type=float, default=None, metavar="LR",
                    help="Tent's Adam learning rate (default: 1e-3, the Tent paper's CIFAR setting)")
-    p.add_argument("--data", required=True, help="clean KITTI-layout root")
-    p.add_argument("--suite", default="kitti-c", help="corruption suite (default kitti-c)")
+    p.add_argument("--data", required=True, help="clean KITTI-layout root or nuScenes release (table layout)")
+    fields = {f.name: f for f in dataclasses.fields(GridConfig)}
+    for name in ("format", "version"):
+        p.add_argument(f"--{name}", default=None, help=fields[name].metadata["help"])
+    p.add_argument("--suite", default="kitti-c",
+                   help="corruption suite (default kitti-c; nuscenes-c: the paper's Table 2 corruptions, nuscenes-r: "
+                   "its Table 3 failures at their settings)")
     p.add_argument("--severities", default="2", help="e.g. 2 or 1-5 (default 2)")
     p.add_argument("--names", default=None, help="only these corruptions of the suite, comma separated")
     p.add_argument("--out", required=True, help="run folder (RUN)")
-    p.add_argument("--split", default="val", help="ImageSets split (default val)")
+    p.add_argument("--split", default="val", help="ImageSets split, or a split of a nuScenes root's splits.json (default val)")
     p.add_argument("--kittic", default=None, help="read corrupted frames from this KITTI-C root")
     p.add_argument("--max-frames", type=int, default=0, help="first N frames only (default: all)")
     p.add_argument("--holdout", type=int, default=0,
@@ -545,7 +750,8 @@ def run(args: Any) -> int:
                      severities=parse_severities(args.severities), out=args.out, split=args.split,
                      kittic=args.kittic, max_frames=args.max_frames, holdout=args.holdout, batch_size=args.batch_size,
                      seed=args.seed, classes=tuple(args.classes.split(",")),
-                     corruptions=args.names.split(",") if args.names else None)
+                     corruptions=args.names.split(",") if args.names else None, format=args.format,
+                     version=args.version)
     run_grid(cfg, parse_shard(args.shard))
     if cfg.suite == "kitti-c" and 2 in cfg.severities:
         print_profile(cfg.out)

@@ -5,12 +5,17 @@
 keyed by this project's corruption names; ``"clean"`` is the None row. ``difficulty_profile`` puts
 a host's per-corruption drop (clean AP minus corrupted AP) beside theirs with Spearman's rank
 correlation: whether the corruptions that hurt real hosts most also hurt ours most.
+
+``NUSCENES_C_TABLE2`` and ``NUSCENES_R_TABLE3``: the corruptions of the paper's nuScenes tables (Table
+2, "nuScenes-C mAP under common corruptions", and Table 3, "nuScenes-R robustness under structured
+sensor failures"), which the ``nuscenes-c`` / ``nuscenes-r`` grids run (``PAPER_SUITES``,
+``paper_cells``) and ``bfr report`` lays out.
 """
 from __future__ import annotations
 
 import json
 import os
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 from scipy.stats import spearmanr
@@ -28,6 +33,40 @@ KITTI_C_TABLE1: dict[str, tuple[float, float]] = {
 }
 #: The paper's hosts, in the column order of ``KITTI_C_TABLE1``.
 PAPER_HOSTS = ("MVX-Net", "Focals Conv-F")
+
+
+#: Rows of the paper's Table 2, in its groups and order: "the 21-corruption subset of RoboFusion Table 15"
+#: (§4, "Common corruptions"), scored at severity 2 (``NUSCENES_C_SEVERITY``); the registry's
+#: ``nuscenes-c`` suite less ``moving_object``, which the table does not show.
+NUSCENES_C_TABLE2: dict[str, tuple[str, ...]] = {
+    "Weather": ("snow", "rain", "fog", "strong_sunlight"),
+    "Sensor": ("density", "cutout", "crosstalk", "fov_lost", "gaussian_l", "uniform_l", "impulse_l",
+               "gaussian_c", "uniform_c", "impulse_c"),
+    "Motion": ("motion_compensation", "motion_blur"),
+    "Object": ("local_density", "local_cutout", "local_gaussian", "local_uniform", "local_impulse"),
+}
+NUSCENES_C_SEVERITY = 2
+#: Columns of the paper's Table 3 (nuScenes-R), in its order: failure -> (the severity of its registry
+#: entry that gives the table's setting, the column head). The first four are LiDAR failures, the last
+#: two camera failures ("The six nuScenes-R cells follow the official composition", §4).
+NUSCENES_R_TABLE3: dict[str, tuple[int, str]] = {
+    "beam_reduction": (1, "Beam reduction (4 beams)"), "lidar_drop": (1, "LiDAR drop (all)"),
+    "limited_fov": (1, "Limited FOV [-60, 60]"), "object_failure": (1, "Object failure (rate 0.5)"),
+    "camera_view_drop": (6, "View drop (6 drops)"), "occlusion": (1, "Occlusion (w/ obstacle)"),
+}
+#: Suite -> the corruptions a grid of it runs by default: the paper's tables'.
+PAPER_SUITES: dict[str, tuple[str, ...]] = {
+    "nuscenes-c": tuple(n for group in NUSCENES_C_TABLE2.values() for n in group),
+    "nuscenes-r": tuple(NUSCENES_R_TABLE3),
+}
+
+
+def paper_cells(suite: str, corruptions: Sequence[str], severities: Sequence[int]) -> list[tuple[str, int]]:
+    """The (corruption, severity) cells of a grid: every corruption at every severity, except on
+    ``nuscenes-r``, whose failures each have one setting (``NUSCENES_R_TABLE3``)."""
+    if suite == "nuscenes-r":
+        return [(n, NUSCENES_R_TABLE3[n][0]) for n in corruptions]
+    return [(n, s) for n in corruptions for s in severities]
 
 
 def paper_drops(host: str) -> dict[str, float]:

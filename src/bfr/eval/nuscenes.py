@@ -102,20 +102,11 @@ def _filter(dk, eval_boxes, class_range: Mapping[str, float], racks: Mapping[str
     return eval_boxes
 
 
-def evaluate_nuscenes(gt: Mapping[str, Sequence[Mapping]], pred: Mapping[str, Sequence[Mapping]],
-                      ego_positions: Mapping[str, Sequence[float]] | None = None,
-                      bike_racks: Mapping[str, Sequence[Mapping]] | None = None,
-                      config: str = "detection_cvpr_2019", classes: Sequence[str] | None = None) -> dict:
-    """nuScenes detection metrics of ``pred`` against ``gt`` (both ``{sample_token: [box dict]}``).
-
-    ``ego_positions``: ``{sample_token: (x, y, z)}`` of the LIDAR_TOP ego pose (None: translations
-    are already ego-relative); ``bike_racks``: ``{sample_token: [box dict]}`` of the
-    ``static_object.bicycle_rack`` annotations; ``classes``: the detection classes that mAP and the
-    TP errors average over (default: the config's ten; a world without some classes scores only
-    those it has, as a class without ground truth scores AP 0). Returns the devkit's
-    ``DetectionMetrics.serialize()`` (``mean_ap``, ``nd_score``, ``mean_dist_aps`` (per-class AP),
-    ``tp_errors``, ``label_aps``, ...).
-    """
+def _prepared(gt: Mapping[str, Sequence[Mapping]], pred: Mapping[str, Sequence[Mapping]],
+              ego_positions: Mapping[str, Sequence[float]] | None, bike_racks: Mapping[str, Sequence[Mapping]] | None,
+              config: str, classes: Sequence[str] | None):
+    """The devkit, its detection config restricted to ``classes`` and the filtered ground-truth and
+    prediction ``EvalBoxes`` (the checks and pre-filters of ``DetectionEval.__init__``)."""
     dk = _devkit()
     cfg = dk["config_factory"](config)
     if classes is not None:
@@ -134,24 +125,153 @@ def evaluate_nuscenes(gt: Mapping[str, Sequence[Mapping]], pred: Mapping[str, Se
         raise ValueError(f"no ego position for samples {sorted(set(gt) - set(ego_positions))[:5]}")
     gt_boxes = _filter(dk, _eval_boxes(dk, gt, ego_positions, True, "gt"), cfg.class_range, bike_racks)
     pred_boxes = _filter(dk, _eval_boxes(dk, pred, ego_positions, False, "pred"), cfg.class_range, bike_racks)
+    return dk, cfg, gt_boxes, pred_boxes
+
+
+def _metrics(dk, cfg, curve) -> Any:
+    """The devkit's ``DetectionMetrics`` from ``curve(name, dist_th) -> DetectionMetricData`` (step 2
+    of ``DetectionEval.evaluate``: AP per threshold, TP errors at ``dist_th_tp`` with the devkit's rule
+    that traffic cones have no attribute / velocity / orientation error and barriers no attribute /
+    velocity error)."""
+    metrics = dk["DetectionMetrics"](cfg)
+    for name in cfg.class_names:
+        for th in cfg.dist_ths:
+            metrics.add_label_ap(name, th, dk["calc_ap"](curve(name, th), cfg.min_recall, cfg.min_precision))
+        for err in dk["TP_METRICS"]:
+            not_applicable = ((name == "traffic_cone" and err in ("attr_err", "vel_err", "orient_err"))
+                              or (name == "barrier" and err in ("attr_err", "vel_err")))
+            value = np.nan if not_applicable else dk["calc_tp"](curve(name, cfg.dist_th_tp), cfg.min_recall, err)
+            metrics.add_label_tp(name, err, value)
+    return metrics
+
+
+def evaluate_nuscenes(gt: Mapping[str, Sequence[Mapping]], pred: Mapping[str, Sequence[Mapping]],
+                      ego_positions: Mapping[str, Sequence[float]] | None = None,
+                      bike_racks: Mapping[str, Sequence[Mapping]] | None = None,
+                      config: str = "detection_cvpr_2019", classes: Sequence[str] | None = None) -> dict:
+    """nuScenes detection metrics of ``pred`` against ``gt`` (both ``{sample_token: [box dict]}``).
+
+    ``ego_positions``: ``{sample_token: (x, y, z)}`` of the LIDAR_TOP ego pose (None: translations
+    are already ego-relative); ``bike_racks``: ``{sample_token: [box dict]}`` of the
+    ``static_object.bicycle_rack`` annotations; ``classes``: the detection classes that mAP and the
+    TP errors average over (default: the config's ten; a world without some classes scores only
+    those it has, as a class without ground truth scores AP 0). Returns the devkit's
+    ``DetectionMetrics.serialize()`` (``mean_ap``, ``nd_score``, ``mean_dist_aps`` (per-class AP),
+    ``tp_errors``, ``label_aps``, ...).
+    """
+    dk, cfg, gt_boxes, pred_boxes = _prepared(gt, pred, ego_positions, bike_racks, config, classes)
     # DetectionEval.evaluate, step 1: accumulate per class and distance threshold
     data = dk["DetectionMetricDataList"]()
     for name in cfg.class_names:
         for th in cfg.dist_ths:
             data.set(name, th, dk["accumulate"](gt_boxes, pred_boxes, name, dk["center_distance"], th))
-    # step 2: AP per threshold, TP errors at dist_th_tp with the devkit's not-applicable rules
-    metrics = dk["DetectionMetrics"](cfg)
-    for name in cfg.class_names:
-        for th in cfg.dist_ths:
-            metrics.add_label_ap(name, th, dk["calc_ap"](data[(name, th)], cfg.min_recall, cfg.min_precision))
-        for err in dk["TP_METRICS"]:
-            not_applicable = ((name == "traffic_cone" and err in ("attr_err", "vel_err", "orient_err"))
-                              or (name == "barrier" and err in ("attr_err", "vel_err")))
-            value = np.nan if not_applicable else dk["calc_tp"](data[(name, cfg.dist_th_tp)], cfg.min_recall, err)
-            metrics.add_label_tp(name, err, value)
-    out = metrics.serialize()
+    out = _metrics(dk, cfg, lambda name, th: data[(name, th)]).serialize()
     log.info("nuScenes evaluation of %d samples: mAP %.4f NDS %.4f", len(gt), out["mean_ap"], out["nd_score"])
     return out
+
+
+class NuScenesEvaluator:
+    """nuScenes mAP / NDS of one set of predictions, re-evaluable on re-weighted samples (a bootstrap).
+
+    The arguments are those of :func:`evaluate_nuscenes`; with ``weights=None`` :meth:`metrics` gives
+    its ``mean_ap``, ``nd_score`` and ``mean_dist_aps``. The devkit's ``accumulate`` matches the
+    predictions of a class, in descending score (ties: the later box first), each to the nearest
+    ground truth of its sample not yet taken (BEV centre distance below the threshold). A sample's
+    matches do not depend on the other samples, so they are computed once here; a resample in which
+    sample ``i`` appears ``w_i`` times repeats its predictions and ground truths ``w_i`` times, and the
+    precision / recall curve and the cumulative TP errors (NaN-aware running means, the devkit's
+    ``cummean``) are rebuilt from those counts, then scored by the devkit's ``calc_ap`` / ``calc_tp`` /
+    ``DetectionMetrics``. Equal to running the devkit on the resampled set up to the order of equal
+    scores of different samples."""
+
+    def __init__(self, gt: Mapping[str, Sequence[Mapping]], pred: Mapping[str, Sequence[Mapping]],
+                 ego_positions: Mapping[str, Sequence[float]] | None = None,
+                 bike_racks: Mapping[str, Sequence[Mapping]] | None = None,
+                 config: str = "detection_cvpr_2019", classes: Sequence[str] | None = None) -> None:
+        self.dk, self.cfg, gt_boxes, pred_boxes = _prepared(gt, pred, ego_positions, bike_racks, config, classes)
+        self.tokens = list(gt)
+        index = {t: i for i, t in enumerate(self.tokens)}
+        self.matches = {}
+        for name in self.cfg.class_names:
+            gt_sample = np.array([index[b.sample_token] for b in gt_boxes.all if b.detection_name == name], np.int64)
+            for th in self.cfg.dist_ths:
+                self.matches[(name, th)] = (gt_sample, *self._match(gt_boxes, pred_boxes, name, th, index))
+
+    def _match(self, gt_boxes, pred_boxes, name: str, th: float, index: Mapping[str, int]):
+        """Per prediction of class ``name`` in the devkit's order: (sample index (P,), true positive (P,),
+        score (P,), TP errors (P, 5) in ``TP_METRICS`` order, NaN for false positives)."""
+        from nuscenes.eval.common.utils import attr_acc, scale_iou, velocity_l2, yaw_diff
+
+        dk = self.dk
+        preds = [b for b in pred_boxes.all if b.detection_name == name]
+        scores = np.array([b.detection_score for b in preds], dtype=np.float64)
+        order = np.lexsort((np.arange(len(preds)), scores))[::-1]
+        taken = set()
+        sample, tp, errors = [], [], []
+        period = np.pi if name == "barrier" else 2 * np.pi
+        for i in order:
+            box = preds[i]
+            best, best_j = np.inf, None
+            for j, g in enumerate(gt_boxes[box.sample_token]):
+                if g.detection_name == name and (box.sample_token, j) not in taken:
+                    d = dk["center_distance"](g, box)
+                    if d < best:
+                        best, best_j = d, j
+            sample.append(index[box.sample_token])
+            if best < th:
+                taken.add((box.sample_token, best_j))
+                g = gt_boxes[box.sample_token][best_j]
+                found = {"trans_err": dk["center_distance"](g, box), "vel_err": velocity_l2(g, box),
+                         "scale_err": 1 - scale_iou(g, box), "orient_err": yaw_diff(g, box, period=period),
+                         "attr_err": 1 - attr_acc(g, box)}
+                errors.append([found[k] for k in dk["TP_METRICS"]])
+                tp.append(True)
+            else:
+                errors.append([np.nan] * len(dk["TP_METRICS"]))
+                tp.append(False)
+        return (np.array(sample, np.int64), np.array(tp, bool), scores[order],
+                np.array(errors, np.float64).reshape(-1, len(dk["TP_METRICS"])))
+
+    def _curve(self, name: str, th: float, weights: np.ndarray | None):
+        """The devkit's ``DetectionMetricData`` of (class, threshold) on the samples repeated ``weights`` times."""
+        from nuscenes.eval.detection.data_classes import DetectionMetricData
+
+        gt_sample, sample, tp, conf, errors = self.matches[(name, th)]
+        if weights is None:
+            npos, reps = len(gt_sample), np.ones(len(sample), np.int64)
+        else:
+            npos, reps = int(weights[gt_sample].sum()), weights[sample]
+        if npos == 0 or not (tp & (reps > 0)).any():
+            return DetectionMetricData.no_predictions()
+        tp, conf, errors = np.repeat(tp, reps), np.repeat(conf, reps), np.repeat(errors, reps, axis=0)
+        tps = np.cumsum(tp).astype(float)
+        fps = np.cumsum(~tp).astype(float)
+        recall_grid = np.linspace(0, 1, DetectionMetricData.nelem)
+        precision = np.interp(recall_grid, tps / npos, tps / (tps + fps), right=0)
+        confidence = np.interp(recall_grid, tps / npos, conf, right=0)
+        matched, matched_conf = errors[tp], conf[tp]
+        curves = {}
+        for k, key in enumerate(self.dk["TP_METRICS"]):
+            x = matched[:, k]
+            valid = ~np.isnan(x)
+            if not valid.any():
+                running = np.ones(len(x))
+            else:
+                count = np.cumsum(valid)
+                running = np.divide(np.cumsum(np.where(valid, x, 0.0)), count, out=np.zeros(len(x)), where=count != 0)
+            curves[key] = np.interp(confidence[::-1], matched_conf[::-1], running[::-1])[::-1]
+        return DetectionMetricData(recall=recall_grid, precision=precision, confidence=confidence, **curves)
+
+    def metrics(self, weights: np.ndarray | None = None) -> dict[str, Any]:
+        """``{"mean_ap", "nd_score", "mean_dist_aps"}`` with sample ``i`` counted ``weights[i]`` times
+        ((n_samples,) integers in the order of ``gt``; None: once each)."""
+        if weights is not None:
+            weights = np.asarray(weights, dtype=np.int64)
+            if weights.shape != (len(self.tokens),):
+                raise ValueError(f"weights of shape {weights.shape}, expected ({len(self.tokens)},)")
+        m = _metrics(self.dk, self.cfg, lambda name, th: self._curve(name, th, weights))
+        return {"mean_ap": float(m.mean_ap), "nd_score": float(m.nd_score),
+                "mean_dist_aps": {k: float(v) for k, v in m.mean_dist_aps.items()}}
 
 
 #: Speeds (m/s) above which ``default_attribute`` calls an object moving.
