@@ -672,9 +672,11 @@ def grid_command(config: dict[str, Any]) -> str:
             args += ["--tent", "--tent-lr", str(m["tent_lr"])]
     args += ["--data", config["data"], "--suite", config["suite"],
              "--severities", ",".join(str(s) for s in config["severities"]), "--out", config["out"],
-             "--split", config["split"], "--seed", str(config["seed"]), "--classes", ",".join(config["classes"])]
+             "--split", config["split"], "--seed", str(config["seed"])]
+    if config["classes"]:  # a nuScenes grid's empty list: the classes with ground truth
+        args += ["--classes", ",".join(config["classes"])]
     for key, flag in (("corruptions", "--names"), ("kittic", "--kittic"), ("max_frames", "--max-frames"),
-                      ("holdout", "--holdout")):
+                      ("holdout", "--holdout"), ("format", "--format"), ("version", "--version")):
         if config.get(key):
             value = config[key]
             args += [flag, ",".join(value) if isinstance(value, list) else str(value)]
@@ -777,9 +779,13 @@ def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, quali
     if qualitative_selection not in QUALITATIVE_SELECTIONS:
         raise ValueError(f"qualitative selection {qualitative_selection!r}: expected one of "
                          f"{', '.join(QUALITATIVE_SELECTIONS)}")
+    run = Run.load(folder)
+    if run.config.get("format") == "nuscenes":
+        from bfr.bench.nuscenes_report import write_nuscenes_report
+
+        return write_nuscenes_report(run, bootstrap, seed, command, progress)
     # one bar (nested bars write cursor escapes into logs): 6 steps plus one per bootstrapped delta
     steps = tqdm(total=6, desc="report", unit="step", disable=not progress, leave=False)
-    run = Run.load(folder)
     out = run.folder / "report"
     figs = out / "figures"
     figs.mkdir(parents=True, exist_ok=True)

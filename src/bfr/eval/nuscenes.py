@@ -233,7 +233,8 @@ class NuScenesEvaluator:
                 np.array(errors, np.float64).reshape(-1, len(dk["TP_METRICS"])))
 
     def _curve(self, name: str, th: float, weights: np.ndarray | None):
-        """The devkit's ``DetectionMetricData`` of (class, threshold) on the samples repeated ``weights`` times."""
+        """The devkit's ``DetectionMetricData`` of (class, threshold) on the samples repeated ``weights`` times
+        (TP error curves only at the devkit's ``dist_th_tp``, zeros elsewhere: nothing reads them there)."""
         from nuscenes.eval.detection.data_classes import DetectionMetricData
 
         gt_sample, sample, tp, conf, errors = self.matches[(name, th)]
@@ -250,8 +251,8 @@ class NuScenesEvaluator:
         precision = np.interp(recall_grid, tps / npos, tps / (tps + fps), right=0)
         confidence = np.interp(recall_grid, tps / npos, conf, right=0)
         matched, matched_conf = errors[tp], conf[tp]
-        curves = {}
-        for k, key in enumerate(self.dk["TP_METRICS"]):
+        curves = {key: np.zeros(len(recall_grid)) for key in self.dk["TP_METRICS"]}
+        for k, key in enumerate(self.dk["TP_METRICS"] if th == self.cfg.dist_th_tp else ()):
             x = matched[:, k]
             valid = ~np.isnan(x)
             if not valid.any():
@@ -269,7 +270,14 @@ class NuScenesEvaluator:
             weights = np.asarray(weights, dtype=np.int64)
             if weights.shape != (len(self.tokens),):
                 raise ValueError(f"weights of shape {weights.shape}, expected ({len(self.tokens)},)")
-        m = _metrics(self.dk, self.cfg, lambda name, th: self._curve(name, th, weights))
+        curves: dict[tuple[str, float], Any] = {}
+
+        def curve(name: str, th: float) -> Any:
+            if (name, th) not in curves:  # the TP errors read the dist_th_tp curve five times
+                curves[(name, th)] = self._curve(name, th, weights)
+            return curves[(name, th)]
+
+        m = _metrics(self.dk, self.cfg, curve)
         return {"mean_ap": float(m.mean_ap), "nd_score": float(m.nd_score),
                 "mean_dist_aps": {k: float(v) for k, v in m.mean_dist_aps.items()}}
 
