@@ -732,7 +732,8 @@ def register(sub: Any) -> None:
                    "(model selection on the training side; default 0: all)")
     p.add_argument("--batch-size", type=int, default=8, help="frames per forward (default 8)")
     p.add_argument("--seed", type=int, default=0, help="corruption seed (default 0)")
-    p.add_argument("--classes", default="Car", help="evaluated classes, comma separated (default Car)")
+    p.add_argument("--classes", default="Car", help="evaluated classes, comma separated (default Car; on nuScenes data "
+                   "the detection classes with ground truth in the frames)")
     p.add_argument("--shard", default=None, metavar="i/n", help="run only cells i, i+n, ... (default: torchrun rank)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     p.set_defaults(func=run)
