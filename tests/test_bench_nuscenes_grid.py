@@ -242,3 +242,28 @@ def test_format_detection_and_errors(tmp_path, kitti_fixture_root, world):
     # a KITTI grid's recorded configuration keeps the keys it always had
     kitti = GridConfig(host="h", models=[ModelSpec("host")], data=str(kitti_fixture_root))
     assert "format" not in kitti.to_dict() and "version" not in kitti.to_dict()
+
+
+def test_shards_give_the_same_cells_and_changed_data_is_refused(runs, world, tmp_path):
+    import dataclasses
+    import os
+    import shutil
+
+    data = shutil.copytree(world[1], tmp_path / "data")
+    single = runs["nuscenes-r"]
+    sharded = dataclasses.replace(config(world, "nuscenes-r", R_NAMES, tmp_path / "run"), data=str(data))
+    for i in range(2):
+        run_grid(sharded, shard=(i, 2), progress=False, models=models(world[0]))
+    for corruption, severity in single.cells():
+        for m, record in cell_files(sharded, corruption, severity).items():
+            theirs = cell_files(single, corruption, severity)[m]
+            assert record["detections"] == theirs["detections"] and record["metrics"] == theirs["metrics"]
+    table = data / "v1.0-bfr-sim" / "sample_annotation.json"
+    os.utime(table, ns=(table.stat().st_atime_ns, table.stat().st_mtime_ns + 10**9))
+    with pytest.raises(ValueError, match="data fingerprint"):
+        run_grid(sharded, progress=False, models=models(world[0]))
+
+
+def test_report_refuses_the_kitti_figure_options(runs):
+    with pytest.raises(ValueError, match="bird's-eye"):
+        write_report(runs["nuscenes-r"].out, bootstrap=2, qualitative="ident", progress=False)

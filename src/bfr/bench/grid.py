@@ -412,7 +412,9 @@ class NuScenesFormat:
         if getattr(cfg, "kittic", None):
             raise ValueError(f"--kittic {cfg.kittic}: a KITTI-C copy cannot hold nuScenes frames; nuScenes "
                              "cells are corrupted on the fly")
-        return _nuscenes_dataset(str(Path(cfg.data).resolve()), nuscenes_version(cfg.data, cfg.version), cfg.split)
+        version = nuscenes_version(cfg.data, cfg.version)
+        tables = Path(cfg.data).resolve() / version
+        return _nuscenes_dataset(str(tables.parent), version, cfg.split, (tables / "sample.json").stat().st_mtime_ns)
 
     @staticmethod
     def fingerprint(ds: Any) -> str:
@@ -471,8 +473,9 @@ def nuscenes_metrics(ids: Sequence[str], gts: Sequence[dict], dts: Sequence[list
 
 
 @functools.lru_cache(maxsize=4)
-def _nuscenes_dataset(root: str, version: str, split: str) -> Any:
-    """One ``NuScenesDataset`` per (root, version, split) and process: the devkit reads the tables once."""
+def _nuscenes_dataset(root: str, version: str, split: str, stamp: int) -> Any:
+    """One ``NuScenesDataset`` per (root, version, split) and process: the devkit reads the tables once
+    (``stamp``: the modification time of the sample table, so that rewritten tables are read again)."""
     from bfr.data.nuscenes import NuScenesDataset
 
     return NuScenesDataset(root, version, split=split)

@@ -23,6 +23,9 @@ Writes into ``RUN/report/``:
 
 Classes or difficulties with fewer than 41 ground truths get a note: their AP_R40 is capped below
 100 (``bfr.eval.kitti.ap_r40_ceiling``).
+
+A grid on nuScenes data is reported in the layout of the paper's Tables 2 / 3 instead
+(``bfr.bench.nuscenes_report``).
 """
 from __future__ import annotations
 
@@ -783,6 +786,9 @@ def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, quali
     if run.config.get("format") == "nuscenes":
         from bfr.bench.nuscenes_report import write_nuscenes_report
 
+        if qualitative is not None:
+            raise ValueError(f"--qualitative {qualitative}: a nuScenes report has no bird's-eye figure")
+
         return write_nuscenes_report(run, bootstrap, seed, command, progress)
     # one bar (nested bars write cursor escapes into logs): 6 steps plus one per bootstrapped delta
     steps = tqdm(total=6, desc="report", unit="step", disable=not progress, leave=False)
@@ -988,7 +994,9 @@ def register(sub: Any) -> None:
     p = sub.add_parser("report", help="write tables, figures and an HTML page for a grid run",
                        description="Markdown / LaTeX / CSV / JSON tables in the paper's layout, delta AP with "
                        "paired bootstrap CIs in three metrics, matplotlib figures sized for a paper and one static "
-                       "HTML page with captions and provenance, under RUN/report/.")
+                       "HTML page with captions and provenance, under RUN/report/. A grid on nuScenes data gets the "
+                       "paper's Table 2 (nuscenes-c) or Table 3 (nuscenes-r) in mAP and NDS with paired bootstrap "
+                       "CIs over samples (about 13 ms per resample, cell and model on 48 samples).")
     p.add_argument("run", help="grid run folder (from `bfr grid`)")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples (default 1000)")
     p.add_argument("--seed", type=int, default=0,
