@@ -178,7 +178,7 @@ def average_label(run: Run) -> str:
 
     suite = run.config.get("suite", "")
     n, total = len(corrupted_cells(run)), len(PAPER_SUITES.get(suite) or names(suite))
-    return "Average (cor)" if n >= total else f"Average of {n} of {total} corruptions"
+    return "Average (mAP_cor, NDS_cor)" if n >= total else f"Average of {n} of {total} corruptions"
 
 
 def _marked(values: list[float], higher: bool, fmt: str) -> list[str]:
