@@ -152,3 +152,17 @@ def test_the_reports_grid_command_parses_back_to_the_run_config():
     args = build_parser().parse_args(words[1:])
     models = model_specs(args.repair, args.baseline, args.tent_lr)
     assert config_from_args(GridConfig, args, models=models) == GridConfig.from_dict(saved)
+
+
+def test_a_nuscenes_grids_command_leaves_the_ground_truth_classes_to_the_default():
+    """A nuScenes grid saves ``classes`` empty (the detection classes with ground truth, what the default
+    ``--classes`` means on nuScenes data): its command has no ``--classes`` and keeps ``--format``."""
+    from bfr.bench.grid import KITTI_CLASSES
+    from bfr.bench.report import grid_command
+
+    saved = {"host": "/h", "data": "/d", "suite": "nuscenes-c", "severities": [2], "out": "/o", "split": "val",
+             "seed": 0, "classes": [], "format": "nuscenes", "models": [{"name": "host"}]}
+    words = grid_command(saved).split()
+    assert "--classes" not in words and words[words.index("--format") + 1] == "nuscenes"
+    args = build_parser().parse_args(words[1:])
+    assert config_from_args(GridConfig, args, models=[]).classes == KITTI_CLASSES

@@ -23,6 +23,9 @@ Writes into ``RUN/report/``:
 
 Classes or difficulties with fewer than 41 ground truths get a note: their AP_R40 is capped below
 100 (``bfr.eval.kitti.ap_r40_ceiling``).
+
+A grid on nuScenes data is reported in the layout of the paper's Tables 2 / 3 instead
+(``bfr.bench.nuscenes_report``).
 """
 from __future__ import annotations
 
@@ -39,7 +42,7 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from bfr.bench.grid import CLEAN, PRIMARY_METRIC, GridConfig, annos_from_json, cell_dir
+from bfr.bench.grid import CLEAN, KITTI_CLASSES, PRIMARY_METRIC, GridConfig, annos_from_json, cell_dir
 from bfr.cli_fields import command_line
 from bfr.data._io import atomic_write_text
 
@@ -677,8 +680,10 @@ def grid_command(config: dict[str, Any]) -> str:
             args += ["--baseline", f"{m['name']}={m['host']}"]
         if m.get("tent_lr") is not None:
             args += ["--tent", "--tent-lr", str(m["tent_lr"])]
-    cfg = GridConfig.from_dict(config)
-    flags = command_line("bfr grid", cfg, always=GRID_COMMAND_FIELDS, skip=("models",))
+    cfg, always = GridConfig.from_dict(config), GRID_COMMAND_FIELDS
+    if not cfg.classes:  # a nuScenes grid's "classes with ground truth": what leaving out --classes gives
+        cfg, always = dataclasses.replace(cfg, classes=KITTI_CLASSES), tuple(f for f in always if f != "classes")
+    flags = command_line("bfr grid", cfg, always=always, skip=("models",))
     return " ".join([flags, *map(shlex.quote, args)])
 
 
@@ -778,9 +783,16 @@ def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, quali
     if qualitative_selection not in QUALITATIVE_SELECTIONS:
         raise ValueError(f"qualitative selection {qualitative_selection!r}: expected one of "
                          f"{', '.join(QUALITATIVE_SELECTIONS)}")
+    run = Run.load(folder)
+    if run.config.get("format") == "nuscenes":
+        from bfr.bench.nuscenes_report import write_nuscenes_report
+
+        if qualitative is not None:
+            raise ValueError(f"--qualitative {qualitative}: a nuScenes report has no bird's-eye figure")
+
+        return write_nuscenes_report(run, bootstrap, seed, command, progress)
     # one bar (nested bars write cursor escapes into logs): 6 steps plus one per bootstrapped delta
     steps = tqdm(total=6, desc="report", unit="step", disable=not progress, leave=False)
-    run = Run.load(folder)
     out = run.folder / "report"
     figs = out / "figures"
     figs.mkdir(parents=True, exist_ok=True)
@@ -983,7 +995,9 @@ def register(sub: Any) -> None:
     p = sub.add_parser("report", help="write tables, figures and an HTML page for a grid run",
                        description="Markdown / LaTeX / CSV / JSON tables in the paper's layout, delta AP with "
                        "paired bootstrap CIs in three metrics, matplotlib figures sized for a paper and one static "
-                       "HTML page with captions and provenance, under RUN/report/.")
+                       "HTML page with captions and provenance, under RUN/report/. A grid on nuScenes data gets the "
+                       "paper's Table 2 (nuscenes-c) or Table 3 (nuscenes-r) in mAP and NDS with paired bootstrap "
+                       "CIs over samples (about 13 ms per resample, cell and model on 48 samples).")
     p.add_argument("run", help="grid run folder (from `bfr grid`)")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples (default 1000)")
     p.add_argument("--seed", type=int, default=0,
