@@ -3,7 +3,8 @@
 Each digest is the SHA-256 of the head outputs (heatmap and regression maps, float32 bytes) on two
 real KITTI frames, clean and under Fog severity 3 (seed 0), computed once from the code that trained
 the checkpoints (the world-v4 ``pointfusion`` and ``pointfusion-lidar`` with the code of their training run,
-before the layout of ``bfr.training`` moved; the world-v4 repairs with the code that trained them). A change of the library that alters one bit of a shipped model's prediction fails
+before the layout of ``bfr.training`` moved; the world-v4 ``bevfusion`` and repairs with the code that trained
+them). A change of the library that alters one bit of a shipped model's prediction fails
 here; a checkpoint's host fingerprint is pinned as well.
 """
 from __future__ import annotations
@@ -30,6 +31,8 @@ HOSTS = {
                                 "c94d810503e8abe39d195fbfb515719af53f18b1d722d87b29cf3c409039ca15"),
     "hosts/pointfusion-v3": ("6ea5013f87ccbe28",
                              "4ac757c0430e99e24e8c16dcc86b203421de49c4ae310cdfc7a7468e8e5555f4"),
+    "hosts/bevfusion": ("6b8d0f400a805c80",
+                        "a4b6e8de8ba83604a2758647d3acc153f343613d83928cc8e42544b09120f219"),
     "hosts/bevfusion-v3": ("47a6ea609d7d7d94",
                            "614930776c24552feb6ccb3a356c2e6e23b3062cdf617da96f587ddf2b1360d8"),
 }
