@@ -17,14 +17,8 @@ from __future__ import annotations
 
 import argparse
 import logging
-import multiprocessing
-import time
-from concurrent.futures import ProcessPoolExecutor
 from importlib import resources
 from pathlib import Path
-from typing import Any
-
-from tqdm import tqdm
 
 import bfr
 
@@ -88,7 +82,7 @@ def attach_demo() -> bool:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from bfr.bench.grid import GridConfig, ModelSpec
+    from bfr.bench.grid import GridConfig, ModelSpec, run_grid_workers
     from bfr.bench.report import print_report, write_report
     from bfr.sim.generate import write_dataset
 
@@ -115,38 +109,3 @@ def run(args: argparse.Namespace) -> int:
     print_report(write_report(cfg.out, bootstrap=args.bootstrap))
     return 0
 
-
-def _grid_shard(cfg: Any, shard: tuple[int, int], threads: int) -> None:
-    """One worker process: its shard of the grid's cells, ``threads`` torch threads, no progress bar."""
-    import torch
-
-    from bfr.bench.grid import run_grid
-
-    torch.set_num_threads(threads)
-    run_grid(cfg, shard, progress=False)
-
-
-def run_grid_workers(cfg: Any, workers: int, threads: int) -> None:
-    """``run_grid`` over ``workers`` processes (shards i/n of the cells; spawned, so no worker inherits
-    the parent's thread pools), with one progress bar over the finished cells."""
-    from bfr.bench.grid import cell_dir, run_grid
-
-    if workers <= 1:
-        run_grid(cfg)
-        return
-    cells = cfg.cells()
-    names = [m.name for m in cfg.models]
-
-    def finished() -> int:
-        return sum(all((cell_dir(cfg.out, c, s) / f"{m}.json").is_file() for m in names) for c, s in cells)
-
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool, \
-            tqdm(total=len(cells), desc="cells") as bar:
-        jobs = [pool.submit(_grid_shard, cfg, (i, workers), threads) for i in range(workers)]
-        while not all(job.done() for job in jobs):
-            time.sleep(1.0)
-            if (n := finished()) != bar.n:  # redraw only on progress: a redirected log gets one line per cell
-                bar.update(n - bar.n)
-        for job in jobs:
-            job.result()  # a worker's exception ends the demo here
-        bar.update(finished() - bar.n)

@@ -42,9 +42,11 @@ import functools
 import hashlib
 import json
 import logging
+import multiprocessing
 import os
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -692,6 +694,36 @@ def run_grid(cfg: GridConfig, shard: tuple[int, int] = (0, 1), progress: bool = 
     except KeyboardInterrupt:
         raise KeyboardInterrupt(f"{done}/{len(mine)} cells done in {cfg.out}; rerun to resume") from None
     return Path(cfg.out)
+
+
+def _grid_shard(cfg: GridConfig, shard: tuple[int, int], threads: int) -> None:
+    """One worker process: its shard of the grid's cells, ``threads`` torch threads, no progress bar."""
+    torch.set_num_threads(threads)
+    run_grid(cfg, shard, progress=False)
+
+
+def run_grid_workers(cfg: GridConfig, workers: int, threads: int) -> None:
+    """``run_grid`` over ``workers`` processes (shards i/n of the cells; spawned, so no worker inherits
+    the parent's thread pools), with one progress bar over the finished cells."""
+    if workers <= 1:
+        run_grid(cfg)
+        return
+    cells = cfg.cells()
+    models = [m.name for m in cfg.models]
+
+    def finished() -> int:
+        return sum(all((cell_dir(cfg.out, c, s) / f"{m}.json").is_file() for m in models) for c, s in cells)
+
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool, \
+            tqdm(total=len(cells), desc="cells") as bar:
+        jobs = [pool.submit(_grid_shard, cfg, (i, workers), threads) for i in range(workers)]
+        while not all(job.done() for job in jobs):
+            time.sleep(1.0)
+            if (n := finished()) != bar.n:  # redraw only on progress: a redirected log gets one line per cell
+                bar.update(n - bar.n)
+        for job in jobs:
+            job.result()  # a worker's exception ends the run here
+        bar.update(finished() - bar.n)
 
 
 # --- CLI ------------------------------------------------------------------------------------------
