@@ -38,6 +38,8 @@ class Neck(nn.Module):
 class GroundTruthHost(nn.Module):
     """The frames' ground truth as detections (module docstring)."""
 
+    DETECTIONS = "nuscenes"
+
     def __init__(self, jitter: float = 0.8) -> None:
         super().__init__()
         self.img_neck = Neck()

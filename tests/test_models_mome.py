@@ -340,14 +340,39 @@ def test_cli_trains_mome_on_a_nuscenes_root(nuscenes_root, tmp_path):
     assert isinstance(host, MoMEHost) and host.grid.shape == (64, 64)
     state = json.loads((out / "epoch_001" / "state.json").read_text())
     val = state["history"][-1]["val"]
-    assert set(val) == {"loss", "heatmap", "reg", "vel"} and np.isfinite(val["loss"])
+    assert set(val) == {"loss", "heatmap", "reg", "vel", "mean_ap", "nd_score"} and np.isfinite(val["loss"])
+    assert 0.0 <= val["mean_ap"] <= 1.0 and 0.0 <= val["nd_score"] <= 1.0
 
 
-def test_kitti_scoring_refuses_the_nuscenes_host(host, frame):
+def test_host_scoring_gives_the_devkit_metrics_of_a_nuscenes_host(tmp_path):
+    """evaluate_host on a nuScenes host: the ground truth as detections scores mAP 1 (analytic), an
+    empty point cloud (the LiDAR ablation; this host keeps only boxes holding a point) scores 0."""
+    from _nuscenes_host import GroundTruthHost, tiny_world
+
     from bfr.eval.hosts import evaluate_host
 
-    with pytest.raises(ValueError, match="predicts nuscenes"):
-        evaluate_host(host, [frame], progress=False)
+    from bfr.data.layout import open_split
+
+    ds = open_split(tiny_world(tmp_path / "w", n_val=1), "val")
+    frames = [ds[i] for i in range(len(ds))]
+    exact = evaluate_host(GroundTruthHost(jitter=0.0), frames, progress=False)
+    assert exact["mean_ap"] == pytest.approx(1.0, abs=1e-6) and exact["car_AP"] == pytest.approx(1.0, abs=1e-6)
+    blind = evaluate_host(GroundTruthHost(jitter=0.0), frames, progress=False, lidar_off=True)
+    assert blind["mean_ap"] == 0.0
+    moved = evaluate_host(GroundTruthHost(jitter=1.5), frames, progress=False)
+    assert moved["mean_ap"] < exact["mean_ap"]
+
+
+def test_mome_recipe_is_half_as_wide_as_its_boundaries():
+    """MoMEHost's repairs are sized to its 32-channel boundaries (MOME_REPAIR_WIDTH = 0.5), not the
+    256-channel defaults: BFR-CL stays under a tenth of the host's parameters."""
+    full = MoMEHost(HostConfig.for_model("mome"))
+    cfg = recipe_for_host(full, "cl")
+    assert cfg.camera.bottleneck == full.config.fpn_channels // 2
+    assert cfg.lidar[0].candidate_hidden == full.config.pillar_channels // 2
+    repaired = bfr.attach(MoMEHost(HostConfig.for_model("mome")), cfg)
+    trainable = sum(p.numel() for p in repaired.parameters() if p.requires_grad)
+    assert trainable < 0.1 * sum(p.numel() for p in full.parameters())
 
 
 def test_train_host_takes_a_frame_source(frame, tmp_path):
@@ -394,3 +419,13 @@ def test_the_loss_supervises_every_object_of_a_crowded_frame(host, frame):
             t = build_targets(gt["boxes"], gt["classes"], 4, host.grid, (32, 32), n, velocities=gt["velocity"])
             assert torch.equal(head_loss(out, t)["heatmap"], terms["heatmap"]) == same
             assert int(t["mask"].sum()) == min(n, 100)
+
+
+def test_repair_training_draws_the_lidar_corruptions_of_the_datasets_suite(nuscenes_root, kitti_fixture_root):
+    """A nuScenes root trains on the nuscenes-c LiDAR entries (FOV loss and motion compensation are
+    nuScenes-C corruptions, not KITTI-C ones); a KITTI root on the kitti-c ones (paper §4.1)."""
+    from bfr.training.corrupted import training_lidar_names
+
+    nusc, kitti = training_lidar_names(str(nuscenes_root)), training_lidar_names(str(kitti_fixture_root))
+    assert {"fov_lost", "motion_compensation"} <= set(nusc) and not {"fov_lost", "motion_compensation"} & set(kitti)
+    assert {"density", "cutout", "crosstalk", "gaussian_l", "uniform_l", "impulse_l"} <= set(nusc) & set(kitti)

@@ -90,6 +90,11 @@ def _check_names(kind: str, entries: Sequence[str], modality: str, severities: S
     return tuple(entries)
 
 
+def suite_lidar_names(suite: str) -> list[str]:
+    """The LiDAR-modality entries of a benchmark suite (``kitti-c``, ``nuscenes-c``), in registry order."""
+    return [n for n in names(suite) if info(n).modality == "lidar"]
+
+
 class CorruptionSampler:
     """Draw and apply training corruptions, deterministically from (seed, frame id, epoch).
 
@@ -115,7 +120,7 @@ class CorruptionSampler:
         self.camera_p, self.compose_p, self.lidar_p = float(camera_p), float(compose_p), float(lidar_p)
         self.severities = tuple(int(s) for s in severities)
         if lidar_names is None:
-            lidar_names = [n for n in names("kitti-c") if info(n).modality == "lidar"]
+            lidar_names = suite_lidar_names("kitti-c")
         self.camera_names = _check_names("camera", TRAINING_IMAGE_MIX if camera_names is None else camera_names,
                                          "camera", self.severities)
         self.lidar_names = _check_names("lidar", lidar_names, "lidar", self.severities)
@@ -135,8 +140,7 @@ class CorruptionSampler:
         if dataset not in suites:
             raise ValueError(f"no paper recipe for dataset {dataset!r}; known: {', '.join(suites)}")
         suite, camera_p, lidar_p = suites[dataset]
-        lidar = [n for n in names(suite) if info(n).modality == "lidar"]
-        return cls(seed, camera_p=camera_p, compose_p=0.3, lidar_p=lidar_p, lidar_names=lidar)
+        return cls(seed, camera_p=camera_p, compose_p=0.3, lidar_p=lidar_p, lidar_names=suite_lidar_names(suite))
 
     def _pick(self, rng: np.random.Generator, pool: tuple[str, ...], k: int) -> tuple[Applied, ...]:
         chosen = rng.choice(len(pool), size=k, replace=False)

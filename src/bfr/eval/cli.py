@@ -58,15 +58,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     k.set_defaults(func=run)
 
     e = sub.add_parser(
-        "eval-host", help="KITTI Car AP_R40 of a host checkpoint, clean and with the camera zeroed",
-        description="Evaluate a host checkpoint (host.safetensors + host.json) on a KITTI-layout split with "
-        "the official KITTI protocol (bfr.eval.kitti): clean, and with every camera image black (the camera "
-        "ablation). Prints the moderate 3D / BEV AP and writes all metrics as JSON.")
+        "eval-host", help="a host checkpoint's KITTI AP or nuScenes mAP / NDS, clean and with a modality zeroed",
+        description="Evaluate a host checkpoint (host.safetensors + host.json) on a dataset split: a KITTI-layout "
+        "root with the official KITTI protocol (bfr.eval.kitti; prints the moderate 3D / BEV AP), a nuScenes "
+        "release with the devkit's mAP / NDS (bfr.eval.nuscenes). Clean, with every camera image black (the "
+        "camera ablation) and, for a nuScenes host, with an empty point cloud (the LiDAR ablation). Writes all "
+        "metrics as JSON.")
     e.add_argument("--host", required=True, help="host checkpoint folder")
-    e.add_argument("--data", required=True, help="KITTI-layout dataset root")
-    e.add_argument("--split", default="val", help="ImageSets split (default val)")
+    e.add_argument("--data", required=True, help="dataset root: KITTI layout or a nuScenes release (v1.0-*/)")
+    e.add_argument("--split", default="val", help="split: KITTI ImageSets/<split>.txt or a nuScenes scene split "
+                   "(default val)")
     e.add_argument("--max-frames", type=int, default=0, help="use only the first N frames (default 0: all)")
-    e.add_argument("--no-camera-ablation", action="store_true", help="skip the camera-zeroed evaluation")
+    e.add_argument("--no-camera-ablation", action="store_true", help="skip the modality-zeroed evaluations")
     e.add_argument("--out", default=None, help="write the metrics JSON here (default: print only)")
     e.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     e.set_defaults(func=run_eval_host)
@@ -76,22 +79,28 @@ def run_eval_host(args: argparse.Namespace) -> int:
     """``bfr eval-host``."""
     import torch
 
-    from bfr.data.kitti import KittiDataset
+    from bfr.data.layout import open_split
     from bfr.eval.hosts import evaluate_host
     from bfr.models.checkpoint import load_host
     from bfr.sim import MANIFEST
 
     torch.set_num_threads(args.threads)
     host = load_host(args.host)
-    ds = KittiDataset(args.data, split=args.split)
+    ds = open_split(args.data, args.split)
     frames = [ds[i] for i in range(len(ds) if not args.max_frames else min(args.max_frames, len(ds)))]
     classes = tuple(host.config.classes)
-    results = {"clean": evaluate_host(host, frames, classes=classes)}
-    if host.config.use_camera and not args.no_camera_ablation:
-        results["camera_zeroed"] = evaluate_host(host, frames, classes=classes, camera_off=True)
+    nuscenes = host.DETECTIONS == "nuscenes"
+    runs = {"clean": {}}
+    if not args.no_camera_ablation:
+        if host.config.use_camera:
+            runs["camera_zeroed"] = {"camera_off": True}
+        if nuscenes:
+            runs["lidar_zeroed"] = {"lidar_off": True}
+    results = {name: evaluate_host(host, frames, classes=classes, **flags) for name, flags in runs.items()}
     for name, metrics in results.items():
-        print(f"{name:14s} " + "  ".join(f"{k} {metrics[f'{c}_{k}/moderate_R40']:.2f}"
-                                          for c in classes for k in ("3d", "bev")))
+        shown = ([("mAP", metrics["mean_ap"] * 100), ("NDS", metrics["nd_score"] * 100)] if nuscenes else
+                 [(k, metrics[f"{c}_{k}/moderate_R40"]) for c in classes for k in ("3d", "bev")])
+        print(f"{name:14s} " + "  ".join(f"{k} {v:.2f}" for k, v in shown))
     if args.out:
         record = {"host": args.host, "data": args.data, "split": args.split, "frames": len(frames)}
         manifest = Path(args.data) / MANIFEST

@@ -1,4 +1,5 @@
-"""A detector scored on frames: its KITTI metrics, with the camera on or blacked out."""
+"""A detector scored on frames: its KITTI metrics or its nuScenes mAP / NDS, with the camera or the
+LiDAR blacked out (the modality ablations)."""
 from __future__ import annotations
 
 from typing import Any, Sequence
@@ -15,20 +16,42 @@ def zero_camera(frame: Frame) -> Frame:
     return frame.replace(images={k: np.zeros_like(v) for k, v in frame.images.items()})
 
 
-def evaluate_host(host: Any, frames: Sequence[Frame], batch_size: int = 8,
-                  classes: tuple[str, ...] = ("Car",), progress: bool = True,
-                  camera_off: bool = False) -> dict[str, float]:
-    """KITTI metrics (``bfr.eval.kitti.evaluate``) of a host (``preprocess`` + ``predict``, e.g. a
-    ``bfr.models`` host or a ``RepairedHost``) on ``frames``, with black camera images when ``camera_off``."""
-    from bfr.eval.kitti import evaluate
+def zero_lidar(frame: Frame) -> Frame:
+    """The frame with an empty point cloud, (0, C) (the LiDAR-ablation input, as the ``lidar_drop`` failure)."""
+    return frame.replace(points=frame.points[:0])
 
-    if getattr(host, "DETECTIONS", "kitti") != "kitti":
-        raise ValueError(f"evaluate_host scores KITTI detections; this host predicts {host.DETECTIONS} ones")
+
+def predict_frames(host: Any, frames: Sequence[Frame], batch_size: int = 8, progress: bool = True,
+                   camera_off: bool = False, lidar_off: bool = False) -> list[Any]:
+    """``host.predict`` on ``frames`` in batches (one detection record per frame), with black camera
+    images when ``camera_off`` and an empty point cloud when ``lidar_off``."""
     host.eval()
-    dts, gts = [], []
+    out: list[Any] = []
     for i in tqdm(range(0, len(frames), batch_size), desc="eval", disable=not progress, leave=False):
         chunk = [frames[j] for j in range(i, min(i + batch_size, len(frames)))]
-        inputs = [zero_camera(f) for f in chunk] if camera_off else chunk
-        dts += host.predict(host.preprocess(inputs))
-        gts += [frame_annos(f) for f in chunk]
-    return evaluate(gts, dts, classes=classes)
+        if camera_off:
+            chunk = [zero_camera(f) for f in chunk]
+        if lidar_off:
+            chunk = [zero_lidar(f) for f in chunk]
+        out += host.predict(host.preprocess(chunk))
+    return out
+
+
+def evaluate_host(host: Any, frames: Sequence[Frame], batch_size: int = 8,
+                  classes: tuple[str, ...] = ("Car",), progress: bool = True,
+                  camera_off: bool = False, lidar_off: bool = False) -> dict[str, float]:
+    """Metrics of a host (``preprocess`` + ``predict``, e.g. a ``bfr.models`` host or a ``RepairedHost``)
+    on ``frames`` (see :func:`predict_frames` for the ablations): the KITTI metrics
+    (``bfr.eval.kitti.evaluate`` over ``classes``) for a KITTI host; for a nuScenes host (``DETECTIONS ==
+    "nuscenes"``) the devkit's ``mean_ap``, ``nd_score`` and per-class ``<class>_AP`` over the detection
+    classes with ground truth in ``frames`` (``bfr.eval.nuscenes.evaluate_frames``; ``classes`` unused)."""
+    detections = predict_frames(host, frames, batch_size, progress, camera_off, lidar_off)
+    if getattr(host, "DETECTIONS", "kitti") == "nuscenes":
+        from bfr.eval.nuscenes import evaluate_frames
+
+        metrics = evaluate_frames(frames, detections)
+        return {"mean_ap": float(metrics["mean_ap"]), "nd_score": float(metrics["nd_score"]),
+                **{f"{name}_AP": float(ap) for name, ap in metrics["mean_dist_aps"].items()}}
+    from bfr.eval.kitti import evaluate
+
+    return evaluate([frame_annos(f) for f in frames], detections, classes=classes)

@@ -98,6 +98,13 @@ FOCALSCONV = HostRecipe(
 #: The paper's MoME BFR-C setting: the clean-camera residual with lambda_C = 1 (§3.4; 0 on the other hosts).
 MOME_CAMERA = {"residual_weight": 1.0}
 
+#: Width of MoMEHost's BFR-C bottleneck and BFR-L candidate builders as a fraction of the boundary's
+#: channels. The recipe defaults (bottleneck 64, candidates 64) were sized for 256-channel boundaries
+#: (the paper's 256 -> 64 bottleneck) and would widen MoMEHost's 32-channel ones: BFR-CL would be
+#: 488,068 trainable parameters, 91 % of the 535,889-parameter host (the paper: 0.85 M on 87.6 M).
+#: At half the boundary width it is 40,132 (7.5 %).
+MOME_REPAIR_WIDTH = 0.5
+
 
 #: MoME (konyul/MoME): both CPFPN levels of ``img_neck`` (256 ch, shared over the 6 views) and the
 #: BEV map entering the frozen router, i.e. positional input 0 of ``pts_bbox_head.transformer``
@@ -147,14 +154,17 @@ def reference_recipe(host_config: Any, bottleneck: int | None = None, lidar_boun
     MoMEHost: the same boundaries (BFR-C shared over the six views on both ``img_neck`` levels, which the
     lift samples, so both reach the head; dense BFR-L on ``lidar_bev`` before the experts and their
     router, whose per-cell weights share the grid of BFR-L's rho), with the paper's MoME setting
-    lambda_C = 1 (§3.4).
+    lambda_C = 1 (§3.4) and repairs half as wide as their boundaries (:data:`MOME_REPAIR_WIDTH`).
     """
     n_levels = 3 if host_config.model == "pointfusion" else 2
+    mome = host_config.model == "mome"
+    if mome and bottleneck is None:
+        bottleneck = int(host_config.fpn_channels * MOME_REPAIR_WIDTH)
     camera = None
     if host_config.use_camera:
         camera = CameraRepairConfig(boundary="img_neck", channels=[host_config.fpn_channels] * n_levels,
                                     **({} if bottleneck is None else {"bottleneck": bottleneck}),
-                                    **(MOME_CAMERA if host_config.model == "mome" else {}))
+                                    **(MOME_CAMERA if mome else {}))
     if lidar_boundary not in POINTFUSION_LIDAR_BOUNDARIES:
         raise ValueError(f"lidar_boundary {lidar_boundary!r}: expected one of {list(POINTFUSION_LIDAR_BOUNDARIES)}")
     if lidar_boundary != "pillars" and host_config.model != "pointfusion":
@@ -169,7 +179,8 @@ def reference_recipe(host_config: Any, bottleneck: int | None = None, lidar_boun
         lidar = LidarRepairConfig(
             boundary="lidar_bev", channels=host_config.pillar_channels, kind="dense",
             candidates=["adapter", "point", "range"], points=REFERENCE_POINTS,
-            grid=dataclasses.replace(host_config.grid, z_range=None))
+            grid=dataclasses.replace(host_config.grid, z_range=None),
+            candidate_hidden=int(host_config.pillar_channels * MOME_REPAIR_WIDTH) if mome else None)
     else:
         raise ValueError(f"no recipe for host model {host_config.model!r}")
     return HostRecipe(name=host_config.model, camera=camera, lidar=(lidar,),

@@ -15,9 +15,9 @@ import torch
 
 from bfr.cli_fields import config_field
 from bfr.corrupt.registry import parse_severities
-from bfr.corrupt.sampler import CorruptionSampler, EpochCorruption
+from bfr.corrupt.sampler import CorruptionSampler, EpochCorruption, suite_lidar_names
 from bfr.data.dataset import FrameDataset
-from bfr.data.layout import open_split
+from bfr.data.layout import nuscenes_version, open_split
 
 #: Fields a resumed run may change: where it writes, how long it runs, how many cores it uses.
 RESUME_MAY_CHANGE = {"out", "epochs", "max_steps", "threads", "workers"}
@@ -52,6 +52,13 @@ class CorruptedTrainingConfig:
         self.severities = tuple(int(s) for s in self.severities)
 
 
+def training_lidar_names(root: str) -> list[str]:
+    """The LiDAR corruptions training draws from: the LiDAR entries of the benchmark suite of the
+    dataset at ``root``, ``nuscenes-c`` for a nuScenes release and ``kitti-c`` otherwise (paper §4.1,
+    as :meth:`CorruptionSampler.paper`)."""
+    return suite_lidar_names("nuscenes-c" if nuscenes_version(root) else "kitti-c")
+
+
 def corrupted_batches(cfg: CorruptedTrainingConfig, rank: int = 0, world: int = 1
                       ) -> tuple[int, Callable[[int], torch.utils.data.DataLoader]]:
     """(number of training frames, ``batches(epoch)``): the epoch's DataLoader of lists of
@@ -65,7 +72,8 @@ def corrupted_batches(cfg: CorruptedTrainingConfig, rank: int = 0, world: int = 
         raise ValueError(f"{cfg.data}: split {cfg.split!r} leaves no training frame "
                          f"({len(frames)} frames, holdout {cfg.holdout})")
     sampler = CorruptionSampler(cfg.seed, camera_p=cfg.camera_p, compose_p=cfg.compose_p,
-                                lidar_p=cfg.lidar_p, severities=cfg.severities)
+                                lidar_p=cfg.lidar_p, severities=cfg.severities,
+                                lidar_names=training_lidar_names(cfg.data))
     data = FrameDataset(frames, EpochCorruption(sampler), seed=cfg.seed, indices=range(n))
     dist_sampler = (torch.utils.data.distributed.DistributedSampler(data, world, rank, seed=cfg.seed)
                     if world > 1 else None)

@@ -102,8 +102,9 @@ def make_optimizer(host: FusionHost, lr: float, weight_decay: float) -> torch.op
 
 
 def validation_metrics(host: FusionHost, frames: Sequence[Frame], batch_size: int) -> dict[str, float]:
-    """A host's validation record: KITTI R40 APs (``evaluate_host``) for the KITTI hosts, the mean
-    detection loss (``loss`` and its terms, averaged over batches) for the nuScenes host."""
+    """A host's validation record: KITTI R40 APs (``evaluate_host``) for the KITTI hosts; for the
+    nuScenes host the mean detection loss (``loss`` and its terms, averaged over batches) and the
+    devkit's ``mean_ap`` / ``nd_score``."""
     if host.DETECTIONS == "kitti":
         metrics = evaluate_host(host, frames, classes=tuple(host.config.classes))
         return {k: float(v) for k, v in metrics.items() if k.endswith("_R40")}
@@ -115,7 +116,9 @@ def validation_metrics(host: FusionHost, frames: Sequence[Frame], batch_size: in
             loss, terms = host.loss(host.preprocess(list(chunk)))
             for k, v in {"loss": loss, **terms}.items():
                 sums[k] = sums.get(k, 0.0) + float(v)
-    return {k: v / len(chunks) for k, v in sums.items()}
+        metrics = evaluate_host(host, frames, batch_size, progress=False)
+    return {**{k: v / len(chunks) for k, v in sums.items()},
+            "mean_ap": metrics["mean_ap"], "nd_score": metrics["nd_score"]}
 
 
 def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None = None,
