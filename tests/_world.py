@@ -14,6 +14,21 @@ from bfr.models.checkpoint import build_host, save_host
 SHARED_DIR = Path(__file__).resolve().parents[2] / "shared"
 #: Real KITTI frames 000000 and 000008 in the official layout (ImageSets/val.txt lists both).
 KITTI_FIXTURES = SHARED_DIR / "fixtures" / "kitti"
+#: One real nuScenes v1.0-mini keyframe (``sample_info.json`` and ``samples/<sensor>/``).
+NUSCENES_FIXTURES = SHARED_DIR / "fixtures" / "nuscenes"
+
+
+def real_frames(host) -> list:
+    """The real fixture frames a host reads: KITTI 000000 and 000008, or the nuScenes keyframe for a
+    host predicting nuScenes detections (``host.DETECTIONS``)."""
+    if getattr(host, "DETECTIONS", "kitti") == "nuscenes":
+        from bfr.data.nuscenes import read_sample_info
+
+        return [read_sample_info(NUSCENES_FIXTURES / "sample_info.json")]
+    from bfr.data.kitti import KittiDataset
+
+    ds = KittiDataset(KITTI_FIXTURES, "val")
+    return [ds["000000"], ds["000008"]]
 
 #: A PointFusionHost small enough for CPU tests (seconds per step).
 TINY_HOST = dict(image_size=[32, 96], image_channels=[8, 8, 16, 16], fpn_channels=8, pillar_channels=16,

@@ -1,7 +1,8 @@
 """The shipped hosts and repairs predict exactly what they predicted when their digests were taken.
 
-Each digest is the SHA-256 of the head outputs (heatmap and regression maps, float32 bytes) on two
-real KITTI frames, clean and under Fog severity 3 (seed 0), computed once from the code that trained
+Each digest is the SHA-256 of the head outputs (heatmap and regression maps, float32 bytes) on the real
+fixture frames the host reads (two KITTI frames, or the nuScenes keyframe for the nuScenes host), clean
+and under Fog severity 3 (seed 0), computed once from the code that trained
 the checkpoints (the world-v4 ``pointfusion`` and ``pointfusion-lidar`` with the code of their training run,
 before the layout of ``bfr.training`` moved; the world-v4 ``bevfusion`` and repairs with the code that trained
 them). A change of the library that alters one bit of a shipped model's prediction fails
@@ -17,9 +18,9 @@ import torch
 
 import bfr
 from bfr.corrupt import registry
-from bfr.data.kitti import KittiDataset
 from bfr.host.freeze import fingerprint
 from bfr.models import load_host
+from _world import real_frames
 
 ASSETS = Path(bfr.__file__).resolve().parent / "assets"
 
@@ -55,10 +56,9 @@ REPAIRS = {
 }
 
 
-@pytest.fixture(scope="module")
-def frames(kitti_fixture_root):
-    ds = KittiDataset(kitti_fixture_root, "val")
-    clean = [ds["000000"], ds["000008"]]
+def pinned_frames(host) -> list:
+    """The frames of a host's digest: its real fixture frames, clean and under Fog severity 3 (seed 0)."""
+    clean = real_frames(host)
     return clean + [registry.apply(f, "fog", 3, seed=0) for f in clean]
 
 
@@ -80,15 +80,16 @@ def test_every_shipped_checkpoint_is_pinned():
 
 
 @pytest.mark.parametrize("name", sorted(HOSTS))
-def test_shipped_host_fingerprint_and_predictions(name, frames):
+def test_shipped_host_fingerprint_and_predictions(name):
     host = load_host(ASSETS / name)
     want_fp, want = HOSTS[name]
     assert fingerprint(host).startswith(want_fp)
-    assert output_digest(host, frames) == want
+    assert output_digest(host, pinned_frames(host)) == want
 
 
 @pytest.mark.parametrize("name", sorted(REPAIRS))
-def test_shipped_repair_predictions(name, frames):
+def test_shipped_repair_predictions(name):
     host_name, want = REPAIRS[name]
-    repaired = bfr.load_repair(load_host(ASSETS / host_name), ASSETS / name)
-    assert output_digest(repaired.eval(), frames) == want
+    host = load_host(ASSETS / host_name)
+    repaired = bfr.load_repair(host, ASSETS / name)
+    assert output_digest(repaired.eval(), pinned_frames(host)) == want

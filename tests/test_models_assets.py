@@ -14,7 +14,7 @@ from bfr.models import load_host
 from bfr.training.cli import host_command_line
 from bfr.training.host import HostTrainConfig
 from bfr.training.repair import RepairTrainConfig
-from _world import KITTI_FIXTURES as KITTI
+from _world import real_frames
 
 ASSETS = Path(bfr.__file__).resolve().parent / "assets" / "hosts"
 SHIPPED = sorted(p for p in ASSETS.glob("*") if (p / "host.json").is_file())
@@ -36,15 +36,17 @@ def test_shipped_checkpoint_loads_and_records_its_provenance(ckpt):
         cfg = HostTrainConfig.from_dict(state["train_config"])
         assert host_command_line(cfg) == meta["command"] and cfg.seed == meta["seed"]
         assert cfg.host_config() == host.config
-    out = host(host.preprocess([KittiDataset(KITTI, "val")["000008"]]))
+    out = host(host.preprocess(real_frames(host)[-1:]))
     assert all(torch.isfinite(v).all() for v in out.values())
 
 
-#: A finished (shipped) host records its clean and camera-zeroed AP on a small generated world
-#: (``bfr eval-host --out <ckpt>/reference.json`` on ``bfr sim --train 0 --val N --seed S``).
+#: A finished (shipped) host records its clean and modality-zeroed scores on a small generated world
+#: (``bfr eval-host --out <ckpt>/reference.json`` on ``bfr sim --train 0 --val N --seed S``, with
+#: ``--format nuscenes`` for the nuScenes host), re-checked here within 0.5 AP (0.005 mAP / NDS).
 REFERENCE = "reference.json"
 FINISHED = [p for p in SHIPPED if not (p / "state.json").is_file()]
-METRICS = ("Car_3d/moderate_R40", "Car_bev/moderate_R40")
+METRICS = {"kitti": (("Car_3d/moderate_R40", "Car_bev/moderate_R40"), 0.5),
+           "nuscenes": (("mean_ap", "nd_score"), 0.005)}
 
 
 def test_every_finished_checkpoint_records_a_reference_ap():
@@ -55,18 +57,27 @@ def test_every_finished_checkpoint_records_a_reference_ap():
 
 @pytest.fixture(scope="module")
 def reference_world(tmp_path_factory):
-    """``world(seed, n)``: the val frames of a generated world of ``n`` frames (made once per module)."""
+    """``world(ref)``: the val frames of the generated world a ``reference.json`` was scored on (made
+    once per module): a KITTI world of ``frames`` val frames, or a nuScenes one of ``frames /
+    samples_per_scene`` val scenes."""
+    from bfr.data.layout import open_split
     from bfr.sim.generate import write_dataset
+    from bfr.sim.nuscenes import write_nuscenes_dataset
 
-    made: dict[tuple[int, int], list] = {}
+    made: dict[tuple, list] = {}
 
-    def world(seed: int, n: int) -> list:
-        if (seed, n) not in made:
-            root = tmp_path_factory.mktemp(f"world{seed}_{n}")
-            write_dataset(root, 0, n, seed=seed, progress=False)
-            ds = KittiDataset(root, "val")
-            made[seed, n] = [ds[i] for i in range(len(ds))]
-        return made[seed, n]
+    def world(ref: dict) -> list:
+        fmt, seed, n = ref.get("format", "kitti"), ref["world_seed"], ref["frames"]
+        if (fmt, seed, n) not in made:
+            root = tmp_path_factory.mktemp(f"world_{fmt}{seed}_{n}")
+            if fmt == "nuscenes":
+                write_nuscenes_dataset(root, 0, n // ref["samples_per_scene"], seed=seed, progress=False,
+                                       samples_per_scene=ref["samples_per_scene"], image_scale=ref["image_scale"])
+            else:
+                write_dataset(root, 0, n, seed=seed, progress=False)
+            ds = open_split(root, "val")
+            made[fmt, seed, n] = [ds[i] for i in range(len(ds))]
+        return made[fmt, seed, n]
 
     return world
 
@@ -81,14 +92,19 @@ def test_shipped_checkpoint_reproduces_its_recorded_ap(ckpt, reference_world):
     if ref.get("world", 3) != WORLD_VERSION:
         pytest.skip(f"{ckpt.name} was scored on world v{ref.get('world', 3)}, which this bfr no longer generates "
                     f"(v{WORLD_VERSION}); it is retrained on the current world or retired")
-    frames = reference_world(ref["world_seed"], ref["frames"])
+    frames = reference_world(ref)
     host = load_host(ckpt)
-    runs = {"clean": False, "camera_zeroed": True} if host.config.use_camera else {"clean": False}
+    runs = {"clean": {}}
+    if host.config.use_camera:
+        runs["camera_zeroed"] = {"camera_off": True}
+    if host.DETECTIONS == "nuscenes":
+        runs["lidar_zeroed"] = {"lidar_off": True}
     assert set(runs) <= set(ref), f"{REFERENCE} lacks {set(runs) - set(ref)}"
-    for name, camera_off in runs.items():
-        got = evaluate_host(host, frames, classes=tuple(host.config.classes), progress=False, camera_off=camera_off)
-        for key in METRICS:
-            assert abs(got[key] - ref[name][key]) <= 0.5, (name, key, got[key], ref[name][key])
+    keys, tolerance = METRICS[host.DETECTIONS]
+    for name, ablation in runs.items():
+        got = evaluate_host(host, frames, classes=tuple(host.config.classes), progress=False, **ablation)
+        for key in keys:
+            assert abs(got[key] - ref[name][key]) <= tolerance, (name, key, got[key], ref[name][key])
 
 
 def test_the_shipped_fusion_host_needs_its_camera_and_beats_its_lidar_only_twin():
@@ -128,7 +144,6 @@ def test_shipped_repair_loads_strictly_on_its_shipped_host_and_records_its_prove
     host_dir = ASSETS.parent / prov["host"]
     repaired = bfr.load_repair(load_host(host_dir), ckpt)  # strict: refuses a host with other weights
     assert repaired.config.variant == prov["train_config"]["variant"]
-    frame = KittiDataset(KITTI, "val")["000008"]
     with torch.no_grad():
-        out = repaired(repaired.preprocess([frame]))
+        out = repaired(repaired.preprocess(real_frames(repaired.host)[-1:]))
     assert all(torch.isfinite(v).all() for v in out.values())

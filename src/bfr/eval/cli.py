@@ -104,9 +104,11 @@ def run_eval_host(args: argparse.Namespace) -> int:
     if args.out:
         record = {"host": args.host, "data": args.data, "split": args.split, "frames": len(frames)}
         manifest = Path(args.data) / MANIFEST
-        if manifest.is_file():  # a generated world: record its seed and version so the frames can be regenerated
+        if manifest.is_file():  # a generated world: record what regenerates its frames
             world = json.loads(manifest.read_text())
             record["world_seed"], record["world"] = world["seed"], world.get("world", 3)
+            if world.get("format") == "nuscenes":
+                record.update({k: world[k] for k in ("format", "samples_per_scene", "image_scale")})
         atomic_write_text(args.out, json.dumps({**record, **results}, indent=2) + "\n")
     return 0
 
