@@ -30,7 +30,7 @@ class ProfileConfig:
     """What ``bfr profile`` measures; each field's ``help`` is its flag's help."""
 
     host: str = config_field(help="host checkpoint folder")
-    data: str = config_field(help="KITTI-layout root whose frames are fed")
+    data: str = config_field(help="dataset root whose frames are fed: KITTI layout or a nuScenes release")
     repair: tuple[str, ...] = config_field((), help="repair folder, [NAME=]DIR (repeatable)", repeat=True)
     split: str = config_field("val", help="ImageSets split")
     batch_size: int = config_field(1, help="frames per call (--batch is the old spelling)", aliases=("--batch",))
@@ -92,9 +92,9 @@ def _load(host: str, repair: str | None) -> Any:
 
 
 def _frames(data: str, split: str, n: int) -> list[Any]:
-    from bfr.data.kitti import KittiDataset
+    from bfr.data.layout import open_split
 
-    ds = KittiDataset(data, split=split)
+    ds = open_split(data, split)
     if len(ds) < n:
         raise ValueError(f"{data}: split {split!r} has {len(ds)} frames, fewer than --batch-size {n}")
     return [ds[i] for i in range(n)]
