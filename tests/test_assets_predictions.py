@@ -4,8 +4,8 @@ Each digest is the SHA-256 of the head outputs (heatmap and regression maps, flo
 fixture frames the host reads (two KITTI frames, or the nuScenes keyframe for the nuScenes host), clean
 and under Fog severity 3 (seed 0), computed once from the code that trained
 the checkpoints (the world-v4 ``pointfusion`` and ``pointfusion-lidar`` with the code of their training run,
-before the layout of ``bfr.training`` moved; the world-v4 ``bevfusion`` and repairs with the code that trained
-them). A change of the library that alters one bit of a shipped model's prediction fails
+before the layout of ``bfr.training`` moved; the world-v4 ``bevfusion``, the nuScenes-world ``mome`` and the
+repairs with the code that trained them). A change of the library that alters one bit of a shipped model's prediction fails
 here; a checkpoint's host fingerprint is pinned as well.
 """
 from __future__ import annotations
@@ -36,6 +36,8 @@ HOSTS = {
                         "a4b6e8de8ba83604a2758647d3acc153f343613d83928cc8e42544b09120f219"),
     "hosts/bevfusion-v3": ("47a6ea609d7d7d94",
                            "614930776c24552feb6ccb3a356c2e6e23b3062cdf617da96f587ddf2b1360d8"),
+    "hosts/mome": ("56ba1b7d1b2b5e1f",
+                   "60e80aa5b57e3e5af2e28f1af273f2714e800e7abdcfd98b8a584586cc162ba1"),
 }
 #: repair folder -> (host folder, digest of the repaired host's outputs).
 REPAIRS = {

@@ -107,6 +107,14 @@ def test_shipped_checkpoint_reproduces_its_recorded_ap(ckpt, reference_world):
             assert abs(got[key] - ref[name][key]) <= tolerance, (name, key, got[key], ref[name][key])
 
 
+def test_the_shipped_nuscenes_host_needs_both_modalities():
+    """Issue 20's target on the reference world (re-checked against a fresh evaluation by
+    ``test_shipped_checkpoint_reproduces_its_recorded_ap``): zeroing either modality costs >= 5 mAP."""
+    ref = json.loads((ASSETS / "mome" / REFERENCE).read_text())
+    assert ref["clean"]["mean_ap"] - ref["camera_zeroed"]["mean_ap"] >= 0.05
+    assert ref["clean"]["mean_ap"] - ref["lidar_zeroed"]["mean_ap"] >= 0.05
+
+
 def test_the_shipped_fusion_host_needs_its_camera_and_beats_its_lidar_only_twin():
     """The camera targets on the reference world (each figure is re-checked against a fresh
     evaluation by ``test_shipped_checkpoint_reproduces_its_recorded_ap``): zeroing the camera costs
