@@ -55,6 +55,8 @@ REPAIRS = {
         ("hosts/pointfusion-v3", "9067f9d767beb56a27613c02ae493833e218b54c2b8711c3738ba753c1c1ef6a"),
     "repairs/bevfusion-v3-c":
         ("hosts/bevfusion-v3", "f86a8033bcce48f6c4c8a597a68a4e1b3fbe20d9f07f0d71f53e9d1f57bae1b8"),
+    "repairs/mome-cl":
+        ("hosts/mome", "f3a24606357061ba3020966cec3b187577b2391fad9ac05927ee2391ffde8aad"),
 }
 
 
