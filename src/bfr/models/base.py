@@ -223,12 +223,14 @@ class FusionHost(nn.Module):
         mat = resize_matrix(image_hw, self.config.image_size) @ calib.P2 @ calib.lidar_to_rect_matrix
         return torch.from_numpy((mat @ np.linalg.inv(lidar_augmentation(frame))).astype(np.float32))
 
-    def loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """CenterPoint detection loss: ``(total, {"heatmap": focal, "reg": 0.25 L1[, "vel": 0.05 L1]})``; calls
-        ``self(batch)`` so hooks installed by ``bfr.attach`` are active."""
+    def loss(self, batch: dict[str, Any], out: dict[str, torch.Tensor] | None = None
+             ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """CenterPoint detection loss: ``(total, {"heatmap": focal, "reg": 0.25 L1[, "vel": 0.05 L1]})`` of the
+        head outputs ``out`` already computed on ``batch``, or of ``self(batch)`` (so hooks installed by
+        ``bfr.attach`` are active) when None."""
         if "gt" not in batch:
             raise ValueError("loss needs a batch with ground truth ('gt'): frames without boxes")
-        out = self(batch)
+        out = self(batch) if out is None else out
         targets = build_targets(batch["gt"]["boxes"], batch["gt"]["classes"], len(self.config.classes),
                                 self.grid, tuple(out["heatmap"].shape[-2:]), self.MAX_OBJECTS,
                                 velocities=batch["gt"].get("velocity"))

@@ -108,17 +108,23 @@ def validation_metrics(host: FusionHost, frames: Sequence[Frame], batch_size: in
     if host.DETECTIONS == "kitti":
         metrics = evaluate_host(host, frames, classes=tuple(host.config.classes))
         return {k: float(v) for k, v in metrics.items() if k.endswith("_R40")}
+    from bfr.eval.nuscenes import evaluate_frames
+
     host.eval()
     sums: dict[str, float] = {}
+    detections: list[Any] = []
     chunks = [frames[i:i + batch_size] for i in range(0, len(frames), batch_size)]
     with torch.no_grad():
-        for chunk in chunks:
-            loss, terms = host.loss(host.preprocess(list(chunk)))
+        for chunk in chunks:  # one forward per batch gives both the loss and the detections
+            batch = host.preprocess(list(chunk))
+            out = host(batch)
+            loss, terms = host.loss(batch, out)
+            detections += host.detections(out, batch)
             for k, v in {"loss": loss, **terms}.items():
                 sums[k] = sums.get(k, 0.0) + float(v)
-        metrics = evaluate_host(host, frames, batch_size, progress=False)
+    metrics = evaluate_frames(frames, detections)
     return {**{k: v / len(chunks) for k, v in sums.items()},
-            "mean_ap": metrics["mean_ap"], "nd_score": metrics["nd_score"]}
+            "mean_ap": float(metrics["mean_ap"]), "nd_score": float(metrics["nd_score"])}
 
 
 def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None = None,
