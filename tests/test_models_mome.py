@@ -429,3 +429,47 @@ def test_repair_training_draws_the_lidar_corruptions_of_the_datasets_suite(nusce
     nusc, kitti = training_lidar_names(str(nuscenes_root)), training_lidar_names(str(kitti_fixture_root))
     assert {"fov_lost", "motion_compensation"} <= set(nusc) and not {"fov_lost", "motion_compensation"} & set(kitti)
     assert {"density", "cutout", "crosstalk", "gaussian_l", "uniform_l", "impulse_l"} <= set(nusc) & set(kitti)
+
+
+def test_diagnose_reads_a_nuscenes_root_at_the_table_settings(nuscenes_root, tmp_path, capsys):
+    """``bfr diagnose`` on six-view frames of a nuScenes root: an identity BFR-CL leaves every boundary
+    exactly unchanged; a BFR-C residual that is a constant per channel is an offset (cos 1, mean share 1)
+    in every view; nuscenes-r runs each failure at its Table 3 setting and groups them as one family."""
+    from bfr.bench.paper import NUSCENES_R_TABLE3
+    from bfr.cli import main
+
+    host_dir = tmp_path / "host"
+    save_host(tiny_host(seed=5).eval(), host_dir)
+    bfr.attach(load_host(host_dir), recipe_for_host(load_host(host_dir), "cl")).save_repair(tmp_path / "identity")
+    offset = bfr.attach(load_host(host_dir), recipe_for_host(load_host(host_dir), "cl"))
+    with torch.no_grad():
+        for residual, gamma in zip(offset.camera_branch.module.residuals, offset.camera_branch.module.gammas):
+            residual.restore.weight.zero_()
+            residual.restore.bias.copy_(torch.linspace(-1, 1, residual.restore.bias.numel()))
+            gamma.fill_(0.5)
+        offset.lidar_branches[0].module.gamma.fill_(0.5)
+    offset.save_repair(tmp_path / "offset")
+    failures = ["beam_reduction", "camera_view_drop"]
+    argv = ["diagnose", "--host", str(host_dir), "--repair", f"ident={tmp_path / 'identity'}", "--repair",
+            f"offset={tmp_path / 'offset'}", "--data", str(nuscenes_root), "--split", "val", "--suite",
+            "nuscenes-r", "--names", ",".join(failures), "--out", str(tmp_path / "diag"), "--threads", "1"]
+    assert main(argv) == 0
+    result = json.loads((tmp_path / "diag" / "diagnose.json").read_text())
+    assert "beam_reduction 1, camera_view_drop 6" in capsys.readouterr().out
+    assert result["severities"] == {c: NUSCENES_R_TABLE3[c][0] for c in failures} and result["frames"] == 1
+    ident, off = result["repairs"]["ident"], result["repairs"]["offset"]
+    assert set(ident["boundaries"]) == {"camera/L0", "camera/L1", "lidar_0"}
+    for b in ident["boundaries"].values():
+        assert b["clean"]["ratio_clean"] == 0.0 and all(s["ratio"] == 0.0 for s in b["corruptions"].values())
+    for key in ("camera/L0", "camera/L1"):
+        b = off["boundaries"][key]
+        assert b["clean"]["mean_share_clean"] == pytest.approx(1.0)
+        assert b["corruptions"]["beam_reduction"]["cos_offset"] == pytest.approx(1.0)
+        assert b["corruptions"]["beam_reduction"]["shift"] == 0.0  # a LiDAR failure leaves the images
+    assert off["boundaries"]["camera/L0"]["corruptions"]["camera_view_drop"]["shift"] > 0
+    routing = off["routing"]["lidar_0"]
+    assert routing["sources"] == ["anchor", "adapter", "point", "range"]
+    assert sum(routing["cells"]["clean"]["weights"]) == pytest.approx(1.0)
+    # camera_view_drop leaves the cloud: only beam reduction is in the LiDAR family.
+    assert routing["families"] == {"Failures": {"corruptions": ["beam_reduction"],
+                                                "auroc": routing["cells"]["beam_reduction"]["auroc"]}}

@@ -1,7 +1,9 @@
 """Repair diagnostics (``bfr diagnose``): what a trained repair does to the host's boundary tensors.
 
 Every repair and the bare host run the same frames clean and corrupted (read as ``bfr grid`` reads
-them: from a KITTI-C root with ``--kittic``, else corrupted on the fly with ``--seed``). Forward hooks
+them: from a KITTI-C root with ``--kittic``, else corrupted on the fly with ``--seed``; a KITTI-layout
+root or a nuScenes release, whose ``nuscenes-c`` / ``nuscenes-r`` suites default to the paper's table
+corruptions and ``nuscenes-r`` runs each failure at its table setting, as the grid does). Forward hooks
 read, at every boundary (each camera level of BFR-C, each LiDAR boundary of BFR-L), the host's tensor
 C and the repaired tensor C' that the host's suffix reads; delta = C' - C. Per frame:
 
@@ -25,8 +27,8 @@ boundary the routing (:class:`~bfr.repair.gates.Routing`, read by a hook on the 
 of each source (anchor, then the candidates) and rho = [normalized entropy, w_0], each averaged over a
 frame's sites, per corruption; rho's AUROC for corrupted against clean frames (the corrupted frames are
 the positives, a higher rho scores "corrupted"; 0.5 is chance, below 0.5 the signal is inverted) per
-corruption and per family (``bfr.bench.report.GROUPS``, over the family's corruptions that change the
-LiDAR input).
+corruption and per family (the suite's table groups, :func:`bfr.bench.paper.suite_groups`, over the
+family's corruptions that change the LiDAR input).
 
 Writes ``OUT/diagnose.json`` (every number, the command, host and repair paths, the frames) and
 ``OUT/diagnose.md`` (the tables :func:`render_markdown` makes); ``bfr report`` shows a run folder's.
@@ -48,6 +50,7 @@ from tqdm import tqdm
 
 import bfr
 from bfr.bench.grid import CLEAN, dataset_of, frame_range, frames_of, model_specs
+from bfr.bench.paper import PAPER_SUITES, paper_cells, suite_groups
 from bfr.cli_fields import add_config_arguments, command_line, config_field, config_from_args, parse_names
 from bfr.corrupt import info, names
 from bfr.data._io import atomic_write_text, check_output_folder
@@ -75,20 +78,24 @@ class DiagnoseConfig:
     host: str = config_field(help="host checkpoint folder")
     repair: tuple[str, ...] = config_field(help="a repair folder or training run, [NAME=]DIR (repeatable; NAME "
                                            "defaults to BFR-<variant>)", repeat=True)
-    data: str = config_field(help="clean KITTI-layout root")
+    data: str = config_field(help="clean dataset root: KITTI layout or a nuScenes release (v1.0-*/)")
     out: str = config_field(help="output folder (diagnose.json, diagnose.md); may be a `bfr grid` run folder")
-    split: str = config_field("dev", help="ImageSets split (diagnose on dev, never on val)")
+    split: str = config_field("dev", help="ImageSets split, or a split of a nuScenes root's splits.json "
+                              "(diagnose on dev, never on val)")
     kittic: str | None = config_field(None, help="read corrupted frames from this KITTI-C root (none: corrupt on "
                                       "the fly with --seed)")
-    suite: str = config_field("kitti-c", help="corruption suite (bfr.corrupt.names)")
+    suite: str = config_field("kitti-c", help="corruption suite (bfr.corrupt.names; nuscenes-c / nuscenes-r: "
+                              "the paper's Table 2 / 3 corruptions)")
     names: tuple[str, ...] | None = config_field(None, help="only these corruptions of the suite, comma "
-                                                 "separated (none: all)", parse=parse_names,
-                                                 format=lambda v: ",".join(v))
-    severity: int = config_field(2, help="corruption severity")
+                                                 "separated (none: all, or the paper's table corruptions)",
+                                                 parse=parse_names, format=lambda v: ",".join(v))
+    severity: int = config_field(2, help="corruption severity (nuscenes-r: each failure at its table setting)")
     max_frames: int = config_field(0, help="first N frames only (0: all)")
     holdout: int = config_field(0, help="only the last N frames of --split (0: all)")
     seed: int = config_field(0, help="corruption seed (without --kittic)")
     threads: int = config_field(2, help="torch CPU threads")
+    version: str | None = config_field(
+        None, help="nuScenes table folder under --data (none: the one folder holding sample.json)")
 
     def __post_init__(self) -> None:
         self.repair = tuple(self.repair)
@@ -103,7 +110,11 @@ class DiagnoseConfig:
             raise ValueError("--max-frames and --holdout must be >= 0")
 
     def corruptions(self) -> list[str]:
-        return list(self.names) if self.names is not None else names(self.suite)
+        return list(self.names) if self.names is not None else list(PAPER_SUITES.get(self.suite, names(self.suite)))
+
+    def cells(self) -> list[tuple[str, int]]:
+        """(corruption, severity) of every diagnosed corruption (``paper_cells``)."""
+        return paper_cells(self.suite, self.corruptions(), [self.severity])
 
 
 # --- statistics ------------------------------------------------------------------------------------
@@ -273,12 +284,11 @@ def auroc(positive: Sequence[float], negative: Sequence[float]) -> float | None:
     return float((greater + 0.5 * ties) / (len(pos) * len(neg)))
 
 
-def lidar_families(corruptions: Sequence[str]) -> dict[str, list[str]]:
-    """Family -> the given corruptions of it that change the LiDAR input (modality lidar or both)."""
-    from bfr.bench.report import GROUPS
-
+def lidar_families(corruptions: Sequence[str], suite: str = "kitti-c") -> dict[str, list[str]]:
+    """Family (a row group of ``suite``'s table) -> the given corruptions of it that change the LiDAR
+    input (modality lidar or both)."""
     out = {}
-    for family, members in GROUPS.items():
+    for family, members in suite_groups(suite).items():
         chosen = [c for c in members if c in corruptions and info(c).modality in ("lidar", "both")]
         if chosen:
             out[family] = chosen
@@ -326,18 +336,20 @@ def load_models(cfg: DiagnoseConfig) -> tuple[torch.nn.Module, BoundaryReader, l
     return host, BoundaryReader(host, [p.selector for m in models for p in m.probes]), models
 
 
-def _frames(cfg: DiagnoseConfig, corruptions: Sequence[str]) -> tuple[list[str], Iterator[tuple[Any, dict[str, Any]]]]:
-    """The frame ids and an iterator of (clean frame, corruption -> corrupted frame). Every corrupted copy
-    is opened, and its files checked, before the first frame is read; a copy that lists other frames
-    than the clean split is refused."""
-    datasets = {c: dataset_of(cfg, c, cfg.severity) for c in [CLEAN, *corruptions]}
+def _frames(cfg: DiagnoseConfig, cells: Sequence[tuple[str, int]]
+            ) -> tuple[list[str], Iterator[tuple[Any, dict[str, Any]]]]:
+    """The frame ids and an iterator of (clean frame, corruption -> corrupted frame) over the
+    (corruption, severity) ``cells``. Every corrupted copy is opened, and its files checked, before the
+    first frame is read; a copy that lists other frames than the clean split is refused."""
+    severity = {CLEAN: 0, **dict(cells)}
+    datasets = {c: dataset_of(cfg, c, s) for c, s in severity.items()}
     ids = {c: [ds.frame_ids[i] for i in frame_range(cfg, len(ds))] for c, ds in datasets.items()}
     for c, listed in ids.items():
         if listed != ids[CLEAN]:
             raise ValueError(f"{datasets[c].imageset}: the {c} copy lists other frames of split {cfg.split!r} than "
                              f"{datasets[CLEAN].imageset} ({len(listed)} vs {len(ids[CLEAN])} selected, first "
                              f"{listed[:1]} vs {ids[CLEAN][:1]})")
-    streams = {c: frames_of(cfg, c, cfg.severity, ds) for c, ds in datasets.items()}
+    streams = {c: frames_of(cfg, c, severity[c], ds) for c, ds in datasets.items()}
 
     def pairs() -> Iterator[tuple[Any, dict[str, Any]]]:
         for frames in zip(*streams.values()):
@@ -369,11 +381,11 @@ def _collect(model: _Model, clean: dict[str, Sites], corrupted: dict[str, dict[s
             model.rho.setdefault((name, c), []).append(rho)
 
 
-def _routing_result(model: _Model, corruptions: Sequence[str]) -> dict[str, Any]:
+def _routing_result(model: _Model, corruptions: Sequence[str], suite: str) -> dict[str, Any]:
     """Per BFR-L branch: the sources, per cell the mean weights, mean rho and rho's AUROC against the clean
     frames, and per family the pooled AUROC."""
     out = {}
-    families = lidar_families(corruptions)
+    families = lidar_families(corruptions, suite)
     for b in model.repaired.lidar_branches:
         rho_clean = np.stack(model.rho[(b.name, CLEAN)])
         cells = {}
@@ -392,7 +404,7 @@ def _routing_result(model: _Model, corruptions: Sequence[str]) -> dict[str, Any]
     return out
 
 
-def _model_result(model: _Model, corruptions: Sequence[str]) -> dict[str, Any]:
+def _model_result(model: _Model, corruptions: Sequence[str], suite: str) -> dict[str, Any]:
     boundaries = {}
     for p in model.probes:
         boundaries[p.key] = {
@@ -400,7 +412,7 @@ def _model_result(model: _Model, corruptions: Sequence[str]) -> dict[str, Any]:
             "clean": {k: _mean(v) for k, v in model.clean[p.key].items()},
             "corruptions": {c: {k: _mean(v) for k, v in model.paired[(p.key, c)].items()} for c in corruptions}}
     return {"path": model.path, "variant": model.repaired.config.variant,
-            "boundaries": boundaries, "routing": _routing_result(model, corruptions)}
+            "boundaries": boundaries, "routing": _routing_result(model, corruptions, suite)}
 
 
 def run_diagnose(cfg: DiagnoseConfig, command: str | None = None, progress: bool = True) -> dict[str, Any]:
@@ -408,13 +420,15 @@ def run_diagnose(cfg: DiagnoseConfig, command: str | None = None, progress: bool
     returns the result."""
     torch.set_num_threads(cfg.threads)
     out = check_output_folder(cfg.out, [RESULT_FILE, "grid.json"], "bfr diagnose")
-    corruptions = cfg.corruptions()
+    cells = cfg.cells()
+    corruptions = [c for c, _ in cells]
     host, reader, models = load_models(cfg)
-    frame_ids, pairs = _frames(cfg, corruptions)
+    frame_ids, pairs = _frames(cfg, cells)
     if not frame_ids:
         raise ValueError(f"split {cfg.split!r} of {cfg.data} selects no frame (--max-frames / --holdout)")
-    log.info("diagnose %d repair(s) (%s) on %d frames x (clean + %d corruptions at severity %d)", len(models),
-             ", ".join(m.name for m in models), len(frame_ids), len(corruptions), cfg.severity)
+    log.info("diagnose %d repair(s) (%s) on %d frames x (clean + %d corruptions of %s at severity %s)",
+             len(models), ", ".join(m.name for m in models), len(frame_ids), len(corruptions), cfg.suite,
+             severity_text(cells))
     t0 = time.perf_counter()
     selectors = {p.key: p for m in models for p in m.probes}
     for frame, frames in tqdm(pairs, total=len(frame_ids), desc="diagnose", unit="frame", disable=not progress):
@@ -431,8 +445,8 @@ def run_diagnose(cfg: DiagnoseConfig, command: str | None = None, progress: bool
     result = {"command": command or command_line("bfr diagnose", cfg, always=COMMAND_FIELDS),
               "config": {k: list(v) if isinstance(v, tuple) else v for k, v in config.items()},
               "host": cfg.host, "frames": len(frame_ids), "frame_ids": frame_ids, "corruptions": corruptions,
-              "severity": cfg.severity, "seconds": seconds, "seconds_per_frame": seconds / len(frame_ids),
-              "repairs": {m.name: _model_result(m, corruptions) for m in models}}
+              "severity": cfg.severity, "severities": dict(cells), "seconds": seconds, "seconds_per_frame": seconds / len(frame_ids),
+              "repairs": {m.name: _model_result(m, corruptions, cfg.suite) for m in models}}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / RESULT_FILE, json.dumps(result, indent=2) + "\n")
     atomic_write_text(out / TABLE_FILE, render_markdown(result) + "\n")
@@ -442,6 +456,17 @@ def run_diagnose(cfg: DiagnoseConfig, command: str | None = None, progress: bool
 
 
 # --- tables ----------------------------------------------------------------------------------------
+
+
+def severity_text(cells: Sequence[tuple[str, int]]) -> str:
+    """"2" when every cell has severity 2, else "beam_reduction 1, ..." per corruption."""
+    levels = {s for _, s in cells}
+    return str(levels.pop()) if len(levels) == 1 else ", ".join(f"{c} {s}" for c, s in cells)
+
+
+def _severities(result: dict[str, Any]) -> str:
+    """The severity text of a result (one written before per-corruption severities: its ``severity``)."""
+    return severity_text(list(result["severities"].items())) if "severities" in result else str(result["severity"])
 
 
 def _f(value: float | None, digits: int = 3) -> str:
@@ -462,8 +487,8 @@ def markdown_tables(result: dict[str, Any]) -> list[tuple[str, str]]:
                             f"{_f(s['cos_offset'])} | {_f(s['cos_restore'])} | {_f(b['clean']['mean_share_clean'])} | "
                             f"{_f(s['mean_share'])} | {_f(s['shift'])} | {_f(s['shared'], 2)} | "
                             f"{_f(b['gamma']['mean_abs'], 4)} | {_f(b['gamma']['max_abs'], 4)} |")
-    tables = [(f"Residual delta = C' - C per boundary on {result['frames']} frames at severity {result['severity']}: "
-               "size against the features, cosine between the clean and corrupted residual of a frame (1: an "
+    tables = [(f"Residual delta = C' - C per boundary on {result['frames']} frames at severity "
+               f"{_severities(result)}: size against the features, cosine between the clean and corrupted residual of a frame (1: an "
                "input-independent offset), cosine with the way back to the clean features, share of the "
                "per-channel mean, the corruption's feature shift, shared sparse sites, gamma.", "\n".join(rows))]
     routing = [(name, key, r) for name, rep in result["repairs"].items() for key, r in rep["routing"].items()]
@@ -492,7 +517,7 @@ def markdown_tables(result: dict[str, Any]) -> list[tuple[str, str]]:
 def render_markdown(result: dict[str, Any]) -> str:
     """``diagnose.md``: a title line, then each of :func:`markdown_tables` under its caption."""
     parts = [f"Repair diagnostics on {result['frames']} frames of {result['config']['split']} at severity "
-             f"{result['severity']} (host {result['host']}; {result['seconds_per_frame']:.2f} s per frame)."]
+             f"{_severities(result)} (host {result['host']}; {result['seconds_per_frame']:.2f} s per frame)."]
     for caption, table in markdown_tables(result):
         parts += [caption, table]
     return "\n\n".join(parts)

@@ -61,6 +61,18 @@ PAPER_SUITES: dict[str, tuple[str, ...]] = {
 }
 
 
+def suite_groups(suite: str) -> dict[str, tuple[str, ...]]:
+    """The row groups of a suite's table: Table 2's for ``nuscenes-c``, Table 3's failures as one group
+    for ``nuscenes-r``, Table 1's (``bfr.bench.report.GROUPS``) otherwise."""
+    if suite == "nuscenes-c":
+        return NUSCENES_C_TABLE2
+    if suite == "nuscenes-r":
+        return {"Failures": tuple(NUSCENES_R_TABLE3)}
+    from bfr.bench.report import GROUPS
+
+    return GROUPS
+
+
 def paper_cells(suite: str, corruptions: Sequence[str], severities: Sequence[int]) -> list[tuple[str, int]]:
     """The (corruption, severity) cells of a grid: every corruption at every severity, except on
     ``nuscenes-r``, whose failures each have one setting (``NUSCENES_R_TABLE3``)."""
