@@ -56,7 +56,7 @@ REPAIRS = {
     "repairs/bevfusion-v3-c":
         ("hosts/bevfusion-v3", "f86a8033bcce48f6c4c8a597a68a4e1b3fbe20d9f07f0d71f53e9d1f57bae1b8"),
     "repairs/mome-cl":
-        ("hosts/mome", "f3a24606357061ba3020966cec3b187577b2391fad9ac05927ee2391ffde8aad"),
+        ("hosts/mome", "245a5ecc880847f08c6a51cee9791c4f7b1985976d2c888a8152c3ba67d61937"),
 }
 
 
