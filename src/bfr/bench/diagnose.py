@@ -445,7 +445,8 @@ def run_diagnose(cfg: DiagnoseConfig, command: str | None = None, progress: bool
     result = {"command": command or command_line("bfr diagnose", cfg, always=COMMAND_FIELDS),
               "config": {k: list(v) if isinstance(v, tuple) else v for k, v in config.items()},
               "host": cfg.host, "frames": len(frame_ids), "frame_ids": frame_ids, "corruptions": corruptions,
-              "severity": cfg.severity, "severities": dict(cells), "seconds": seconds, "seconds_per_frame": seconds / len(frame_ids),
+              "severity": cfg.severity, "severities": dict(cells), "seconds": seconds,
+              "seconds_per_frame": seconds / len(frame_ids),
               "repairs": {m.name: _model_result(m, corruptions, cfg.suite) for m in models}}
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / RESULT_FILE, json.dumps(result, indent=2) + "\n")
@@ -488,8 +489,8 @@ def markdown_tables(result: dict[str, Any]) -> list[tuple[str, str]]:
                             f"{_f(s['mean_share'])} | {_f(s['shift'])} | {_f(s['shared'], 2)} | "
                             f"{_f(b['gamma']['mean_abs'], 4)} | {_f(b['gamma']['max_abs'], 4)} |")
     tables = [(f"Residual delta = C' - C per boundary on {result['frames']} frames at severity "
-               f"{_severities(result)}: size against the features, cosine between the clean and corrupted residual of a frame (1: an "
-               "input-independent offset), cosine with the way back to the clean features, share of the "
+               f"{_severities(result)}: size against the features, cosine between the clean and corrupted residual "
+               "of a frame (1: an input-independent offset), cosine with the way back to the clean features, share of the "
                "per-channel mean, the corruption's feature shift, shared sparse sites, gamma.", "\n".join(rows))]
     routing = [(name, key, r) for name, rep in result["repairs"].items() for key, r in rep["routing"].items()]
     if routing:
