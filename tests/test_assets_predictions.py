@@ -44,9 +44,9 @@ REPAIRS = {
     "repairs/pointfusion-c":
         ("hosts/pointfusion", "63918d182653123f61f40787083e46791e2bc9c8518a7cdd230821c209e43c24"),
     "repairs/pointfusion-l":
-        ("hosts/pointfusion", "a15e056da531dae3e250a072d7377fef174bfcce99ccccfe240d40a3fc4689c5"),
+        ("hosts/pointfusion", "e714c0eed05411380ab70a3ec9f0e8f808351a4cd61813a11617ca36fe799da0"),
     "repairs/pointfusion-cl":
-        ("hosts/pointfusion", "20a5d9ba6947e73a64229b895a6c780fbac7fb864de944fdfaa99c0caeca36c4"),
+        ("hosts/pointfusion", "ef96dc46f141f95e54c87bdca769dfc9b1599e9b22e5e36732d77f3796327e21"),
     "repairs/pointfusion-v3-c":
         ("hosts/pointfusion-v3", "8244ee90cd0f44456d887930b68a5970498edcb2c6cddb4209deb19ab08c356c"),
     "repairs/pointfusion-v3-l":
