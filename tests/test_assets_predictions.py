@@ -47,6 +47,8 @@ REPAIRS = {
         ("hosts/pointfusion", "e714c0eed05411380ab70a3ec9f0e8f808351a4cd61813a11617ca36fe799da0"),
     "repairs/pointfusion-cl":
         ("hosts/pointfusion", "ef96dc46f141f95e54c87bdca769dfc9b1599e9b22e5e36732d77f3796327e21"),
+    "repairs/bevfusion-c":
+        ("hosts/bevfusion", "839238e2edc6a1b0f07cf197732d3a08d29ff9544969239cbfc481c673fca25e"),
     "repairs/pointfusion-v3-c":
         ("hosts/pointfusion-v3", "8244ee90cd0f44456d887930b68a5970498edcb2c6cddb4209deb19ab08c356c"),
     "repairs/pointfusion-v3-l":
