@@ -490,8 +490,9 @@ def markdown_tables(result: dict[str, Any]) -> list[tuple[str, str]]:
                             f"{_f(b['gamma']['mean_abs'], 4)} | {_f(b['gamma']['max_abs'], 4)} |")
     tables = [(f"Residual delta = C' - C per boundary on {result['frames']} frames at severity "
                f"{_severities(result)}: size against the features, cosine between the clean and corrupted residual "
-               "of a frame (1: an input-independent offset), cosine with the way back to the clean features, share of the "
-               "per-channel mean, the corruption's feature shift, shared sparse sites, gamma.", "\n".join(rows))]
+               "of a frame (1: an input-independent offset), cosine with the way back to the clean features, share "
+               "of the per-channel mean, the corruption's feature shift, shared sparse sites, gamma.",
+               "\n".join(rows))]
     routing = [(name, key, r) for name, rep in result["repairs"].items() for key, r in rep["routing"].items()]
     if routing:
         rows = ["| repair | boundary | corruption | mean weight per source | ρ entropy | ρ w0 | AUROC entropy | "
