@@ -3,12 +3,12 @@
 
 The frame: an HDL-64E-like full scan (64 beams x 1900 azimuth steps = 121,600 rays over a ground
 plane and far walls, 10 car boxes with points on their surfaces), the real KITTI image and
-calibration of fixture 000008. Reference figures are the spec's (``specs/corruptions.md`` §2, §4,
-measured on 2 cores): LISA rain / snow 14 s, Hahner fog 0.7 s, object-level ops 1 s for 10 boxes,
-KITTI-C zoom motion blur 0.29 s (s=1) to 1.46 s (s=5). Baselines measured in this same run, on
-this machine: a copy of the frame's arrays (a memory-bandwidth yardstick) and the reference's
-algorithms where they are cheap to replay: zoom blur with ``scipy.ndimage.zoom`` per layer, and
-the reference's per-point Python in-box test for one box.
+calibration of fixture 000008. Reference figures are those of docs/reference-implementations.md,
+'Reference run times' (measured on 2 cores): LISA rain / snow 14 s, Hahner fog 0.7 s, object-level
+ops 1 s for 10 boxes, KITTI-C zoom motion blur 0.29 s (s=1) to 1.46 s (s=5). Baselines measured in
+this same run, on this machine: a copy of the frame's arrays (a memory-bandwidth yardstick) and the
+reference's algorithms where they are cheap to replay: zoom blur with ``scipy.ndimage.zoom`` per
+layer, and the reference's per-point Python in-box test for one box.
 
     .venv/bin/python benchmarks/corruptions.py             # all entries, 5 repeats
     .venv/bin/python benchmarks/corruptions.py --quick     # 2 repeats, severities 1 and max
@@ -30,17 +30,17 @@ from bfr.data import Frame
 from bfr.data.boxes import Boxes3D
 from bfr.data.kitti import read_calib, read_image
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti" / "training"
+FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "data" / "fixtures" / "kitti" / "training"
 
 #: Targets (ms, median): LiDAR 50 (rain / snow / fog 150), camera 100; an entry of modality "both"
 #: has the sum of its two parts' targets; calibration entries the LiDAR target.
 LIDAR_MS, WEATHER_LIDAR_MS, CAMERA_MS = 50.0, 150.0, 100.0
-#: Reference figures of the spec (seconds per frame, 2 cores), by entry name.
+#: Reference run times (seconds per frame, 2 cores; docs/reference-implementations.md), by entry name.
 REFERENCE_S = {"rain": 14.0, "snow": 14.0, "fog": 0.7}
 OBJECT_LEVEL = ("moving_object", "local_density", "local_cutout", "local_gaussian", "local_uniform",
                 "local_impulse", "shear", "scale", "rotation")
 ZOOM_REFERENCE_S = {1: 0.29, 5: 1.46}  # KITTI-C motion blur, measured at s=1 and s=5 only
-#: The spec's figure for the reference zoom blur at s=5 (21 scipy.ndimage.zoom layers) on an idle
+#: The reference run time of the zoom blur at s=5 (21 scipy.ndimage.zoom layers) on an idle
 #: 2-core machine: this run's replay of the same algorithm measures how loaded this machine is.
 SCIPY_ZOOM_S5_IDLE_MS = 1460.0
 
@@ -104,7 +104,7 @@ def median_ms(fn, repeats: int) -> float:
 
 
 def scipy_zoom_blur(image: np.ndarray, factors) -> np.ndarray:
-    """The reference algorithm (spec §2.14): per factor a centre crop zoomed by scipy.ndimage.zoom."""
+    """The reference algorithm (KITTI-C zoom blur): per factor a centre crop zoomed by scipy.ndimage.zoom."""
     x = image / 255.0
     h, w = x.shape[:2]
     acc = x.copy()
@@ -118,7 +118,7 @@ def scipy_zoom_blur(image: np.ndarray, factors) -> np.ndarray:
 
 
 def loop_in_box(points: np.ndarray, box: np.ndarray) -> int:
-    """The reference's per-point in-box test (spec §2.16) for one box; returns the count inside."""
+    """The reference's per-point in-box test (``bbox_util.py``) for one box; returns the count inside."""
     cx, cy, cz, dx, dy, dz, yaw = (float(v) for v in box)
     c, s = np.cos(yaw), np.sin(yaw)
     n = 0
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
           f"({base['scipy_zoom_blur_s5'] / base['zoom_blur_s5']:.1f}x); reference per-point in-box test: "
           f"{base['loop_in_box_1']:.0f} ms per box ({10 * base['loop_in_box_1'] / 1e3:.1f} s for 10)")
     print(f"load factor {load:.2f} (the reference zoom blur took {base['scipy_zoom_blur_s5']:.0f} ms here, "
-          f"{SCIPY_ZOOM_S5_IDLE_MS:.0f} ms on the spec's idle 2-core machine); 'idle ms' = median / load, "
+          f"{SCIPY_ZOOM_S5_IDLE_MS:.0f} ms on the reference's idle 2-core machine); 'idle ms' = median / load, "
           "with the load re-measured before each entry by one reference zoom layer\n")
 
     rows = []

@@ -3,11 +3,11 @@
     .venv/bin/python benchmarks/crosstalk_parts.py --host src/bfr/assets/hosts/pointfusion \
         --data data/v4 [--frames 150] [--severity 2]
 
-Crosstalk (spec §2.7) adds N(0, 3^2) to x, y, z and intensity of a share r of the points. This
-scores the host on the first ``--frames`` val frames clean, under the registry's Crosstalk, and under
-the same draw split into its parts (positions only, intensity only, the rows dropped instead), plus
-two probes of the host's reliance on intensity (every intensity 0; every intensity the frame's mean).
-Prints Car 3D AP_R40 (moderate) and the drop against clean.
+Crosstalk (3D_Corruptions_AD ``lidar_crosstalk_noise``) adds N(0, 3^2) to x, y, z and intensity of a
+share r of the points. This scores the host on the first ``--frames`` val frames clean, under the
+registry's Crosstalk, and under the same draw split into its parts (positions only, intensity only,
+the rows dropped instead), plus two probes of the host's reliance on intensity (every intensity 0;
+every intensity the frame's mean). Prints Car 3D AP_R40 (moderate) and the drop against clean.
 """
 from __future__ import annotations
 

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/data_layer.py [--points 120000] [--repeats 5]
 
 ``points_in_boxes`` (all boxes at once) is compared in the same run with the reference's structure
-(specs/corruptions.md §2.16: one in-box test per box over the cloud, a Python loop over boxes;
+(3D_Corruptions_AD ``bbox_util.py``: one in-box test per box over the cloud, a Python loop over boxes;
 the reference loops over points too, timed here on a 2,000-point slice and scaled per point).
 Frame reading (``KittiDataset[i]`` on the real frame 000008: points, calib, label, PNG decode,
 box conversion) is compared with the bare cost of ``np.fromfile`` + Pillow decode of the same files.
@@ -21,7 +21,7 @@ import torch
 from bfr.data.boxes import points_in_boxes
 from bfr.data.kitti import KittiDataset, write_frame
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
+FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "data" / "fixtures" / "kitti"
 
 
 def best_of(fn, repeats: int) -> float:

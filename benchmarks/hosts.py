@@ -4,8 +4,8 @@ ratios against the LiDAR-only baseline are comparable on a shared machine.
 
     .venv/bin/python benchmarks/hosts.py [--data DIR --split S] [--repeats 5] [--batch 4] [--threads 2]
 
-Frames come from a KITTI-layout dataset (default: the shared fixture frame 000008, repeated); MoMEHost
-reads the shared nuScenes fixture keyframe (six 1600x900 views, resized to the host's 352x128), repeated.
+Frames come from a KITTI-layout dataset (default: the real fixture frame 000008 in tests/data, repeated); MoMEHost
+reads the real nuScenes fixture keyframe (six 1600x900 views, resized to the host's 352x128), repeated.
 "train CPU s/frame" is process CPU time (all threads), which a busy shared machine does not inflate.
 """
 from __future__ import annotations
@@ -21,7 +21,7 @@ from bfr.data.kitti import KittiDataset
 from bfr.data.nuscenes import read_sample_info
 from bfr.models import HostConfig, build_host
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "fixtures"
+SHARED = Path(__file__).resolve().parents[1] / "tests" / "data" / "fixtures"
 KITTI = SHARED / "kitti"
 NUSCENES = SHARED / "nuscenes" / "sample_info.json"
 VARIANTS = {
@@ -34,7 +34,7 @@ VARIANTS = {
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(KITTI), help="KITTI-layout root (default: shared fixtures)")
+    ap.add_argument("--data", default=str(KITTI), help="KITTI-layout root (default: the real fixture frames in tests/data/fixtures)")
     ap.add_argument("--split", default="val", help="ImageSets split to read frames from")
     ap.add_argument("--repeats", type=int, default=5, help="timed repeats per variant (median reported)")
     ap.add_argument("--batch", type=int, default=4, help="frames per step")

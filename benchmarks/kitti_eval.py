@@ -31,7 +31,7 @@ from bfr.data.kitti import (boxes_to_annos, concat_annos, dontcare_annos, read_c
 from bfr.eval.kitti import KittiEvaluator
 
 REPO = Path(__file__).resolve().parents[1]
-CALIB = REPO.parent / "shared" / "fixtures" / "kitti" / "training" / "calib" / "000000.txt"
+CALIB = REPO / "tests" / "data" / "fixtures" / "kitti" / "training" / "calib" / "000000.txt"
 IMAGE_SHAPE = (375, 1242)
 #: class -> (mean objects per frame, mean l, w, h in metres): KITTI train label statistics, rounded.
 CLASS_STATS = {

@@ -29,7 +29,7 @@ import torch
 import bfr
 from bfr.bench.profile import median_ms, peak_rss_mb, rss_mb
 
-FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
+FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "data" / "fixtures" / "kitti"
 
 
 def build(args: argparse.Namespace) -> tuple[torch.nn.Module, Any, bfr.RepairConfig]:

@@ -16,7 +16,7 @@ from bfr.data.kitti import KittiDataset
 from bfr.sim.generate import generate_frame, stream_frames
 from bfr.sim.stats import car_returns_kept, in_view, reflectance_profile
 
-KITTI = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "kitti"
+KITTI = Path(__file__).resolve().parents[1] / "tests" / "data" / "fixtures" / "kitti"
 
 
 def main() -> None:

@@ -3,7 +3,8 @@
 Targets: rain / snow / fog LiDAR part <= 150 ms on a ~120k-point frame, camera parts
 <= 100 ms on a 375 x 1242 image, 2 cores. Frame: the 121,600-point scan of
 ``benchmarks/corruptions.py`` (``scan_frame``) and the real KITTI image 000008. Reference figures
-from ``specs/corruptions.md`` §4 (2 cores): LISA 14 s, Hahner fog 0.7 s per frame. Baseline
+(docs/reference-implementations.md, 'Reference run times'; 2 cores): LISA 14 s, Hahner fog 0.7 s
+per frame. Baseline
 measured in this run: Hahner's per-point fog loop (the reference's structure) on a 4,000-point
 slice, scaled per point to the whole frame, checked equal to ours on that slice.
 

@@ -1,5 +1,5 @@
 """Frames shared by the LiDAR / object / geometric corruption tests: the real KITTI and nuScenes
-fixtures (``../shared/fixtures``) and small synthetic frames with objects of known content."""
+fixtures (``tests/data/fixtures``) and small synthetic frames with objects of known content."""
 from __future__ import annotations
 
 import functools
@@ -11,9 +11,9 @@ from bfr.data import Boxes3D, Frame, points_in_boxes
 from bfr.data.kitti import KittiDataset, read_calib
 from bfr.data.nuscenes import read_sample_info
 
-from _world import SHARED_DIR
+from _world import DATA_DIR
 
-FIXTURES = SHARED_DIR / "fixtures"
+FIXTURES = DATA_DIR / "fixtures"
 
 #: Synthetic boxes x, y, z, l, w, h, yaw (LiDAR frame, geometric centre), all in front of the
 #: KITTI camera of fixture 000008's calibration except the last one (behind the car).

@@ -1,5 +1,6 @@
-"""A literal, slow, per-frame and per-threshold loop port of the KITTI evaluation as worded in
-``specs/evaluation.md`` §2.2-§2.5, used as an independent oracle for ``bfr.eval.kitti`` (which
+"""A literal, slow, per-frame and per-threshold loop port of the KITTI evaluation of OpenPCDet's
+``kitti_object_eval_python/eval.py`` (``clean_data``, ``compute_statistics_jit``, ``get_thresholds``,
+``get_mAP`` / ``get_mAP_R40``), used as an independent oracle for ``bfr.eval.kitti`` (which
 computes the same thing by levels and cumulative sums) and as the benchmark's baseline.
 
 Only the matching / thresholds / AP logic is re-stated here; overlaps come from ``bfr.eval.iou``

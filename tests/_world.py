@@ -1,4 +1,4 @@
-"""Shared test helpers: where the reference material lives, the two real KITTI fixture frames as a
+"""Shared test helpers: where the test data lives, the two real KITTI fixture frames as a
 dataset, and a tiny untrained host."""
 from __future__ import annotations
 
@@ -10,12 +10,14 @@ import torch
 from bfr.models.base import HostConfig
 from bfr.models.checkpoint import build_host, save_host
 
-#: ``/work/shared`` seen from the repository: ``tests/_world.py`` -> parents[2].
-SHARED_DIR = Path(__file__).resolve().parents[2] / "shared"
+#: The test data kept in the repository (``tests/data/README.md`` says where each file comes from).
+DATA_DIR = Path(__file__).resolve().parent / "data"
 #: Real KITTI frames 000000 and 000008 in the official layout (ImageSets/val.txt lists both).
-KITTI_FIXTURES = SHARED_DIR / "fixtures" / "kitti"
+KITTI_FIXTURES = DATA_DIR / "fixtures" / "kitti"
 #: One real nuScenes v1.0-mini keyframe (``sample_info.json`` and ``samples/<sensor>/``).
-NUSCENES_FIXTURES = SHARED_DIR / "fixtures" / "nuscenes"
+NUSCENES_FIXTURES = DATA_DIR / "fixtures" / "nuscenes"
+#: Reference outputs of published code: the KITTI evaluator's, the weather models' tables.
+TESTVECTORS = DATA_DIR / "testvectors"
 
 
 def real_frames(host) -> list:

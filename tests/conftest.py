@@ -1,5 +1,5 @@
-"""Shared pytest fixtures: paths of the reference material in ``../shared`` (read-only), the toy host the
-attach tests repair, and the check that a repaired boundary is live."""
+"""Shared pytest fixtures: paths of the test data in ``tests/data`` (read-only), the toy host the
+attach tests repair, the check that a repaired boundary is live, and the rule that CI skips no test."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,19 +11,11 @@ import torch
 # over the same two cores made ops 3-5x slower; the Makefile runs two test processes instead (xdist).
 torch.set_num_threads(1)
 
-from _world import KITTI_FIXTURES, SHARED_DIR, fixture_dataset, tiny_host
+from _world import KITTI_FIXTURES, NUSCENES_FIXTURES, TESTVECTORS, fixture_dataset, tiny_host
 
 
 @pytest.fixture(scope="session")
-def shared_dir() -> Path:
-    """The shared reference folder (specs, fixtures, testvectors)."""
-    if not SHARED_DIR.is_dir():
-        pytest.fail(f"shared reference folder not found at {SHARED_DIR}")
-    return SHARED_DIR
-
-
-@pytest.fixture(scope="session")
-def kitti_fixture_root(shared_dir: Path) -> Path:
+def kitti_fixture_root() -> Path:
     """Real KITTI frames 000000 and 000008 in the official layout (ImageSets/val.txt lists both)."""
     return KITTI_FIXTURES
 
@@ -37,15 +29,15 @@ def tiny_world(tmp_path_factory, kitti_fixture_root):
 
 
 @pytest.fixture(scope="session")
-def nuscenes_fixture_root(shared_dir: Path) -> Path:
+def nuscenes_fixture_root() -> Path:
     """One real nuScenes v1.0-mini keyframe: ``sample_info.json`` and ``samples/<sensor>/``."""
-    return shared_dir / "fixtures" / "nuscenes"
+    return NUSCENES_FIXTURES
 
 
 @pytest.fixture(scope="session")
-def kitti_eval_vectors(shared_dir: Path) -> Path:
+def kitti_eval_vectors() -> Path:
     """KITTI evaluator test vectors (``set_a``, ``set_b`` label / result files, expected AP)."""
-    return shared_dir / "testvectors" / "kitti_eval"
+    return TESTVECTORS / "kitti_eval"
 
 
 @pytest.fixture
@@ -96,3 +88,16 @@ def assert_live():
             repaired.verify_identity(batch)
 
     return check
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """In CI (``CI`` set, as ``.ci/run`` does) every test must run: a skipped test fails the run, naming it."""
+    import os
+
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    skipped = reporter.stats.get("skipped", []) if reporter is not None else []
+    if os.environ.get("CI") and skipped and not hasattr(session.config, "workerinput"):
+        for report in skipped:
+            reason = report.longrepr[-1] if isinstance(report.longrepr, tuple) else report.longrepr
+            reporter.write_line(f"CI runs every test, but this one skipped: {report.nodeid}: {reason}", red=True)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED

@@ -17,7 +17,7 @@ from bfr.data.nuscenes import NuScenesDataset  # noqa: E402
 from bfr.eval.nuscenes import NuScenesEvaluator, evaluate_frames, evaluate_nuscenes  # noqa: E402
 
 from _nuscenes_host import GroundTruthHost, tiny_world  # noqa: E402
-from _world import SHARED_DIR  # noqa: E402
+from _world import DATA_DIR  # noqa: E402
 
 #: Two corruptions of the paper's Table 2 (one removes points, one only touches the images) and three
 #: failures of Table 3 (one at severity 6: all six views dropped).
@@ -151,7 +151,7 @@ def reports(runs):
 
 
 def paper_table(label: str) -> str:
-    text = (SHARED_DIR / "paper" / "bfr-paper.tex").read_text()
+    text = (DATA_DIR / "paper" / "tables.tex").read_text()
     start = text.index(f"\\label{{{label}}}")
     return text[start:text.index("\\end{tabular}", start)]
 

@@ -288,10 +288,13 @@ window.addEventListener('load', () => {
 </script>"""
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (Debian: apt-get install -y chromium)")
 def test_report_page_in_headless_chromium(grid_report, tmp_path):
-    """Chromium loads the page: every image decodes, every table has a caption; a screenshot is kept."""
+    """Chromium loads the page: every image decodes, every table has a caption; a screenshot is kept.
+    CI installs Debian's chromium (``.ci/run``), so there a missing browser fails the test."""
+    if CHROMIUM is None:
+        if os.environ.get("CI"):
+            pytest.fail("chromium is not installed, and CI installs it (.ci/run: apt-get install -y chromium)")
+        pytest.skip("chromium is not installed (Debian: apt-get install -y chromium)")
     _, out = grid_report
     page = out / "check.html"
     page.write_text((out / "index.html").read_text().replace("</body>", CHECK + "</body>"))

@@ -81,7 +81,8 @@ def test_shot_noise_counts_follow_the_poisson_pmf():
 
 def _zoom_source_coords(n: int, z: float) -> np.ndarray:
     """Source index of each of n output pixels for a centre crop ceil(n/z) upsampled by z with
-    corner-aligned interpolation (scipy.ndimage.zoom's grid) and trimmed back to n (spec §2.14)."""
+    corner-aligned interpolation (scipy.ndimage.zoom's grid) and trimmed back to n (KITTI-C
+    ``ImageBBoxMotionBlurFrontBack``)."""
     c = int(np.ceil(n / z))
     out = int(round(c * z))
     return (n - c) // 2 + (np.arange(n) + (out - n) // 2) * (c - 1) / (out - 1)
@@ -104,8 +105,8 @@ def test_zoom_blur_matches_the_spec_by_explicit_coordinates():
 
 
 def test_kittic_motion_blur_layer_counts():
-    # spec §2.15: arange(1, 1+c, 0.005) gives 5/9/13/17/21 zoom layers for c = 0.02 ... 0.10 (the
-    # float end point 1+c is just above the last step, so the factor 1+c itself is included)
+    # ImageMotionBlurFrontBack: arange(1, 1+c, 0.005) gives 5/9/13/17/21 zoom layers for c = 0.02 ... 0.10
+    # (the float end point 1+c is just above the last step, so the factor 1+c itself is included)
     counts = [len(camera.kittic_zoom_factors(info("motion_blur").severities[s])) for s in range(1, 6)]
     assert counts == [5, 9, 13, 17, 21]
     assert np.allclose(camera.kittic_zoom_factors(0.06, 4), [1.0, 1.02, 1.04, 1.06])

@@ -170,7 +170,7 @@ def test_every_flag_has_help():
 
 
 def test_corrupt_list_names_every_kitti_c_corruption(capsys):
-    kitti_c = {  # the 20 corruptions of the KITTI-C benchmark (specs/corruptions.md)
+    kitti_c = {  # the 20 corruptions of the KITTI-C benchmark (Dong et al., CVPR 2023)
         "snow", "rain", "fog", "strong_sunlight", "density", "cutout", "crosstalk", "gaussian_l", "uniform_l",
         "impulse_l", "gaussian_c", "uniform_c", "impulse_c", "moving_object", "motion_blur", "local_density",
         "local_cutout", "local_gaussian", "local_uniform", "local_impulse",

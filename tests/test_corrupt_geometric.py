@@ -1,5 +1,6 @@
 """Geometric corruptions (bfr.corrupt.geometric): shear / scale / rotation of the objects' points
-(boxes follow) and spatial misalignment of the LiDAR -> camera extrinsic (spec §2.22-2.23)."""
+(boxes follow) and spatial misalignment of the LiDAR -> camera extrinsic (3D_Corruptions_AD
+``bbox_util.py`` / ``spatial_alignment_noise``)."""
 from __future__ import annotations
 
 import numpy as np

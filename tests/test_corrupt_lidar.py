@@ -1,8 +1,9 @@
 """LiDAR corruptions (bfr.corrupt.lidar): KITTI-C sensor noise, nuScenes-C FOV lost and motion
 compensation, nuScenes-R beam reduction / LiDAR drop / limited FOV / object failure.
 
-Expected values come from the spec's formulas (``specs/corruptions.md`` §2.5-2.10, §2.24, §3),
-written out here independently of the code, and from the nuScenes fixture's ring channel."""
+Expected values come from the reference formulas (3D_Corruptions_AD ``LiDAR_corruptions.py``,
+BEVFusion ``reduce_LiDAR_beams``, lidar-camera-robust-benchmark), written out here independently
+of the code, and from the nuScenes fixture's ring channel."""
 from __future__ import annotations
 
 import numpy as np
@@ -53,7 +54,7 @@ def _removed_count(name, frame, severity):
 def test_density_counts_and_order():
     frame = kitti_frame("000008")
     n = len(frame.points)
-    expected = [int(f * int(0.3 * n)) for f in (0.2, 0.4, 0.6, 0.8, 1.0)]  # spec §2.5
+    expected = [int(f * int(0.3 * n)) for f in (0.2, 0.4, 0.6, 0.8, 1.0)]  # density_dec_global
     assert [_removed_count("density", frame, s) for s in range(1, 6)] == expected
     out = apply(frame, "density", 5, seed=0).points
     # survivors are original rows, in their original order
@@ -118,7 +119,7 @@ def test_noise_leaves_ring_channel_alone():
 
 
 def _reference_nuscenes_azimuth(points):
-    """The reference fov_filter angle (spec §2.24): from +y, in (-180, 180]."""
+    """The reference fov_filter angle (3D_Corruptions_AD): from +y, in (-180, 180]."""
     x, y = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         p = (np.arctan(x / y) + (y < 0) * np.pi + 2 * np.pi) % (2 * np.pi)
@@ -169,7 +170,7 @@ def test_motion_compensation_is_a_noisy_pose_per_azimuth_slice():
 
 
 def _bevfusion_mask(points, ids):
-    """BEVFusion reduce_LiDAR_beams elevation bins (spec §3.3): b0 = 0.1862, step 0.023275."""
+    """BEVFusion reduce_LiDAR_beams elevation bins: b0 = 0.1862, step 0.023275."""
     xyz = points[:, :3].astype(np.float64)
     theta = np.arcsin(xyz[:, 2] / np.linalg.norm(xyz, axis=1))
     b = 0.1862 - 0.023275 * np.arange(32)

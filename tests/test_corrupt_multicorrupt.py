@@ -1,6 +1,7 @@
-"""MultiCorrupt suite (bfr.corrupt.multicorrupt): ten corruptions at three levels (spec §6).
+"""MultiCorrupt suite (bfr.corrupt.multicorrupt): ten corruptions at three levels
+(ika-rwth-aachen/MultiCorrupt ``converter/lidar.py``, ``converter/img.py``).
 
-Expected values are the spec's parameters written out here (ring sets, kept fractions, the
+Expected values are the reference's parameters written out here (ring sets, kept fractions, the
 reference's rotation matrices, probabilities)."""
 from __future__ import annotations
 

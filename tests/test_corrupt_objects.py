@@ -1,7 +1,9 @@
 """Object-level corruptions (bfr.corrupt.objects): moving object and the five local corruptions.
 
-Each must really change the points inside the boxes (the reference silently did nothing, spec
-§2.16 [BUG] arity) and nothing outside them; counts follow the spec's formulas (§2.14, §2.17-2.21)."""
+Each must really change the points inside the boxes (the reference silently did nothing;
+docs/reference-implementations.md, 'Object-level corruptions: the intended behaviour') and nothing
+outside them; counts follow the formulas of 3D_Corruptions_AD ``moving_noise_bbox`` and the ``*_bbox``
+local corruptions."""
 from __future__ import annotations
 
 import numpy as np
@@ -122,7 +124,7 @@ def test_moving_object_shift_by_thirds(forward_axis):
     frame, axis = _line_object_frame(forward_axis)
     for s, c in enumerate((0.2, 0.4, 0.6, 0.8, 1.0), start=1):
         out = apply(frame, "moving_object", s, seed=0).points
-        # f_min = 20, third = 3: f = 20 stays, 20 < f <= 23 moves by c / 2, beyond by c (spec §2.14)
+        # f_min = 20, third = 3: f = 20 stays, 20 < f <= 23 moves by c / 2, beyond by c (moving_noise_bbox)
         expected = frame.points.copy()
         expected[1:4, axis] += c / 2
         expected[4:10, axis] += c

@@ -1,5 +1,5 @@
-"""Rain (C): imgaug 0.4.0 RainLayer's drop gray level (specs/corruptions.md §2.2 names RainLayer as
-the reference) and the brightness it gives KITTI frame 000008 against the official code."""
+"""Rain (C): imgaug 0.4.0 RainLayer's drop gray level (KITTI-C ``ImageAddRain`` uses RainLayer) and
+the brightness it gives KITTI frame 000008 against the official code."""
 from __future__ import annotations
 
 import numpy as np

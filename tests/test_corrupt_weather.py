@@ -1,9 +1,9 @@
 """Weather corruptions: Mie series, Hahner fog integral, LISA rain/snow, and the four registry entries.
 
 References used here (never the code under test): the published tables in
-``shared/testvectors/weather`` (PyMieScatt water efficiencies, Hahner's fog lookup tables),
+``tests/data/testvectors/weather`` (PyMieScatt water efficiencies, Hahner's fog lookup tables),
 Bohren & Huffman's worked example, the Rayleigh limit, a direct per-point transcription of LISA's
-Monte Carlo from ``specs/corruptions.md`` §2.2, and hand-computed values.
+Monte Carlo (Kilic et al.; 3D_Corruptions_AD ``utils/lisa.py``), and hand-computed values.
 """
 from __future__ import annotations
 
@@ -22,9 +22,9 @@ from bfr.corrupt.mie import mie_efficiencies, mie_table
 from bfr.data import Frame
 from bfr.data.kitti import KittiDataset, read_calib
 from bfr.data.nuscenes import read_sample_info
-from _world import SHARED_DIR as SHARED
+from _world import KITTI_FIXTURES, NUSCENES_FIXTURES, TESTVECTORS
 
-VECTORS = SHARED / "testvectors" / "weather"
+VECTORS = TESTVECTORS / "weather"
 WEATHER = ("snow", "rain", "fog", "strong_sunlight")
 FOG_ALPHAS = ("0.005", "0.01", "0.02", "0.03", "0.06")
 
@@ -34,7 +34,7 @@ FOG_ALPHAS = ("0.005", "0.01", "0.02", "0.03", "0.06")
 
 @pytest.fixture(scope="module")
 def kitti_frame() -> Frame:
-    ds = KittiDataset(SHARED / "fixtures" / "kitti", split="val")
+    ds = KittiDataset(KITTI_FIXTURES, split="val")
     frames = [ds[i] for i in range(len(ds))]
     return next(f for f in frames if f.frame_id == "000008")
 
@@ -52,7 +52,7 @@ def _cloud(rng: np.random.Generator, n: int, r_lo: float, r_hi: float, refl_hi: 
 def synthetic_frame() -> Frame:
     """3,000 random points, a small smooth image, the fixture's real KITTI calibration."""
     rng = np.random.default_rng(7)
-    calib = read_calib(SHARED / "fixtures" / "kitti" / "training" / "calib" / "000008.txt")
+    calib = read_calib(KITTI_FIXTURES / "training" / "calib" / "000008.txt")
     v, u = np.mgrid[0:120, 0:400]
     image = np.stack([(u * 0.5) % 256, (v * 2.0) % 256, np.full_like(u, 90)], -1).astype(np.uint8)
     return Frame("synthetic", _cloud(rng, 3000, 2, 70), images={"image_2": image}, calib=calib,
@@ -186,7 +186,8 @@ def test_fog_returns_move_closer_and_dim_as_alpha_grows(synthetic_frame, kitti_f
 
 
 def test_fog_intensity_scale_fix(kitti_frame):
-    """[BUG] raw [0, 1] intensities make almost every point a fog echo; scaled to 0-255 they do not."""
+    """Raw [0, 1] intensities make almost every point a fog echo; scaled to 0-255 they do not
+    (docs/reference-implementations.md, 'Fog: intensity scale')."""
     _, raw = simulate_fog(kitti_frame.points, 0.06, np.random.default_rng(0), intensity_scale=1.0)
     _, fixed = simulate_fog(kitti_frame.points, 0.06, np.random.default_rng(0))
     assert raw.mean() > 0.5 and fixed.mean() < 0.1
@@ -207,7 +208,7 @@ def test_fog_keeps_extra_channels_and_empty_cloud():
 
 
 def _lisa_direct(points, rate, model, rng, lp=LidarParams()):
-    """LISA's per-point Monte Carlo, transcribed from spec §2.2 (the reference for the vectorized one)."""
+    """LISA's per-point Monte Carlo, transcribed as written (the reference for the vectorized one)."""
     alpha = extinction_backscatter(model, rate)[0]
     lam, f = model.lam(rate), fresnel(model.refractive_index)
     density = model.density(rate, lp.d_min)
@@ -479,7 +480,7 @@ def test_sunlight_lidar_only_variant_touches_the_stated_share(synthetic_frame):
 
 
 def test_nuscenes_frame_intensity_scale_and_front_camera():
-    frame = read_sample_info(SHARED / "fixtures" / "nuscenes" / "sample_info.json", load_images=True)
+    frame = read_sample_info(NUSCENES_FIXTURES / "sample_info.json", load_images=True)
     frame = frame.replace(images={k: frame.images[k] for k in ("CAM_FRONT", "CAM_BACK")})
     assert frames.intensity_max(frame) == 255.0
     fogged = corrupt.apply(frame, "fog", 5, seed=0)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -185,15 +186,12 @@ def test_official_layout_through_the_devkit(frame, nuscenes_fixture_root, tmp_pa
     assert np.isnan(ds[0].labels["velocity"]).all()
 
 
-def test_devkit_missing_message(nuscenes_fixture_root):
-    """The devkit is an optional extra, absent from the project venv: a clear install hint."""
-    try:
-        import nuscenes  # noqa: F401
-    except ImportError:
-        with pytest.raises(ImportError, match=r"bfr\[nuscenes\]"):
-            NuScenesDataset(nuscenes_fixture_root)
-    else:
-        pytest.skip("nuscenes-devkit is installed")
+def test_devkit_missing_message(nuscenes_fixture_root, monkeypatch):
+    """The devkit is an optional extra: without it (its modules made unimportable here), a clear install hint."""
+    for name in [m for m in sys.modules if m == "nuscenes" or m.startswith("nuscenes.")] + ["nuscenes"]:
+        monkeypatch.setitem(sys.modules, name, None)  # `import nuscenes...` now raises ImportError
+    with pytest.raises(ImportError, match=r"bfr\[nuscenes\]"):
+        NuScenesDataset(nuscenes_fixture_root)
 
 
 def test_bad_sample_info(nuscenes_fixture_root, tmp_path):

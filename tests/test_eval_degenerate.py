@@ -14,7 +14,8 @@ from bfr.eval.kitti import KittiEvaluator, ap_r40_ceiling, evaluate, metric_labe
 
 
 def test_identical_rotated_boxes_have_iou_one():
-    """Spec §2.7: a box against itself gives IoU ~1 at every heading (the reference kernel gives 0 or 1/3)."""
+    """A box against itself gives IoU ~1 at every heading (the reference kernel gives 0 or 1/3;
+    docs/reference-implementations.md, 'KITTI IoU: identical boxes')."""
     rng = np.random.default_rng(0)
     n = 2000
     boxes = np.column_stack([rng.uniform(-40, 40, n), rng.uniform(0, 70, n), rng.uniform(0.5, 12, n),
@@ -47,9 +48,9 @@ def test_clipped_intersection_analytic_and_against_reference_on_generic_pairs():
 
 
 def read_label_008():
-    from conftest import SHARED_DIR
+    from _world import KITTI_FIXTURES
 
-    gt = read_label(SHARED_DIR / "fixtures" / "kitti" / "training" / "label_2" / "000008.txt")
+    gt = read_label(KITTI_FIXTURES / "training" / "label_2" / "000008.txt")
     cars = gt["name"] == "Car"
     return {k: v[cars] for k, v in gt.items()}
 

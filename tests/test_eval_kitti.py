@@ -136,7 +136,8 @@ def test_edge_cases(kitti_eval_vectors):
 
 
 def test_one_gt_artifact_ap11():
-    """1 GT + 1 perfect detection: AP11 = 1/11 (evaluation.md §2.5 step 2), AP_R40 = 0."""
+    """1 GT + 1 perfect detection: AP11 = 1/11, AP_R40 = 0 (OpenPCDet ``get_thresholds``;
+    docs/reference-implementations.md, 'KITTI AP_R40 with few ground truths')."""
     res = evaluate_full(*build_case("1 GT, 1 perfect det"))
     assert res.ap11["3d"][0, 1, 0] == pytest.approx(100 / 11, abs=1e-9)
     assert res.ap_r40["3d"][0, 1, 0] == 0.0

@@ -1,4 +1,5 @@
-"""nuScenes metrics through the devkit on cases whose answer is worked out by hand (spec §5)."""
+"""nuScenes metrics through the devkit on cases whose answer is worked out by hand (nuscenes-devkit 1.2.0
+``nuscenes/eval/detection/algo.py``)."""
 from __future__ import annotations
 
 import math

@@ -1,23 +1,31 @@
-"""``make demo`` installs only what the demo needs and nothing when nothing changed; ``make test``
-installs the dev and nuscenes extras. Checked with ``make -n`` (prints the commands, runs nothing)."""
+"""``make demo`` and ``make test`` install exactly the lock file, and nothing when nothing changed; the lock
+check names every drifted package. The Makefile is checked with ``make -n`` (prints the commands, runs nothing)."""
 from __future__ import annotations
 
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "requirements"))
+import check as lock_check  # noqa: E402
 
 pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="make is not installed")
+
+INSTALL = [".venv/bin/python -m pip install -q --no-deps -r requirements/lock.txt",
+           ".venv/bin/python -m pip install -q --no-deps --no-build-isolation -e ."]
+CHECK = ".venv/bin/python requirements/check.py requirements/lock.txt"
 
 
 @pytest.fixture()
 def project(tmp_path):
-    """A copy of the Makefile and pyproject.toml beside a fake venv whose python exists."""
-    for name in ("Makefile", "pyproject.toml"):
+    """A copy of the Makefile, pyproject.toml and the lock beside a fake venv whose python exists."""
+    for name in ("Makefile", "pyproject.toml", "requirements/lock.txt"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(REPO / name, tmp_path / name)
     (tmp_path / ".venv" / "bin").mkdir(parents=True)
     (tmp_path / ".venv" / "bin" / "python").write_text("")
@@ -33,26 +41,47 @@ def dry_run(folder: Path, target: str) -> list[str]:
     return [line for line in out.splitlines() if line.strip()]
 
 
-def test_make_demo_installs_only_the_demo_extra(project):
-    lines = dry_run(project, "demo")
-    installs = [line for line in lines if "pip install" in line]
-    assert installs == [".venv/bin/pip install -q -e '.[sim]'"]
-    assert lines[-1] == ".venv/bin/bfr demo"
+def test_make_demo_and_make_test_install_the_lock_then_check_it(project):
+    for target, run in (("demo", ".venv/bin/bfr demo"), ("test", ".venv/bin/python -m pytest -n 2")):
+        lines = dry_run(project, target)
+        assert [line for line in lines if "pip install" in line] == INSTALL
+        assert lines[-2:] == [CHECK, run]
 
 
-def test_make_demo_skips_installing_when_nothing_changed(project):
-    stamp = project / ".venv" / ".installed-demo"
+def test_nothing_is_installed_when_nothing_changed(project):
+    stamp = project / ".venv" / ".installed"
     stamp.write_text("")
-    later = (project / "pyproject.toml").stat().st_mtime + 10
+    later = max((project / n).stat().st_mtime for n in ("pyproject.toml", "requirements/lock.txt")) + 10
     os.utime(stamp, (later, later))
-    assert dry_run(project, "demo") == [".venv/bin/bfr demo"]
-    # a changed pyproject.toml installs again
-    os.utime(project / "pyproject.toml", (later + 10, later + 10))
-    assert any("pip install" in line for line in dry_run(project, "demo"))
+    assert dry_run(project, "demo") == [CHECK, ".venv/bin/bfr demo"]
+    # a changed lock installs again
+    os.utime(project / "requirements/lock.txt", (later + 10, later + 10))
+    assert [line for line in dry_run(project, "demo") if "pip install" in line] == INSTALL
 
 
-def test_make_test_installs_dev_and_nuscenes_extras(project):
-    lines = dry_run(project, "test")
-    assert ".venv/bin/pip install -q -e '.[dev,nuscenes]'" in lines
-    assert ".venv/bin/pip install -q --no-deps nuscenes-devkit==1.2.0" in lines
-    assert lines[-1] == ".venv/bin/python -m pytest -n 2"
+def test_the_lock_pins_every_package_exactly():
+    pins = lock_check.read_lock(REPO / "requirements" / "lock.txt")
+    assert {"torch", "numpy", "embreex", "pillow", "scipy", "nuscenes-devkit", "pytest", "pip", "setuptools"} <= set(pins)
+    assert pins["torch"].startswith("2.13.0")
+    text = (REPO / "requirements" / "lock.txt").read_text()
+    assert all("==" in line for line in text.splitlines() if line.strip() and not line.startswith("#"))
+
+
+def test_drift_names_each_package():
+    lock = {"numpy": "2.4.6", "torch": "2.13.0+cpu", "tqdm": "4.70.2"}
+    have = {"numpy": "2.4.5", "torch": "2.13.0+cpu", "six": "1.16.0", "bfr": "0.1.0"}
+    assert lock_check.drift(lock, have) == ["numpy: locked 2.4.6, installed 2.4.5", "tqdm: locked 4.70.2, not installed",
+                                            "six: installed 1.16.0, not in the lock"]
+    assert lock_check.normalize("typing_extensions") == lock_check.normalize("Typing.Extensions") == "typing-extensions"
+
+
+def test_the_check_fails_on_a_drifted_lock_and_names_the_line(tmp_path):
+    lock = tmp_path / "lock.txt"
+    lock.write_text("# comment\nnumpy==0.0.1\n")
+    done = subprocess.run([sys.executable, str(REPO / "requirements" / "check.py"), str(lock)],
+                          capture_output=True, text=True)
+    assert done.returncode == 1 and f"{lock}: numpy: locked 0.0.1, installed " in done.stderr
+    lock.write_text("numpy>=2\n")
+    done = subprocess.run([sys.executable, str(REPO / "requirements" / "check.py"), str(lock)],
+                          capture_output=True, text=True)
+    assert done.returncode == 1 and f"{lock}:1: not a 'name==version' line" in done.stderr

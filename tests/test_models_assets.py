@@ -89,9 +89,9 @@ def test_shipped_checkpoint_reproduces_its_recorded_ap(ckpt, reference_world):
     from bfr.sim.generate import WORLD_VERSION
 
     ref = json.loads((ckpt / REFERENCE).read_text())
-    if ref.get("world", 3) != WORLD_VERSION:
-        pytest.skip(f"{ckpt.name} was scored on world v{ref.get('world', 3)}, which this bfr no longer generates "
-                    f"(v{WORLD_VERSION}); it is retrained on the current world or retired")
+    assert ref.get("world") == WORLD_VERSION, (
+        f"{ckpt.name} was scored on world v{ref.get('world')}, which this bfr does not generate (v{WORLD_VERSION}): "
+        "retrain it on the current world or retire it (CHANGELOG.md)")
     frames = reference_world(ref)
     host = load_host(ckpt)
     runs = {"clean": {}}

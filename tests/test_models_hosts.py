@@ -15,7 +15,7 @@ from bfr.models.augment import transform_frame
 from bfr.models.heads import build_targets, circle_nms, decode, focal_loss, gaussian_radius
 from bfr.models.projection import project, sample_at
 from bfr.sparse import SparseTensor
-from _world import KITTI_FIXTURES as KITTI, SHARED_DIR as SHARED
+from _world import KITTI_FIXTURES as KITTI
 
 
 #: A small host for fast tests: 25.6 m x 25.6 m grid, quarter-size image.

@@ -245,7 +245,8 @@ def test_recipe_selectors_and_attach_identity(host, frame):
 
 
 def test_both_camera_levels_reach_the_head(host, frame):
-    """Unlike MoME's CPFPN level 1 (specs/hosts.md §1c), a repair of either level moves predictions."""
+    """Unlike MoME's CPFPN level 1 (docs/reference-implementations.md, 'MoME: the second camera level'),
+    a repair of either level moves predictions."""
     batch = host.preprocess([frame])
     base = host(batch)["heatmap"]
     for level in (0, 1):

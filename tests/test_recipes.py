@@ -1,6 +1,7 @@
 """Recipes (bfr.host.recipes): every boundary resolves, selects the tensors the recipe says
 (count, channels, dense or sparse) and attaches with a bitwise identity, on the reference hosts and
-on stand-ins that copy the real hosts' attribute paths and output types (specs/hosts.md §1)."""
+on stand-ins that copy the real hosts' attribute paths and output types
+(docs/reference-implementations.md, 'Real hosts: recipes checked against stand-ins')."""
 from __future__ import annotations
 
 

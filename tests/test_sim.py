@@ -19,7 +19,7 @@ from bfr.sim.generate import SPLIT_STREAMS, STREAM_SIZE, generate_frame, stream_
 from bfr.sim.labels import OCCLUSION_THRESHOLDS
 from bfr.sim.scene import CAR_PAINTS, PAINT_BRIGHTNESS
 from bfr.sim.stats import KITTI_LIKE_SHARES, difficulty_counts
-from _world import SHARED_DIR as SHARED
+from _world import KITTI_FIXTURES
 
 SEED = 7
 
@@ -60,7 +60,7 @@ def test_layout_and_reader(dataset):
     assert 0.0 <= frame.points[:, 3].min() and frame.points[:, 3].max() <= 1.0
     assert len(frame.boxes) > 0
     # the calibration is KITTI 000008's, as written in the real file
-    real = read_calib(SHARED / "fixtures/kitti/training/calib/000008.txt")
+    real = read_calib(KITTI_FIXTURES / "training/calib/000008.txt")
     for key in ("P2", "R0_rect", "Tr_velo_to_cam"):
         np.testing.assert_allclose(getattr(frame.calib, key), getattr(real, key), rtol=0, atol=1e-12)
 
@@ -198,7 +198,7 @@ def test_lidar_pattern_is_hdl64e_at_kitti_height(sims):
 
 def test_scan_resembles_kitti_000008(sims):
     """Points in the camera's field of view and their median reflectance, against the real frame."""
-    real = read_points(SHARED / "fixtures/kitti/training/velodyne/000008.bin")  # already FOV-cropped
+    real = read_points(KITTI_FIXTURES / "training/velodyne/000008.bin")  # already FOV-cropped
     counts, medians = [], []
     for sim in sims:
         fov = sim.frame.calib.fov_mask(sim.frame.points, (375, 1242))
@@ -315,15 +315,34 @@ def test_difficulty_split_200_frames():
     assert counts["labelled"] / 200 >= 3.0  # KITTI: about 3.8 Cars per frame
 
 
-def test_world_v4_frames_are_pinned():
-    """Two world-v4 frames hash to the digest the world-v4 generator produced (before the scene layouts,
-    the shared LiDAR return model and the any-camera renderer of the nuScenes world were added):
-    datasets on disk and the shipped hosts depend on these frames staying bit-identical."""
-    import hashlib
+@pytest.fixture(scope="module")
+def world_pin():
+    """The world's pin and the same two frames generated now (``tests/_pins.py``)."""
+    import _pins
 
-    digest = hashlib.sha256()
-    for k in (0, 200_011):
-        frame = generate_frame(0, k).frame
-        for array in (frame.points, frame.images["image_2"], frame.boxes.tensor):
-            digest.update(array.tobytes())
-    assert digest.hexdigest() == "31d7c1e399fa1f85ba796cae3b140b11bdd50475acead5dab3293420a92ce2cf"
+    return _pins.read_pin(_pins.WORLD_PIN), _pins.world_outputs()
+
+
+def test_world_v4_frames_match_their_pin(world_pin):
+    """Frames 000000 and 200011 of seed 0: label rows, boxes and ids exactly as pinned; returns, the BEV point
+    counts and the image within the measured tolerance: datasets on disk and the shipped hosts depend on them."""
+    import _pins
+
+    want, got = world_pin
+    assert _pins.world_failures(got, want) == {}
+
+
+def test_world_pin_catches_moved_points_a_changed_label_and_a_darker_image(world_pin):
+    import _pins
+
+    want, got = world_pin
+    moved = dict(got)
+    moved["0/box_points"] = got["0/box_points"] + np.array([0.01, 0, 0, 0], np.float32)  # 1 cm along x
+    assert set(_pins.world_failures(moved, want)) == {"0/box_points_far"}
+    relabelled = {**got, "200011/labels": np.array(str(got["200011/labels"]).replace("Car", "Van", 1))}
+    assert set(_pins.world_failures(relabelled, want)) == {"200011/labels"}
+    darker = {**got, "0/image": (got["0/image"] * 0.98).astype(np.uint8)}  # 2 % darker
+    assert set(_pins.world_failures(darker, want)) == {"0/image_mean", "0/image_off"}
+    fewer = {**got, "0/points_count": got["0/points_count"] - 500,
+             "0/bev_counts": np.maximum(got["0/bev_counts"] - 1, 0)}
+    assert set(_pins.world_failures(fewer, want)) == {"0/points_count", "0/bev_counts"}

@@ -1,10 +1,11 @@
 """The paper's reported numbers the embedded benchmark is compared with, and the comparison.
 
 ``KITTI_C_TABLE1``: Car 3D AP_R40 (moderate) of the paper's two reproduced frozen hosts on KITTI-C
-(``shared/paper/bfr-paper.tex``, Table 1, columns "MVX-Net (repro.)" and "Focals Conv-F (repro.)"),
-keyed by this project's corruption names; ``"clean"`` is the None row. ``difficulty_profile`` puts
-a host's per-corruption drop (clean AP minus corrupted AP) beside theirs with Spearman's rank
-correlation: whether the corruptions that hurt real hosts most also hurt ours most.
+("Repair Before You Fuse: Frozen-Host Adaptation for Corrupted-but-Present Sensors", Table 1,
+columns "MVX-Net (repro.)" and "Focals Conv-F (repro.)"), keyed by this project's corruption names;
+``"clean"`` is the None row. ``difficulty_profile`` puts a host's per-corruption drop (clean AP
+minus corrupted AP) beside theirs with Spearman's rank correlation: whether the corruptions that
+hurt real hosts most also hurt ours most.
 
 ``NUSCENES_C_TABLE2`` and ``NUSCENES_R_TABLE3``: the corruptions of the paper's nuScenes tables (Table
 2, "nuScenes-C mAP under common corruptions", and Table 3, "nuScenes-R robustness under structured

@@ -17,7 +17,7 @@ Writes into ``RUN/report/``:
 * ``figures/*.png`` (matplotlib, sized for a paper column or page at ``PAPER_DPI``) — the delta-AP
   heat map, AP against severity, a bird's-eye qualitative comparison (the paper's Figure 3 rules:
   score >= 0.5, centre distance <= 1.5 m; frames drawn at random with a seed unless asked for the
-  largest recoveries), and the §4.4 diagnostics (BFR-C residual-to-feature amplitude per level,
+  largest recoveries), and the paper's §4.4 diagnostics (BFR-C residual-to-feature amplitude per level,
   BFR-L routing weights and rho);
 * ``index.html`` — one static page with all of it, captions and the run's provenance.
 
@@ -468,7 +468,7 @@ def figure_severity(run: Run, path: Path, metric: str = PRIMARY_METRIC) -> Path 
 
 
 def figure_diagnostics(run: Run, path: Path) -> Path | None:
-    """§4.4: BFR-C amplitude per level (clean vs corrupted) and BFR-L routing under each corruption."""
+    """The paper's §4.4: BFR-C amplitude per level (clean vs corrupted), BFR-L routing per corruption."""
     plt = _plt()
     panels = []
     for m in run.models[1:]:

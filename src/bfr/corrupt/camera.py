@@ -7,14 +7,15 @@ passed in. Registry entries (``fn(frame, severity, rng) -> Frame``) apply the im
 every camera of the frame in sorted camera-name order, drawing from one generator, and leave the
 points, calibration and boxes untouched (shared, not copied).
 
-Sources (re-implemented from the descriptions in ``specs/corruptions.md``; no code copied):
+Sources (re-implemented from their published behaviour; no code copied):
 
 * imagecorruptions (Michaelis et al., "Benchmarking Robustness in Object Detection", 2019, after
-  Hendrycks & Dietterich, ICLR 2019), spec §5: formulas and severity tables of gaussian / shot /
-  impulse noise, defocus / glass / motion / zoom blur, brightness, contrast, pixelate, JPEG.
-  Like the reference ``corrupt()``, the float result in [0, 255] is cast to uint8 by truncation.
-* KITTI-C ``Camera_corruptions.py`` (Dong et al., CVPR 2023), spec §2.11-2.15.
-* nuScenes-R (Yu et al., 2023) and MetaBEV (Ge et al., 2023), spec §3.5-3.6.
+  Hendrycks & Dietterich, ICLR 2019; bethgelab/imagecorruptions ``corruptions.py``): formulas and
+  severity tables of gaussian / shot / impulse noise, defocus / glass / motion / zoom blur,
+  brightness, contrast, pixelate, JPEG. Like the reference ``corrupt()``, the float result in
+  [0, 255] is cast to uint8 by truncation.
+* KITTI-C ``Camera_corruptions.py`` (Dong et al., CVPR 2023; thu-ml/3D_Corruptions_AD).
+* nuScenes-R (Yu et al., 2023; kcyu2014/lidar-camera-robust-benchmark) and MetaBEV (Ge et al., 2023).
 
 The registered entries built from these primitives are in :mod:`bfr.corrupt.entries.camera`.
 """
@@ -36,8 +37,8 @@ from bfr.data import Frame
 
 ImageFn = Callable[[np.ndarray, np.random.Generator], np.ndarray]
 
-#: nuScenes camera order of view drop: front first, then front sides, back sides, back (spec §3.5
-#: leaves the choice open and recommends a deterministic list starting at the front).
+#: nuScenes camera order of view drop: front first, then front sides, back sides, back
+#: (docs/reference-implementations.md, 'View drop: a fixed order, front first').
 VIEW_DROP_ORDER = ("CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT", "CAM_BACK_LEFT",
                    "CAM_BACK_RIGHT", "CAM_BACK")
 
@@ -111,7 +112,7 @@ def gaussian_noise(image: np.ndarray, sigma: float, rng: np.random.Generator) ->
 
 
 def uniform_noise(image: np.ndarray, half_width: float, rng: np.random.Generator) -> np.ndarray:
-    """x/255 + U(-c, c), clipped (KITTI-C ``ImageAddUniformNoise``, spec §2.12)."""
+    """x/255 + U(-c, c), clipped (KITTI-C ``Camera_corruptions.py`` ``ImageAddUniformNoise``)."""
     x = to_unit(image)
     noise = rng.random(x.shape, dtype=np.float32) * np.float32(2 * half_width) - np.float32(half_width)
     return to_uint8(x + noise)
@@ -367,7 +368,8 @@ def jpeg_compression(image: np.ndarray, quality: int, rng=None) -> np.ndarray:
 # sensor failures (nuScenes-R / MetaBEV)
 
 
-#: Number of procedural occlusion masks (the official set has 16, spec §3.6).
+#: Number of procedural occlusion masks (the official nuScenes-R set has 16;
+#: docs/reference-implementations.md, 'Occlusion: procedural masks').
 N_OCCLUSION_MASKS = 16
 _MASK_SHAPE = (450, 800)  # canonical mask resolution (half a nuScenes image), resized per camera
 
@@ -422,7 +424,8 @@ def occlusion_mask(mask_id: int, shape: tuple[int, int]) -> np.ndarray:
 
 
 def occlude(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """alpha = (mask/255)^3 per pixel and channel; alpha*image + (1-alpha)*mask (spec §3.6)."""
+    """alpha = (mask/255)^3 per pixel and channel; alpha*image + (1-alpha)*mask (nuScenes-R
+    ``LoadMaskMultiViewImageFromFiles``)."""
     check_image(image)
     m = mask.astype(np.float32)
     alpha = (m / np.float32(255.0)) ** 3
@@ -443,7 +446,8 @@ def convex_hull_mask(corners_uv: np.ndarray, valid: np.ndarray, shape: tuple[int
     """Union of the filled convex hulls of each box's valid projected corners, (H, W) bool.
 
     ``corners_uv``: (M, K, 2) pixel coordinates (u, v); ``valid``: (M, K) bool (e.g. depth > 0).
-    Boxes with fewer than 3 valid corners add nothing. Used by Moving Object (C), spec §2.14.
+    Boxes with fewer than 3 valid corners add nothing. Used by Moving Object (C), as in KITTI-C
+    ``ImageBBoxMotionBlurFrontBack``.
     """
     from scipy.spatial import ConvexHull, QhullError
 
@@ -474,7 +478,7 @@ def moving_object_image(image: np.ndarray, mask: np.ndarray, extent: float) -> n
     """Zoom-blur the whole image with extent c, keep the blurred pixels inside ``mask`` (H, W) bool.
 
     Factors: linspace(1, 1+c, 4) if c > 0.02 else arange(1, 1+c, 0.005) (KITTI-C
-    ``ImageBBoxMotionBlurFrontBack``, spec §2.14); the zoom is about the image centre.
+    ``Camera_corruptions.py`` ``ImageBBoxMotionBlurFrontBack``); the zoom is about the image centre.
     """
     check_image(image)
     if not mask.any():

@@ -20,8 +20,9 @@ Constants (Hahner's ``ParameterSet`` defaults, as used by KITTI-C): ``tau_H = 20
 ``beta = 0.046 / MOR`` with ``MOR = ln(20) / alpha``, ``beta_0 = gamma / pi`` with
 ``gamma = 1e-6``. Note: Hahner's ``ParameterSet(alpha=a)`` computes MOR and beta from its default
 ``alpha = 0.06`` *before* applying the keyword, so the reference code's beta is
-``0.046 * 0.06 / ln 20`` whatever ``alpha`` is; here beta follows ``alpha`` as the paper and
-``specs/corruptions.md`` §2.3 state (pass ``beta`` to reproduce the reference's constant).
+``0.046 * 0.06 / ln 20`` whatever ``alpha`` is; here beta follows ``alpha`` as Hahner et al.'s paper
+defines it (pass ``beta`` to reproduce the reference's constant; docs/reference-implementations.md,
+'Fog: backscattering follows alpha').
 """
 from __future__ import annotations
 

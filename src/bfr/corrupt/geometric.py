@@ -1,7 +1,7 @@
 """Geometric object corruptions (shear, scale, rotation) and spatial misalignment: the ``kitti-c-extra`` suite.
 
-Re-implements ``specs/corruptions.md`` §2.22 (thu-ml/3D_Corruptions_AD ``bbox_util.py``
-``shear`` / ``scale`` / ``rotation``) and §2.23 (``spatial_alignment_noise``).
+Re-implements thu-ml/3D_Corruptions_AD ``bbox_util.py`` ``shear`` / ``scale`` / ``rotation`` and
+``LiDAR_corruptions.py`` ``spatial_alignment_noise``.
 
 Object transforms work in each box's "max-2" frame: subtract the centre, divide by max(l, w, h) / 2,
 rotate by -yaw; apply a per-box 3x3 map (row vectors, ``q = p A``) plus offset; map back. All boxes
@@ -11,12 +11,12 @@ objects: rotation adds its angle to the yaw, scale scales the chosen box dimensi
 centre so the bottom stays put when z is scaled), shear leaves the box as is (its final clamp puts
 the points back inside the box). Boxes are transformed whether or not they contain points.
 
-Camera half (``ImageBBoxOperation``, spec §2.22): each object's image patch is warped with a
-thin-plate spline (Bookstein, IEEE PAMI 1989) whose control points are the box's visible vertical
-edges, projected before and after the object's 3D transform, plus the patch corners held fixed.
-As in the reference, the camera draws its own parameters (larger rotations, isotropic scales), so
-the two modalities are not geometrically consistent; the registry generator is split into a LiDAR
-and a camera stream.
+Camera half (3D_Corruptions_AD ``Camera_corruptions.py`` ``ImageBBoxOperation``): each object's
+image patch is warped with a thin-plate spline (Bookstein, IEEE PAMI 1989) whose control points are
+the box's visible vertical edges, projected before and after the object's 3D transform, plus the
+patch corners held fixed. As in the reference, the camera draws its own parameters (larger
+rotations, isotropic scales), so the two modalities are not geometrically consistent; the registry
+generator is split into a LiDAR and a camera stream.
 
 The registered entries built from these primitives are in :mod:`bfr.corrupt.entries.geometric`.
 """
@@ -160,7 +160,7 @@ _BORDER_ANCHORS = 8
 def _visible_edges(box: np.ndarray) -> np.ndarray:
     """Bottom-corner indices (0-3) of the vertical edges facing the sensor at the origin: the 2
     nearest when only one face is visible (the sensor lies within the box's length or width slab),
-    else the 3 nearest (two faces), spec §2.22."""
+    else the 3 nearest (two faces), as ``ImageBBoxOperation`` chooses them."""
     c, s = np.cos(box[6]), np.sin(box[6])
     ex, ey = -(box[0] * c + box[1] * s), -(box[1] * c - box[0] * s)  # sensor in the box frame
     one_face = abs(ex) <= box[3] / 2 or abs(ey) <= box[4] / 2
@@ -212,7 +212,7 @@ def warp_objects(frame: Frame, transforms: np.ndarray) -> dict[str, np.ndarray]:
     """Every camera with each object's patch warped so that its visible vertical edges follow the 3D
     map ``transforms`` (M, 3, 3) (row vectors, box frame, about the box centre); boxes far to near,
     skipped unless all their control corners, before and after, lie in the image in front of the
-    camera (``ImageBBoxOperation``, spec §2.22)."""
+    camera (``ImageBBoxOperation``)."""
     images = dict(frame.images)
     if not has_objects_to_project(frame, "the camera half of shear / scale / rotation"):
         return images

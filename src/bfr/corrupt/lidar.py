@@ -1,14 +1,15 @@
 """LiDAR corruptions: KITTI-C sensor noise, nuScenes-C FOV lost / motion compensation, nuScenes-R failures.
 
-Every entry re-implements the reference described in ``specs/corruptions.md`` (section numbers are
-given per entry) as vectorized numpy. Shared conventions:
+Every entry re-implements its reference (named per entry in :mod:`bfr.corrupt.entries.lidar`) as
+vectorized numpy. Shared conventions:
 
 * Points are (N, C) float32; channels 0-2 are x, y, z, channel 3 the intensity (KITTI [0, 1],
   nuScenes 0-255), channel 4 on nuScenes the ring index (0 = lowest beam, 31 = highest).
 * Noise that the reference adds "to every channel" touches x, y, z and intensity
-  (``NOISE_CHANNELS``). **Deviation:** extra channels (nuScenes ring index, sweep time) are left
-  untouched: jittering an integer ring id or a timestamp has no physical meaning and would break
-  ring-based beam selection downstream. For KITTI (C = 4) this is exactly the reference.
+  (``NOISE_CHANNELS``). **Deviation** (docs/reference-implementations.md, 'LiDAR noise: extra channels
+  are not jittered'): extra channels (nuScenes ring index, sweep time) are left untouched:
+  jittering an integer ring id or a timestamp has no physical meaning and would break ring-based
+  beam selection downstream. For KITTI (C = 4) this is exactly the reference.
 * Removals keep the order of the surviving points (the reference does too for global ops).
 * The forward axis comes from ``frame.meta["forward_axis"]`` (``"x"`` KITTI, ``"y"`` nuScenes);
   azimuths are measured from it (``azimuth_deg``).
@@ -29,7 +30,7 @@ NOISE_CHANNELS = 4
 
 #: Nominal elevations (deg) of the Velodyne HDL-32E beams, ring 0 (lowest) .. 31 (highest):
 #: -30.67 deg to +10.67 deg in 4/3 deg steps (HDL-32E datasheet; the same grid as BEVFusion's
-#: ``reduce_LiDAR_beams`` edges b[0] = 0.1862 rad, step 0.023275 rad, spec §3.3, and as the measured
+#: ``reduce_LiDAR_beams`` edges b[0] = 0.1862 rad, step 0.023275 rad, and as the measured
 #: per-ring median elevations of the nuScenes fixture).
 HDL32E_ELEVATION_DEG = -30.67 + (4.0 / 3.0) * np.arange(32)
 
@@ -64,7 +65,8 @@ def azimuth_deg(points: np.ndarray, axis: str) -> np.ndarray:
     """(N,) azimuth in (-180, 180] degrees measured from the forward ``axis`` in the ground plane.
 
     x forward (KITTI): ``atan2(y, x)``; y forward (nuScenes): ``atan2(x, y)``, which equals the
-    reference ``fov_filter`` angle ``(arctan(x / y) + pi [y < 0] + 2 pi) mod 2 pi`` wrapped (spec §2.24).
+    reference ``fov_filter`` angle ``(arctan(x / y) + pi [y < 0] + 2 pi) mod 2 pi`` wrapped
+    (3D_Corruptions_AD ``LiDAR_corruptions.py``).
     """
     x, y = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64)
     return np.degrees(np.arctan2(y, x) if axis == "x" else np.arctan2(x, y))
@@ -104,17 +106,17 @@ def jitter(frame: Frame, rows: np.ndarray | slice, noise_fn, scale: float, rng: 
 
 
 def gaussian_offsets(rng: np.random.Generator, n: int, k: int, sigma: float) -> np.ndarray:
-    """(n, k) N(0, sigma^2) (spec §2.8)."""
+    """(n, k) N(0, sigma^2) (KITTI-C ``gaussian_noise``)."""
     return rng.normal(0.0, sigma, size=(n, k))
 
 
 def uniform_offsets(rng: np.random.Generator, n: int, k: int, half_width: float) -> np.ndarray:
-    """(n, k) U(-c, c) (spec §2.9)."""
+    """(n, k) U(-c, c) (KITTI-C ``uniform_noise``)."""
     return rng.uniform(-half_width, half_width, size=(n, k))
 
 
 def impulse_offsets(rng: np.random.Generator, n: int, k: int, magnitude: float = 0.1) -> np.ndarray:
-    """(n, k) ``magnitude * (+-1)``, an independent sign per entry (spec §2.10)."""
+    """(n, k) ``magnitude * (+-1)``, an independent sign per entry (KITTI-C ``impulse_noise``)."""
     return magnitude * rng.choice(np.array([-1.0, 1.0]), size=(n, k))
 
 
@@ -179,7 +181,7 @@ def _near_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return near
 
 
-# ----- azimuth windows: nuScenes-C FOV lost (spec §2.24), nuScenes-R limited FOV (spec §3.1) ------
+# ----- azimuth windows: nuScenes-C FOV lost (fov_filter), nuScenes-R limited FOV ------------------
 
 
 def keep_azimuth(frame: Frame, lo: float, hi: float) -> Frame:
@@ -188,7 +190,7 @@ def keep_azimuth(frame: Frame, lo: float, hi: float) -> Frame:
     return with_points(frame, frame.points[(phi >= lo) & (phi <= hi)])
 
 
-# ----- beams (spec §3.3) ---------------------------------------------------------------------------
+# ----- beams (BEVFusion reduce_LiDAR_beams) --------------------------------------------------------
 
 
 def ring_channel(frame: Frame) -> int | None:

@@ -1,8 +1,8 @@
 """LiDAR rain and snow after LISA (Kilic et al., "Lidar Light Scattering Augmentation (LISA):
 Physics-based Simulation of Adverse Weather Conditions for 3D Object Detection", arXiv:2107.07004),
-the engine of KITTI-C's ``rain_sim`` / ``snow_sim`` (``specs/corruptions.md`` §2.1-2.2).
+the engine of KITTI-C's ``rain_sim`` / ``snow_sim`` (thu-ml/3D_Corruptions_AD ``utils/lisa.py``).
 
-Physics (all from the spec): particle size distributions ``N(D) = N0 exp(-Lambda D)``
+Physics (all as in LISA): particle size distributions ``N(D) = N0 exp(-Lambda D)``
 (D in mm, N in m^-3 mm^-1) after Marshall & Palmer (rain, J. Meteor. 5, 1948: ``N0 = 8000``,
 ``Lambda = 4.1 R^-0.21``) and Marshall & Gunn (snow, J. Meteor. 9, 1952:
 ``N0 = 7600 R^-0.87``, ``Lambda = 2.55 R^-0.48``, R the water-equivalent rate in mm/h);
@@ -82,7 +82,7 @@ MODELS = {m.name: m for m in (MARSHALL_PALMER, MARSHALL_GUNN)}
 
 @dataclasses.dataclass(frozen=True)
 class LidarParams:
-    """LISA's sensor defaults as KITTI-C uses them (spec §2.2)."""
+    """LISA's sensor defaults as KITTI-C's ``rain_sim`` / ``snow_sim`` use them."""
 
     wavelength_nm: float = 905.0
     r_min: float = 0.9  # m, bistatic blind range

@@ -1,14 +1,14 @@
 """MultiCorrupt (Beemelmanns et al., IV 2024): the ten corruptions at three levels, suite ``multicorrupt``.
 
-Re-implements ``specs/corruptions.md`` §6 (ika-rwth-aachen/MultiCorrupt ``converter/lidar.py`` and
-``converter/img.py``), reusing this project's building blocks: beam selection and point dropping
-from :mod:`bfr.corrupt.lidar`, image operations from :mod:`bfr.corrupt.camera`, LISA snow, Hahner
-fog and the plasma fractal from :mod:`bfr.corrupt.weather` / :mod:`bfr.corrupt.fog_model`. Entry
-names carry an ``mc_`` prefix. Deviations common to all entries: randomness comes from the
-frame's generator (the reference seeded global numpy / torch with 1000 once per process), point
-order is preserved, and a LiDAR step applies to the frame's cloud (the reference also corrupted
-each sweep independently; multi-sweep frames here are one cloud). Where an entry corrupts both
-modalities, the generator is split into independent LiDAR and camera streams.
+Re-implements ika-rwth-aachen/MultiCorrupt ``converter/lidar.py`` and ``converter/img.py``, reusing
+this project's building blocks: beam selection and point dropping from :mod:`bfr.corrupt.lidar`,
+image operations from :mod:`bfr.corrupt.camera`, LISA snow, Hahner fog and the plasma fractal from
+:mod:`bfr.corrupt.weather` / :mod:`bfr.corrupt.fog_model`. Entry names carry an ``mc_`` prefix.
+Deviations common to all entries: randomness comes from the frame's generator (the reference seeded
+global numpy / torch with 1000 once per process), point order is preserved, and a LiDAR step applies
+to the frame's cloud (the reference also corrupted each sweep independently; multi-sweep frames here
+are one cloud). Where an entry corrupts both modalities, the generator is split into independent
+LiDAR and camera streams.
 
 The registered entries built from these primitives are in :mod:`bfr.corrupt.entries.multicorrupt`.
 """

@@ -1,18 +1,21 @@
 """Object-level corruptions (KITTI-C): moving object and the five local (in-box) LiDAR corruptions.
 
-Re-implements ``specs/corruptions.md`` §2.14 and §2.16-2.21 (thu-ml/3D_Corruptions_AD
-``LiDAR_corruptions.py`` + ``bbox_util.py``) with the **intended** behaviour: the reference's
+Re-implements thu-ml/3D_Corruptions_AD ``LiDAR_corruptions.py`` + ``bbox_util.py``
+(``moving_noise_bbox``, ``density_dec_bbox``, ``cutout_bbox``, ``gaussian_noise_bbox``,
+``uniform_noise_bbox``, ``impulse_noise_bbox``) with the **intended** behaviour: the reference's
 dispatch called every local corruption with one argument too many and silently returned the clean
-cloud (spec §2.16 [BUG] arity); here each really changes the in-box points. Deviations common to
-all entries:
+cloud; here each really changes the in-box points (docs/reference-implementations.md,
+'Object-level corruptions: the intended behaviour'). Deviations common to all entries:
 
 * Boxes are geometric-centre ``Boxes3D`` (the MMDet3D path used bottom-centre z as if it were the
-  centre, [BUG] z-origin) and the in-box test is one vectorized ``points_in_boxes`` over all boxes.
+  centre; same page, 'Object-level corruptions: geometric-centre boxes') and the in-box test is one
+  vectorized ``points_in_boxes`` over all boxes.
 * All boxes are corrupted at once, each point at most once (by the first box containing it); the
   reference went box by box and rebuilt the cloud as ``concat(inside', outside)``, which reordered
   the points. Here the point order is preserved.
 * Noise touches x, y, z and intensity only (see ``bfr.corrupt.lidar``), and cluster distances use
-  x, y, z only (the reference also mixed in the intensity).
+  x, y, z only (the reference also mixed in the intensity; same page, 'Cutout: cluster distances on
+  x, y, z').
 * Boxes are not changed: these corruptions degrade an object's points, not where the object is.
 
 The registered entries built from these primitives are in :mod:`bfr.corrupt.entries.objects`.
@@ -81,7 +84,7 @@ def moving_object_images(frame: Frame, extent: float) -> dict[str, np.ndarray]:
 
     Front / back cameras: zoom blur about the image centre (``ImageBBoxMotionBlurFrontBack``); side
     cameras (names with LEFT / RIGHT, nuScenes): horizontal line blur of int(c * W / 2) px inside
-    the mask (``ImageBBoxMotionBlurLeftRight``), spec §2.14.
+    the mask (``ImageBBoxMotionBlurLeftRight``).
     """
     images = dict(frame.images)
     if not has_objects_to_project(frame, "moving_object"):

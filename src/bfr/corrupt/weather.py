@@ -1,4 +1,6 @@
-"""KITTI-C weather: snow, rain, fog and strong sunlight, on both modalities (spec §1.1, §2.1-2.4).
+"""KITTI-C weather: snow, rain, fog and strong sunlight, on both modalities (thu-ml/3D_Corruptions_AD
+``LiDAR_corruptions.py`` ``snow_sim`` / ``rain_sim`` / ``fog_sim`` / ``scene_glare_noise`` and
+``Camera_corruptions.py`` ``ImageAddSnow`` / ``ImageAddRain`` / ``ImageAddFog`` / ``ImagePointAddSun``).
 
 Each entry corrupts the LiDAR points and every camera image of a frame. The registry's generator
 is split (``rng.spawn(2)``) into one stream for the points and one for the images, so the image
@@ -6,11 +8,11 @@ realization does not depend on the point cloud and vice versa. Calibration, boxe
 shared with the input frame, untouched.
 
 LiDAR physics lives in :mod:`bfr.corrupt.lisa` (rain, snow), :mod:`bfr.corrupt.fog_model` (fog)
-and :mod:`bfr.corrupt.mie`. Camera parts re-implement, from the spec's descriptions:
-imagecorruptions ``snow`` and ``fog`` (Michaelis et al. 2019, spec §5), imgaug 0.4.0 ``RainLayer``
-(Jung et al., imgaug), Automold ``add_sun_flare`` (Saxena, "Automold", 2018) as modified by
-KITTI-C, and KITTI-C's gray / value post-processing. Intensity scale: KITTI reflectance is in
-[0, 1], nuScenes intensity in 0-255 (``frame.meta["dataset"] == "nuscenes"``).
+and :mod:`bfr.corrupt.mie`. Camera parts re-implement, from their published behaviour:
+imagecorruptions ``snow`` and ``fog`` (Michaelis et al. 2019, bethgelab/imagecorruptions), imgaug
+0.4.0 ``RainLayer`` (Jung et al., imgaug), Automold ``add_sun_flare`` (Saxena, "Automold", 2018) as
+modified by KITTI-C, and KITTI-C's gray / value post-processing. Intensity scale: KITTI reflectance
+is in [0, 1], nuScenes intensity in 0-255 (``frame.meta["dataset"] == "nuscenes"``).
 
 The registered entries built from these primitives are in :mod:`bfr.corrupt.entries.weather`.
 """
@@ -30,7 +32,8 @@ from bfr.data.frame import Frame
 
 
 def kittic_tone(image: np.ndarray, gray: float, value: float | None) -> np.ndarray:
-    """KITTI-C's weather post-processing of a uint8 image (spec §2.1 steps 2-3).
+    """KITTI-C's weather post-processing of a uint8 image (the gray and HSV-value steps of
+    ``ImageAddSnow`` / ``ImageAddRain``).
 
     ``img = uint8(gray * 128 + (1 - gray) * img)``; then, if ``value`` is given, the HSV value is
     rescaled to ``V / max(V) * 256 * value``. At fixed hue and saturation RGB is proportional to V,
@@ -78,7 +81,8 @@ def _line_blur(plane: np.ndarray, kernel: np.ndarray) -> np.ndarray:
 
 
 def lisa_frame(frame: Frame, model: ParticleModel, rate: float, rng: np.random.Generator) -> Frame:
-    """``frame`` with LISA applied to its points; lost points are dropped (spec §2.2 [BUG] (a))."""
+    """``frame`` with LISA applied to its points; lost points are dropped
+    (docs/reference-implementations.md, 'LISA rain and snow: lost points are dropped')."""
     scale = intensity_max(frame)
     points, labels = lisa(frame.points, rate, model, rng, intensity_scale=1.0 / scale)
     return with_points(frame, points[labels != LOST])
@@ -148,7 +152,7 @@ def streak_blur(plane: np.ndarray, length: int, angle_deg: float) -> np.ndarray:
 
 
 def rain_image(image: np.ndarray, density_range: tuple[float, float], rng: np.random.Generator) -> np.ndarray:
-    """One imgaug ``RainLayer`` with KITTI-C's parameters (spec §2.2).
+    """One imgaug ``RainLayer`` with the parameters of KITTI-C's ``ImageAddRain``.
 
     Per image: density ~ U(density_range), density uniformity ~ U(0.8, 1), drop size ~ U(0.4, 0.6),
     angle ~ U(-15, 15) degrees from vertical, speed ~ U(0.04, 0.2). Salt noise (values 128-255) at
@@ -288,8 +292,8 @@ def _brighter(image: np.ndarray, flared: np.ndarray) -> np.ndarray:
 
 
 def sun_flare(image: np.ndarray, sigma: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float]:
-    """Automold ``add_sun_flare`` as KITTI-C configures it (spec §2.4): one secondary flare and a
-    white Gaussian main flare of standard deviation ``sigma`` px.
+    """Automold ``add_sun_flare`` as KITTI-C's ``ImagePointAddSun`` configures it: one secondary flare
+    and a white Gaussian main flare of standard deviation ``sigma`` px.
 
     Sun centre ``(u, v) ~ (U(0.25, 0.75) W, U(0.30, 0.45) H)``. The secondary flare sits at a
     random point (10 px steps of u) of the line from the sun through the image centre: radius

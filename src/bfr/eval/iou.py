@@ -1,20 +1,21 @@
 """Box overlaps of the official KITTI evaluation, vectorized over box *pairs* on the CPU.
 
-Reference behaviour: ``specs/evaluation.md`` §2.3 and §2.7 (OpenPCDet ``kitti_object_eval_python``:
-``eval.py::image_box_overlap``, ``d3_box_overlap_kernel`` and ``rotate_iou.py``). The rotated
+Reference behaviour: OpenPCDet ``pcdet/datasets/kitti/kitti_object_eval_python``:
+``eval.py::image_box_overlap``, ``d3_box_overlap_kernel`` and ``rotate_iou.py``. The rotated
 rectangle intersection is re-implemented step by step with the same float32 / float64 arithmetic the
 reference kernel performs (corners, inclusive point-in-rectangle test, orientation-based segment
 intersection, pseudo-angle vertex sort, fan triangulation), so IoUs sitting at a threshold land on
 the same side. Each function takes two aligned arrays of boxes, ``a[p]`` against ``b[p]``, and
 returns one value per pair; callers choose which pairs to compute (see ``bev_candidates``).
 
-One deliberate departure (evaluation.md §2.7: identical boxes must give IoU ~ 1): the reference
-kernel breaks down on degenerate intersections (coincident edges and corners, e.g. a box against
-itself), where float32 rounding drops corners from its inclusive inside test and its strict
-crossing test finds no replacement, giving IoU 0 or 1/3 for identical rotated boxes. Every pair is
-also clipped exactly (Sutherland-Hodgman in float64, ``clipped_intersection``); where the two
-areas disagree by more than float32 rounding can explain, the clipped area is used. Elsewhere the
-reference's float32 value is kept, so IoUs at a threshold still land on the reference's side.
+One deliberate departure (identical boxes must give IoU ~ 1; docs/reference-implementations.md,
+'KITTI IoU: identical boxes'): the reference kernel breaks down on degenerate intersections
+(coincident edges and corners, e.g. a box against itself), where float32 rounding drops corners from
+its inclusive inside test and its strict crossing test finds no replacement, giving IoU 0 or 1/3 for
+identical rotated boxes. Every pair is also clipped exactly (Sutherland-Hodgman in float64,
+``clipped_intersection``); where the two areas disagree by more than float32 rounding can explain,
+the clipped area is used. Elsewhere the reference's float32 value is kept, so IoUs at a threshold
+still land on the reference's side.
 """
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ def image_box_overlap(boxes: np.ndarray, qboxes: np.ndarray, criterion: int = -1
 
     criterion -1: IoU, 0: intersection / area(boxes), 1: intersection / area(qboxes). No +1 pixel
     convention; pairs that do not overlap (``iw <= 0`` or ``ih <= 0``) are 0. Each area in its own
-    input's dtype, mixed terms promoted, as ``image_box_overlap`` does (evaluation.md §2.3, metric 0).
+    input's dtype, mixed terms promoted, as ``image_box_overlap`` does (metric 0 of ``eval.py``).
     """
     b, q = np.asarray(boxes), np.asarray(qboxes)
     dtype = np.result_type(b, q, np.float32)  # integer pixel boxes divide in float64
@@ -57,7 +58,7 @@ def _corners(rbox: np.ndarray) -> np.ndarray:
     """Corners ``(P, 4, 2)`` float32 of rotated boxes ``(P, 5)`` [cx, cy, dx, dy, angle].
 
     Local corners (-dx/2,-dy/2), (-dx/2,dy/2), (dx/2,dy/2), (dx/2,-dy/2); ``x' = cos x + sin y + cx``,
-    ``y' = -sin x + cos y + cy`` (evaluation.md §2.3). cos/sin are correctly rounded to float32.
+    ``y' = -sin x + cos y + cy`` (as ``rotate_iou.py``). cos/sin are correctly rounded to float32.
     """
     angle = rbox[:, 4].astype(np.float64)
     cos = np.cos(angle).astype(np.float32)[:, None]
@@ -254,7 +255,7 @@ def box3d_iou(boxes: np.ndarray, qboxes: np.ndarray, bev_inter: np.ndarray) -> n
 
     ``bev_inter`` is the float32-stored rotated intersection of the pairs; height overlap
     ``min(y_a, y_b) - max(y_a - h_a, y_b - h_b)`` and volumes in the inputs' dtype
-    (``d3_box_overlap_kernel``, evaluation.md §2.3 metric 2); each volume in its own input's dtype,
+    (``d3_box_overlap_kernel``, metric 2 of ``eval.py``); each volume in its own input's dtype,
     mixed terms promoted as numba promotes them. Pairs without overlap are 0.
     """
     b, q = np.asarray(boxes), np.asarray(qboxes)

@@ -1,11 +1,11 @@
 """The official KITTI 3D object evaluation (AP11 and AP_R40; bbox / bev / 3d / aos), exact and fast.
 
-Re-implemented from ``specs/evaluation.md`` §2 (OpenPCDet ``kitti_object_eval_python/eval.py``,
-``get_official_eval_result``): difficulty filters with their exact boundary comparisons (§2.2), the
-neighbouring classes (Van for Car, Person_sitting for Pedestrian) and DontCare regions, the
-threshold-collection pass and the false-positive pass of ``compute_statistics_jit`` (§2.4), the 41
-score thresholds of ``get_thresholds`` and the interpolated precision of ``get_mAP`` /
-``get_mAP_R40`` (§2.5), both overlap sets (§2.1) and the printed table (§2.6).
+Re-implemented from OpenPCDet ``pcdet/datasets/kitti/kitti_object_eval_python/eval.py``
+(``get_official_eval_result``): difficulty filters with their exact boundary comparisons
+(``clean_data``), the neighbouring classes (Van for Car, Person_sitting for Pedestrian) and DontCare
+regions, the threshold-collection pass and the false-positive pass of ``compute_statistics_jit``, the
+41 score thresholds of ``get_thresholds`` and the interpolated precision of ``get_mAP`` /
+``get_mAP_R40``, both overlap sets (``min_overlaps``) and the printed table.
 
 How it is fast. The reference loops over frames x thresholds in numba. Here every overlap is
 computed once (``bfr.eval.iou``, vectorized over box pairs). Matching is a greedy pass over the
@@ -28,18 +28,18 @@ from bfr.eval.iou import bev_candidates, box3d_iou, image_box_overlap, rotated_i
 
 log = logging.getLogger(__name__)
 
-#: Class ids of the reference evaluator (``class_to_name``), evaluation.md §2.
+#: Class ids of the reference evaluator (``class_to_name`` in ``eval.py``).
 CLASS_NAMES = ("Car", "Pedestrian", "Cyclist", "Van", "Person_sitting", "Truck")
-#: ``min_overlaps`` [overlap set (strict, loose), metric (bbox, bev, 3d), class], evaluation.md §2.1.
+#: ``min_overlaps`` [overlap set (strict, loose), metric (bbox, bev, 3d), class] of ``eval.py``.
 MIN_OVERLAPS = np.array([
     [[0.7, 0.5, 0.5, 0.7, 0.5, 0.7]] * 3,
     [[0.7, 0.5, 0.5, 0.7, 0.5, 0.5], [0.5, 0.25, 0.25, 0.5, 0.25, 0.5], [0.5, 0.25, 0.25, 0.5, 0.25, 0.5]],
 ])
-#: Difficulty filters (Easy, Moderate, Hard), evaluation.md §2.2.
+#: Difficulty filters (Easy, Moderate, Hard) of ``clean_data``.
 MIN_HEIGHT = (40, 25, 25)
 MAX_OCCLUSION = (0, 1, 2)
 MAX_TRUNCATION = (0.15, 0.3, 0.5)
-#: Ground-truth class that is ignored (not missed) when evaluating a class, evaluation.md §2.2.
+#: Ground-truth class that is ignored (not missed) when evaluating a class (``clean_data``).
 NEIGHBOUR_CLASS = {"car": "van", "pedestrian": "person_sitting"}
 DIFFICULTIES = ("easy", "moderate", "hard")
 METRICS = ("bbox", "bev", "3d")
@@ -215,7 +215,7 @@ class ComboStats:
 
 
 def get_thresholds(scores: np.ndarray, num_gt: int, num_sample_pts: int = N_SAMPLE_PTS) -> np.ndarray:
-    """Score thresholds at recall ~ k/40 (``get_thresholds``, evaluation.md §2.5 step 2).
+    """Score thresholds at recall ~ k/40 (OpenPCDet ``eval.py`` ``get_thresholds``).
 
     Walking the scores in descending order, score i is skipped while ``r - current < current - l``
     with ``l = (i+1)/num_gt``, ``r = (i+2)/num_gt`` (the last score is always kept); each kept score
@@ -329,7 +329,7 @@ class KittiResult:
         return out
 
     def table(self) -> str:
-        """The KITTI-format result text ``get_official_eval_result`` prints (evaluation.md §2.6)."""
+        """The KITTI-format result text OpenPCDet's ``get_official_eval_result`` prints."""
         lines = []
         for j, c in enumerate(self.classes):
             for k in range(MIN_OVERLAPS.shape[0]):
@@ -402,7 +402,7 @@ class KittiEvaluator:
         log.debug("overlaps: %d pairs, %d rotated, %d DontCare pairs", len(d), len(near), len(dd))
 
     def _ignored(self, c: int, difficulty: int) -> tuple[np.ndarray, np.ndarray]:
-        """``clean_data``: ignored_gt (G,) and ignored_det (D,) in {-1, 0, 1} (evaluation.md §2.2)."""
+        """OpenPCDet ``clean_data``: ignored_gt (G,) and ignored_det (D,) in {-1, 0, 1}."""
         if (c, difficulty) not in self._ignored_cache:
             self._ignored_cache[c, difficulty] = self._clean(c, difficulty)
         return self._ignored_cache[c, difficulty]

@@ -1,18 +1,19 @@
 """nuScenes detection metrics (mAP, ATE, ASE, AOE, AVE, AAE, NDS) through the official devkit.
 
-The devkit's ``DetectionEval`` needs the whole nuScenes database; its metric functions do not
-(``specs/evaluation.md`` §5.7). ``evaluate_nuscenes`` builds the devkit's ``EvalBoxes`` from
-in-memory boxes, applies the pre-filters of ``DetectionEval.__init__`` / ``filter_eval_boxes``
-(§5.2: class range on the ego distance, strict; ground truth without points; bicycles and
-motorcycles inside a bicycle rack), then runs the two evaluation steps of
+The devkit's ``DetectionEval`` needs the whole nuScenes database; its metric functions
+(``nuscenes/eval/detection/algo.py``, ``data_classes.py``) do not. ``evaluate_nuscenes`` builds the
+devkit's ``EvalBoxes`` from in-memory boxes, applies the pre-filters of ``DetectionEval.__init__`` /
+``filter_eval_boxes`` (class range on the ego distance, strict; ground truth without points;
+bicycles and motorcycles inside a bicycle rack), then runs the two evaluation steps of
 ``DetectionEval.evaluate`` with the devkit's own ``accumulate``, ``calc_ap``, ``calc_tp`` and
 ``DetectionMetrics`` (including its rule that traffic cones have no attribute / velocity /
 orientation error and barriers no attribute / velocity error).
 
 Needs the optional extra ``bfr[nuscenes]`` (``nuscenes-devkit``). The devkit pins numpy<2 but its
-detection-metric code runs under numpy 2 (§5.8); install it with ``pip install --no-deps
-nuscenes-devkit==1.2.0`` plus the modules its package ``__init__`` imports (opencv-python-headless,
-scikit-learn, pyquaternion, cachetools; matplotlib and pillow are already dependencies).
+detection-metric code runs under numpy 2 (docs/reference-implementations.md, 'nuScenes devkit under
+numpy 2'); install it with ``pip install --no-deps nuscenes-devkit==1.2.0`` plus the modules its
+package ``__init__`` imports (opencv-python-headless, scikit-learn, pyquaternion, cachetools;
+matplotlib and pillow are already dependencies).
 
 Box dicts use the nuScenes submission format: ``translation`` (x, y, z global metres),
 ``size`` (w, l, h), ``rotation`` (w, x, y, z quaternion), ``velocity`` (vx, vy), ``detection_name``,

@@ -1,15 +1,16 @@
 """Recipes: where BFR attaches on each known host, as ready ``RepairConfig`` objects.
 
-A recipe names a host's camera boundary (the levels its fusion consumer reads, with their
-channels) and its LiDAR boundaries (dense BEV or sparse sites), following the paper (§3.2-3.3,
-Table 5) and ``specs/hosts.md`` §1. ``recipe(name, variant)`` returns the ``RepairConfig`` for
-``bfr.attach``; ``recipe_for_host(host, variant)`` does the same for the project's reference hosts,
-reading channels and grid geometry from the host's own config.
+A recipe names a host's camera boundary (the levels its fusion consumer reads, with their channels)
+and its LiDAR boundaries (dense BEV or sparse sites), following the paper (§3.2-3.3, Table 5) and
+the hosts' public code (mmdetection3d ``DynamicMVXFasterRCNN``, dvlab-research/FocalsConv
+``VoxelBackBone8xFocal``, konyul/MoME ``MoME``). ``recipe(name, variant)`` returns the
+``RepairConfig`` for ``bfr.attach``; ``recipe_for_host(host, variant)`` does the same for the
+project's reference hosts, reading channels and grid geometry from the host's own config.
 
 The recipes for the real hosts (``mvxnet``, ``focalsconv``, ``mome``) were checked only against
 stand-in modules with the same attribute paths and output types (tests/test_recipes.py), not
 against mmdetection3d / OpenPCDet / MoME themselves, which cannot run on a CPU-only machine
-(hosts.md §2).
+(docs/reference-implementations.md, 'Real hosts: recipes checked against stand-ins').
 """
 from __future__ import annotations
 
@@ -53,7 +54,7 @@ class HostRecipe:
         )
 
 
-# ----- real hosts (hosts.md §1; paper §3.2-3.3, §4.1, Table 5) ---------------------------------
+# ----- real hosts (their public code; paper §3.2-3.3, §4.1, Table 5) ---------------------------
 
 #: MVX-Net (mmdet3d ``DynamicMVXFasterRCNN``): the 5 FPN levels of ``img_neck`` (256 ch) read by
 #: ``pts_voxel_encoder.fusion_layer``'s calibrated point sampling. BFR-C only, as in the paper.

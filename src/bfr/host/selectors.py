@@ -1,6 +1,8 @@
 """Boundary selectors: strings that name the tensors a repair reads inside a host.
 
-Grammar (``specs/hosts.md`` §1 lists the shapes real hosts produce)::
+Grammar (the shapes cover what real hosts produce: mmdetection3d MVX-Net's ``img_neck`` tuple,
+OpenPCDet Focals Conv-F's ``semseg`` dict and spconv ``(SparseConvTensor, batch_dict)`` stages,
+MoME's ``pts_bbox_head.transformer`` inputs)::
 
     selector := module_path [":input"] subscript*
     subscript := "[" int ("," int)* "]" | "[" quoted-string "]"

@@ -1,4 +1,4 @@
-"""A small fusion host with every boundary type real hosts produce (``specs/hosts.md`` §1).
+"""A small fusion host with every boundary type real hosts produce (MVX-Net, Focals Conv-F, MoME).
 
 It is for tests, benchmarks and the demo of the attach API, not for detection quality:
 

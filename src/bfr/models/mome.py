@@ -21,8 +21,9 @@ What it simplifies, and why (CPU feasibility):
   dense BEV convolutions, the router is a small conv producing softmax weights per BEV cell, and the
   mixed map goes through one shared head. Experts, router and head train jointly in one stage (MoME
   trains the experts first and the router in a second stage).
-* Unlike MoME's CPFPN, whose second level never reaches the head (``specs/hosts.md`` §1c), both
-  levels here are sampled by the lift, so repairing either changes predictions.
+* Unlike MoME's CPFPN, whose second level never reaches the head (docs/reference-implementations.md,
+  'MoME: the second camera level'), both levels here are sampled by the lift, so repairing either
+  changes predictions.
 """
 from __future__ import annotations
 

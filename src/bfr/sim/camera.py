@@ -1,7 +1,7 @@
 """The ``image_2`` camera: one primary ray per pixel through the same scene the LiDAR scans.
 
 Geometry is KITTI's: 1242 x 375 pixels with the real P2, R0_rect and Tr_velo_to_cam of KITTI
-training frame 000008 (``shared/fixtures/kitti/training/calib/000008.txt``, Geiger et al. 2012),
+training frame 000008 (``tests/data/fixtures/kitti/training/calib/000008.txt``, Geiger et al. 2012),
 so projections written to ``calib/`` and the rendered pixels agree exactly. A pixel (row v,
 column u) is the ray through image point (u, v) of the pinhole ``x_img = P2 [x_rect; 1]``.
 

@@ -33,7 +33,7 @@ MAX_RANGE = 120.0
 RANGE_SIGMA = 0.02
 BASE_DROPOUT = 0.03
 #: Overall intensity scale, set so that the median reflectance of the points in the camera's field
-#: of view is close to KITTI frame 000008's (0.29, ``shared/fixtures``).
+#: of view is close to KITTI frame 000008's (0.29, ``tests/data/fixtures/kitti``).
 INTENSITY_GAIN = 1.65
 #: Returns weaker than this read 0 (000008: 3,416 zeros, then 1, 9, 35, 45 points at 0.01 .. 0.04).
 DETECTION_FLOOR = 0.045

@@ -8,7 +8,7 @@ return in a mirror lobe around normal incidence: clear-coated paint, glass, meta
 return is lost (glass lets most pulses through) and extra range scatter for leafy surfaces. Camera:
 ``specular`` strength and a procedural texture evaluated at the hit point in road coordinates.
 
-The LiDAR values are anchored on KITTI's reflectance channel (``shared/fixtures/kitti`` frame 000008,
+The LiDAR values are anchored on KITTI's reflectance channel (``tests/data/fixtures/kitti`` frame 000008,
 measured with ``bfr.sim.stats.reflectance_profile``): near-range asphalt and grass read ~0.3 whatever
 the incidence, while a car's points read exactly 0 on about half of its returns (per car 19-71 %,
 median 0.05), because glossy paint sends the pulse away except where a panel faces the sensor and many

@@ -2,7 +2,7 @@
 by a nuScenes-like rig, written as the official nuScenes tables that ``nuscenes-devkit`` loads.
 
 Rig (nuScenes, Caesar et al. CVPR 2020; values of the real fixture sample
-``shared/fixtures/nuscenes/sample_info.json``, log n015-2018-07-24-11-22-45+0800, verbatim in
+``tests/data/fixtures/nuscenes/sample_info.json``, log n015-2018-07-24-11-22-45+0800, verbatim in
 ``CAMERA_RIG`` and ``LIDAR2EGO``):
 
 - six cameras with the fixture's intrinsics and camera-to-ego extrinsics, rendered by the KITTI world's

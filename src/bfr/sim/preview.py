@@ -4,7 +4,7 @@ reflectance statistics against the real KITTI frame 000008.
 
 ``python -m bfr.sim.preview --out docs --seed 0 --index 7`` (the defaults: a street with a decoy
 parked next to the ego car) writes ``sim_frame.png`` and ``sim_bev.png``; ``--reflectance 20 --kitti
-../shared/fixtures/kitti`` also writes ``sim_reflectance.png`` from 20 val-stream frames.
+tests/data/fixtures/kitti`` also writes ``sim_reflectance.png`` from 20 val-stream frames.
 """
 from __future__ import annotations
 
@@ -115,9 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--index", type=int, default=7, help="frame index k (default: 7)")
     parser.add_argument("--reflectance", type=int, default=0,
                         help="also write sim_reflectance.png from this many val-stream frames (default: 0, no)")
-    parser.add_argument("--kitti", default="../shared/fixtures/kitti",
+    parser.add_argument("--kitti", default="tests/data/fixtures/kitti",
                         help="KITTI root whose val frames are the real side of sim_reflectance.png "
-                        "(default: ../shared/fixtures/kitti)")
+                        "(default: tests/data/fixtures/kitti, the real frames kept in the repository)")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -20,7 +20,8 @@ KITTI_LIKE_SHARES = {"easy": (0.2, 0.6), "moderate": (0.55, 0.95)}
 
 def difficulty_counts(annos_list: Iterable[Mapping[str, np.ndarray]], name: str = "Car") -> dict[str, int]:
     """Counts of ``name`` objects: ``labelled`` (all rows) and, cumulatively, ``easy``,
-    ``moderate``, ``hard`` (KITTI's definitions, evaluation.md §2.2)."""
+    ``moderate``, ``hard`` (KITTI's definitions, OpenPCDet ``kitti_object_eval_python/eval.py``
+    ``clean_data``)."""
     counts = {"labelled": 0, **{d: 0 for d in DIFFICULTIES}}
     for annos in annos_list:
         rows = np.asarray(annos["name"]) == name

@@ -1,7 +1,8 @@
-"""Registered camera entries: KITTI-C / nuScenes-C image noise and motion blur (spec §2.11-2.15),
-nuScenes-R view drop and lens occlusion (spec §3.5-3.6), and the imagecorruptions families of the training
-image mix (suite ``image-mix``, spec §5). Each applies a primitive of :mod:`bfr.corrupt.camera` to every
-camera of the frame in sorted camera-name order, drawing from the entry's one generator."""
+"""Registered camera entries: KITTI-C / nuScenes-C image noise and motion blur
+(thu-ml/3D_Corruptions_AD ``Camera_corruptions.py``), nuScenes-R view drop and lens occlusion, and
+the imagecorruptions families of the training image mix (suite ``image-mix``,
+bethgelab/imagecorruptions). Each applies a primitive of :mod:`bfr.corrupt.camera` to every camera
+of the frame in sorted camera-name order, drawing from the entry's one generator."""
 from __future__ import annotations
 
 from typing import Callable, Mapping
@@ -37,7 +38,7 @@ from bfr.data import Frame
 KITTI_C = ("kitti-c", "nuscenes-c")
 #: Suite of the imagecorruptions families that only the training image mix uses.
 IMAGE_MIX = "image-mix"
-IMAGECORRUPTIONS = "imagecorruptions (Michaelis et al. 2019), spec §5"
+IMAGECORRUPTIONS = "imagecorruptions (Michaelis et al. 2019): bethgelab/imagecorruptions corruptions.py"
 
 
 def _register_image(name: str, severities: Mapping[int, object], reference: str,
@@ -66,14 +67,15 @@ def _register_image(name: str, severities: Mapping[int, object], reference: str,
 _KITTIC_NOISE = {1: 0.08, 2: 0.12, 3: 0.18, 4: 0.26, 5: 0.38}
 
 _register_image("gaussian_c", _KITTIC_NOISE, "KITTI-C ImageAddGaussianNoise = imagecorruptions "
-                "gaussian_noise, spec §2.11", KITTI_C + (IMAGE_MIX,),
+                "gaussian_noise", KITTI_C + (IMAGE_MIX,),
                 deviation="noise from the frame's generator (the reference: imgaug's temporary "
                 "global numpy seed, the same realization for every image of a run)")(gaussian_noise)
-_register_image("uniform_c", _KITTIC_NOISE, "KITTI-C ImageAddUniformNoise, spec §2.12", KITTI_C + (IMAGE_MIX,),
+_register_image("uniform_c", _KITTIC_NOISE, "KITTI-C ImageAddUniformNoise", KITTI_C + (IMAGE_MIX,),
                 deviation="noise from the frame's generator; the reference drew from the global numpy "
-                "RNG and its OpenPCDet path crashed ([BUG] TypeError on the seed argument)")(uniform_noise)
+                "RNG and its OpenPCDet path crashed with a TypeError on the seed argument "
+                "(docs/reference-implementations.md, 'Uniform (C): the seed argument')")(uniform_noise)
 _register_image("impulse_c", {1: 0.03, 2: 0.06, 3: 0.09, 4: 0.17, 5: 0.27},
-                "KITTI-C ImageAddImpulseNoise = imagecorruptions impulse_noise, spec §2.13", KITTI_C + (IMAGE_MIX,),
+                "KITTI-C ImageAddImpulseNoise = imagecorruptions impulse_noise", KITTI_C + (IMAGE_MIX,),
                 deviation="a fresh realization per frame from the frame's generator (the OpenPCDet "
                 "path re-seeded with 2023 for every image, so all images got the same noise)")(impulse_noise)
 
@@ -85,7 +87,7 @@ def _side_camera(name: str) -> bool:
 
 
 @register("motion_blur", modality="camera", suites=KITTI_C, severities=_MOTION_EXTENT,
-          reference="KITTI-C ImageMotionBlurFrontBack / ImageMotionBlurLeftRight, spec §2.15")
+          reference="KITTI-C ImageMotionBlurFrontBack / ImageMotionBlurLeftRight")
 def motion_blur(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Ego-motion blur with extent c = 0.02 * severity.
 
@@ -93,8 +95,9 @@ def motion_blur(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     centre, factors arange(1, 1+c, 0.005) (5/9/13/17/21 layers with the original). Side cameras
     (names with LEFT / RIGHT): horizontal line blur of k = int(c * W / 2) pixels.
     Deviation: zoom layers in 8-bit fixed point (:func:`zoom_blur`, at most one grey level off).
-    [AMBIG] resolved as the spec recommends: the MMDet3D path swapped the two classes' names and
-    gave KITTI a linear blur; here KITTI's front camera gets the zoom blur, as in OpenPCDet.
+    The MMDet3D path swapped the two classes' names and gave KITTI a linear blur; here KITTI's front
+    camera gets the zoom blur, as in OpenPCDet (docs/reference-implementations.md, 'Motion blur: zoom
+    blur for the KITTI front camera').
     """
     c = _MOTION_EXTENT[severity]
 
@@ -113,12 +116,13 @@ def motion_blur(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
 
 @register("camera_view_drop", modality="camera", suites=("nuscenes-r",),
           severities={k: {"views": k} for k in range(1, 7)},
-          reference="nuScenes-R LoadMultiViewImageFromFiles(drop_camera) / MetaBEV View Drop, spec §3.5")
+          reference="nuScenes-R LoadMultiViewImageFromFiles(drop_camera) / MetaBEV View Drop")
 def camera_view_drop(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Replace the first k = severity views of :func:`view_drop_order` by black images.
 
-    Which k views MetaBEV drops is unverified (spec §3.5); this project drops a fixed list, front
-    camera first, so every frame loses the same views. A frame with fewer cameras loses them all.
+    MetaBEV does not say which k views it drops; this project drops a fixed list, front camera first,
+    so every frame loses the same views (docs/reference-implementations.md, 'View drop: a fixed order,
+    front first'). A frame with fewer cameras loses them all.
     The generator is unused (the corruption is deterministic). Calibration is unchanged.
     """
     images = dict(frame.images)
@@ -128,14 +132,15 @@ def camera_view_drop(frame: Frame, severity: int, rng: np.random.Generator) -> F
 
 
 @register("occlusion", modality="camera", suites=("nuscenes-r",), severities={1: {"masks": N_OCCLUSION_MASKS}},
-          reference="nuScenes-R LoadMaskMultiViewImageFromFiles, spec §3.6 (procedural masks)")
+          reference="nuScenes-R LoadMaskMultiViewImageFromFiles (procedural masks)")
 def occlusion(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Lens occlusion: each camera gets mask id ~ U{1..16}, blended as alpha = (mask/255)^3.
 
-    Deviation: the official 16 mask photographs (``Occlusion_mask.zip``) are unavailable, so the
-    16 masks are procedural lens dirt (:func:`_canonical_mask`: mud splashes and leaves), resized
-    to each image (the reference also rotated its photographs by 90 degrees before resizing; ours
-    are generated upright). Mask ids are drawn from the frame's generator instead of a seed-0 list.
+    Deviation (docs/reference-implementations.md, 'Occlusion: procedural masks'): the official 16
+    mask photographs (``Occlusion_mask.zip``) are unavailable, so the 16 masks are procedural lens
+    dirt (:func:`_canonical_mask`: mud splashes and leaves), resized to each image (the reference
+    also rotated its photographs by 90 degrees before resizing; ours are generated upright). Mask
+    ids are drawn from the frame's generator instead of a seed-0 list.
     """
     def occlude_one(img: np.ndarray, g: np.random.Generator) -> np.ndarray:
         mask_id = int(g.integers(1, N_OCCLUSION_MASKS + 1))

@@ -1,5 +1,5 @@
-"""Registered ``kitti-c-extra`` entries: object shear, scale, rotation (spec §2.22) and spatial
-misalignment (spec §2.23), built from the primitives of :mod:`bfr.corrupt.geometric`."""
+"""Registered ``kitti-c-extra`` entries: object shear, scale, rotation and spatial misalignment
+(thu-ml/3D_Corruptions_AD), built from the primitives of :mod:`bfr.corrupt.geometric`."""
 from __future__ import annotations
 
 import numpy as np
@@ -28,7 +28,7 @@ _SUITE = ("kitti-c-extra",)
 SHEAR = {s: c for s, c in enumerate([0.05, 0.10, 0.15, 0.20, 0.25], start=1)}
 SCALE = {s: c for s, c in enumerate([0.04, 0.08, 0.12, 0.16, 0.20], start=1)}
 ROTATION_DEG = {s: c for s, c in enumerate([1, 3, 5, 7, 9], start=1)}
-#: Camera-side magnitudes (MMDet3D ``test_time_aug.py``, spec §1.2 / §2.22).
+#: Camera-side magnitudes (3D_Corruptions_AD MMDet3D ``test_time_aug.py``, ``CorruptionMethods``).
 CAMERA_SCALE = {s: c for s, c in enumerate([0.1, 0.2, 0.3, 0.4, 0.5], start=1)}
 CAMERA_ROTATION_DEG = {s: c for s, c in enumerate([4, 8, 12, 16, 20], start=1)}
 
@@ -48,7 +48,8 @@ def _both(frame: Frame, draw, c: float, camera_transforms, rng: np.random.Genera
     modality="both",
     suites=_SUITE,
     severities={s: {"c": c, "coefficients": f"+-U({c - 0.05:.2f}, {c + 0.05:.2f})"} for s, c in SHEAR.items()},
-    reference=f"{_BBOX_UTIL}::shear via LiDAR_corruptions.py::shear_bbox + ImageBBoxOperation (spec §2.22)",
+    reference=f"{_BBOX_UTIL}::shear via LiDAR_corruptions.py::shear_bbox"
+    " + Camera_corruptions.py::ImageBBoxOperation",
 )
 def shear(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Shear each object: ``q = p M``, M = [[1, 0, b], [d, 1, e], [f, 0, 1]], b, d, e, f each
@@ -64,7 +65,8 @@ def shear(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     suites=_SUITE,
     severities={s: {"c": c, "factor": f"1 +- {c}", "axes": "one random axis",
                     "camera_c": CAMERA_SCALE[s], "camera_axes": "all three"} for s, c in SCALE.items()},
-    reference=f"{_BBOX_UTIL}::scale via LiDAR_corruptions.py::scale_bbox + ImageBBoxOperation (spec §2.22)",
+    reference=f"{_BBOX_UTIL}::scale via LiDAR_corruptions.py::scale_bbox"
+    " + Camera_corruptions.py::ImageBBoxOperation",
 )
 def scale(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """LiDAR: scale each object along one random box axis by ``1 +- c`` (c = 0.04 ... 0.20); scaling the
@@ -85,7 +87,8 @@ def scale(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     severities={s: {"c_deg": c, "angle_deg": f"+-U({c - 1}, {c + 1})", "camera_c_deg": CAMERA_ROTATION_DEG[s],
                     "camera_angle_deg": f"+-U({CAMERA_ROTATION_DEG[s] - 2}, {CAMERA_ROTATION_DEG[s] + 2})"}
                 for s, c in ROTATION_DEG.items()},
-    reference=f"{_BBOX_UTIL}::rotation via LiDAR_corruptions.py::rotation_bbox + ImageBBoxOperation (spec §2.22)",
+    reference=f"{_BBOX_UTIL}::rotation via LiDAR_corruptions.py::rotation_bbox"
+    " + Camera_corruptions.py::ImageBBoxOperation",
 )
 def rotation(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """LiDAR: rotate each object about its vertical axis by ``+-U(c - 1, c + 1)`` degrees (c = 1 ... 9);
@@ -94,7 +97,7 @@ def rotation(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     return _both(frame, rotation_maps, ROTATION_DEG[severity], lambda g, m: yaw_matrices(g, c_cam, 2.0, m)[1], rng)
 
 
-# ----- spatial misalignment (spec §2.23) ----------------------------------------------------------
+# ----- spatial misalignment (LiDAR_corruptions.py::spatial_alignment_noise) ---------------------
 
 MISALIGNMENT = {s: {"sigma_t": 2 * t, "sigma_r": 2 * r} for s, (t, r) in enumerate(
     [(0.02, 0.002), (0.04, 0.004), (0.06, 0.006), (0.08, 0.008), (0.10, 0.010)], start=1)}
@@ -105,16 +108,16 @@ MISALIGNMENT = {s: {"sigma_t": 2 * t, "sigma_r": 2 * r} for s, (t, r) in enumera
     modality="calibration",
     suites=_SUITE,
     severities=MISALIGNMENT,
-    reference="thu-ml/3D_Corruptions_AD LiDAR_corruptions.py::spatial_alignment_noise (spec §2.23)",
+    reference="thu-ml/3D_Corruptions_AD LiDAR_corruptions.py::spatial_alignment_noise",
 )
 def spatial_misalignment(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Spatial misalignment: Gaussian noise on the LiDAR -> camera extrinsic, sigma_t = 0.04 ... 0.20 m
     on the translation, sigma_R = 0.004 ... 0.020 on each rotation-matrix entry.
 
-    **[AMBIG] resolved as the spec recommends:** the noise goes on the extrinsic (KITTI
-    ``Tr_velo_to_cam``; nuScenes each camera's ``lidar2cam``, cameras in sorted order, independent
-    draws), not on the pixel-unit ``lidar2img`` the MMDet3D reference perturbed. Points and images
-    are untouched; only ``frame.calib`` changes.
+    **Deviation** (docs/reference-implementations.md, 'Spatial misalignment: noise on the
+    extrinsic'): the noise goes on the extrinsic (KITTI ``Tr_velo_to_cam``; nuScenes each camera's
+    ``lidar2cam``, cameras in sorted order, independent draws), not on the pixel-unit ``lidar2img``
+    the MMDet3D reference perturbed. Points and images are untouched; only ``frame.calib`` changes.
     """
     params = MISALIGNMENT[severity]
     calib = frame.calib

@@ -1,6 +1,7 @@
-"""Registered LiDAR entries: KITTI-C sensor noise (spec §2.5-2.10), nuScenes-C FOV lost and motion
-compensation (spec §2.24), nuScenes-R limited FOV, beam reduction, LiDAR drop and object failure (spec §3.1-3.4),
-built from the primitives of :mod:`bfr.corrupt.lidar` (whose conventions they follow)."""
+"""Registered LiDAR entries: KITTI-C sensor noise, nuScenes-C FOV lost and motion compensation
+(thu-ml/3D_Corruptions_AD ``LiDAR_corruptions.py``), nuScenes-R limited FOV, beam reduction, LiDAR drop
+and object failure (lidar-camera-robust-benchmark, BEVFusion, MetaBEV), built from the primitives of
+:mod:`bfr.corrupt.lidar` (whose conventions they follow)."""
 from __future__ import annotations
 
 import numpy as np
@@ -23,14 +24,15 @@ from bfr.corrupt.registry import register
 from bfr.data.frame import Frame
 
 
-#: KITTI-C LiDAR source (spec §0).
+#: KITTI-C LiDAR source.
 _KITTI_C = "thu-ml/3D_Corruptions_AD LiDAR_corruptions.py"
 
 
 #: Deviations shared by the KITTI-C global noise entries (appended to their docstrings).
 NOISE_DEVIATIONS = (
     "**Deviations from the reference:** extra channels after the intensity (nuScenes ring id, sweep "
-    "time) are not jittered (the reference added noise to every column); the input is never modified "
+    "time) are not jittered (the reference added noise to every column; docs/reference-implementations.md, "
+    "'LiDAR noise: extra channels are not jittered'); the input is never modified "
     "(the reference worked in place); randomness from the frame's generator."
 )
 
@@ -51,7 +53,7 @@ def _kitti_c_table(values) -> dict[int, float]:
     return {s: v for s, v in enumerate(values, start=1)}
 
 
-# ----- KITTI-C global LiDAR corruptions (spec §2.5-2.10) -----------------------------------------
+# ----- KITTI-C global LiDAR corruptions (LiDAR_corruptions.py) ------------------------------------
 
 DENSITY = _kitti_c_table([0.2, 0.4, 0.6, 0.8, 1.0])
 
@@ -61,7 +63,7 @@ DENSITY = _kitti_c_table([0.2, 0.4, 0.6, 0.8, 1.0])
     modality="lidar",
     suites=("kitti-c", "nuscenes-c"),
     severities={s: {"fraction_of_30pct": f} for s, f in DENSITY.items()},
-    reference=f"{_KITTI_C}::density_dec_global (spec §2.5)",
+    reference=f"{_KITTI_C}::density_dec_global",
 )
 def density(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Density decrease: remove ``int(f * int(0.3 N))`` uniformly random points (6-30 %)."""
@@ -77,14 +79,15 @@ CUTOUT = _kitti_c_table([2, 3, 5, 7, 10])
     modality="lidar",
     suites=("kitti-c", "nuscenes-c"),
     severities={s: {"clusters": k, "cluster_fraction": 0.02} for s, k in CUTOUT.items()},
-    reference=f"{_KITTI_C}::cutout_local (spec §2.6)",
+    reference=f"{_KITTI_C}::cutout_local",
 )
 def cutout(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Cutout: K times, pick a random surviving point and delete its ``int(0.02 N)`` nearest points.
 
     ``m = int(0.02 N)`` uses the original N (as the reference). **Deviation:** distances use x, y, z
     only; the reference also includes the intensity (and for nuScenes the ring id), which makes the
-    "cluster" depend on reflectance rather than space (spec §2.6 BFR note).
+    "cluster" depend on reflectance rather than space (docs/reference-implementations.md, 'Cutout:
+    cluster distances on x, y, z').
     """
     points = frame.points
     n, m = len(points), int(0.02 * len(points))
@@ -118,7 +121,7 @@ CROSSTALK = _kitti_c_table([0.004, 0.008, 0.012, 0.016, 0.020])
     modality="lidar",
     suites=("kitti-c", "nuscenes-c"),
     severities={s: {"fraction": r, "sigma": 3.0} for s, r in CROSSTALK.items()},
-    reference=f"{_KITTI_C}::lidar_crosstalk_noise (spec §2.7)",
+    reference=f"{_KITTI_C}::lidar_crosstalk_noise",
 )
 @noted(NOISE_DEVIATIONS)
 def crosstalk(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
@@ -135,7 +138,7 @@ NOISE_SCALE = _kitti_c_table([0.02, 0.04, 0.06, 0.08, 0.10])
     modality="lidar",
     suites=("kitti-c", "nuscenes-c"),
     severities={s: {"sigma": v} for s, v in NOISE_SCALE.items()},
-    reference=f"{_KITTI_C}::gaussian_noise (spec §2.8)",
+    reference=f"{_KITTI_C}::gaussian_noise",
 )
 @noted(NOISE_DEVIATIONS)
 def gaussian_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
@@ -148,7 +151,7 @@ def gaussian_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     modality="lidar",
     suites=("kitti-c", "nuscenes-c"),
     severities={s: {"half_width": v} for s, v in NOISE_SCALE.items()},
-    reference=f"{_KITTI_C}::uniform_noise (spec §2.9)",
+    reference=f"{_KITTI_C}::uniform_noise",
 )
 @noted(NOISE_DEVIATIONS)
 def uniform_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
@@ -164,7 +167,7 @@ IMPULSE_DIVISOR = _kitti_c_table([30, 25, 20, 15, 10])
     modality="lidar",
     suites=("kitti-c", "nuscenes-c"),
     severities={s: {"count": f"N//{d}", "magnitude": 0.1} for s, d in IMPULSE_DIVISOR.items()},
-    reference=f"{_KITTI_C}::impulse_noise (spec §2.10)",
+    reference=f"{_KITTI_C}::impulse_noise",
 )
 @noted(NOISE_DEVIATIONS)
 def impulse_l(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
@@ -181,13 +184,14 @@ FOV_LOST = _kitti_c_table([105, 90, 75, 60, 45])
     modality="lidar",
     suites=("nuscenes-c",),
     severities={s: {"azimuth_deg": (-a, a)} for s, a in FOV_LOST.items()},
-    reference=f"{_KITTI_C}::fov_filter (spec §2.24)",
+    reference=f"{_KITTI_C}::fov_filter",
 )
 def fov_lost(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """FOV lost: keep the azimuth window [-a, a] around the forward axis, a = 105 ... 45 deg.
 
-    **Deviation:** the reference measures the angle from +y (nuScenes forward); here it is measured
-    from ``meta["forward_axis"]`` so that KITTI (x forward) keeps its front sector too.
+    **Deviation** (docs/reference-implementations.md, 'FOV lost: measured from the forward axis'): the
+    reference measures the angle from +y (nuScenes forward); here it is measured from
+    ``meta["forward_axis"]`` so that KITTI (x forward) keeps its front sector too.
     """
     return keep_azimuth(frame, -FOV_LOST[severity], FOV_LOST[severity])
 
@@ -200,15 +204,15 @@ LIMITED_FOV = {1: {"azimuth_deg": (-60.0, 60.0)}}
     modality="lidar",
     suites=("nuscenes-r",),
     severities=LIMITED_FOV,
-    reference="Yu et al. lidar-camera-robust-benchmark, LoadPointsFromMultiSweeps point_cloud_angle_range "
-    "(spec §3.1); MetaBEV Table 2 'Limited Field'",
+    reference="Yu et al. lidar-camera-robust-benchmark, LoadPointsFromMultiSweeps point_cloud_angle_range; "
+    "MetaBEV Table 2 'Limited Field'",
 )
 def limited_fov(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Limited LiDAR FOV: keep azimuths in [-60, 60] deg (inclusive) around the forward axis."""
     return keep_azimuth(frame, *LIMITED_FOV[severity]["azimuth_deg"])
 
 
-# ----- motion compensation (spec §2.24) ------------------------------------------------------------
+# ----- motion compensation (fulltrajectory_noise) --------------------------------------------------
 
 MOTION_COMP = {s: {"sigma_t": ct, "sigma_r": cr} for s, (ct, cr) in enumerate(
     [(0.02, 0.002), (0.04, 0.004), (0.06, 0.006), (0.08, 0.008), (0.10, 0.010)], start=1)}
@@ -222,7 +226,7 @@ MOTION_SLICES = 100
     modality="lidar",
     suites=("nuscenes-c",),
     severities=MOTION_COMP,
-    reference=f"{_KITTI_C}::fulltrajectory_noise + utils/lidar_split.py (spec §2.24)",
+    reference=f"{_KITTI_C}::fulltrajectory_noise + utils/lidar_split.py",
 )
 def motion_compensation(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Motion compensation error: the sweep is split into 100 azimuth (= time) slices and each slice's
@@ -253,7 +257,7 @@ def motion_compensation(frame: Frame, severity: int, rng: np.random.Generator) -
     return with_points(frame, out)
 
 
-#: BEVFusion ``reduce_LiDAR_beams`` 4-beam ids 7, 9, 11, 13 (counted from the top, spec §3.3) as
+#: BEVFusion ``reduce_LiDAR_beams`` 4-beam ids 7, 9, 11, 13 (counted from the top) as
 #: HDL-32E ring ids (ring = 31 - id): elevations +1.3, -1.3, -4.0, -6.7 deg.
 BEVFUSION_4_BEAMS = (18, 20, 22, 24)
 
@@ -263,14 +267,15 @@ BEVFUSION_4_BEAMS = (18, 20, 22, 24)
     modality="lidar",
     suites=("nuscenes-r",),
     severities={1: {"beams": 4, "rings": BEVFUSION_4_BEAMS}},
-    reference="mit-han-lab/bevfusion loading_utils.py::reduce_LiDAR_beams, used by MetaBEV (spec §3.3)",
+    reference="mit-han-lab/bevfusion loading_utils.py::reduce_LiDAR_beams, used by MetaBEV",
 )
 def beam_reduction(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Beam reduction to 4 beams: BEVFusion's beam ids 7, 9, 11, 13 (= HDL-32E rings 24, 22, 20, 18).
 
-    **Deviation:** the reference bins elevation into fixed 32-beam intervals; here the ring channel is
-    used when present (exact on nuScenes, spec §3.3 recommendation) and beams are estimated by
-    elevation clustering otherwise (``keep_beams``), so that a 64-beam KITTI cloud also keeps 4 beams.
+    **Deviation** (docs/reference-implementations.md, 'Beam reduction: ring channel first'): the
+    reference bins elevation into fixed 32-beam intervals; here the ring channel is used when present
+    (exact on nuScenes) and beams are estimated by elevation clustering otherwise (``keep_beams``), so
+    that a 64-beam KITTI cloud also keeps 4 beams.
     """
     return keep_beams(frame, BEVFUSION_4_BEAMS)
 
@@ -280,10 +285,11 @@ def beam_reduction(frame: Frame, severity: int, rng: np.random.Generator) -> Fra
     modality="lidar",
     suites=("nuscenes-r",),
     severities={1: {"points": 0}},
-    reference="MetaBEV 'LiDAR missing' extreme sensor failure (spec §3.4; exact implementation unpublished)",
+    reference="MetaBEV 'LiDAR missing' extreme sensor failure (implementation unpublished)",
 )
 def lidar_drop(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
-    """LiDAR drop: the point cloud becomes empty, (0, C). Hosts must accept an empty cloud."""
+    """LiDAR drop: the point cloud becomes empty, (0, C). Hosts must accept an empty cloud
+    (docs/reference-implementations.md, 'LiDAR drop: an empty cloud')."""
     return with_points(frame, frame.points[:0])
 
 
@@ -295,7 +301,7 @@ OBJECT_FAILURE = {1: {"rate": 0.5}}
     modality="lidar",
     suites=("nuscenes-r",),
     severities=OBJECT_FAILURE,
-    reference="Yu et al. lidar-camera-robust-benchmark Randomdropforeground (spec §3.2); MetaBEV 'Missing Objects'",
+    reference="Yu et al. lidar-camera-robust-benchmark Randomdropforeground; MetaBEV 'Missing Objects'",
 )
 def object_failure(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Object failure: with probability 0.5 per frame, delete every point inside every GT box.

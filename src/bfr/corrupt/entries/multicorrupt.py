@@ -1,5 +1,6 @@
-"""Registered MultiCorrupt entries (suite ``multicorrupt``, spec §6): the ten corruptions at three levels,
-built from the primitives of :mod:`bfr.corrupt.multicorrupt` and the other primitive modules."""
+"""Registered MultiCorrupt entries (suite ``multicorrupt``, ika-rwth-aachen/MultiCorrupt): the ten
+corruptions at three levels, built from the primitives of :mod:`bfr.corrupt.multicorrupt` and the other
+primitive modules."""
 from __future__ import annotations
 
 import numpy as np
@@ -30,7 +31,7 @@ BEAM_SETS = _levels([tuple(range(1, 32, 2)), tuple(range(1, 30, 4)), (1, 9, 17, 
 
 @register("mc_beams_reducing", modality="lidar", suites=SUITE,
           severities={s: {"beams": len(r), "rings": r} for s, r in BEAM_SETS.items()},
-          reference=f"{_REF}/lidar.py::reduce_LiDAR_beamsV2 (spec §6)")
+          reference=f"{_REF}/lidar.py::reduce_LiDAR_beamsV2")
 def mc_beams_reducing(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Keep 16 / 8 / 4 beams: rings {1, 3, ..., 31} / {1, 5, ..., 29} / {1, 9, 17, 25} (ring channel
     when present, else elevation-estimated beams nearest to those HDL-32E rings, see ``keep_beams``)."""
@@ -42,7 +43,7 @@ POINTS_REMOVED_PCT = _levels([70, 80, 90])
 
 @register("mc_points_reducing", modality="lidar", suites=SUITE,
           severities={s: {"removed_percent": p} for s, p in POINTS_REMOVED_PCT.items()},
-          reference=f"{_REF}/lidar.py::simulate_missing_lidar_points, v0.0.2 levels (spec §6)")
+          reference=f"{_REF}/lidar.py::simulate_missing_lidar_points, v0.0.2 levels")
 def mc_points_reducing(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Keep ``round(N (100 - p) / 100)`` uniformly random points, p = 70 / 80 / 90 % removed
     (the reference's torch ``randperm`` also shuffled the survivors; here they keep their order)."""
@@ -65,7 +66,7 @@ def _nuscenes_axes(frame: Frame) -> np.ndarray:
 
 @register("mc_spatial_misalignment", modality="lidar", suites=SUITE,
           severities={s: {"probability": p, "angle_deg": a, "shift_m": (2.0, 0.0, 0.0)} for s, (p, a) in MISALIGN.items()},
-          reference=f"{_REF}/lidar.py::transform_points (spec §6)")
+          reference=f"{_REF}/lidar.py::transform_points")
 def mc_spatial_misalignment(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """With probability p = 0.2 / 0.4 / 0.6, rotate the points by theta = 1 / 2 / 3 deg about x, y and z
     (``R = Rx Ry Rz`` with the reference's sign conventions) and shift them 2 m along x, the
@@ -95,7 +96,7 @@ BRIGHTNESS = _levels([0.5, 0.6, 0.7])
 
 @register("mc_brightness", modality="camera", suites=SUITE,
           severities={s: {"hsv_value_delta": d} for s, d in BRIGHTNESS.items()},
-          reference=f"{_REF}/img.py::brightness, v0.0.3 levels (spec §6)")
+          reference=f"{_REF}/img.py::brightness, v0.0.3 levels")
 def mc_brightness(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """HSV value + 0.5 / 0.6 / 0.7 on every camera (``camera.brightness``)."""
     return map_images(frame, lambda img, g: brightness(img, BRIGHTNESS[severity]), rng)
@@ -106,7 +107,7 @@ DARK = _levels([(0.60, 250, 0.008), (0.40, 120, 0.018), (0.30, 50, 0.026)])
 
 @register("mc_dark", modality="camera", suites=SUITE,
           severities={s: {"max_value": t, "poisson_peak": p, "gauss_sigma": g} for s, (t, p, g) in DARK.items()},
-          reference=f"{_REF}/img.py::low_light + poisson_gaussian_noise (spec §6)")
+          reference=f"{_REF}/img.py::low_light + poisson_gaussian_noise")
 def mc_dark(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Low light: gamma-2 rescale to a maximum of 0.60 / 0.40 / 0.30, Poisson noise of peak
     10 x (25, 12, 5), Gaussian noise of sigma 0.1 x (0.08, 0.18, 0.26)."""
@@ -118,7 +119,7 @@ MISSING_CAMERA = _levels([0.2, 0.4, 0.6])
 
 @register("mc_missing_camera", modality="camera", suites=SUITE,
           severities={s: {"probability": p} for s, p in MISSING_CAMERA.items()},
-          reference=f"{_REF}/img_converter.py missing camera (spec §6)")
+          reference=f"{_REF}/img_converter.py missing camera")
 def mc_missing_camera(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Each camera independently (sorted names) becomes black with probability 0.2 / 0.4 / 0.6."""
     p = MISSING_CAMERA[severity]
@@ -132,7 +133,7 @@ MOTION = _levels([0.06, 0.10, 0.13])
 
 @register("mc_motion_blur", modality="both", suites=SUITE,
           severities={s: {"s": v, "image_radius": 15, "image_sigma": 100 * v} for s, v in MOTION.items()},
-          reference=f"{_REF}/lidar.py::pts_motion + img.py::img_motion_blur (spec §6)")
+          reference=f"{_REF}/lidar.py::pts_motion + img.py::img_motion_blur")
 def mc_motion_blur(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Motion blur, s = 0.06 / 0.10 / 0.13: points get ``motion_points``; images a linear motion blur
     of radius 15 px and Gaussian tap weights of sigma 100 s px at an angle ~ U(-45, 45) deg
@@ -151,7 +152,7 @@ SNOW = _levels([
 
 
 @register("mc_snow", modality="both", suites=SUITE, severities=SNOW,
-          reference=f"{_REF}/lidar.py (Hahner et al. CVPR 2022 LiDAR snow) + img.py::snow (spec §6)")
+          reference=f"{_REF}/lidar.py (Hahner et al. CVPR 2022 LiDAR snow) + img.py::snow")
 def mc_snow(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Snowfall (0.5 mm/h, 1.2 m/s) / (2.5, 1.6) / (1.5, 0.4).
 
@@ -185,7 +186,7 @@ FOG = _levels([
 
 
 @register("mc_fog", modality="both", suites=SUITE, severities=FOG,
-          reference=f"{_REF}/lidar.py::simulate_fog (Hahner et al. ICCV 2021) + img.py::fog (spec §6)")
+          reference=f"{_REF}/lidar.py::simulate_fog (Hahner et al. ICCV 2021) + img.py::fog")
 def mc_fog(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """Fog (alpha, beta) = (0.02, 0.008) / (0.03, 0.008) / (0.06, 0.05), range noise 10 m; camera fog
     strength 2 / 3 / 4 with haze beta 0.0005 / 0.001 / 0.002 (``fog_image``).
@@ -212,7 +213,7 @@ NEEDS_PREVIOUS_FRAME = ("mc_temporal_misalignment",)
 
 @register("mc_temporal_misalignment", modality="both", suites=SUITE,
           severities={s: {"probability": p} for s, p in TEMPORAL.items()},
-          reference=f"{_REF} temporal misalignment (lidar_converter.py / img_converter.py, spec §6)")
+          reference=f"{_REF} temporal misalignment (lidar_converter.py / img_converter.py)")
 def mc_temporal_misalignment(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """With probability p = 0.2 / 0.4 / 0.6, the point cloud is replaced by the previous sample's, and,
     independently per camera (sorted names), each image by the previous sample's image.

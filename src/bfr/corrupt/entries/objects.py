@@ -1,5 +1,6 @@
 """Registered KITTI-C object-level entries: moving object and the five local (in-box) LiDAR corruptions
-(spec §2.14, §2.16-2.21), built from the primitives of :mod:`bfr.corrupt.objects` (whose deviations they share)."""
+(thu-ml/3D_Corruptions_AD ``LiDAR_corruptions.py`` + ``bbox_util.py``), built from the primitives of
+:mod:`bfr.corrupt.objects` (whose deviations they share)."""
 from __future__ import annotations
 
 import numpy as np
@@ -15,12 +16,14 @@ _BBOX_UTIL = "thu-ml/3D_Corruptions_AD LiDAR_corruptions.py + bbox_util.py"
 
 #: Deviations from the reference shared by the object-level entries (appended to their docstrings).
 DEVIATIONS = (
-    "**Deviations from the reference** (spec §2.16): implements the intended behaviour (the reference's "
-    "dispatch passed one argument too many and silently returned the clean cloud, [BUG] arity); "
-    "geometric-centre boxes ([BUG] z-origin of the MMDet3D path); all boxes in one vectorized pass, each "
-    "point corrupted at most once (by its first box), point order preserved (the reference rebuilt the "
-    "cloud as inside + outside per box); noise on x, y, z, intensity only and cluster distances on x, y, z "
-    "only (the reference used every channel); the input is never modified."
+    "**Deviations from the reference** (docs/reference-implementations.md, 'Object-level corruptions: "
+    "the intended behaviour', 'Object-level corruptions: geometric-centre boxes'): implements the intended "
+    "behaviour (the reference's dispatch passed one argument too many and silently returned the clean "
+    "cloud); geometric-centre boxes (the MMDet3D path took the bottom-centre z for the centre); all "
+    "boxes in one vectorized pass, each point corrupted at most once (by its first box), point order "
+    "preserved (the reference rebuilt the cloud as inside + outside per box); noise on x, y, z, intensity "
+    "only and cluster distances on x, y, z only (the reference used every channel); the input is never "
+    "modified."
 )
 
 _SUITES = ("kitti-c", "nuscenes-c")
@@ -32,7 +35,7 @@ def _drop_rows(frame: Frame, rows: np.ndarray) -> Frame:
     return with_points(frame, frame.points[keep])
 
 
-# ----- moving object (spec §2.14) -----------------------------------------------------------------
+# ----- moving object (moving_noise_bbox) ----------------------------------------------------------
 
 MOVING = {s: {"shift_m": c, "zoom_extent": z} for s, (c, z) in enumerate(
     [(0.2, 0.02), (0.4, 0.04), (0.6, 0.06), (0.8, 0.08), (1.0, 0.10)], start=1)}
@@ -43,7 +46,7 @@ MOVING = {s: {"shift_m": c, "zoom_extent": z} for s, (c, z) in enumerate(
     modality="both",
     suites=_SUITES,
     severities=MOVING,
-    reference=f"{_BBOX_UTIL}::moving_noise_bbox + Camera_corruptions.py::ImageBBoxMotionBlurFrontBack (spec §2.14)",
+    reference=f"{_BBOX_UTIL}::moving_noise_bbox + Camera_corruptions.py::ImageBBoxMotionBlurFrontBack",
 )
 @noted(DEVIATIONS)
 def moving_object(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
@@ -52,14 +55,15 @@ def moving_object(frame: Frame, severity: int, rng: np.random.Generator) -> Fram
     extent 0.02 ... 0.10 (``moving_object_images``). Deterministic (the generator is unused).
 
     **Deviations:** the smear is along ``meta["forward_axis"]`` (the reference always used LiDAR x,
-    which is sideways on nuScenes); [BUG] ``astype(np.int)`` of the reference hull code is moot.
+    which is sideways on nuScenes); the reference hull code's ``astype(np.int)``, which fails on
+    numpy >= 1.24, has no counterpart here.
     """
     params = MOVING[severity]
     moved = moving_object_points(frame, params["shift_m"])
     return moved.replace(images=moving_object_images(frame, params["zoom_extent"]))
 
 
-# ----- local corruptions (spec §2.17-2.21) --------------------------------------------------------
+# ----- local corruptions (*_bbox) -----------------------------------------------------------------
 
 LOCAL_DENSITY = {s: f for s, f in enumerate([0.1, 0.2, 0.3, 0.4, 0.5], start=1)}
 LOCAL_CUTOUT = {s: f for s, f in enumerate([0.3, 0.4, 0.5, 0.6, 0.7], start=1)}
@@ -70,7 +74,7 @@ LOCAL_CUTOUT = {s: f for s, f in enumerate([0.3, 0.4, 0.5, 0.6, 0.7], start=1)}
     modality="lidar",
     suites=_SUITES,
     severities={s: {"removed_fraction": f} for s, f in LOCAL_DENSITY.items()},
-    reference=f"{_BBOX_UTIL}::density_dec_bbox (spec §2.17)",
+    reference=f"{_BBOX_UTIL}::density_dec_bbox",
 )
 @noted(DEVIATIONS)
 def local_density(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
@@ -85,7 +89,7 @@ def local_density(frame: Frame, severity: int, rng: np.random.Generator) -> Fram
     modality="lidar",
     suites=_SUITES,
     severities={s: {"removed_fraction": f} for s, f in LOCAL_CUTOUT.items()},
-    reference=f"{_BBOX_UTIL}::cutout_bbox (spec §2.18)",
+    reference=f"{_BBOX_UTIL}::cutout_bbox",
 )
 @noted(DEVIATIONS)
 def local_cutout(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
@@ -106,7 +110,7 @@ def local_cutout(frame: Frame, severity: int, rng: np.random.Generator) -> Frame
     modality="lidar",
     suites=_SUITES,
     severities={s: {"sigma": v} for s, v in NOISE_SCALE.items()},
-    reference=f"{_BBOX_UTIL}::gaussian_noise_bbox (spec §2.19)",
+    reference=f"{_BBOX_UTIL}::gaussian_noise_bbox",
 )
 @noted(DEVIATIONS)
 def local_gaussian(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
@@ -119,7 +123,7 @@ def local_gaussian(frame: Frame, severity: int, rng: np.random.Generator) -> Fra
     modality="lidar",
     suites=_SUITES,
     severities={s: {"half_width": v} for s, v in NOISE_SCALE.items()},
-    reference=f"{_BBOX_UTIL}::uniform_noise_bbox (spec §2.20)",
+    reference=f"{_BBOX_UTIL}::uniform_noise_bbox",
 )
 @noted(DEVIATIONS)
 def local_uniform(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
@@ -132,7 +136,7 @@ def local_uniform(frame: Frame, severity: int, rng: np.random.Generator) -> Fram
     modality="lidar",
     suites=_SUITES,
     severities={s: {"count": f"n//{d}", "magnitude": 0.1} for s, d in IMPULSE_DIVISOR.items()},
-    reference=f"{_BBOX_UTIL}::impulse_noise_bbox (spec §2.21)",
+    reference=f"{_BBOX_UTIL}::impulse_noise_bbox",
 )
 @noted(DEVIATIONS)
 def local_impulse(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
