@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import bfr
+from bfr.attach import compare_outputs
 from bfr.host.selectors import Selector, SelectorError
 from bfr.host.toy import ToyFusionHost, toy_batch
 from bfr.repair.losses import camera_residual_loss
@@ -324,3 +325,56 @@ def test_camera_config_checks_itself_when_written(field, kw):
     base = dict(boundary="img_neck", channels=[16, 16], bottleneck=16, groups=4)
     with pytest.raises(ValueError, match=f"CameraRepairConfig.{field}"):
         bfr.CameraRepairConfig(**{**base, **kw})
+
+
+class Calibration:
+    """An input object without ``__eq__`` (as OpenPCDet's and mmdet3d's calibration objects): two copies of
+    it are never ``==``."""
+
+    def __init__(self, p2: torch.Tensor, name: str) -> None:
+        self.p2, self.name = p2, name
+
+
+class CarriesInputs(ToyFusionHost):
+    """A host that returns its input calibration objects beside its predictions (as OpenPCDet's do)."""
+
+    def forward(self, batch):
+        return {**super().forward(batch), "calib": batch["calib"]}
+
+
+class Nondeterministic(ToyFusionHost):
+    """A host whose output differs between two calls on the same input (as multi-threaded sparse
+    convolutions on a CPU)."""
+
+    def forward(self, batch):
+        out = super().forward(batch)
+        return {**out, "heatmap": out["heatmap"] + 1e-6 * torch.rand(())}
+
+
+def fresh(cls):
+    torch.manual_seed(0)
+    return cls(width=8, fpn_channels=FPN).eval()
+
+
+def test_identity_compares_objects_carried_from_the_input_field_by_field():
+    host = fresh(CarriesInputs)
+    batch = {**toy_batch(host), "calib": [Calibration(torch.eye(3, 4), "000008")]}
+    report = bfr.attach(host, camera("img_neck", FPN)).verify_identity(batch)
+    assert report.ok and report.tensors == 3  # heatmap, box and the calibration's P2
+    # a field that differs is named
+    rep = compare_outputs(
+        [Calibration(torch.eye(3, 4), "a")], [Calibration(torch.eye(3, 4), "b")])
+    assert rep.mismatches == ["output[0].name: str values differ"]
+
+
+def test_a_host_that_differs_from_itself_is_named_not_blamed_on_the_repair():
+    host = fresh(Nondeterministic)
+    repaired = bfr.attach(host, camera("img_neck", FPN))
+    with pytest.raises(bfr.NondeterministicHostError, match=r"the host itself .*torch\.set_num_threads\(1\)"):
+        repaired.verify_identity(toy_batch(host))
+    # a repair that is not an identity is still an IdentityError on a deterministic host
+    host = fresh(ToyFusionHost)
+    repaired = bfr.attach(host, camera("img_neck", FPN))
+    perturb(repaired)  # the layer scales leave zero: no longer an identity
+    with pytest.raises(bfr.IdentityError, match="values differ"):
+        repaired.verify_identity(toy_batch(host))

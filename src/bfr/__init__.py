@@ -24,6 +24,7 @@ _EXPORTS = {
     "Branch": "bfr.attach",
     "IdentityError": "bfr.attach",
     "IdentityReport": "bfr.attach",
+    "NondeterministicHostError": "bfr.attach",
     "RepairCheckpointError": "bfr.attach",
     "RepairedHost": "bfr.attach",
     "attach": "bfr.attach",
@@ -44,8 +45,8 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 if TYPE_CHECKING:
-    from bfr.attach import (Branch, IdentityError, IdentityReport, RepairCheckpointError, RepairedHost, attach,
-                            load_repair)
+    from bfr.attach import (Branch, IdentityError, IdentityReport, NondeterministicHostError, RepairCheckpointError,
+                            RepairedHost, attach, load_repair)
     from bfr.config import CameraRepairConfig, LidarRepairConfig, RepairConfig
     from bfr.data.bev import BevGrid
     from bfr.host.recipes import recipe, recipe_for_host

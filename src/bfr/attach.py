@@ -42,6 +42,12 @@ class IdentityError(AssertionError):
     """The repaired detector's outputs are not bitwise equal to the host's."""
 
 
+class NondeterministicHostError(RuntimeError):
+    """The host gives two different outputs for the same input, so no identity can be certified."""
+
+    FIX = "run it with torch.set_num_threads(1) and torch.use_deterministic_algorithms(True)"
+
+
 class RepairCheckpointError(ValueError):
     """A repair directory that is missing, damaged, or made for another host."""
 
@@ -69,14 +75,26 @@ class IdentityReport:
 
 
 def compare_outputs(ref: Any, out: Any, where: str = "output") -> IdentityReport:
-    """Bitwise comparison of two nested outputs (tensors or numpy arrays anywhere in dicts, lists,
-    tuples, dataclasses; a host's ``predict`` returns numpy annos)."""
+    """Bitwise comparison of two nested outputs: tensors and numpy arrays anywhere in dicts, lists, tuples,
+    dataclasses and plain objects (a host's ``predict`` returns numpy annos; a host may carry its input
+    objects, such as calibrations, into its output). Objects without an ``__eq__`` of their own are compared
+    field by field (``__dict__`` / ``__slots__``), since two copies of them are never ``==``."""
     report = IdentityReport(0, 0, [])
     _compare(ref, out, where, report)
     return report
 
 
-def _compare(a: Any, b: Any, where: str, rep: IdentityReport) -> None:
+def _fields(obj: Any) -> dict[str, Any] | None:
+    """An object's attributes (``__dict__`` and ``__slots__``), or None when it has neither."""
+    fields = dict(vars(obj)) if hasattr(obj, "__dict__") else {}
+    for cls in type(obj).__mro__:
+        for name in getattr(cls, "__slots__", ()):
+            if hasattr(obj, name) and name not in ("__dict__", "__weakref__"):
+                fields[name] = getattr(obj, name)
+    return fields if fields or hasattr(obj, "__dict__") else None
+
+
+def _compare(a: Any, b: Any, where: str, rep: IdentityReport, depth: int = 0) -> None:
     if isinstance(a, torch.Tensor):
         if not isinstance(b, torch.Tensor):
             rep.mismatches.append(f"{where}: tensor vs {type(b).__name__}")
@@ -106,16 +124,24 @@ def _compare(a: Any, b: Any, where: str, rep: IdentityReport) -> None:
             rep.mismatches.append(f"{where}: dict keys differ")
             return
         for k in a:
-            _compare(a[k], b[k], f"{where}[{k!r}]", rep)
+            _compare(a[k], b[k], f"{where}[{k!r}]", rep, depth + 1)
     elif isinstance(a, (list, tuple)):
         if not isinstance(b, (list, tuple)) or len(a) != len(b):
             rep.mismatches.append(f"{where}: sequence lengths differ")
             return
         for i, (x, y) in enumerate(zip(a, b)):
-            _compare(x, y, f"{where}[{i}]", rep)
+            _compare(x, y, f"{where}[{i}]", rep, depth + 1)
     elif dataclasses.is_dataclass(a) and not isinstance(a, type):
         for f in dataclasses.fields(a):
-            _compare(getattr(a, f.name), getattr(b, f.name, None), f"{where}.{f.name}", rep)
+            _compare(getattr(a, f.name), getattr(b, f.name, None), f"{where}.{f.name}", rep, depth + 1)
+    elif (type(a).__eq__ is object.__eq__ and type(b) is type(a) and depth < _MAX_DEPTH
+          and (fields := _fields(a)) is not None):
+        other = _fields(b) or {}
+        if set(fields) != set(other):
+            rep.mismatches.append(f"{where}: {type(a).__name__} attributes differ")
+            return
+        for k in fields:
+            _compare(fields[k], other[k], f"{where}.{k}", rep, depth + 1)
     else:
         try:
             equal = bool(a == b) if not hasattr(a, "shape") else bool((a == b).all())
@@ -123,6 +149,11 @@ def _compare(a: Any, b: Any, where: str, rep: IdentityReport) -> None:
             equal = False
         if not equal:
             rep.mismatches.append(f"{where}: {type(a).__name__} values differ")
+
+
+#: Nesting depth up to which plain objects are compared field by field (deeper ones by ``==``), which
+#: also ends a walk through objects that refer to each other.
+_MAX_DEPTH = 32
 
 
 @dataclasses.dataclass(frozen=True)
@@ -295,19 +326,33 @@ class RepairedHost(nn.Module):
         """Run host and repaired on copies of the same inputs; require bitwise-equal outputs.
 
         ``method`` names a host method to compare instead of ``forward`` (e.g. ``"predict"``).
-        Raises :class:`IdentityError` on any difference; returns the report otherwise.
+        Raises :class:`IdentityError` on any difference; returns the report otherwise. Before blaming the
+        repair for a difference it runs the bare host a second time: a host that differs from itself
+        (multi-threaded CPU kernels, atomics on a GPU) raises :class:`NondeterministicHostError` instead.
         """
         call = getattr(self.host, method) if method else self.host
+
+        def run(repaired: bool) -> Any:
+            with torch.no_grad():
+                if repaired:
+                    return call(*copy.deepcopy(inputs), **copy.deepcopy(kwargs))
+                with self.disabled():
+                    return call(*copy.deepcopy(inputs), **copy.deepcopy(kwargs))
+
         was = self.training
         self.train(False)
         try:
-            with torch.no_grad():
-                with self.disabled():
-                    ref = call(*copy.deepcopy(inputs), **copy.deepcopy(kwargs))
-                out = call(*copy.deepcopy(inputs), **copy.deepcopy(kwargs))
+            ref, out = run(False), run(True)
+            report = compare_outputs(ref, out)
+            if not report.ok and report.tensors:
+                again = compare_outputs(ref, run(False), where="host output")
+                if not again.ok:
+                    raise NondeterministicHostError(
+                        f"the host itself gives different outputs for the same input "
+                        f"({again.mismatches[0]}), so the identity cannot be certified: "
+                        f"{NondeterministicHostError.FIX}")
         finally:
             self.train(was)
-        report = compare_outputs(ref, out)
         if not report.ok:
             raise IdentityError(str(report))
         return report

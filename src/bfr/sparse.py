@@ -1,4 +1,5 @@
-"""A minimal sparse-tensor container (the project's stand-in for spconv's ``SparseConvTensor``).
+"""A minimal sparse-tensor container (the project's stand-in for spconv's ``SparseConvTensor``), and the
+one compatibility step real spconv needs to train on a CPU-only torch.
 
 Repairs and hosts only rely on the duck-typed interface shared with spconv: ``.features``,
 ``.indices`` and ``.replace_feature(new_features)``, which keeps the support (indices, shape)
@@ -7,6 +8,7 @@ exactly and swaps the features.
 from __future__ import annotations
 
 import dataclasses
+import sys
 from typing import Any
 
 import torch
@@ -49,3 +51,32 @@ class SparseTensor:
         idx = self.indices.long()
         out[tuple(idx.unbind(1))] = self.features
         return out.movedim(-1, 1).contiguous()
+
+
+def _no_stream() -> int:
+    """The null CUDA stream handle spconv's CPU kernels ignore."""
+    return 0
+
+
+def spconv_cpu_backward() -> bool:
+    """Let spconv 2.x run its backward pass on a torch without CUDA (returns True when it changed anything).
+
+    spconv's autograd functions ask ``torch.cuda.current_stream()`` for a stream handle before dispatching,
+    also for CPU tensors (``spconv/pytorch/ops.py`` ``indice_conv_backward``, ``hash.py``, through
+    ``cppcore.get_current_stream``), which raises "Torch not compiled with CUDA enabled" on a CPU-only
+    torch (traveller59/spconv#366); the forward pass does not ask. This points every spconv module's
+    ``get_current_stream`` at the null stream, which the CPU kernels ignore. It does nothing when CUDA is
+    available, and is idempotent. Call it once before training through spconv layers on a CPU.
+    """
+    if torch.cuda.is_available():
+        return False
+    import spconv.pytorch  # noqa: F401 - loads cppcore, ops and hash, the modules that bind the name
+    from spconv.pytorch import cppcore
+
+    original = cppcore.get_current_stream
+    if original is _no_stream:
+        return False
+    for name, module in list(sys.modules.items()):
+        if (name == "spconv" or name.startswith("spconv.")) and getattr(module, "get_current_stream", None) is original:
+            module.get_current_stream = _no_stream
+    return True

@@ -74,7 +74,8 @@ MVXNET = HostRecipe(
 
 #: Focals Conv-F (OpenPCDet ``VoxelRCNN`` + ``VoxelBackBone8xFocal``): the 16-channel
 #: ``layer1_feat2d`` dict entry of ``backbone_3d.semseg`` (compact 16 -> 64 BFR-C instance) and the
-#: sparse stages ``backbone_3d.conv3`` / ``conv4``, whose outputs are ``(SparseConvTensor, batch_dict)``.
+#: sparse stages ``backbone_3d.conv3`` / ``conv4``, whose outputs are ``(SparseConvTensor, batch_dict, loss)``
+#: tuples (``[0]`` selects the tensor; OpenPCDet's plain ``VoxelBackBone8x`` returns pairs).
 FOCALSCONV = HostRecipe(
     name="focalsconv",
     camera=CameraRepairConfig(boundary="backbone_3d.semseg['layer1_feat2d']", channels=[16], bottleneck=64),
@@ -87,8 +88,11 @@ FOCALSCONV = HostRecipe(
     caveats=(
         "layer1_feat2d is an entry of the dict returned by backbone_3d.semseg; hook semseg, not "
         "semseg.reduce_blocks.0, whose output PyramidFeat2D may detach_() in place.",
-        "conv3 / conv4 return (SparseConvTensor, batch_dict); the repair replaces element 0 with "
-        "replace_feature, which keeps indices and the cached rulebooks (indice_dict).",
+        "conv3 / conv4 return (SparseConvTensor, batch_dict, loss) in VoxelBackBone8xFocal (pairs in "
+        "VoxelBackBone8x); the repair replaces element 0 with replace_feature, which keeps indices and the "
+        "cached rulebooks (indice_dict).",
+        "On a torch without CUDA, call bfr.sparse.spconv_cpu_backward() once before training: spconv asks "
+        "for a CUDA stream in its backward pass (traveller59/spconv#366).",
         "A repair that runs spconv SubMConv3d must use a new indice key (e.g. 'bfr_x3'); never reuse "
         "'subm3' at x_conv3, whose active set focal3 changed after subm3.",
         "spconv CPU builds assert on bias in eval mode: keep spconv layers of the repair bias-free.",
