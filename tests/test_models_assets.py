@@ -84,7 +84,7 @@ def reference_world(tmp_path_factory):
 
 @pytest.mark.parametrize("ckpt", FINISHED, ids=lambda p: p.name)
 def test_shipped_checkpoint_reproduces_its_recorded_ap(ckpt, reference_world):
-    from bfr.eval.hosts import evaluate_host
+    from bfr.eval.hosts import evaluate_host, host_ablations
 
     from bfr.sim.generate import WORLD_VERSION
 
@@ -94,15 +94,12 @@ def test_shipped_checkpoint_reproduces_its_recorded_ap(ckpt, reference_world):
         "retrain it on the current world or retire it (CHANGELOG.md)")
     frames = reference_world(ref)
     host = load_host(ckpt)
-    runs = {"clean": {}}
-    if host.config.use_camera:
-        runs["camera_zeroed"] = {"camera_off": True}
-    if host.DETECTIONS == "nuscenes":
-        runs["lidar_zeroed"] = {"lidar_off": True}
+    runs = ["clean", *host_ablations(host)]
     assert set(runs) <= set(ref), f"{REFERENCE} lacks {set(runs) - set(ref)}"
     keys, tolerance = METRICS[host.DETECTIONS]
-    for name, ablation in runs.items():
-        got = evaluate_host(host, frames, classes=tuple(host.config.classes), progress=False, **ablation)
+    for name in runs:
+        got = evaluate_host(host, frames, classes=tuple(host.config.classes), progress=False,
+                            ablation=None if name == "clean" else name)
         for key in keys:
             assert abs(got[key] - ref[name][key]) <= tolerance, (name, key, got[key], ref[name][key])
 

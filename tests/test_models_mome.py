@@ -358,7 +358,7 @@ def test_host_scoring_gives_the_devkit_metrics_of_a_nuscenes_host(tmp_path):
     frames = [ds[i] for i in range(len(ds))]
     exact = evaluate_host(GroundTruthHost(jitter=0.0), frames, progress=False)
     assert exact["mean_ap"] == pytest.approx(1.0, abs=1e-6) and exact["car_AP"] == pytest.approx(1.0, abs=1e-6)
-    blind = evaluate_host(GroundTruthHost(jitter=0.0), frames, progress=False, lidar_off=True)
+    blind = evaluate_host(GroundTruthHost(jitter=0.0), frames, progress=False, ablation="lidar_zeroed")
     assert blind["mean_ap"] == 0.0
     moved = evaluate_host(GroundTruthHost(jitter=1.5), frames, progress=False)
     assert moved["mean_ap"] < exact["mean_ap"]

@@ -6,6 +6,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -92,8 +93,43 @@ def test_eval_host_reports_clean_and_camera_zeroed(tmp_path):
     train_host(tiny(tmp_path / "run", epochs=1))
     out = tmp_path / "metrics.json"
     rc = main(["eval-host", "--host", str(latest_checkpoint(tmp_path / "run")), "--data", str(KITTI),
-               "--threads", "1", "--out", str(out)])
+               "--threads", "1", "--out", str(out), "--probes"])
     assert rc == 0
     res = json.loads(out.read_text())
-    assert res["frames"] == 2 and {"clean", "camera_zeroed"} <= set(res)
-    assert all(0 <= res[k]["Car_3d/moderate_R40"] <= 100 for k in ("clean", "camera_zeroed"))
+    runs = ("clean", "camera_zeroed", "intensity_constant", "camera_mean_colour")
+    assert res["frames"] == 2 and set(runs) <= set(res)
+    assert all(0 <= res[k]["Car_3d/moderate_R40"] <= 100 for k in runs)
+
+
+def test_the_probes_keep_everything_but_what_they_flatten():
+    from bfr.data.kitti import KittiDataset
+    from bfr.eval.hosts import ABLATIONS, constant_intensity, mean_colour, predict_frames
+
+    frame = KittiDataset(KITTI, "val")["000008"]
+    flat = constant_intensity(frame)
+    assert np.array_equal(flat.points[:, :3], frame.points[:, :3])
+    assert np.all(flat.points[:, 3] == np.float32(frame.points[:, 3].astype(np.float64).mean()))
+    assert len(np.unique(frame.points[:, 3])) > 10  # the input is untouched
+    image = frame.images["image_2"]
+    grey = mean_colour(frame).images["image_2"]
+    assert grey.shape == image.shape and grey.dtype == image.dtype
+    for c in range(3):  # one value per channel: the rounded mean of that channel
+        assert np.all(grey[..., c] == round(float(image[..., c].mean())))
+    assert mean_colour(frame).points is frame.points and constant_intensity(frame).images is frame.images
+    assert set(ABLATIONS) == {"camera_zeroed", "lidar_zeroed", "intensity_constant", "camera_mean_colour"}
+    with pytest.raises(ValueError, match="unknown ablation 'camera_off'"):
+        predict_frames(None, [frame], ablation="camera_off")
+
+
+def test_which_ablations_a_host_gets():
+    from types import SimpleNamespace
+
+    from bfr.eval.hosts import host_ablations
+
+    fusion = SimpleNamespace(config=SimpleNamespace(use_camera=True), DETECTIONS="kitti")
+    lidar = SimpleNamespace(config=SimpleNamespace(use_camera=False), DETECTIONS="kitti")
+    nusc = SimpleNamespace(config=SimpleNamespace(use_camera=True), DETECTIONS="nuscenes")
+    assert host_ablations(fusion) == ["camera_zeroed"]
+    assert host_ablations(fusion, probes=True) == ["camera_zeroed", "intensity_constant", "camera_mean_colour"]
+    assert host_ablations(lidar, probes=True) == ["intensity_constant"]
+    assert host_ablations(nusc) == ["camera_zeroed", "lidar_zeroed"]

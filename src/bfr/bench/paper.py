@@ -110,6 +110,49 @@ def difficulty_profile(clean: float, corrupted: Mapping[str, float]) -> dict:
     return {"rows": rows, "spearman": rho}
 
 
+#: Table 1's weather rows whose retention (AP corrupted / AP clean) a reference host is held to.
+RETENTION_ROWS = ("snow", "rain", "fog")
+#: Rows that cost the paper's hosts at most ~1 AP (Crosstalk 0.1-1.1, Impulse (L) -0.1-0.3) and the
+#: camera noise rows that cost them 2.9-8.1: the targets a realistic host meets (``profile_targets``).
+CHEAP_ROWS, CAMERA_NOISE_ROWS = ("crosstalk", "impulse_l"), ("gaussian_c", "uniform_c", "impulse_c")
+#: Target bounds: Spearman with Focals Conv-F, the most a cheap row may cost, the least a camera noise
+#: row costs, and how far the retention band is widened beyond the paper's two hosts on each side.
+MIN_SPEARMAN, MAX_CHEAP_DROP, MIN_CAMERA_DROP, RETENTION_MARGIN = 0.6, 5.0, 2.0, 0.1
+
+
+def retention_band(name: str, margin: float = RETENTION_MARGIN) -> tuple[float, float]:
+    """The range of AP corrupted / AP clean the paper's two hosts span on ``name`` (Table 1), widened by
+    ``margin`` on each side: snow (0.25, 0.50), rain (0.39, 0.66), fog (0.42, 0.90)."""
+    ratios = [KITTI_C_TABLE1[name][j] / KITTI_C_TABLE1["clean"][j] for j in range(len(PAPER_HOSTS))]
+    return min(ratios) - margin, max(ratios) + margin
+
+
+def profile_targets(profile: dict, clean: float) -> list[dict]:
+    """Whether a host breaks the way the paper's hosts do: one ``{"target", "value", "want", "ok"}`` per
+    check of a ``difficulty_profile`` (rows missing from the profile are left out)."""
+    drops = {r["name"]: r["drop"] for r in profile["rows"]}
+    out = [{"target": "Spearman with Focals Conv-F", "value": profile["spearman"]["Focals Conv-F"],
+            "want": f">= {MIN_SPEARMAN}", "ok": profile["spearman"]["Focals Conv-F"] >= MIN_SPEARMAN}]
+    for name in RETENTION_ROWS:
+        if name in drops:
+            low, high = retention_band(name)
+            value = (clean - drops[name]) / clean if clean else float("nan")
+            out.append({"target": f"{name} retention", "value": value, "want": f"{low:.2f}-{high:.2f}",
+                        "ok": low <= value <= high})
+    out += [{"target": f"{n} drop", "value": drops[n], "want": f"<= {MAX_CHEAP_DROP:g}",
+             "ok": drops[n] <= MAX_CHEAP_DROP} for n in CHEAP_ROWS if n in drops]
+    out += [{"target": f"{n} drop", "value": drops[n], "want": f">= {MIN_CAMERA_DROP:g}",
+             "ok": drops[n] >= MIN_CAMERA_DROP} for n in CAMERA_NOISE_ROWS if n in drops]
+    return out
+
+
+def format_targets(targets: list[dict]) -> str:
+    """A Markdown table of ``profile_targets``."""
+    lines = ["| target | value | wanted | met |", "|---|---|---|---|"]
+    lines += [f"| {t['target']} | {t['value']:.2f} | {t['want']} | {'yes' if t['ok'] else '**no**'} |" for t in targets]
+    return "\n".join(lines)
+
+
 def format_profile(profile: dict) -> str:
     """A Markdown table of ``difficulty_profile``: the host's drop and the paper's per corruption."""
     lines = ["| corruption | this host: drop | MVX-Net (paper) | Focals Conv-F (paper) |", "|---|---|---|---|"]
@@ -120,10 +163,11 @@ def format_profile(profile: dict) -> str:
     return "\n".join(lines)
 
 
-def profile_of_run(run: str | os.PathLike, severity: int = 2, model: str = "host") -> dict | None:
-    """``difficulty_profile`` of ``model`` in a ``bfr grid`` folder from its clean cell and its
-    KITTI-C cells at ``severity`` (Car 3D AP_R40 moderate); None when the clean cell or every
-    Table 1 corruption cell is missing."""
+def profile_of_run(run: str | os.PathLike, severities: Sequence[int] = (2,), model: str = "host") -> dict | None:
+    """``difficulty_profile`` of ``model`` in a ``bfr grid`` folder from its clean cell and its KITTI-C
+    cells (Car 3D AP_R40 moderate), each corruption's AP the mean over ``severities`` (the paper's Table 1
+    rows are means over severities 1-5; a corruption missing one of them is left out); the result also
+    holds ``"clean"`` and ``"severities"``. None when the clean cell or every Table 1 row is missing."""
     from bfr.bench.grid import CLEAN, PRIMARY_METRIC, cell_dir
 
     def ap(corruption: str, sev: int) -> float | None:
@@ -131,7 +175,11 @@ def profile_of_run(run: str | os.PathLike, severity: int = 2, model: str = "host
         return json.loads(path.read_text())["metrics"][PRIMARY_METRIC] if path.is_file() else None
 
     clean = ap(CLEAN, 0)
-    corrupted = {n: v for n in KITTI_C_TABLE1 if n != "clean" and (v := ap(n, severity)) is not None}
+    corrupted = {}
+    for name in KITTI_C_TABLE1:
+        aps = [ap(name, s) for s in severities] if name != "clean" else [None]
+        if all(a is not None for a in aps):
+            corrupted[name] = float(np.mean(aps))
     if clean is None or not corrupted:
         return None
-    return difficulty_profile(clean, corrupted)
+    return {**difficulty_profile(clean, corrupted), "clean": clean, "severities": list(severities)}

@@ -70,6 +70,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(default val)")
     e.add_argument("--max-frames", type=int, default=0, help="use only the first N frames (default 0: all)")
     e.add_argument("--no-camera-ablation", action="store_true", help="skip the modality-zeroed evaluations")
+    e.add_argument("--probes", action="store_true", help="also evaluate with one constant intensity for every "
+                   "return and with every image replaced by its mean colour (default: off)")
     e.add_argument("--out", default=None, help="write the metrics JSON here (default: print only)")
     e.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     e.set_defaults(func=run_eval_host)
@@ -80,7 +82,7 @@ def run_eval_host(args: argparse.Namespace) -> int:
     import torch
 
     from bfr.data.layout import open_split
-    from bfr.eval.hosts import evaluate_host
+    from bfr.eval.hosts import evaluate_host, host_ablations
     from bfr.models.checkpoint import load_host
     from bfr.sim import MANIFEST
 
@@ -90,17 +92,14 @@ def run_eval_host(args: argparse.Namespace) -> int:
     frames = [ds[i] for i in range(len(ds) if not args.max_frames else min(args.max_frames, len(ds)))]
     classes = tuple(host.config.classes)
     nuscenes = host.DETECTIONS == "nuscenes"
-    runs = {"clean": {}}
-    if not args.no_camera_ablation:
-        if host.config.use_camera:
-            runs["camera_zeroed"] = {"camera_off": True}
-        if nuscenes:
-            runs["lidar_zeroed"] = {"lidar_off": True}
-    results = {name: evaluate_host(host, frames, classes=classes, **flags) for name, flags in runs.items()}
+    ablations = [] if args.no_camera_ablation else host_ablations(host)
+    ablations += [a for a in host_ablations(host, probes=True) if args.probes and a not in ablations]
+    results = {name: evaluate_host(host, frames, classes=classes, ablation=None if name == "clean" else name)
+               for name in ["clean", *ablations]}
     for name, metrics in results.items():
         shown = ([("mAP", metrics["mean_ap"] * 100), ("NDS", metrics["nd_score"] * 100)] if nuscenes else
                  [(k, metrics[f"{c}_{k}/moderate_R40"]) for c in classes for k in ("3d", "bev")])
-        print(f"{name:14s} " + "  ".join(f"{k} {v:.2f}" for k, v in shown))
+        print(f"{name:19s} " + "  ".join(f"{k} {v:.2f}" for k, v in shown))
     if args.out:
         record = {"host": args.host, "data": args.data, "split": args.split, "frames": len(frames)}
         manifest = Path(args.data) / MANIFEST
