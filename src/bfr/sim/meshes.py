@@ -9,9 +9,9 @@ Sizes are drawn around KITTI's per-class mean sizes (training-set means of ``l, 
 by Frustum PointNets, Qi et al. CVPR 2018, ``g_type_mean_size``): see ``SIZE_STATS``.
 The clutter classes (hedges, bushes, boulders, covered trailers, containers, dumpsters) are drawn at
 car sizes on purpose, so that a Car is told apart from them by appearance (paint, windows, wheels,
-lights) rather than by its LiDAR outline (issue 7: with box-shaped clutter the camera added nothing).
-They still differ from a Car in LiDAR detail, and a LiDAR-only detector learned to tell them apart
-(issue 8), so the world also has :func:`decoy` s: a Car's exact mesh and materials under a flat wrap,
+lights) rather than by its LiDAR outline (with box-shaped clutter the camera added nothing).
+They still differ from a Car in LiDAR detail, and a LiDAR-only detector learned to tell them apart,
+so the world also has :func:`decoy` s: a Car's exact mesh and materials under a flat wrap,
 which only the camera can tell from a Car.
 """
 from __future__ import annotations
@@ -27,7 +27,7 @@ from bfr.sim.materials import MATERIAL_ID
 
 #: Per-class size statistics ``(mean, std)`` of ``l, w, h`` in metres. Means: KITTI training-set
 #: class means (Frustum PointNets' ``g_type_mean_size``); Car spreads: h 1.53 +- 0.14,
-#: w 1.63 +- 0.10, l 3.88 +- 0.43 (KITTI Car label statistics quoted in issue 7); the other classes'
+#: w 1.63 +- 0.10, l 3.88 +- 0.43 (KITTI Car label statistics); the other classes'
 #: spreads are chosen by hand.
 SIZE_STATS = {
     "Car": ((3.88, 0.43), (1.63, 0.10), (1.53, 0.14)),
