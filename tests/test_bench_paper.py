@@ -32,17 +32,25 @@ def test_spearman_of_a_host_that_orders_like_focals_is_one():
     assert np.isnan(difficulty_profile(clean, {"snow": 1.0})["spearman"][PAPER_HOSTS[0]])
 
 
+def host_cell(run, corruption, severity, ap):
+    """A cell's host result as `bfr grid` writes it (only the primary metric)."""
+    import json
+
+    from bfr.bench.grid import PRIMARY_METRIC, cell_dir
+
+    folder = cell_dir(run, corruption, severity)
+    folder.mkdir(parents=True)
+    (folder / "host.json").write_text(json.dumps({"metrics": {PRIMARY_METRIC: ap}}))
+
+
 def test_profile_of_a_grid_folder(tmp_path, capsys):
     """Cells written as `bfr grid` writes them -> the printed and saved profile."""
     import json
+    from functools import partial
 
-    from bfr.bench.grid import PRIMARY_METRIC, cell_dir, print_profile
+    from bfr.bench.grid import print_profile
 
-    def cell(corruption, severity, ap):
-        folder = cell_dir(tmp_path, corruption, severity)
-        folder.mkdir(parents=True)
-        (folder / "host.json").write_text(json.dumps({"metrics": {PRIMARY_METRIC: ap}}))
-
+    cell = partial(host_cell, tmp_path)
     cell("clean", 0, 80.0)
     cell("snow", 2, 30.0)
     cell("fog", 2, 50.0)
@@ -54,3 +62,38 @@ def test_profile_of_a_grid_folder(tmp_path, capsys):
     # the paper's drops: snow 51.36 > fog 40.84 > crosstalk 0.09 (Focals Conv-F): same order
     assert saved["spearman"]["Focals Conv-F"] == pytest.approx(1.0)
     assert "| snow | 50.00 | 51.30 | 51.36 |" in capsys.readouterr().out
+
+
+def test_retention_bands_are_the_papers_hosts_widened():
+    """Snow retains 27.29 / 78.59 = 0.347 (MVX-Net) and 34.56 / 85.92 = 0.402 (Focals Conv-F) in Table 1."""
+    from bfr.bench.paper import retention_band
+
+    assert retention_band("snow") == pytest.approx((27.29 / 78.59 - 0.1, 34.56 / 85.92 + 0.1))
+    assert retention_band("rain") == pytest.approx((41.99 / 85.92 - 0.1, 43.85 / 78.59 + 0.1))
+    assert retention_band("fog") == pytest.approx((45.08 / 85.92 - 0.1, 63.03 / 78.59 + 0.1))
+
+
+def test_profile_over_severities_1_to_5_with_its_targets(tmp_path, capsys):
+    import json
+    from functools import partial
+
+    from bfr.bench.grid import print_profile
+
+    cell = partial(host_cell, tmp_path)
+    cell("clean", 0, 80.0)
+    for s in range(1, 6):
+        cell("snow", s, 10.0 + 10 * s)   # mean 40: retention 0.5, inside 0.25-0.50
+        cell("crosstalk", s, 70.0)       # drop 10: over the 5 AP bound
+        cell("gaussian_c", s, 77.0)      # drop 3: at least 2
+    cell("fog", 2, 60.0)                  # severity 2 only: in the severity-2 profile, not in the mean
+    print_profile(tmp_path)
+    mean = json.loads((tmp_path / "difficulty_profile_s1-5.json").read_text())
+    assert mean["severities"] == [1, 2, 3, 4, 5] and [r["name"] for r in mean["rows"]] == ["snow", "crosstalk",
+                                                                                          "gaussian_c"]
+    assert [r["drop"] for r in mean["rows"]] == pytest.approx([40.0, 10.0, 3.0])
+    got = {t["target"]: (round(t["value"], 4), t["ok"]) for t in mean["targets"]}
+    assert got["snow retention"] == (0.5, True)
+    assert got["crosstalk drop"] == (10.0, False) and got["gaussian_c drop"] == (3.0, True)
+    two = json.loads((tmp_path / "difficulty_profile.json").read_text())
+    assert [r["name"] for r in two["rows"]] == ["snow", "fog", "crosstalk", "gaussian_c"]
+    assert "as the mean over severities 1-5" in capsys.readouterr().out

@@ -28,12 +28,14 @@ def written(kitti_fixture_root, tmp_path_factory):
 
 
 def test_parse_severities():
-    assert parse_severities("1-5") == [1, 2, 3, 4, 5]
-    assert parse_severities("1,3,5") == [1, 3, 5]
-    assert parse_severities("2") == [2]
-    assert parse_severities("1-2,5") == [1, 2, 5]
-    with pytest.raises(argparse.ArgumentTypeError, match="expected"):
+    assert parse_severities("1-5") == (1, 2, 3, 4, 5)
+    assert parse_severities("1,3,5") == (1, 3, 5)
+    assert parse_severities("2") == (2,)
+    assert parse_severities("1-2,5") == (1, 2, 5)
+    with pytest.raises(ValueError, match="expected"):
         parse_severities("one")
+    with pytest.raises(ValueError, match="the range 5-1 selects nothing"):
+        parse_severities("5-1")
 
 
 def test_copy_reads_back_as_the_registry_output(written, kitti_fixture_root):
@@ -54,7 +56,9 @@ def test_copy_reads_back_as_the_registry_output(written, kitti_fixture_root):
     labels = KittiDataset(written, split="val", corruption="density", severity=2)["000008"].labels
     assert np.array_equal(labels["name"], clean["000008"].labels["name"])
     manifest = json.loads((written / "kitti_c" / "manifest.json").read_text())
+    source = manifest.pop("source")  # what the copy was made from: the root and each frame's files
     assert manifest == {"seed": 4, "split": "val", "corruptions": {"density": [1, 2], "gaussian_c": [1, 2]}}
+    assert source["data"] == str(kitti_fixture_root.resolve()) and set(source["frames"]) == {"000000", "000008"}
 
 
 def test_names_comma_separated_like_grid(written, kitti_fixture_root):

@@ -1,6 +1,7 @@
-"""BFR-L's sparse route on real spconv ``SparseConvTensor``s, in a host shaped like OpenPCDet's
-``VoxelBackBone8x`` / ``VoxelBackBone8xFocal``: stages ``backbone_3d.conv3`` / ``conv4`` return a tuple whose first
-element is the sparse tensor, ``(x, batch_dict)`` or, as the Focals Conv-F stages do, ``(x, batch_dict, loss)``.
+"""BFR-L's sparse route on real spconv ``SparseConvTensor``s, in a host shaped like Focals Conv-F's
+``VoxelBackBone8xFocal``: stages ``backbone_3d.conv3`` / ``conv4`` return a tuple whose first element is the sparse
+tensor, ``(x, batch_dict)`` as in the authors' dvlab-research/FocalsConv or ``(x, batch_dict, loss)`` as in OpenPCDet
+(tests/real_hosts/test_openpcdet_focalsconv.py runs OpenPCDet's own).
 The recipe is the paper's ``recipe("focalsconv", "l")``; the CPU backward needs ``bfr.sparse.spconv_cpu_backward``."""
 from __future__ import annotations
 
@@ -20,13 +21,12 @@ SHAPE = [20, 20, 12]
 
 
 class Stage(nn.Module):
-    """A submanifold block (or a strided block with ``stride``) returning a tuple of ``length``."""
+    """A submanifold conv-BN-ReLU block returning a tuple of ``length``."""
 
-    def __init__(self, cin: int, cout: int, key: str, length: int, stride: int = 1) -> None:
+    def __init__(self, cin: int, cout: int, key: str, length: int) -> None:
         super().__init__()
-        first = (spconv.SparseConv3d(cin, cout, 3, stride=stride, padding=1, bias=False, indice_key=key + "_down")
-                 if stride > 1 else spconv.SubMConv3d(cin, cout, 3, padding=1, bias=False, indice_key=key))
-        self.block = spconv.SparseSequential(first, nn.BatchNorm1d(cout), nn.ReLU())
+        conv = spconv.SubMConv3d(cin, cout, 3, padding=1, bias=False, indice_key=key)
+        self.block = spconv.SparseSequential(conv, nn.BatchNorm1d(cout), nn.ReLU())
         self.length = length
 
     def forward(self, x, batch_dict):
@@ -39,7 +39,9 @@ class Backbone3D(nn.Module):
         super().__init__()
         self.conv1 = Stage(4, 64, "subm1", length)
         self.conv3 = Stage(64, 64, "subm3", length)
-        self.conv4 = Stage(64, 64, "spconv4", length, stride=2)
+        # submanifold: its output sites are its input sites. A strided SparseConv3d orders its output sites by a
+        # hash table, which on a CPU can differ between two runs on one input (a host that differs from itself).
+        self.conv4 = Stage(64, 64, "subm4", length)
 
     def forward(self, x):
         batch_dict = {}

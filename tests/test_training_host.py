@@ -43,8 +43,8 @@ def test_resume_continues_the_same_schedule(tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
     state = json.loads((latest_checkpoint(tmp_path / "b") / "state.json").read_text())
     assert state["epoch"] == 3 and state["step"] == 6 and [h["epoch"] for h in state["history"]] == [1, 2, 3]
-    # only the last two epoch folders are kept; no temporary folder is left behind
-    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == ["epoch_002", "epoch_003", "latest.json"]
+    # only the last two epoch folders are kept (and the writer lock); no temporary folder is left behind
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == [".bfr-lock", "epoch_002", "epoch_003", "latest.json"]
     meta = json.loads((tmp_path / "b" / "epoch_003" / "host.json").read_text())
     assert meta["seed"] == 3 and meta["epoch"] == 3 and meta["config"]["model"] == "pointfusion"
 

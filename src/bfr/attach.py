@@ -25,7 +25,7 @@ from torch import nn
 
 from bfr import __version__
 from bfr.config import CameraRepairConfig, LidarRepairConfig, RepairConfig
-from bfr.data._io import atomic_write_bytes, atomic_write_text, state_dict_bytes
+from bfr.data._io import WeightsMismatchError, atomic_write_bytes, atomic_write_text, check_fits, state_dict_bytes
 from bfr.host.freeze import fingerprint, freeze, set_host_mode, tensor_signature
 from bfr.host.selectors import Selector, SelectorError
 from bfr.repair.camera import CameraRepair
@@ -462,6 +462,8 @@ def load_repair(host: nn.Module, directory: str | os.PathLike, strict: bool = Tr
         host_meta, weights_meta = meta["host"], meta["weights"]
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise RepairCheckpointError(f"{meta_path}: not a valid BFR repair config ({e!r})") from None
+    except ValueError as e:  # a config field of another type or out of range, named by the config
+        raise RepairCheckpointError(f"{meta_path}: {e}") from None
     if meta.get("format") != FORMAT:
         raise RepairCheckpointError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r}")
     found = fingerprint(host)
@@ -489,6 +491,16 @@ def load_repair(host: nn.Module, directory: str | os.PathLike, strict: bool = Tr
     if bad:
         raise RepairCheckpointError(f"{weights_path}: {len(bad)} tensor(s) hold NaN or inf values, e.g. "
                                     f"{', '.join(bad[:3])} (a diverged training run?)")
+    def skeleton() -> dict[str, torch.Tensor]:  # built on the meta device: the shapes, nothing allocated
+        built = RepairedHost(host, config)
+        state = built.repairs.state_dict()
+        built.detach()
+        return state
+
+    try:
+        check_fits(skeleton, weights_path, meta_path)
+    except WeightsMismatchError as e:
+        raise RepairCheckpointError(str(e)) from None
     repaired = RepairedHost(host, config)
     try:
         repaired.repairs.load_state_dict(state, strict=True)

@@ -92,13 +92,27 @@ def main(argv: list[str] | None = None, report_errors: bool | None = None) -> in
     except USER_ERRORS as exc:
         if args.debug or not report_errors:
             raise
+        _close_progress_bars()
         print(f"error: {error_message(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:
         if args.debug or not report_errors:
             raise
+        _close_progress_bars()
         print(f"interrupted: {exc.args[0] if exc.args else 'rerun the same command to resume'}", file=sys.stderr)
         return 130
+
+
+def _close_progress_bars() -> None:
+    """Close the progress bars an error left open, so that the error starts a line of its own (on a
+    terminal the closed bar is erased; in a log it ends its line)."""
+    from tqdm import tqdm
+
+    bars = list(getattr(tqdm, "_instances", ()))
+    for bar in bars:
+        bar.close()
+    if bars and not sys.stderr.isatty():
+        print(file=sys.stderr)
 
 
 def error_message(exc: BaseException) -> str:

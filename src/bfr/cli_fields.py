@@ -5,23 +5,151 @@ is the field name with dashes (``batch_size`` -> ``--batch-size``), its type the
 default the field's, and ``--help`` prints that default. Booleans get ``--x`` / ``--no-x``. Metadata
 ``parse`` (a function of the flag's text), ``choices``, ``flag`` (another name) and ``aliases`` (more
 option strings, e.g. an old spelling) refine a field; ``repeat`` makes a tuple field a repeatable flag
-(``--repair A --repair B``).
+(``--repair A --repair B``); ``min`` / ``max`` (inclusive) and ``above`` (exclusive) bound a number,
+or each number of a tuple.
+
+:func:`check_fields` checks a config's values against the annotations and bounds of its fields (a
+config calls it in ``__post_init__``, so values from flags, JSON files and code are checked alike);
+the flags check the bounds when they are parsed.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
+import math
 import shlex
+import types
 import typing
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 
 def config_field(default: Any = dataclasses.MISSING, *, help: str, **metadata: Any) -> Any:
     """A dataclass field with its command-line ``help`` (and optional ``parse`` / ``choices`` /
-    ``flag`` / ``aliases`` / ``format`` / ``repeat`` metadata); ``default_factory`` is passed through."""
+    ``flag`` / ``aliases`` / ``format`` / ``repeat`` / ``min`` / ``max`` / ``above`` metadata);
+    ``default_factory`` is passed through."""
     factory = metadata.pop("default_factory", dataclasses.MISSING)
     return dataclasses.field(default=default, default_factory=factory, metadata={"help": help, **metadata})
+
+
+BOUNDS = ("min", "max", "above")
+
+
+def check_bounds(value: Any, bounds: dict[str, Any], where: str) -> None:
+    """Raise ``ValueError`` naming ``where`` when the number ``value`` breaks ``bounds`` (:data:`BOUNDS`)."""
+    if "min" in bounds and value < bounds["min"]:
+        raise ValueError(f"{where}: must be >= {bounds['min']}, got {value!r}")
+    if "max" in bounds and value > bounds["max"]:
+        raise ValueError(f"{where}: must be <= {bounds['max']}, got {value!r}")
+    if "above" in bounds and not value > bounds["above"]:
+        raise ValueError(f"{where}: must be > {bounds['above']}, got {value!r}")
+
+
+_KIND_NAMES = {int: "an integer", float: "a number", str: "a string"}
+
+
+def bounded(kind: Callable[[str], Any], **bounds: Any) -> Callable[[str], Any]:
+    """An argparse ``type``: ``kind`` of the flag's text within ``bounds`` (``min``, ``max``, ``above``),
+    so that ``--threads 0`` is refused when the command line is parsed."""
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {_KIND_NAMES.get(kind, kind.__name__)}, got {text!r}") from None
+        if isinstance(value, (int, float)):
+            try:
+                check_bounds(value, bounds, "value")
+            except ValueError as exc:
+                raise argparse.ArgumentTypeError(str(exc).removeprefix("value: ")) from None
+        return value
+
+    parse.__name__ = getattr(kind, "__name__", "value")
+    return parse
+
+
+def _parse_or_argument_error(parse: Callable[[str], Any]) -> Callable[[str], Any]:
+    """``parse`` with its ``ValueError`` shown as the flag's error message (argparse hides it otherwise)."""
+    def wrapped(text: str) -> Any:
+        try:
+            return parse(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    wrapped.__name__ = getattr(parse, "__name__", "value")
+    return wrapped
+
+
+@functools.lru_cache(maxsize=None)
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def check_fields(config: Any) -> None:
+    """Check every field of the dataclass instance ``config`` against its annotation and bounds, and
+    normalize it: ``int`` (an integral float such as JSON's ``64.0`` becomes an int; a bool or a string
+    is refused), ``float`` (finite), ``str``, ``bool``, ``dict``, tuples and lists of those (a list
+    becomes the annotated tuple), ``X | None``; other annotations (nested configs) check themselves.
+    Raises ``ValueError`` naming ``Class.field`` and the value."""
+    cls = type(config)
+    hints = _hints(cls)
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        bounds = {k: f.metadata[k] for k in BOUNDS if k in f.metadata}
+        checked = _check_value(value, hints[f.name], bounds, f"{cls.__name__}.{f.name}")
+        if checked is not value:
+            object.__setattr__(config, f.name, checked)  # frozen dataclasses too
+
+
+def _check_value(value: Any, annotation: Any, bounds: dict[str, Any], where: str) -> Any:
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        options = [a for a in args if a is not type(None)]
+        errors = []
+        for option in options:
+            try:
+                return _check_value(value, option, bounds, where)
+            except ValueError as exc:
+                errors.append(exc)
+        raise errors[0]
+    if annotation is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if annotation is int:
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{where}: expected an integer, got {value!r}")
+        check_bounds(value, bounds, where)
+        return value
+    if annotation is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ValueError(f"{where}: expected a finite number, got {value!r}")
+        check_bounds(value, bounds, where)
+        return value
+    if annotation is str:
+        if not isinstance(value, str):
+            raise ValueError(f"{where}: expected a string, got {value!r}")
+        return value
+    if origin in (tuple, list):
+        if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
+            raise ValueError(f"{where}: expected a list, got {value!r}")
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise ValueError(f"{where}: expected {len(args)} values, got {value!r}")
+            kinds = args
+        else:
+            kinds = (args[0] if args else Any,) * len(value)
+        items = [_check_value(v, k, bounds, f"{where}[{i}]") for i, (v, k) in enumerate(zip(value, kinds))]
+        return tuple(items) if origin is tuple else items
+    if origin is dict or annotation is dict:
+        if not isinstance(value, dict):
+            raise ValueError(f"{where}: expected a JSON object, got {value!r}")
+        return value
+    return value
 
 
 def parse_json_object(text: str) -> dict[str, Any]:
@@ -81,12 +209,13 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, skip: Itera
             parser.add_argument(*flags, action=argparse.BooleanOptionalAction, default=default,
                                 help=f"{text} (default: {'on' if default else 'off'})")
             continue
+        bounds = {k: f.metadata[k] for k in BOUNDS if k in f.metadata}
         if f.metadata.get("repeat"):
             kw.update(action="append", type=str, metavar=f.name.upper())
         elif "parse" in f.metadata:
-            kw["type"] = f.metadata["parse"]
+            kw["type"] = _parse_or_argument_error(f.metadata["parse"])
         elif _scalar_type(hints[f.name]) is not None:
-            kw["type"] = _scalar_type(hints[f.name])
+            kw["type"] = bounded(_scalar_type(hints[f.name]), **bounds)
         else:
             raise TypeError(f"{cls.__name__}.{f.name}: no command-line type for {hints[f.name]}; give metadata 'parse'")
         if "choices" in f.metadata:

@@ -12,6 +12,7 @@ import dataclasses
 import json
 from typing import Any
 
+from bfr.cli_fields import check_fields
 from bfr.data.bev import BevGrid
 from bfr.data.range_image import RangeImageSpec
 
@@ -49,29 +50,22 @@ class CameraRepairConfig:
     """
 
     boundary: str
-    channels: list[int]
-    bottleneck: int = 64
-    groups: int = 8
-    residual_weight: float = 0.0
+    channels: list[int] = dataclasses.field(metadata={"min": 1})
+    bottleneck: int = dataclasses.field(default=64, metadata={"min": 1})
+    groups: int = dataclasses.field(default=8, metadata={"min": 1})
+    residual_weight: float = dataclasses.field(default=0.0, metadata={"min": 0})
     residual_norm: str = "absolute"
-    lr: float = 4.63e-4
+    lr: float = dataclasses.field(default=4.63e-4, metadata={"above": 0})
 
     def __post_init__(self) -> None:
         where = "CameraRepairConfig"
-        _check(isinstance(self.boundary, str) and bool(self.boundary), f"{where}.boundary",
-               f"a non-empty selector string, got {self.boundary!r}")
-        _check(isinstance(self.channels, (list, tuple)) and len(self.channels) > 0, f"{where}.channels",
-               f"one channel count per level, got {self.channels!r}")
-        self.channels = [int(c) for c in self.channels]
-        _check(all(c >= 1 for c in self.channels), f"{where}.channels", f"must be >= 1, got {self.channels}")
-        _check(int(self.bottleneck) >= 1 and int(self.groups) >= 1, f"{where}.bottleneck",
-               f"bottleneck and groups must be >= 1, got {self.bottleneck}, {self.groups}")
-        _check(int(self.bottleneck) % int(self.groups) == 0, f"{where}.groups",
+        check_fields(self)
+        _check(bool(self.boundary), f"{where}.boundary", f"a non-empty selector string, got {self.boundary!r}")
+        _check(len(self.channels) > 0, f"{where}.channels", f"one channel count per level, got {self.channels!r}")
+        _check(self.bottleneck % self.groups == 0, f"{where}.groups",
                f"bottleneck {self.bottleneck} is not divisible by {self.groups} GroupNorm groups")
-        _check(self.residual_weight >= 0, f"{where}.residual_weight", f"must be >= 0, got {self.residual_weight}")
         _check(self.residual_norm in RESIDUAL_NORMS, f"{where}.residual_norm",
                f"{self.residual_norm!r} is not one of {RESIDUAL_NORMS}")
-        _check(self.lr > 0, f"{where}.lr", f"must be > 0, got {self.lr}")
 
 
 @dataclasses.dataclass
@@ -102,25 +96,26 @@ class LidarRepairConfig:
     """
 
     boundary: str
-    channels: int
+    channels: int = dataclasses.field(metadata={"min": 1})
     kind: str = "dense"
     candidates: list[str] | None = None
     gate: str = "polynomial"
     anchor_logit: float = 2.0
-    hidden: int = 16
+    hidden: int = dataclasses.field(default=16, metadata={"min": 1})
     points: str | None = None
     grid: BevGrid | None = None
-    lr: float = 2e-4
-    candidate_hidden: int | None = None
+    lr: float = dataclasses.field(default=2e-4, metadata={"above": 0})
+    candidate_hidden: int | None = dataclasses.field(default=None, metadata={"min": 1})
     range_image: RangeImageSpec = dataclasses.field(default_factory=RangeImageSpec)
-    sparse_dims: int = 3
-    balance_weight: float = 0.01
-    layerscale_weight: float = 0.01
-    residual_weight: float = 1.0
-    teacher_weight: float = 1.0
+    sparse_dims: int = dataclasses.field(default=3, metadata={"min": 1})
+    balance_weight: float = dataclasses.field(default=0.01, metadata={"min": 0})
+    layerscale_weight: float = dataclasses.field(default=0.01, metadata={"min": 0})
+    residual_weight: float = dataclasses.field(default=1.0, metadata={"min": 0})
+    teacher_weight: float = dataclasses.field(default=1.0, metadata={"min": 0})
 
     def __post_init__(self) -> None:
         where = "LidarRepairConfig"
+        check_fields(self)
         _check(self.kind in CANDIDATES, f"{where}.kind", f"{self.kind!r} is not 'dense' or 'sparse'")
         allowed = CANDIDATES[self.kind]
         self.candidates = list(allowed if self.candidates is None else self.candidates)
@@ -128,13 +123,6 @@ class LidarRepairConfig:
                f"{where}.candidates", f"{self.candidates} must be distinct names from {list(allowed)} "
                f"for kind={self.kind!r}")
         _check(self.gate in GATES, f"{where}.gate", f"{self.gate!r} is not one of {sorted(GATES)}")
-        for name in ("channels", "hidden", "sparse_dims"):
-            _check(int(getattr(self, name)) >= 1, f"{where}.{name}", f"must be >= 1, got {getattr(self, name)!r}")
-        _check(self.candidate_hidden is None or self.candidate_hidden >= 1, f"{where}.candidate_hidden",
-               f"must be >= 1 or None, got {self.candidate_hidden!r}")
-        for name in ("balance_weight", "layerscale_weight", "residual_weight", "teacher_weight"):
-            _check(getattr(self, name) >= 0, f"{where}.{name}", f"must be >= 0, got {getattr(self, name)!r}")
-        _check(self.lr > 0, f"{where}.lr", f"must be > 0, got {self.lr}")
         if self.grid is not None:
             self.grid = BevGrid.from_dict(self.grid, f"{where}.grid")
         self.range_image = RangeImageSpec.from_dict(self.range_image, f"{where}.range_image")

@@ -21,6 +21,7 @@ from importlib import resources
 from pathlib import Path
 
 import bfr
+from bfr.cli_fields import bounded
 
 log = logging.getLogger(__name__)
 
@@ -48,14 +49,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the embedded end-to-end demo (what `make demo` runs)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="runs/demo", help="output folder (default: runs/demo)")
-    p.add_argument("--frames", type=int, default=DEMO_FRAMES,
+    p.add_argument("--frames", type=bounded(int, min=1), default=DEMO_FRAMES,
                    help=f"validation frames to generate and score (default {DEMO_FRAMES})")
-    p.add_argument("--world-seed", type=int, default=7, help="seed of the generated world (default 7)")
+    p.add_argument("--world-seed", type=bounded(int, min=0), default=7, help="seed of the generated world (default 7)")
     p.add_argument("--full", action="store_true", help="run severities 1-5 instead of severity 2")
-    p.add_argument("--bootstrap", type=int, default=500, help="bootstrap resamples of the report (default 500)")
-    p.add_argument("--threads", type=int, default=DEMO_THREADS,
+    p.add_argument("--bootstrap", type=bounded(int, min=1), default=500,
+                   help="bootstrap resamples of the report (default 500)")
+    p.add_argument("--threads", type=bounded(int, min=1), default=DEMO_THREADS,
                    help=f"torch CPU threads per worker (default {DEMO_THREADS}: reproducible numbers; see the README)")
-    p.add_argument("--workers", type=int, default=DEMO_WORKERS,
+    p.add_argument("--workers", type=bounded(int, min=1), default=DEMO_WORKERS,
                    help=f"processes that generate the frames and score the grid's cells, one core each "
                    f"(default {DEMO_WORKERS}; the numbers do not depend on it)")
     p.set_defaults(func=run)

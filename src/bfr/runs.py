@@ -5,29 +5,37 @@ A run folder holds complete epoch folders and an atomic pointer to the newest on
     OUT/epoch_003/<model files>, optimizer.safetensors, state.json
     OUT/latest.json      {"epoch": 3, "dir": "epoch_003"}
 
-An epoch folder is written under a temporary name and renamed into place, and only then is
-``latest.json`` replaced, so a run killed at any moment resumes from its last complete epoch.
-A run writes only into a folder that is empty or already a run folder (:func:`check_run_folder`),
-and prunes only epoch folders older than the one it just wrote.
+An epoch folder is written under a temporary name and renamed into place as a whole, and only
+then is ``latest.json`` replaced, so a run killed at any moment resumes from its last complete epoch
+(the killed run's temporary is removed). A run writes only into a folder that is empty or already a
+run folder, holding its writer lock for its whole life (:func:`open_run_folder`), and prunes only
+epoch folders older than the one it just wrote.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
 import os
+import re
 import shutil
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 import torch
 from safetensors.torch import load as load_safetensors, save as save_safetensors
 
-from bfr.data._io import OutputFolderError, atomic_write_bytes, atomic_write_text, check_output_folder
+from bfr.data._io import (
+    OutputFolderError, atomic_write_bytes, atomic_write_text, check_output_folder, folder_written_whole, read_json,
+    writer_lock,
+)
 
 LATEST = "latest.json"
 OPTIMIZER = "optimizer.safetensors"
 STATE = "state.json"
+#: The name of an epoch folder.
+EPOCH_DIR = re.compile(r"epoch_(\d{3,})")
 
 
 def optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -48,11 +56,18 @@ def load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor],
 
 
 def latest_checkpoint(out: str | os.PathLike) -> Path | None:
-    """The newest complete epoch folder of a run, or None."""
+    """The newest complete epoch folder of a run, or None; a pointer that is no JSON or names no
+    complete epoch folder of the run is an error naming the file and its key."""
     pointer = Path(out) / LATEST
     if not pointer.is_file():
         return None
-    return Path(out) / json.loads(pointer.read_text())["dir"]
+    latest = read_json(pointer, "run pointer")
+    name = latest.get("dir") if isinstance(latest, dict) else None
+    if not isinstance(name, str) or not EPOCH_DIR.fullmatch(name) or not (Path(out) / name / STATE).is_file():
+        raise OutputFolderError(f"{pointer}: key 'dir' is {name!r}, not a complete epoch folder of this run "
+                                f"(epoch_NNN holding {STATE}); it should read e.g. "
+                                '{"epoch": 3, "dir": "epoch_003"}')
+    return Path(out) / name
 
 
 def _resolve_checkpoint_dir(path: str | os.PathLike, config_file: str, what: str, error: type[Exception]) -> Path:
@@ -86,6 +101,19 @@ def check_run_folder(out: str | os.PathLike) -> Path:
     return check_output_folder(out, [LATEST], "a bfr training run")
 
 
+@contextlib.contextmanager
+def open_run_folder(out: str | os.PathLike, writer: bool = True) -> Iterator[Path]:
+    """The run folder ``out`` (:func:`check_run_folder`), with its writer lock held for the block when
+    this process is its ``writer`` (a second training into the same folder is refused, naming the
+    holder's pid); the other ranks of a distributed run only read it."""
+    root = check_run_folder(out)
+    if not writer:
+        yield root
+        return
+    with writer_lock(root):
+        yield check_run_folder(root)  # again: another writer may have written there before the lock was taken
+
+
 class NonFiniteLossError(RuntimeError):
     """Training produced a NaN / inf loss; it stopped before the optimizer step."""
 
@@ -111,7 +139,10 @@ def check_resumable(folder: Path, key: str, config: Any, may_change: set[str],
     """Refuse to resume from ``folder`` when its ``state.json[key]`` differs from the dataclass ``config``
     in any field outside ``may_change`` (where the run writes, how long it runs, how many cores);
     ``renamed`` maps older saved field names to the config's."""
-    saved = {(renamed or {}).get(k, k): v for k, v in json.loads((folder / STATE).read_text())[key].items()}
+    state = read_json(folder / STATE, "epoch state")
+    if not isinstance(state, dict) or not isinstance(state.get(key), dict):
+        raise ValueError(f"{folder / STATE}: no key {key!r} (the config the run was started with)")
+    saved = {(renamed or {}).get(k, k): v for k, v in state[key].items()}
     diff = {k: (saved.get(k), v) for k, v in dataclasses.asdict(config).items()
             if k not in may_change and saved.get(k) != (list(v) if isinstance(v, tuple) else v)}
     if diff:
@@ -121,7 +152,7 @@ def check_resumable(folder: Path, key: str, config: Any, may_change: set[str],
 
 def read_checkpoint(folder: Path, opt: torch.optim.Optimizer) -> dict[str, Any]:
     """Load the optimizer state of an epoch folder into ``opt``; returns its ``state.json``."""
-    state = json.loads((folder / STATE).read_text())
+    state = read_json(folder / STATE, "epoch state")
     load_optimizer(opt, load_safetensors((folder / OPTIMIZER).read_bytes()), state)
     return state
 
@@ -134,24 +165,18 @@ def save_checkpoint(out: Path, state: dict[str, Any], write_model: Callable[[Pat
     ``state.json``) up to this one, the ``keep`` newest are kept; later ones are never touched.
     """
     name = f"epoch_{state['epoch']:03d}"
-    tmp = out / f".{name}.tmp"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-    write_model(tmp)
-    tensors, groups = optimizer_tensors(opt)
-    atomic_write_bytes(tmp / OPTIMIZER, save_safetensors(tensors))
-    atomic_write_text(tmp / STATE, json.dumps({**state, **groups}, indent=2, sort_keys=True) + "\n")
     final = out / name
-    if final.exists():
-        if not (final / STATE).is_file():
-            raise OutputFolderError(f"{final}: exists but is no epoch folder of a run (no {STATE}); "
-                                    "move it away or choose another --out")
-        shutil.rmtree(final)  # a later epoch of this run, written before it was killed
-    os.replace(tmp, final)
+    if final.exists() and not (final / STATE).is_file():
+        raise OutputFolderError(f"{final}: exists but is no epoch folder of a run (no {STATE}); "
+                                "move it away or choose another --out")
+    with folder_written_whole(final) as tmp:  # replaces a later epoch of this run written before it was killed
+        write_model(tmp)
+        tensors, groups = optimizer_tensors(opt)
+        atomic_write_bytes(tmp / OPTIMIZER, save_safetensors(tensors))
+        atomic_write_text(tmp / STATE, json.dumps({**state, **groups}, indent=2, sort_keys=True) + "\n")
     atomic_write_text(out / LATEST, json.dumps({"epoch": state["epoch"], "dir": name}) + "\n")
-    ours = sorted((int(p.name[6:]), p) for p in out.glob("epoch_*")
-                  if p.name[6:].isdigit() and int(p.name[6:]) <= state["epoch"] and (p / STATE).is_file())
+    ours = sorted((int(m.group(1)), p) for p in out.iterdir() if (m := EPOCH_DIR.fullmatch(p.name))
+                  and int(m.group(1)) <= state["epoch"] and (p / STATE).is_file())
     for _, old in ours[:-keep]:
         shutil.rmtree(old)
     return final

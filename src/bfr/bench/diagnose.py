@@ -51,7 +51,7 @@ from tqdm import tqdm
 import bfr
 from bfr.bench.grid import CLEAN, dataset_of, frame_range, frames_of, model_specs
 from bfr.bench.paper import PAPER_SUITES, paper_cells, suite_groups
-from bfr.cli_fields import add_config_arguments, command_line, config_field, config_from_args, parse_names
+from bfr.cli_fields import add_config_arguments, check_fields, command_line, config_field, config_from_args, parse_names
 from bfr.corrupt import info, names
 from bfr.data._io import atomic_write_text, check_output_folder
 from bfr.host.selectors import Selector
@@ -89,25 +89,22 @@ class DiagnoseConfig:
     names: tuple[str, ...] | None = config_field(None, help="only these corruptions of the suite, comma "
                                                  "separated (none: all, or the paper's table corruptions)",
                                                  parse=parse_names, format=lambda v: ",".join(v))
-    severity: int = config_field(2, help="corruption severity (nuscenes-r: each failure at its table setting)")
-    max_frames: int = config_field(0, help="first N frames only (0: all)")
-    holdout: int = config_field(0, help="only the last N frames of --split (0: all)")
-    seed: int = config_field(0, help="corruption seed (without --kittic)")
-    threads: int = config_field(2, help="torch CPU threads")
+    severity: int = config_field(2, help="corruption severity (nuscenes-r: each failure at its table setting)", min=1)
+    max_frames: int = config_field(0, help="first N frames only (0: all)", min=0)
+    holdout: int = config_field(0, help="only the last N frames of --split (0: all)", min=0)
+    seed: int = config_field(0, help="corruption seed (without --kittic)", min=0)
+    threads: int = config_field(2, help="torch CPU threads", min=1)
     version: str | None = config_field(
         None, help="nuScenes table folder under --data (none: the one folder holding sample.json)")
 
     def __post_init__(self) -> None:
-        self.repair = tuple(self.repair)
+        check_fields(self)
         if not self.repair:
             raise ValueError("--repair: give at least one repair folder")
-        self.names = None if self.names is None else tuple(self.names)
         suite = names(self.suite)
         unknown = [c for c in self.names or () if c not in suite]
         if unknown:
             raise ValueError(f"--names: {unknown} are not in suite {self.suite!r}: {', '.join(suite)}")
-        if self.max_frames < 0 or self.holdout < 0:
-            raise ValueError("--max-frames and --holdout must be >= 0")
 
     def corruptions(self) -> list[str]:
         return list(self.names) if self.names is not None else list(PAPER_SUITES.get(self.suite, names(self.suite)))

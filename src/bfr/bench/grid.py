@@ -56,14 +56,20 @@ from tqdm import tqdm
 
 import bfr
 from bfr.bench.paper import PAPER_SUITES, paper_cells
-from bfr.cli_fields import add_config_arguments, config_field, config_from_args, parse_names
+from bfr.cli_fields import add_config_arguments, bounded, check_fields, config_field, config_from_args, parse_names
 from bfr.corrupt import apply, names, parse_severities
-from bfr.data._io import atomic_write_text, check_name, check_output_folder
+from bfr.data._io import (
+    atomic_write_text, check_name, check_output_folder, read_json, refuse_symlink, writer_lock,
+)
 from bfr.repair.gates import Routing
 
 log = logging.getLogger(__name__)
 
 CLEAN = "clean"
+#: The model name of the grid's bare host, and the name of each cell's ground-truth file (``gt.json``).
+HOST, GT = "host", "gt"
+#: Names no other model may have: a cell's files and folders are named by them.
+RESERVED_NAMES = (GT, HOST, CLEAN)
 #: The metric the paper's KITTI-C tables report: Car 3D AP_R40 at moderate difficulty.
 PRIMARY_METRIC = "Car_3d/moderate_R40"
 #: The classes a KITTI grid evaluates by default.
@@ -79,10 +85,15 @@ class ModelSpec:
     name: str
     repair: str | None = None
     host: str | None = None
-    tent_lr: float | None = None
+    tent_lr: float | None = dataclasses.field(default=None, metadata={"above": 0})
 
     def __post_init__(self) -> None:
+        check_fields(self)
         check_name(self.name, "model name")  # it names the model's result file in every cell
+        bare = self.repair is None and self.host is None and self.tent_lr is None
+        if self.name.casefold() in RESERVED_NAMES and not (bare and self.name == HOST):
+            raise ValueError(f"model name {self.name!r} is reserved ({', '.join(RESERVED_NAMES)} name a grid's "
+                             "own files); choose another NAME")
         if sum(x is not None for x in (self.repair, self.host, self.tent_lr)) > 1:
             raise ValueError(f"model {self.name!r}: give one of a repair, a baseline host or Tent")
 
@@ -98,16 +109,16 @@ class GridConfig:
     data: str = config_field(help="clean KITTI-layout root or nuScenes release (table layout)")
     suite: str = config_field("kitti-c", help="corruption suite (`bfr corrupt list`; nuscenes-c: the paper's "
                               "Table 2 corruptions, nuscenes-r: its Table 3 failures at their settings)")
-    severities: tuple[int, ...] = config_field((2,), help="severities, e.g. 2 or 1-5", parse=parse_severities)
+    severities: tuple[int, ...] = config_field((2,), help="severities, e.g. 2 or 1-5", parse=parse_severities, min=1)
     out: str = config_field("runs/grid", help="run folder (RUN)")
     split: str = config_field("val", help="ImageSets split, or a split of a nuScenes root's splits.json")
     kittic: str | None = config_field(None, help="read corrupted frames from this KITTI-C root (none: corrupt on "
                                       "the fly with --seed)")
-    max_frames: int = config_field(0, help="first N frames only (0: all)")
+    max_frames: int = config_field(0, help="first N frames only (0: all)", min=0)
     holdout: int = config_field(0, help="score only the last N frames of --split: the frames `bfr repair "
-                                "--holdout N` left out (model selection on the training side; 0: all)")
-    batch_size: int = config_field(8, help="frames per forward")
-    seed: int = config_field(0, help="corruption seed")
+                                "--holdout N` left out (model selection on the training side; 0: all)", min=0)
+    batch_size: int = config_field(8, help="frames per forward", min=1)
+    seed: int = config_field(0, help="corruption seed", min=0)
     classes: tuple[str, ...] = config_field(KITTI_CLASSES, help="evaluated classes, comma separated (on nuScenes "
                                             "data the default means the detection classes with ground truth in "
                                             "the frames)", parse=parse_names)
@@ -121,8 +132,7 @@ class GridConfig:
         None, help="nuScenes table folder under --data (none: the one folder holding sample.json)")
 
     def __post_init__(self) -> None:
-        self.severities, self.classes = tuple(int(s) for s in self.severities), tuple(self.classes)
-        self.corruptions = None if self.corruptions is None else list(self.corruptions)
+        check_fields(self)
 
     def cells(self) -> list[tuple[str, int]]:
         """The clean cell first, then every (corruption, severity) of the suite; the paper's suites
@@ -174,6 +184,21 @@ def merge_configs(old: GridConfig, new: GridConfig, where: str | os.PathLike) ->
 
 def cell_dir(run: str | os.PathLike, corruption: str, severity: int) -> Path:
     return Path(run) / "cells" / f"{corruption}_s{severity}"
+
+
+#: The keys of a cell's result file that its readers need, and those of its ``gt.json``.
+RESULT_KEYS = ("frame_ids", "metrics", "detections")
+GT_KEYS = ("gt",)
+
+
+def read_cell_file(path: str | os.PathLike, keys: Sequence[str] = RESULT_KEYS) -> dict[str, Any]:
+    """A cell's result file (or, with ``keys=GT_KEYS``, its ``gt.json``); one that is truncated, empty or
+    lacks a key is a ``ValueError`` naming the file and what is wrong (a rerun of ``bfr grid`` recomputes it)."""
+    record = read_json(path, "cell file")
+    missing = [k for k in keys if k not in record] if isinstance(record, dict) else list(keys)
+    if missing:
+        raise ValueError(f"{path}: not a complete cell file (no {', '.join(repr(k) for k in missing)})")
+    return record
 
 
 def parse_shard(text: str | None) -> tuple[int, int]:
@@ -331,7 +356,7 @@ def model_specs(repairs: Sequence[str], baselines: Sequence[str] = (), tent_lr: 
     variant), ``baselines`` (``"NAME=HOST_DIR"``) and, when ``tent_lr`` is given, Tent."""
     from bfr.runs import resolve_repair_dir
 
-    specs = [ModelSpec("host")]
+    specs = [ModelSpec(HOST)]
 
     def add(spec: ModelSpec) -> None:
         if any(s.name == spec.name for s in specs):
@@ -342,7 +367,10 @@ def model_specs(repairs: Sequence[str], baselines: Sequence[str] = (), tent_lr: 
         name, sep, path = text.partition("=")
         if not sep:
             path = name
-            meta = json.loads((resolve_repair_dir(path) / "repair.json").read_text())
+            meta = read_json(resolve_repair_dir(path) / "repair.json", "repair config")
+            if not isinstance(meta, dict) or not isinstance(meta.get("variant"), str):
+                raise ValueError(f"{resolve_repair_dir(path) / 'repair.json'}: no key 'variant'; name the repair "
+                                 "with NAME=DIR")
             name = "BFR-" + meta["variant"].upper()
         add(ModelSpec(name, repair=path))
     for text in baselines:
@@ -372,9 +400,11 @@ class KittiFormat:
 
     @staticmethod
     def dataset(cfg: Any, corruption: str, severity: int) -> Any:
+        from bfr.corrupt.cli import check_copy
         from bfr.data.kitti import KittiDataset
 
         if corruption != CLEAN and cfg.kittic:
+            check_copy(cfg.kittic, cfg.data, cfg.split)  # made from the frames the clean cell reads
             return KittiDataset(cfg.kittic, split=cfg.split, corruption=corruption, severity=severity)
         return KittiDataset(cfg.data, split=cfg.split)
 
@@ -421,12 +451,12 @@ class NuScenesFormat:
         nusc = ds.nusc
         root, version = Path(nusc.dataroot), nusc.version
         h = hashlib.sha256(f"{root.resolve()}|{version}".encode())
-        from bfr.data.nuscenes import SPLITS_FILE
+        from bfr.data.nuscenes import SPLITS_FILE, sample_data_path
 
         paths = sorted((root / version).glob("*.json")) + [root / SPLITS_FILE]
         for token in ds.frame_ids:
             sample = nusc.get("sample", token)
-            paths += [Path(nusc.get_sample_data_path(sd)) for _, sd in sorted(sample["data"].items())]
+            paths += [sample_data_path(nusc, sd) for _, sd in sorted(sample["data"].items())]
         for path in paths:
             st = path.stat()
             h.update(f"|{path.resolve()}|{st.st_size}|{st.st_mtime_ns}".encode())
@@ -553,11 +583,19 @@ def frames_of(cfg: Any, corruption: str, severity: int, ds: Any = None) -> Itera
         yield frame
 
 
-def _stale(path: Path, inputs: Mapping[str, Any]) -> bool:
-    """The result file is missing, or was computed from other inputs than ``inputs``."""
+def _stale(path: Path, inputs: Mapping[str, Any] | None, keys: Sequence[str] = RESULT_KEYS) -> bool:
+    """The cell file is missing, unreadable (truncated, incomplete: a warning names it), or was computed
+    from other inputs than ``inputs`` (None: any inputs)."""
     if not path.is_file():
         return True
-    recorded = json.loads(path.read_text()).get("inputs")
+    try:
+        record = read_cell_file(path, keys)
+    except ValueError as exc:
+        log.warning("%s; recomputing it", exc)
+        return True
+    if inputs is None:
+        return False
+    recorded = record.get("inputs")
     if recorded is None:  # written before results carried fingerprints: reused as it is
         log.warning("%s: no input fingerprints (an older bfr wrote it); reusing it", path)
         return False
@@ -576,13 +614,12 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
     from bfr.baselines.tent import Tent
 
     fmt = format_of(cfg)
-    folder = cell_dir(cfg.out, corruption, severity)
+    folder = refuse_symlink(cell_dir(cfg.out, corruption, severity), cfg.out)
     if inputs is not None and corruption != CLEAN and cfg.kittic:  # the cell reads its own KITTI-C files
         data_fp = data_fingerprint(dataset_of(cfg, corruption, severity))
         inputs = {m: {**v, "data": data_fp} for m, v in inputs.items()}
-    todo = [m for m in models if (_stale(folder / f"{m}.json", inputs[m]) if inputs is not None
-                                  else not (folder / f"{m}.json").is_file())]
-    if not todo:
+    todo = [m for m in models if _stale(folder / f"{m}.json", None if inputs is None else inputs[m])]
+    if not todo and not _stale(folder / f"{GT}.json", None, GT_KEYS):
         return
     for m in todo:
         if isinstance(models[m], Tent):
@@ -615,8 +652,8 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
         flush()
     folder.mkdir(parents=True, exist_ok=True)
     gt_text = json.dumps({"frame_ids": ids, "gt": [fmt.to_json(g) for g in gts]})
-    if not (folder / "gt.json").is_file() or (folder / "gt.json").read_text() != gt_text:
-        atomic_write_text(folder / "gt.json", gt_text)
+    if not (folder / f"{GT}.json").is_file() or (folder / f"{GT}.json").read_text() != gt_text:
+        atomic_write_text(folder / f"{GT}.json", gt_text)
     scores = []
     specs = {s.name: s for s in cfg.models}
     for m in todo:
@@ -638,21 +675,16 @@ def _grid_spec(cfg: GridConfig, fingerprints: Mapping[str, str]) -> dict[str, An
 def claim_run_folder(cfg: GridConfig, fingerprints: Mapping[str, str]) -> None:
     """Create ``RUN/grid.json``, or check the run folder's against ``cfg`` and the host and data
     ``fingerprints`` and extend it (:func:`merge_configs`). Every shard does this, so shards started
-    with other settings are refused instead of mixing their cells into one run."""
-    out = check_output_folder(cfg.out, ["grid.json"], "bfr grid")
-    out.mkdir(parents=True, exist_ok=True)
-    spec_path = out / "grid.json"
+    with other settings are refused instead of mixing their cells into one run. The caller holds the
+    ``grid.json`` part of the run folder's lock, so shards do this one at a time."""
+    spec_path = Path(cfg.out) / "grid.json"
     if not spec_path.is_file():
-        tmp = out / f".grid.json.{os.getpid()}.tmp"
-        tmp.write_text(json.dumps(_grid_spec(cfg, fingerprints), indent=2))
-        try:
-            os.link(tmp, spec_path)  # fails if another shard created it first: then check against that one
-        except FileExistsError:
-            pass
-        finally:
-            tmp.unlink()
-    old = json.loads(spec_path.read_text())
-    merged = merge_configs(GridConfig.from_dict(old["config"]), cfg, spec_path)
+        atomic_write_text(spec_path, json.dumps(_grid_spec(cfg, fingerprints), indent=2))
+    old = read_json(spec_path, "grid run file")
+    try:
+        merged = merge_configs(GridConfig.from_dict(old["config"]), cfg, spec_path)
+    except (KeyError, TypeError) as exc:
+        raise ValueError(f"{spec_path}: not a grid run file ({type(exc).__name__}: {exc})") from None
     recorded = old.get("fingerprints", {})
     changed = [f"{k} fingerprint {recorded[k][:12]} -> {v[:12]}" for k, v in fingerprints.items()
                if k in recorded and recorded[k] != v]
@@ -669,7 +701,8 @@ def run_grid(cfg: GridConfig, shard: tuple[int, int] = (0, 1), progress: bool = 
              models: Mapping[str, Any] | None = None) -> Path:
     """Run (or resume, or extend) this shard's cells; returns the run folder. Ctrl-C ends it with a
     ``KeyboardInterrupt`` saying how many of its cells are done. ``models``: name -> model in the order
-    of ``cfg.models``, the host first (default: :func:`load_models`), for hosts built in code."""
+    of ``cfg.models``, the host first (default: :func:`load_models`), for hosts built in code. The
+    shard holds its lock of the run folder throughout (the same shard twice at once is refused)."""
     from bfr.host.freeze import fingerprint
 
     cfg = resolve_format(cfg)
@@ -678,22 +711,35 @@ def run_grid(cfg: GridConfig, shard: tuple[int, int] = (0, 1), progress: bool = 
     if list(models) != [s.name for s in cfg.models]:
         raise ValueError(f"models {list(models)} do not match the grid's models {[s.name for s in cfg.models]}")
     host = next(iter(models.values()))
-    fingerprints = {"host": fingerprint(host.host if isinstance(host, bfr.RepairedHost) else host),
-                    "data": data_fingerprint(dataset_of(cfg, CLEAN, 0))}
-    claim_run_folder(cfg, fingerprints)
-    inputs = cell_inputs(cfg, models, fingerprints["host"], fingerprints["data"])
+    host = host.host if isinstance(host, bfr.RepairedHost) else host
+    check_classes(cfg, host)
+    fingerprints = {"host": fingerprint(host), "data": data_fingerprint(dataset_of(cfg, CLEAN, 0))}
     i, n = shard
-    mine = cells[i::n]
-    log.info("grid %s: %d models (%s), %d of %d cells in shard %d/%d", cfg.out, len(models), ", ".join(models),
-             len(mine), len(cells), i, n)
-    done = 0
-    try:
-        for corruption, severity in tqdm(mine, desc="cells", disable=not progress):
-            run_cell(cfg, models, corruption, severity, progress, inputs=inputs)
-            done += 1
-    except KeyboardInterrupt:
-        raise KeyboardInterrupt(f"{done}/{len(mine)} cells done in {cfg.out}; rerun to resume") from None
+    out = check_output_folder(cfg.out, ["grid.json"], "bfr grid")
+    with writer_lock(out, part=f"shard-{i}-of-{n}"):
+        with writer_lock(out, part="grid.json", wait=True):  # shards extending it one at a time
+            claim_run_folder(cfg, fingerprints)
+        inputs = cell_inputs(cfg, models, fingerprints["host"], fingerprints["data"])
+        mine = cells[i::n]
+        log.info("grid %s: %d models (%s), %d of %d cells in shard %d/%d", cfg.out, len(models), ", ".join(models),
+                 len(mine), len(cells), i, n)
+        done = 0
+        try:
+            for corruption, severity in tqdm(mine, desc="cells", disable=not progress):
+                run_cell(cfg, models, corruption, severity, progress, inputs=inputs)
+                done += 1
+        except KeyboardInterrupt:
+            raise KeyboardInterrupt(f"{done}/{len(mine)} cells done in {cfg.out}; rerun to resume") from None
     return Path(cfg.out)
+
+
+def check_classes(cfg: GridConfig, host: Any) -> None:
+    """Refuse ``--classes`` the host does not detect (``host.config.classes``, where it has one) before
+    any cell is scored."""
+    detected = getattr(getattr(host, "config", None), "classes", None)
+    if detected is not None and cfg.classes and not set(cfg.classes) <= set(detected):
+        raise ValueError(f"--classes {','.join(cfg.classes)}: the host {cfg.host} detects "
+                         f"{', '.join(detected)}; a grid scores only classes its host detects")
 
 
 def _grid_shard(cfg: GridConfig, shard: tuple[int, int], threads: int) -> None:
@@ -745,10 +791,10 @@ def register(sub: Any) -> None:
                    help=f"also score the host adapted by Tent (model {TENT!r}: one Adam step per batch on the "
                    "normalization layers' affine parameters against the heatmap entropy, reset in every cell; "
                    "default: off)")
-    p.add_argument("--tent-lr", type=float, default=None, metavar="LR",
+    p.add_argument("--tent-lr", type=bounded(float, above=0), default=None, metavar="LR",
                    help="Tent's Adam learning rate (default: 1e-3, the Tent paper's CIFAR setting)")
     p.add_argument("--shard", default=None, metavar="i/n", help="run only cells i, i+n, ... (default: torchrun rank)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: 2)")
+    p.add_argument("--threads", type=bounded(int, min=1), default=2, help="torch CPU threads (default: 2)")
     p.set_defaults(func=run)
 
 
@@ -761,20 +807,26 @@ def run(args: Any) -> int:
     tent_lr = (TENT_LR if args.tent_lr is None else args.tent_lr) if args.tent else None
     cfg = config_from_args(GridConfig, args, models=model_specs(args.repair, args.baseline, tent_lr))
     run_grid(cfg, parse_shard(args.shard))
-    if cfg.suite == "kitti-c" and 2 in cfg.severities:
+    if cfg.suite == "kitti-c" and 2 in cfg.severities and "Car" in cfg.classes:  # the profile is in Car AP
         print_profile(cfg.out)
     return 0
 
 
 def print_profile(run: str | os.PathLike) -> None:
-    """Print the host's severity-2 drop per corruption beside the paper's hosts (``bench.paper``) and
-    write it to ``RUN/difficulty_profile.{md,json}``; silent while cells are missing (other shards)."""
-    from bfr.bench.paper import format_profile, profile_of_run
+    """Print the host's drop per corruption beside the paper's hosts (``bench.paper``) at severity 2 and,
+    once every severity 1-5 is there, as the mean over them with the targets a realistic host meets; write
+    them to ``RUN/difficulty_profile.{md,json}`` (``_s1-5`` for the mean). Silent while cells are missing
+    (other shards)."""
+    from bfr.bench.paper import format_profile, format_targets, profile_of_run, profile_targets
 
-    profile = profile_of_run(run)
-    if profile is None:
-        return
-    table = format_profile(profile)
-    print(f"host drop per corruption at severity 2 (Car 3D AP_R40 moderate), {len(profile['rows'])} rows:\n{table}")
-    atomic_write_text(Path(run) / "difficulty_profile.md", table + "\n")
-    atomic_write_text(Path(run) / "difficulty_profile.json", json.dumps(profile, indent=2) + "\n")
+    for severities, suffix in (((2,), ""), ((1, 2, 3, 4, 5), "_s1-5")):
+        profile = profile_of_run(run, severities)
+        if profile is None:
+            continue
+        targets = profile_targets(profile, profile["clean"])
+        table = format_profile(profile) + "\n\n" + format_targets(targets)
+        label = "at severity 2" if suffix == "" else "as the mean over severities 1-5"
+        print(f"host drop per corruption {label} (Car 3D AP_R40 moderate), {len(profile['rows'])} rows:\n{table}")
+        atomic_write_text(Path(run) / f"difficulty_profile{suffix}.md", table + "\n")
+        atomic_write_text(Path(run) / f"difficulty_profile{suffix}.json",
+                          json.dumps({**profile, "targets": targets}, indent=2) + "\n")

@@ -24,19 +24,17 @@ from __future__ import annotations
 import hashlib
 import html
 import json
-import logging
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
-from bfr.bench.grid import CLEAN, cell_dir, nuscenes_metrics
+from bfr.bench.grid import CLEAN, nuscenes_metrics
 from bfr.bench.paper import NUSCENES_C_TABLE2, NUSCENES_R_TABLE3, PAPER_SUITES
 from bfr.bench.report import (LABELS, Run, _ci, _ranks, _STYLE, _table_html, provenance, render_parameters)
 from bfr.data._io import atomic_write_text
 
-log = logging.getLogger(__name__)
 
 #: The devkit metrics of the tables, and their column names.
 METRICS = {"mean_ap": "mAP", "nd_score": "NDS"}
@@ -79,7 +77,7 @@ class CellScores:
     def evaluator(self, model: str, cell: Cell) -> Any:
         if (model, cell) not in self.evaluators:
             if cell not in self.ground_truth:
-                self.ground_truth[cell] = json.loads((cell_dir(self.run.folder, *cell) / "gt.json").read_text())["gt"]
+                self.ground_truth[cell] = self.run.gt_json(*cell)
             record = self.run.cells[(model, *cell)]
             self.evaluators[(model, cell)] = nuscenes_metrics(record["frame_ids"], self.ground_truth[cell],
                                                               record["detections"], self.classes, evaluator=True)
@@ -287,10 +285,11 @@ def _keyed(d: Mapping[tuple[str, ...], Any]) -> dict[str, Any]:
     return {"/".join(k): v for k, v in d.items()}
 
 
-def write_nuscenes_report(run: Run, bootstrap: int = 1000, seed: int = 0, command: str | None = None,
+def write_nuscenes_report(run: Run, out: Path, bootstrap: int = 1000, seed: int = 0, command: str | None = None,
                           progress: bool = True) -> Path:
     """Write Table 2 or 3 (Markdown, LaTeX), the deltas with CIs, the parameters, ``report.json`` and
-    ``index.html`` of a nuScenes grid run into ``RUN/report``; returns that folder."""
+    ``index.html`` of a nuScenes grid run into the folder ``out`` (``bfr.bench.report.write_report``
+    gives it the temporary folder that becomes ``RUN/report``); returns ``out``."""
     scores = CellScores(run)
     table = "3" if is_table3(run) else "2"
     stats = summary(run, scores)
@@ -300,7 +299,6 @@ def write_nuscenes_report(run: Run, bootstrap: int = 1000, seed: int = 0, comman
                disable=not progress, leave=False)
     d = deltas(run, scores, bootstrap, seed, bar)
     bar.close()
-    out = run.folder / "report"
     parameters_md = render_parameters(run)
     deltas_md = render_deltas(d) if d else ""
     files = {"table.md": tables["markdown"], "table.tex": tables["latex"], "deltas.md": deltas_md,
@@ -313,7 +311,6 @@ def write_nuscenes_report(run: Run, bootstrap: int = 1000, seed: int = 0, comman
         atomic_write_text(out / name, text)
     prov = provenance(run, bootstrap, seed, command, None)
     atomic_write_text(out / "index.html", render_html(run, table, tables["markdown"], deltas_md, parameters_md, prov))
-    log.info("report written to %s", out)
     return out
 
 

@@ -22,7 +22,7 @@ from typing import Any, Callable, Sequence
 
 import torch
 
-from bfr.cli_fields import add_config_arguments, config_field, config_from_args
+from bfr.cli_fields import add_config_arguments, check_fields, config_field, config_from_args
 
 
 @dataclasses.dataclass
@@ -33,10 +33,13 @@ class ProfileConfig:
     data: str = config_field(help="dataset root whose frames are fed: KITTI layout or a nuScenes release")
     repair: tuple[str, ...] = config_field((), help="repair folder, [NAME=]DIR (repeatable)", repeat=True)
     split: str = config_field("val", help="ImageSets split")
-    batch_size: int = config_field(1, help="frames per call (--batch is the old spelling)", aliases=("--batch",))
-    repeats: int = config_field(20, help="timed repeats")
-    threads: int = config_field(2, help="torch CPU threads")
+    batch_size: int = config_field(1, help="frames per call (--batch is the old spelling)", aliases=("--batch",), min=1)
+    repeats: int = config_field(20, help="timed repeats", min=1)
+    threads: int = config_field(2, help="torch CPU threads", min=1)
     json: str | None = config_field(None, help="also write the rows to this JSON file (none: print only)")
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 def median_ms(fns: Sequence[Callable[[], Any]], repeats: int, bar: Any = None) -> list[float]:

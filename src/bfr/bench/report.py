@@ -42,9 +42,11 @@ from typing import Any, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from bfr.bench.grid import CLEAN, KITTI_CLASSES, PRIMARY_METRIC, GridConfig, annos_from_json, cell_dir
-from bfr.cli_fields import command_line
-from bfr.data._io import atomic_write_text
+from bfr.bench.grid import (
+    CLEAN, GT, GT_KEYS, KITTI_CLASSES, PRIMARY_METRIC, GridConfig, annos_from_json, cell_dir, read_cell_file,
+)
+from bfr.cli_fields import bounded, command_line
+from bfr.data._io import atomic_savefig, atomic_write_text, folder_written_whole, read_json, writer_lock
 
 log = logging.getLogger(__name__)
 
@@ -90,15 +92,22 @@ class Run:
         spec_path = folder / "grid.json"
         if not spec_path.is_file():
             raise FileNotFoundError(f"{spec_path}: missing (is {folder} a `bfr grid` run folder?)")
-        spec = json.loads(spec_path.read_text())
-        models = [m["name"] for m in spec["config"]["models"]]
+        spec = read_json(spec_path, "grid run file")
+        try:
+            models = [m["name"] for m in spec["config"]["models"]]
+            spec_cells = [(str(c), int(s)) for c, s in spec["cells"]]
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{spec_path}: not a grid run file ({type(exc).__name__}: {exc})") from None
         cells: dict[tuple[str, str, int], dict[str, Any]] = {}
         missing = []
-        for corruption, severity in spec["cells"]:
+        for corruption, severity in spec_cells:
             for m in models:
                 path = cell_dir(folder, corruption, severity) / f"{m}.json"
                 if path.is_file():
-                    cells[(m, corruption, int(severity))] = json.loads(path.read_text())
+                    try:
+                        cells[(m, corruption, severity)] = read_cell_file(path)
+                    except ValueError as exc:
+                        raise ValueError(f"{exc}; rerun `bfr grid` on {folder} to recompute it") from None
                 else:
                     missing.append(f"{m}/{corruption}_s{severity}")
         if missing:
@@ -179,7 +188,11 @@ class Run:
 
     def gt_json(self, corruption: str, severity: int) -> list[dict[str, list]]:
         """The cell's ground truth as stored (one JSON annos dict per frame)."""
-        return json.loads((cell_dir(self.folder, corruption, severity) / "gt.json").read_text())["gt"]
+        path = cell_dir(self.folder, corruption, severity) / f"{GT}.json"
+        try:
+            return read_cell_file(path, GT_KEYS)["gt"]
+        except ValueError as exc:
+            raise ValueError(f"{exc}; rerun `bfr grid` on {self.folder} to recompute it") from None
 
     def gt(self, corruption: str, severity: int) -> list[dict[str, np.ndarray]]:
         return [annos_from_json(g) for g in self.gt_json(corruption, severity)]
@@ -389,7 +402,7 @@ def _plt():
 
 def _save(fig: Any, path: Path) -> Path:
     """Save at ``PAPER_DPI`` (the size in inches is the figure's printed size) and close."""
-    fig.savefig(path, dpi=PAPER_DPI)
+    atomic_savefig(fig, path, dpi=PAPER_DPI)
     _plt().close(fig)
     return path
 
@@ -779,21 +792,35 @@ def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, quali
 
     ``qualitative``: model of the bird's-eye figure (default: the last); ``qualitative_selection``:
     ``"random"`` (frames drawn with ``seed``) or ``"recovery"``; ``command``: shown as provenance.
+
+    The report is written into a temporary folder that then replaces ``RUN/report`` as a whole (a
+    killed report leaves the previous one), holding the report's lock of the run folder; ``RUN/report``
+    may not be a symbolic link.
     """
     if qualitative_selection not in QUALITATIVE_SELECTIONS:
         raise ValueError(f"qualitative selection {qualitative_selection!r}: expected one of "
                          f"{', '.join(QUALITATIVE_SELECTIONS)}")
     run = Run.load(folder)
-    if run.config.get("format") == "nuscenes":
-        from bfr.bench.nuscenes_report import write_nuscenes_report
+    nuscenes = run.config.get("format") == "nuscenes"
+    if nuscenes and qualitative is not None:
+        raise ValueError(f"--qualitative {qualitative}: a nuScenes report has no bird's-eye figure")
+    out = run.folder / "report"
+    with writer_lock(run.folder, part="report"), folder_written_whole(out) as tmp:
+        if nuscenes:
+            from bfr.bench.nuscenes_report import write_nuscenes_report
 
-        if qualitative is not None:
-            raise ValueError(f"--qualitative {qualitative}: a nuScenes report has no bird's-eye figure")
+            write_nuscenes_report(run, tmp, bootstrap, seed, command, progress)
+        else:
+            _write_kitti_report(run, tmp, bootstrap, seed, qualitative, qualitative_selection, command, progress)
+    log.info("report written to %s", out)
+    return out
 
-        return write_nuscenes_report(run, bootstrap, seed, command, progress)
+
+def _write_kitti_report(run: Run, out: Path, bootstrap: int, seed: int, qualitative: str | None,
+                        qualitative_selection: str, command: str | None, progress: bool) -> None:
+    """The files of :func:`write_report` of a KITTI grid, into the folder ``out``."""
     # one bar (nested bars write cursor escapes into logs): 6 steps plus one per bootstrapped delta
     steps = tqdm(total=6, desc="report", unit="step", disable=not progress, leave=False)
-    out = run.folder / "report"
     figs = out / "figures"
     figs.mkdir(parents=True, exist_ok=True)
     stats = summary(run)
@@ -832,8 +859,6 @@ def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, quali
                                                       qualitative_selection, seed, parameters_md))
     steps.update()
     steps.close()
-    log.info("report written to %s", out)
-    return out
 
 
 # --- HTML ------------------------------------------------------------------------------------------
@@ -999,8 +1024,8 @@ def register(sub: Any) -> None:
                        "paper's Table 2 (nuscenes-c) or Table 3 (nuscenes-r) in mAP and NDS with paired bootstrap "
                        "CIs over samples (about 13 ms per resample, cell and model on 48 samples).")
     p.add_argument("run", help="grid run folder (from `bfr grid`)")
-    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples (default 1000)")
-    p.add_argument("--seed", type=int, default=0,
+    p.add_argument("--bootstrap", type=bounded(int, min=1), default=1000, help="bootstrap resamples (default 1000)")
+    p.add_argument("--seed", type=bounded(int, min=0), default=0,
                    help="seed of the bootstrap and of the bird's-eye figure's random frames (default 0)")
     p.add_argument("--qualitative", default=None, help="model for the bird's-eye figure (default: the last)")
     p.add_argument("--qualitative-frames", default="random", choices=QUALITATIVE_SELECTIONS,

@@ -10,13 +10,17 @@ when a corruption moved them). When ``OUT`` is not the source root, ``OUT`` also
 
 Every file is written atomically; a (frame, corruption, severity) whose files all exist is
 skipped, so an interrupted run resumes where it stopped. ``OUT/kitti_c/manifest.json`` records the
-seed and what the runs were asked to write (written before any frame, so an interrupted run can only
-be resumed with the same seed; ``--overwrite`` rewrites).
+seed, what the runs were asked to write and what the copy was made from: the source root and a
+fingerprint of each frame's source files (size and modification time). It is written before any
+frame, so an interrupted run can only be resumed with the same seed and source root
+(``--overwrite`` rewrites); a frame whose source files changed since has every output of the copy
+rewritten. One ``bfr corrupt`` at a time writes into a copy (a writer lock).
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import logging
 import multiprocessing as mp
@@ -26,10 +30,13 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from bfr.cli_fields import add_config_arguments, config_field, config_from_args, parse_names
-from bfr.corrupt.registry import apply, info, names
+from bfr.cli_fields import add_config_arguments, check_fields, config_field, config_from_args, parse_names
+from bfr.corrupt.registry import apply, info, names, parse_severities
 from bfr.data import Frame
-from bfr.data._io import atomic_write_bytes, atomic_write_text, check_output_folder
+from bfr.data._io import (
+    atomic_savefig, atomic_write_bytes, atomic_write_text, check_output_folder, files_fingerprint, read_json,
+    refuse_symlink, temporary_path, writer_lock,
+)
 from bfr.data.kitti import (
     KITTIC_DIRNAME, PARTS, KittiDataset, boxes_to_annos, kittic_frame_dir, write_imagesets, write_kittic_frame,
 )
@@ -45,20 +52,6 @@ MODALITY_PARTS = {
 }
 
 
-def parse_severities(text: str) -> list[int]:
-    """``"1-5"``, ``"1,3,5"`` or ``"2"`` -> sorted severities."""
-    out: set[int] = set()
-    try:
-        for piece in text.split(","):
-            lo, _, hi = piece.strip().partition("-")
-            out.update(range(int(lo), int(hi or lo) + 1))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--severities {text!r}: expected e.g. 1-5, 1,3,5 or 2") from None
-    if not out:
-        raise argparse.ArgumentTypeError(f"--severities {text!r} selects nothing")
-    return sorted(out)
-
-
 DATA_HELP = ("KITTI root holding ImageSets/ and training/ (the clean frames); for 'show' also a nuScenes "
              "sample info JSON or its folder")
 
@@ -70,7 +63,10 @@ class CorruptSource:
 
     data: str | None = config_field(None, help=DATA_HELP + "; needed unless 'show' or 'list'")
     split: str = config_field("val", help="ImageSets split to read")
-    seed: int = config_field(0, help="corruption seed; same seed, same bytes, in any process and frame order")
+    seed: int = config_field(0, help="corruption seed; same seed, same bytes, in any process and frame order", min=0)
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 @dataclasses.dataclass(kw_only=True)
@@ -86,11 +82,11 @@ class CorruptConfig(CorruptSource):
         "(none: the whole --suite)", parse=parse_names)
     severities: tuple[int, ...] = config_field(
         (1, 2, 3, 4, 5), help="severities, e.g. 1-5, 1,3,5 or 2; a corruption is written at those of them it has",
-        parse=parse_severities)
+        parse=parse_severities, min=1)
     frame_ids: tuple[str, ...] | None = config_field(
         None, help="only these frame ids, comma separated (none: the whole split)", parse=parse_names)
     workers: int = config_field(help="worker processes; 1 runs in this process",
-                                default_factory=lambda: max(1, os.cpu_count() or 1))
+                                default_factory=lambda: max(1, os.cpu_count() or 1), min=1)
     overwrite: bool = config_field(False, help="rewrite outputs that exist, and accept a different seed than "
                                    "the manifest's")
 
@@ -103,11 +99,15 @@ class ShowConfig(CorruptSource):
     frame: str | None = config_field(None, help="KITTI frame id, e.g. 000008 (required for a KITTI root; for a "
                                      "nuScenes info JSON, or a folder holding sample_info.json, the sample it holds)")
     name: str = config_field(help="corruption name (see 'bfr corrupt list')")
-    severity: int = config_field(3, help="severity")
+    severity: int = config_field(3, help="severity", min=1)
     out: str = config_field(help="output image file, e.g. fog.png")
     camera: str | None = config_field(None, help="camera to show (none: CAM_FRONT on nuScenes, image_2 on KITTI)")
-    range: float = config_field(40.0, help="bird's-eye half-width in metres")
-    dpi: int = config_field(110, help="output resolution")
+    range: float = config_field(40.0, help="bird's-eye half-width in metres", above=0)
+    dpi: int = config_field(110, help="output resolution", min=10, max=1200)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        info(self.name)  # an unknown name fails here, with the closest known ones, before any frame is read
 
 
 def plan_jobs(corruptions: Iterable[str], severities: Iterable[int], named: bool = False) -> list[tuple[str, int]]:
@@ -155,7 +155,7 @@ def _mirror(src: Path, dst: Path) -> None:
     if dst.exists():
         return
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+    tmp = temporary_path(dst)
     try:
         os.link(src, tmp)
         os.replace(tmp, dst)
@@ -169,29 +169,31 @@ def _mirror(src: Path, dst: Path) -> None:
 _WORKER: dict = {}
 
 
-def _init_worker(data: str, split: str, out: str, jobs: list[tuple[str, int]], seed: int, overwrite: bool) -> None:
+def _init_worker(data: str, split: str, out: str, jobs: list[tuple[str, int]], redo: list[str],
+                 every: list[tuple[str, int]], seed: int, overwrite: bool) -> None:
     try:
         import torch
 
         torch.set_num_threads(1)  # one process per core; no intra-op threads on top
     except ImportError:  # pragma: no cover - torch is a core dependency
         pass
-    _WORKER.update(ds=KittiDataset(data, split=split), out=Path(out), jobs=jobs, seed=seed,
-                   overwrite=overwrite, mirror=Path(out).resolve() != Path(data).resolve())
+    _WORKER.update(ds=KittiDataset(data, split=split), out=Path(out), jobs=jobs, redo=set(redo), every=every,
+                   seed=seed, overwrite=overwrite, mirror=Path(out).resolve() != Path(data).resolve())
 
 
 def _corrupt_frame(fid: str) -> tuple[str, int, int]:
-    """Write every pending (corruption, severity) of frame ``fid``; returns (fid, written, skipped)."""
+    """Write every pending (corruption, severity) of frame ``fid`` (all of the copy's for a frame whose
+    source changed); returns (fid, written, skipped)."""
     w = _WORKER
     out: Path = w["out"]
     ds: KittiDataset = w["ds"]
+    jobs = w["every"] if fid in w["redo"] else w["jobs"]
     if w["mirror"]:
         for part, src in ds.paths(fid).items():
             _mirror(src, out / "training" / part / src.name)
-    pending = [(n, s) for n, s in w["jobs"]
-               if w["overwrite"] or not all(p.is_file() for p in _frame_files(out, n, s, fid))]
+    pending = [(n, s) for n, s in jobs if w["overwrite"] or not all(p.is_file() for p in _frame_files(out, n, s, fid))]
     if not pending:
-        return fid, 0, len(w["jobs"])
+        return fid, 0, len(jobs)
     frame = ds[fid]
     for name, severity in pending:
         try:
@@ -202,36 +204,113 @@ def _corrupt_frame(fid: str) -> tuple[str, int, int]:
             write_kittic_frame(out, name, severity, corrupted, parts=parts)
         except Exception as err:
             raise RuntimeError(f"frame {fid}, {name} severity {severity}: {type(err).__name__}: {err}") from err
-    return fid, len(pending), len(w["jobs"]) - len(pending)
+    return fid, len(pending), len(jobs) - len(pending)
 
 
 # ----- manifest -----------------------------------------------------------------------------------
 
+#: The manifest of a copy, in ``OUT/kitti_c/``.
+MANIFEST = "manifest.json"
 
-def _check_manifest(out: Path, data: Path, seed: int, split: str, jobs: list[tuple[str, int]],
-                    overwrite: bool) -> tuple[Path, dict]:
-    """The manifest path and its updated content. Refuses to mix seeds or splits in one copy, and to
-    write into a folder this tool did not write: ``OUT`` (or ``OUT/kitti_c`` when ``OUT`` is the
-    source root) must be new, empty, or hold the manifest of an earlier run."""
-    path = out / KITTIC_DIRNAME / "manifest.json"
-    if out.resolve() == data.resolve():
-        check_output_folder(out / KITTIC_DIRNAME, ["manifest.json"], "bfr corrupt")
-    else:
-        check_output_folder(out, [f"{KITTIC_DIRNAME}/manifest.json"], "bfr corrupt")
+
+def copy_root(out: Path, data: Path) -> Path:
+    """The folder a copy's writer owns (its writer lock, and the check that it is this tool's):
+    ``OUT/kitti_c`` when ``OUT`` is the source root, else ``OUT``."""
+    return out / KITTIC_DIRNAME if out.resolve() == data.resolve() else out
+
+
+def source_fingerprints(ds: KittiDataset, fids: Iterable[str]) -> dict[str, str]:
+    """Frame id -> fingerprint of its source files (``files_fingerprint`` of ``ds.paths``)."""
+    return {fid: files_fingerprint(ds.paths(fid)) for fid in fids}
+
+
+def _check_manifest(out: Path, ds: KittiDataset, seed: int, split: str, jobs: list[tuple[str, int]],
+                    fids: list[str], overwrite: bool) -> tuple[Path, dict, list[str]]:
+    """The manifest path, its updated content and the frames whose source files changed since the copy
+    was written (those of ``fids`` and of the frames it records). Refuses to mix seeds, splits or
+    source roots in one copy."""
+    path = out / KITTIC_DIRNAME / MANIFEST
+    data = str(ds.root.resolve())
     entries: dict[str, list[int]] = {}
+    recorded: dict[str, str] = {}
     if path.is_file():
-        try:
-            old = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{path}: not a valid manifest ({err}); remove it or pass --overwrite") from None
+        old = read_json(path, "bfr corrupt manifest")
+        if not isinstance(old, dict):
+            raise ValueError(f"{path}: not a bfr corrupt manifest (a JSON object); remove it or pass --overwrite")
+        source = old.get("source")
         if not overwrite and (old.get("seed") != seed or old.get("split") != split):
             raise ValueError(f"{path}: this copy was written with seed {old.get('seed')} split "
                              f"{old.get('split')!r}, not seed {seed} split {split!r}; "
                              "pass --overwrite to rewrite it")
+        if not overwrite and source is not None and source.get("data") != data:
+            raise ValueError(f"{path}: this copy was made from {source.get('data')}, not {data}; use another "
+                             "--out, or pass --overwrite to rewrite it from this root")
+        if source is None:
+            log.warning("%s: no fingerprints of the source frames (an older bfr wrote it); recording the "
+                        "current ones", path)
+        recorded = dict((source or {}).get("frames", {}))
         entries = {k: list(v) for k, v in old.get("corruptions", {}).items()}
     for name, s in jobs:
         entries[name] = sorted(set(entries.get(name, [])) | {s})
-    return path, {"seed": seed, "split": split, "corruptions": entries}
+    known = set(ds.frame_ids)
+    now = source_fingerprints(ds, dict.fromkeys([*fids, *(f for f in recorded if f in known)]))
+    changed = sorted(f for f, fp in now.items() if f in recorded and recorded[f] != fp)
+    manifest = {"seed": seed, "split": split, "corruptions": entries,
+                "source": {"data": data, "frames": {**recorded, **now}}}
+    return path, manifest, changed
+
+
+def _remove_outputs(out: Path, entries: dict[str, list[int]], fids: Iterable[str], mirror: bool) -> None:
+    """Delete every output of the copy for ``fids`` (their corrupted parts, and their mirrored
+    ``training/`` files), so that no stale file outlives an interrupted rewrite."""
+    for fid in fids:
+        for name, severities in entries.items():
+            for severity in severities:
+                for p in _frame_files(out, name, severity, fid):
+                    p.unlink(missing_ok=True)
+        if mirror:
+            for part, pattern in PARTS.items():
+                (out / "training" / part / pattern.format(fid)).unlink(missing_ok=True)
+
+
+def _refuse_links(out: Path, jobs: Iterable[tuple[str, int]], mirror: bool) -> None:
+    """No folder the copy writes into (``kitti_c/``, and ``training/`` when it mirrors the source) is a
+    symbolic link: its files would land outside ``OUT``."""
+    for name, severity in jobs:
+        base = kittic_frame_dir(out, name, severity)
+        for part in MODALITY_PARTS[info(name).modality]:
+            refuse_symlink(base / part, out)
+    for part in PARTS if mirror else ():
+        refuse_symlink(out / "training" / part, out)
+
+
+def check_copy(copy: str | os.PathLike, data: str | os.PathLike, split: str) -> None:
+    """Refuse a KITTI-C copy written by ``bfr corrupt`` whose manifest records other source files for
+    the frames of ``split`` than ``data`` holds now (a label edited since: its clean and corrupted cells
+    would be scored against different ground truth). A copy without a manifest (an unpacked release) is
+    taken as it is."""
+    path = Path(copy) / KITTIC_DIRNAME / MANIFEST
+    if not path.is_file():
+        return
+    changed = _changed_sources(str(path), str(data), split, path.stat().st_mtime_ns)
+    if changed:
+        raise ValueError(f"{copy}: this KITTI-C copy was made from other source files than {data} holds now "
+                         f"({len(changed)} frame(s), e.g. {changed[0]}); update it with `bfr corrupt --data {data} "
+                         f"--out {copy} ...` (the same names and severities)")
+
+
+@functools.lru_cache(maxsize=8)
+def _changed_sources(manifest: str, data: str, split: str, stamp: int) -> list[str]:
+    """The frames of ``split`` whose source files differ from those ``manifest`` recorded (``stamp``: its
+    modification time, so that a rewritten manifest is read again)."""
+    content = read_json(manifest, "bfr corrupt manifest")
+    recorded = (content.get("source") or {}).get("frames") if isinstance(content, dict) else None
+    if recorded is None:
+        log.warning("%s: no fingerprints of the source frames (an older bfr wrote it); not checked", manifest)
+        return []
+    ds = KittiDataset(data, split=split, load_images=False)
+    now = source_fingerprints(ds, [f for f in ds.frame_ids if f in recorded])
+    return sorted(f for f, fp in now.items() if recorded[f] != fp)
 
 
 def run_corrupt(args: CorruptConfig) -> int:
@@ -245,33 +324,44 @@ def run_corrupt(args: CorruptConfig) -> int:
     fids = list(args.frame_ids) if args.frame_ids else list(ds.frame_ids)
     for fid in fids:
         ds.paths(fid)  # unknown ids fail here, naming the ImageSets file
-    manifest_path, manifest = _check_manifest(out, data, args.seed, args.split, jobs, args.overwrite)
-    # written first, so that an interrupted run is resumed only with the same seed
-    atomic_write_text(manifest_path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-    if out.resolve() != data.resolve():
-        write_imagesets(out, {args.split: ds.frame_ids})
-    log.info("corrupting %d frames of %s split %r: %d corruptions x severities -> %d jobs per frame, "
-             "seed %d, %d workers, into %s", len(fids), data, args.split, len(set(n for n, _ in jobs)),
-             len(jobs), args.seed, args.workers, out)
-    init = (str(data), args.split, str(out), jobs, args.seed, args.overwrite)
-    written = skipped = 0
-    bar = tqdm(total=len(fids), unit="frame", desc="bfr corrupt")
-    if args.workers <= 1:
-        _init_worker(*init)
-        results = map(_corrupt_frame, fids)
-        pool = None
-    else:
-        pool = mp.get_context("spawn").Pool(args.workers, initializer=_init_worker, initargs=init)
-        results = pool.imap_unordered(_corrupt_frame, fids)
-    try:
-        for _, n_written, n_skipped in results:
-            written, skipped = written + n_written, skipped + n_skipped
-            bar.update(1)
-    finally:
-        bar.close()
-        if pool is not None:
-            pool.close()
-            pool.join()
+    root = copy_root(out, data)
+    mirror = root == out
+    check_output_folder(root, [f"{KITTIC_DIRNAME}/{MANIFEST}" if mirror else MANIFEST], "bfr corrupt")
+    with writer_lock(root):
+        _refuse_links(out, jobs, mirror)
+        manifest_path, manifest, changed = _check_manifest(out, ds, args.seed, args.split, jobs, fids, args.overwrite)
+        if changed:
+            log.warning("%d frame(s) changed since this copy was written (e.g. %s): rewriting all their outputs",
+                        len(changed), changed[0])
+            _remove_outputs(out, manifest["corruptions"], changed, mirror)
+        # written first, so that an interrupted run is resumed only with the same seed and source
+        atomic_write_text(manifest_path, json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+        if mirror:
+            write_imagesets(out, {args.split: ds.frame_ids})
+        fids += [f for f in changed if f not in fids]
+        every = [(n, s) for n, severities in manifest["corruptions"].items() for s in severities]
+        log.info("corrupting %d frames of %s split %r: %d corruptions x severities -> %d jobs per frame, "
+                 "seed %d, %d workers, into %s", len(fids), data, args.split, len(set(n for n, _ in jobs)),
+                 len(jobs), args.seed, args.workers, out)
+        init = (str(data), args.split, str(out), jobs, changed, every, args.seed, args.overwrite)
+        written = skipped = 0
+        bar = tqdm(total=len(fids), unit="frame", desc="bfr corrupt")
+        if args.workers <= 1:
+            _init_worker(*init)
+            results = map(_corrupt_frame, fids)
+            pool = None
+        else:
+            pool = mp.get_context("spawn").Pool(args.workers, initializer=_init_worker, initargs=init)
+            results = pool.imap_unordered(_corrupt_frame, fids)
+        try:
+            for _, n_written, n_skipped in results:
+                written, skipped = written + n_written, skipped + n_skipped
+                bar.update(1)
+        finally:
+            bar.close()
+            if pool is not None:
+                pool.close()
+                pool.join()
     log.info("wrote %d (frame, corruption, severity) outputs, skipped %d already present", written, skipped)
     return 0
 
@@ -354,11 +444,8 @@ def run_show(args: argparse.Namespace) -> int:
     fig.suptitle(f"frame {clean.frame_id}: {args.name} ({info(args.name).modality}) severity {args.severity}, "
                  f"seed {args.seed}")
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.stem}.tmp{out.suffix}")
-    fig.savefig(tmp, dpi=args.dpi)
+    atomic_savefig(fig, out, dpi=args.dpi)
     plt.close(fig)
-    os.replace(tmp, out)
     steps.update()
     steps.close()
     log.info("rendered %s severity %d of frame %s to %s", args.name, args.severity, clean.frame_id, out)
@@ -404,7 +491,5 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(CorruptConfig, args)
     if cfg.data is None or cfg.out is None:
         raise SystemExit("error: bfr corrupt: --data and --out are required (or use 'bfr corrupt show ...')")
-    if cfg.workers < 1:
-        raise SystemExit(f"error: bfr corrupt: --workers must be >= 1, got {cfg.workers}")
     return run_corrupt(cfg)
 

@@ -89,14 +89,21 @@ def check_severity(severity: Any) -> int:
 
 
 def parse_severities(text: str) -> tuple[int, ...]:
-    """``"1-5"`` -> (1, 2, 3, 4, 5); ``"2"`` -> (2,); ``"1,3"`` -> (1, 3) (the CLI's severity syntax)."""
-    try:
-        if "-" in text:
-            lo, hi = (int(x) for x in text.split("-"))
-            return tuple(range(lo, hi + 1))
-        return tuple(int(x) for x in text.split(","))
-    except ValueError:
-        raise ValueError(f"severities {text!r}: expected a range like 1-5 or a list like 1,3") from None
+    """The CLI's severity syntax, sorted: ``"1-5"`` -> (1, 2, 3, 4, 5), ``"2"`` -> (2,), ``"1,3,5"`` ->
+    (1, 3, 5), ``"1-2,5"`` -> (1, 2, 5). A range that runs backwards (``"5-1"``), or text that selects
+    no severity, is a ``ValueError``."""
+    out: set[int] = set()
+    for piece in text.split(","):
+        lo, dash, hi = piece.strip().partition("-")
+        try:
+            first, last = int(lo), int(hi if dash else lo)
+        except ValueError:
+            raise ValueError(f"severities {text!r}: expected a range like 1-5 or a list like 1,3") from None
+        if last < first:
+            raise ValueError(f"severities {text!r}: the range {piece.strip()} selects nothing (write it low-high, "
+                             f"e.g. {last}-{first})")
+        out.update(range(first, last + 1))
+    return tuple(sorted(out))
 
 
 def rng_for(seed: int, frame_id: str, name: str, severity: int, modality: str = "") -> np.random.Generator:

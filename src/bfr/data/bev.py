@@ -8,9 +8,15 @@ cell (iy, ix) has centre (x0 + (ix + 0.5) dx, y0 + (iy + 0.5) dy). Hosts read it
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Sequence
 
 import torch
+
+
+#: The most cells a grid has along x or y (a 0.05 m grid over 200 m has 4000): a finer one is a typo
+#: that would allocate a BEV map of terabytes.
+MAX_CELLS_PER_SIDE = 4096
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +39,8 @@ class BevGrid:
                 lo, hi = (float(x) for x in v)
             except (TypeError, ValueError):
                 raise ValueError(f"BevGrid.{name}: expected [lo, hi], got {v!r}") from None
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise ValueError(f"BevGrid.{name}: need finite numbers, got {v!r}")
             if not hi > lo:
                 raise ValueError(f"BevGrid.{name}: need hi > lo, got {v!r}")
             return lo, hi
@@ -53,6 +61,9 @@ class BevGrid:
         if not all(s > 0 for s in sizes):
             raise ValueError(f"BevGrid.cell: cell sizes must be positive, got {self.cell!r}")
         object.__setattr__(self, "cell", cell)
+        if max(self.nx, self.ny) > MAX_CELLS_PER_SIDE:
+            raise ValueError(f"BevGrid.cell: {self.cell!r} m gives {self.ny} x {self.nx} cells, more than "
+                             f"{MAX_CELLS_PER_SIDE} along a side")
 
     # ----- geometry -----------------------------------------------------------------------------
     @property

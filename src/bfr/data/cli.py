@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from bfr.cli_fields import bounded
 from bfr.data.errors import DataFormatError
 
 log = logging.getLogger(__name__)
@@ -35,7 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                       "sample_info.json file")
     info.add_argument("--split", default="val", help="ImageSets split to read (default: val)")
     info.add_argument("--corruption", default=None, help="KITTI-C corruption name (with --severity; default: the clean frames)")
-    info.add_argument("--severity", type=int, default=None, help="KITTI-C severity 1-5 (with --corruption; default: none)")
+    info.add_argument("--severity", type=bounded(int, min=1), default=None,
+                      help="KITTI-C severity 1-5 (with --corruption; default: none)")
     info.add_argument("--kittic-root", type=Path, default=None,
                       help="folder of a separately unpacked KITTI-C release (default: ROOT/KITTI-C)")
     info.add_argument("--drop-nonfinite", action="store_true",

@@ -33,7 +33,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from bfr.data._io import SAFE_NAME, atomic_write_bytes, atomic_write_text, check_name
+from bfr.data._io import SAFE_NAME, TEXT_ENCODING, atomic_write_bytes, atomic_write_text, check_name
 from bfr.data.boxes import Boxes3D
 from bfr.data.calib import KITTI_CALIB_KEYS, KittiCalib
 from bfr.data.errors import DataFormatError
@@ -113,7 +113,7 @@ def read_label(path: str | os.PathLike) -> dict[str, np.ndarray]:
     rows: list[list[str]] = []
     numbers: list[list[float]] = []
     width = None
-    with open(path, encoding="utf-8") as fh:
+    with open(path, encoding=TEXT_ENCODING) as fh:
         for lineno, text in enumerate(fh, start=1):
             tokens = text.split()
             if not tokens:
@@ -265,7 +265,7 @@ def read_calib(path: str | os.PathLike) -> KittiCalib:
     required with finite values, unknown keys are ignored with a log message)."""
     path = Path(path)
     values: dict[str, np.ndarray] = {}
-    with open(path, encoding="utf-8") as fh:
+    with open(path, encoding=TEXT_ENCODING) as fh:
         for lineno, text in enumerate(fh, start=1):
             if not text.strip():
                 continue
@@ -311,11 +311,17 @@ def write_calib(path: str | os.PathLike, calib: KittiCalib) -> Path:
 
 
 # ----- points and images ------------------------------------------------------------------------
+#: The most points a frame may hold: far beyond any sensor's sweep (KITTI's HDL-64E gives about 120 k,
+#: ten nuScenes sweeps about 350 k), so a larger file (an accumulated map, a wrong file) is refused
+#: before it is read, instead of costing gigabytes in every stage.
+MAX_POINTS = 2_000_000
+
+
 def read_points(path: str | os.PathLike, num_features: int = 4, *, nonfinite: str = "raise") -> np.ndarray:
     """Read a float32 ``.bin`` point file as (N, ``num_features``) float32.
 
     ``nonfinite``: ``"raise"`` (default) raises on NaN / inf values; ``"drop"`` removes those points
-    and issues a warning with their count.
+    and issues a warning with their count. A file of more than :data:`MAX_POINTS` points is refused.
     """
     path = Path(path)
     if nonfinite not in ("raise", "drop"):
@@ -326,6 +332,9 @@ def read_points(path: str | os.PathLike, num_features: int = 4, *, nonfinite: st
         raise DataFormatError(
             path, f"size {size} bytes is not a multiple of {row_bytes} (float32 x {num_features} features)"
         )
+    if size // row_bytes > MAX_POINTS:
+        raise DataFormatError(path, f"{size // row_bytes:,} points, more than the {MAX_POINTS:,} of any sensor's "
+                              "frame (an accumulated map or another file?); refused before reading it")
     points = np.fromfile(path, dtype="<f4").reshape(-1, num_features)
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
@@ -422,7 +431,7 @@ def imageset_entries(path: str | os.PathLike) -> list[tuple[int, str]]:
     path = Path(path)
     entries: list[tuple[int, str]] = []
     seen: dict[str, int] = {}
-    with open(path, encoding="utf-8") as fh:
+    with open(path, encoding=TEXT_ENCODING) as fh:
         for lineno, text in enumerate(fh, start=1):
             tokens = text.split()
             if len(tokens) > 1:

@@ -17,7 +17,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from bfr.data._io import atomic_write_text
+from bfr.data._io import TEXT_ENCODING, atomic_write_text, path_inside
 from bfr.data.boxes import Boxes3D
 from bfr.data.calib import NuScenesCalib, NuScenesCameraCalib
 from bfr.data.errors import DataFormatError
@@ -85,7 +85,7 @@ def read_sample_info(
     path = Path(path)
     root = Path(data_root) if data_root is not None else path.parent
     try:
-        info = json.loads(path.read_text(encoding="utf-8"))
+        info = json.loads(path.read_text(encoding=TEXT_ENCODING))
     except json.JSONDecodeError as exc:
         raise DataFormatError(path, f"not valid JSON: {exc.msg}", exc.lineno) from None
     sample = _field(info, "sample", path, "")
@@ -93,15 +93,17 @@ def read_sample_info(
     label_names = {int(v): k for k, v in categories.items()}
     lidar = _field(sample, "lidar_points", path, "sample.")
     num_features = int(lidar.get("num_pts_feats", 5))
-    points = read_points(root / "samples" / "LIDAR_TOP" / _field(lidar, "lidar_path", path, "sample.lidar_points."),
-                         num_features, nonfinite=nonfinite)
+    lidar_path = path_inside(root / "samples" / "LIDAR_TOP", _field(lidar, "lidar_path", path, "sample.lidar_points."),
+                             f"{path}: sample.lidar_points.lidar_path")
+    points = read_points(lidar_path, num_features, nonfinite=nonfinite)
     images, cameras, image_meta = {}, {}, {}
     for cam, record in _field(sample, "images", path, "sample.").items():
         where = f"sample.images.{cam}."
         cameras[cam] = NuScenesCameraCalib(
             cam2img=_field(record, "cam2img", path, where), lidar2cam=_field(record, "lidar2cam", path, where),
             cam2ego=_field(record, "cam2ego", path, where))
-        image_path = root / "samples" / cam / _field(record, "img_path", path, where)
+        image_path = path_inside(root / "samples" / cam, _field(record, "img_path", path, where),
+                                 f"{path}: {where}img_path")
         if load_images:
             images[cam] = read_image(image_path)
         image_meta[cam] = {"path": image_path, "timestamp": record.get("timestamp"),
@@ -180,29 +182,56 @@ def yaw_quaternion(yaw: float) -> list[float]:
     return [float(np.cos(yaw / 2)), 0.0, 0.0, float(np.sin(yaw / 2))]
 
 
+def table_file(nusc: Any, table: str) -> Path:
+    """The file a table of ``nusc`` was read from (``DATAROOT/<version>/<table>.json``)."""
+    return Path(getattr(nusc, "dataroot", ".")) / getattr(nusc, "version", "") / f"{table}.json"
+
+
+def get_record(nusc: Any, table: str, token: str, named_by: str) -> dict[str, Any]:
+    """``nusc.get(table, token)``; a token the table lacks is a ``DataFormatError`` naming the table's
+    file, the token and the record that names it (``named_by``)."""
+    try:
+        return nusc.get(table, token)
+    except KeyError:
+        raise DataFormatError(table_file(nusc, table), f"no record {token!r} (named by {named_by})") from None
+
+
+def sample_data_path(nusc: Any, token: str) -> Path:
+    """The file of the ``sample_data`` record ``token``: ``DATAROOT/<filename>``, refused when the
+    filename leads outside the dataset root."""
+    record = get_record(nusc, "sample_data", token, "a sample")
+    if not hasattr(nusc, "dataroot"):  # a stand-in for the devkit that knows its files itself
+        return Path(nusc.get_sample_data_path(token))
+    return path_inside(nusc.dataroot, record["filename"],
+                       f"{table_file(nusc, 'sample_data')}: record {token!r} filename")
+
+
 def load_nuscenes_sample(nusc: Any, sample_token: str, *, load_images: bool = True, nonfinite: str = "raise") -> Frame:
     """Read one sample of the official table layout into a ``Frame`` (same fields as
     ``read_sample_info``). ``nusc`` is a ``nuscenes.nuscenes.NuScenes`` (only its ``get``,
-    ``get_sample_data_path`` and ``box_velocity`` are used). Boxes: every ``sample_annotation`` of
-    the sample, moved from the global frame into the LiDAR frame; class names via
-    ``CATEGORY_TO_DETECTION`` (``IGNORE`` for other categories)."""
-    sample = nusc.get("sample", sample_token)
-    lidar_sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
-    lidar2ego = pose_matrix(nusc.get("calibrated_sensor", lidar_sd["calibrated_sensor_token"]))
-    ego2global = pose_matrix(nusc.get("ego_pose", lidar_sd["ego_pose_token"]))
+    ``dataroot`` / ``get_sample_data_path`` and ``box_velocity`` are used). Boxes: every
+    ``sample_annotation`` of the sample, moved from the global frame into the LiDAR frame; class names
+    via ``CATEGORY_TO_DETECTION`` (``IGNORE`` for other categories). A token no table holds, or a file
+    outside the dataset root, is a ``DataFormatError`` naming the table and the record."""
+    sample = get_record(nusc, "sample", sample_token, "the split")
+    lidar_sd = get_record(nusc, "sample_data", sample["data"]["LIDAR_TOP"], f"sample {sample_token!r}")
+    where = f"sample_data {lidar_sd['token']!r}"
+    lidar2ego = pose_matrix(get_record(nusc, "calibrated_sensor", lidar_sd["calibrated_sensor_token"], where))
+    ego2global = pose_matrix(get_record(nusc, "ego_pose", lidar_sd["ego_pose_token"], where))
     lidar2global = ego2global @ lidar2ego
-    points = read_points(nusc.get_sample_data_path(lidar_sd["token"]), 5, nonfinite=nonfinite)
+    points = read_points(sample_data_path(nusc, lidar_sd["token"]), 5, nonfinite=nonfinite)
     images, cameras, image_meta = {}, {}, {}
     for cam in CAMERAS:
         if cam not in sample["data"]:
             continue
-        sd = nusc.get("sample_data", sample["data"][cam])
-        sensor = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        sd = get_record(nusc, "sample_data", sample["data"][cam], f"sample {sample_token!r}")
+        where = f"sample_data {sd['token']!r}"
+        sensor = get_record(nusc, "calibrated_sensor", sd["calibrated_sensor_token"], where)
         cam2ego = pose_matrix(sensor)
-        cam_ego2global = pose_matrix(nusc.get("ego_pose", sd["ego_pose_token"]))
+        cam_ego2global = pose_matrix(get_record(nusc, "ego_pose", sd["ego_pose_token"], where))
         lidar2cam = np.linalg.inv(cam2ego) @ np.linalg.inv(cam_ego2global) @ lidar2global
         cameras[cam] = NuScenesCameraCalib(cam2img=sensor["camera_intrinsic"], lidar2cam=lidar2cam, cam2ego=cam2ego)
-        image_path = Path(nusc.get_sample_data_path(sd["token"]))
+        image_path = sample_data_path(nusc, sd["token"])
         if load_images:
             images[cam] = read_image(image_path)
         image_meta[cam] = {"path": image_path, "timestamp": sd["timestamp"] / 1e6, "sample_data_token": sd["token"],
@@ -210,9 +239,13 @@ def load_nuscenes_sample(nusc: Any, sample_token: str, *, load_images: bool = Tr
     global2lidar = np.linalg.inv(lidar2global)
     rows, names, attributes, velocity, num_lidar, num_radar = [], [], [], [], [], []
     for ann_token in sample["anns"]:
-        ann = nusc.get("sample_annotation", ann_token)
-        attributes.append(nusc.get("attribute", ann["attribute_tokens"][0])["name"] if ann["attribute_tokens"] else "")
-        category = nusc.get("category", nusc.get("instance", ann["instance_token"])["category_token"])["name"]
+        ann = get_record(nusc, "sample_annotation", ann_token, f"sample {sample_token!r}")
+        where = f"sample_annotation {ann_token!r}"
+        attributes.append(get_record(nusc, "attribute", ann["attribute_tokens"][0], where)["name"]
+                          if ann["attribute_tokens"] else "")
+        instance = get_record(nusc, "instance", ann["instance_token"], where)
+        category = get_record(nusc, "category", instance["category_token"],
+                              f"instance {ann['instance_token']!r}")["name"]
         rotation = global2lidar[:3, :3] @ quaternion_to_matrix(ann["rotation"])
         center = global2lidar[:3, :3] @ np.asarray(ann["translation"]) + global2lidar[:3, 3]
         width, length, height = ann["size"]
@@ -238,7 +271,7 @@ def read_splits(path: str | os.PathLike) -> dict[str, list[str]]:
     """``SPLITS_FILE``: split name -> scene names."""
     path = Path(path)
     try:
-        splits = json.loads(path.read_text(encoding="utf-8"))
+        splits = json.loads(path.read_text(encoding=TEXT_ENCODING))
     except json.JSONDecodeError as exc:
         raise DataFormatError(path, f"not valid JSON: {exc.msg}", exc.lineno) from None
     if not isinstance(splits, dict) or not all(isinstance(v, list) for v in splits.values()):
@@ -301,11 +334,20 @@ class NuScenesDataset(FrameSource):
                     "(it pins numpy<2; in a numpy-2 environment use pip install --no-deps nuscenes-devkit "
                     "plus pyquaternion, opencv-python-headless, shapely, scikit-learn, descartes, cachetools)"
                 ) from exc
-            nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+            try:
+                nusc = NuScenes(version=version, dataroot=str(dataroot), verbose=False)
+            except KeyError as exc:  # the devkit indexes the tables and names only the token it missed
+                raise dangling_reference(Path(dataroot) / version, str(exc.args[0] if exc.args else exc)) from None
         self.nusc = nusc
         self.load_images = load_images
         if split is not None:
-            sample_tokens = scene_sample_tokens(nusc, split_scenes(dataroot, split))
+            scenes = split_scenes(dataroot, split)
+            if (Path(dataroot) / SPLITS_FILE).is_file():  # the root's own split names only its own scenes
+                missing = sorted(set(scenes) - {scene["name"] for scene in nusc.scene})
+                if missing:
+                    raise DataFormatError(Path(dataroot) / SPLITS_FILE, f"split {split!r} names {len(missing)} "
+                                          f"scene(s) that {version}/scene.json does not hold, e.g. {missing[0]!r}")
+            sample_tokens = scene_sample_tokens(nusc, scenes)
             if not sample_tokens:
                 raise ValueError(f"nuScenes {version} at {dataroot}: no scene of split {split!r} is in this release")
         tokens = list(sample_tokens) if sample_tokens is not None else [s["token"] for s in nusc.sample]
@@ -315,6 +357,19 @@ class NuScenesDataset(FrameSource):
     def load(self, token: str) -> Frame:
         """The sample ``token`` (``ds[i]`` / ``ds[token]``)."""
         return load_nuscenes_sample(self.nusc, token, load_images=self.load_images)
+
+
+def dangling_reference(tables: Path, token: str) -> DataFormatError:
+    """The error of a token that a record of the tables in ``tables`` names but no table holds: the
+    table file, the record and its field (or, when no record names it, the token alone)."""
+    for table in TABLES:
+        path = tables / f"{table}.json"
+        records = json.loads(path.read_text(encoding=TEXT_ENCODING)) if path.is_file() else []
+        for record in records if isinstance(records, list) else []:
+            for key, value in record.items():
+                if (key.endswith("_token") and value == token) or (key.endswith("_tokens") and token in value):
+                    return DataFormatError(path, f"record {record.get('token')!r}: {key} {token!r} is in no table")
+    return DataFormatError(tables, f"token {token!r} is named by a record but held by no table")
 
 
 def write_tables(root: str | os.PathLike, version: str, tables: Mapping[str, list[dict]]) -> dict[str, Path]:

@@ -8,6 +8,8 @@ from typing import Any
 
 import torch
 
+from bfr.cli_fields import check_fields
+
 
 @dataclasses.dataclass(frozen=True)
 class RangeImageSpec:
@@ -17,16 +19,14 @@ class RangeImageSpec:
     spans about -30.7..+10.7; KITTI's HDL-64E about -24.9..+2.0).
     """
 
-    beams: int = 32
-    azimuth_bins: int = 512
+    beams: int = dataclasses.field(default=32, metadata={"min": 1, "max": 1024})
+    azimuth_bins: int = dataclasses.field(default=512, metadata={"min": 1, "max": 16384})
     fov_deg: tuple[float, float] = (-30.0, 10.0)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "beams", int(self.beams))
-        object.__setattr__(self, "azimuth_bins", int(self.azimuth_bins))
-        object.__setattr__(self, "fov_deg", tuple(float(a) for a in self.fov_deg))
-        if self.beams < 1 or self.azimuth_bins < 1 or len(self.fov_deg) != 2 or not self.fov_deg[1] > self.fov_deg[0]:
-            raise ValueError(f"need beams >= 1, azimuth_bins >= 1 and fov_deg (down < up), got {self}")
+        check_fields(self)
+        if not self.fov_deg[1] > self.fov_deg[0]:
+            raise ValueError(f"RangeImageSpec.fov_deg: need down < up, got {self.fov_deg}")
 
     @classmethod
     def from_dict(cls, spec: "dict[str, Any] | RangeImageSpec | None", field: str = "range_image") -> "RangeImageSpec":

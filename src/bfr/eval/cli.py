@@ -20,7 +20,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from bfr.data._io import atomic_write_text
+from bfr.cli_fields import bounded
+from bfr.data._io import TEXT_ENCODING, atomic_write_text
 from bfr.data.errors import DataFormatError
 from bfr.data.kitti import read_imageset, read_label
 from bfr.eval.bootstrap import paired_bootstrap
@@ -53,8 +54,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     k.add_argument("--key", default="Car_3d/moderate_R40",
                    help="metric compared with --compare (default Car_3d/moderate_R40; also e.g. "
                    "Pedestrian_bev/hard_AP11, or Car_3d@0.5/moderate_R40 for the loose 0.5 IoU threshold)")
-    k.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for --compare (default 1000)")
-    k.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    k.add_argument("--bootstrap", type=bounded(int, min=1), default=1000,
+                   help="bootstrap resamples for --compare (default 1000)")
+    k.add_argument("--seed", type=bounded(int, min=0), default=0, help="bootstrap seed (default 0)")
     k.set_defaults(func=run)
 
     e = sub.add_parser(
@@ -68,12 +70,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--data", required=True, help="dataset root: KITTI layout or a nuScenes release (v1.0-*/)")
     e.add_argument("--split", default="val", help="split: KITTI ImageSets/<split>.txt or a nuScenes scene split "
                    "(default val)")
-    e.add_argument("--max-frames", type=int, default=0, help="use only the first N frames (default 0: all)")
+    e.add_argument("--max-frames", type=bounded(int, min=0), default=0,
+                   help="use only the first N frames (default 0: all)")
     e.add_argument("--no-camera-ablation", action="store_true", help="skip the modality-zeroed evaluations")
     e.add_argument("--probes", action="store_true", help="also evaluate with one constant intensity for every "
                    "return and with every image replaced by its mean colour (default: off)")
     e.add_argument("--out", default=None, help="write the metrics JSON here (default: print only)")
-    e.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    e.add_argument("--threads", type=bounded(int, min=1), default=2, help="torch CPU threads (default 2)")
     e.set_defaults(func=run_eval_host)
 
 
@@ -144,7 +147,7 @@ def _frame_ids(gt_dir: Path, dt_dirs: list[Path], ids_file: Path | None) -> list
 
 def _first_line(path: Path) -> tuple[int, int] | None:
     """(line number, column count) of the first non-blank line, None for an empty file."""
-    with open(path, encoding="utf-8") as fh:
+    with open(path, encoding=TEXT_ENCODING) as fh:
         for n, text in enumerate(fh, start=1):
             if text.split():
                 return n, len(text.split())
@@ -167,7 +170,7 @@ def _read(folder: Path, ids: list[str], result: bool, desc: str) -> list[dict]:
 
 def _line_of(path: Path, row: int) -> int:
     """File line number of the ``row``-th object (blank lines are skipped by the reader)."""
-    with open(path, encoding="utf-8") as fh:
+    with open(path, encoding=TEXT_ENCODING) as fh:
         seen = -1
         for n, text in enumerate(fh, start=1):
             seen += bool(text.split())

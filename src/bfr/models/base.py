@@ -23,6 +23,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from bfr.cli_fields import check_fields
 from bfr.data.bev import BevGrid
 from bfr.data.boxes import Boxes3D
 from bfr.data.kitti import boxes_to_annos, select_annos
@@ -63,22 +64,25 @@ class HostConfig:
     model: str = "pointfusion"
     classes: tuple[str, ...] = ("Car",)
     grid: BevGrid = dataclasses.field(default_factory=BevGrid)
-    image_size: tuple[int, int] = (96, 320)
+    image_size: tuple[int, int] = dataclasses.field(default=(96, 320), metadata={"min": 1})
     use_camera: bool = True
     camera: str = "image_2"
     cameras: tuple[str, ...] = ()
-    image_channels: tuple[int, ...] = (16, 32, 64, 96)
-    fpn_channels: int = 32
-    pillar_channels: int = 32
-    bev_channels: tuple[int, int] = (48, 96)
-    bev_depth: int = 2
-    head_channels: int = 48
+    image_channels: tuple[int, ...] = dataclasses.field(default=(16, 32, 64, 96), metadata={"min": 1})
+    fpn_channels: int = dataclasses.field(default=32, metadata={"min": 1})
+    pillar_channels: int = dataclasses.field(default=32, metadata={"min": 1})
+    bev_channels: tuple[int, int] = dataclasses.field(default=(48, 96), metadata={"min": 1})
+    bev_depth: int = dataclasses.field(default=2, metadata={"min": 1})
+    head_channels: int = dataclasses.field(default=48, metadata={"min": 1})
     lift_heights: tuple[float, ...] = (-1.5, -1.0, -0.5, 0.0)
-    camera_bev_channels: int = 32
+    camera_bev_channels: int = dataclasses.field(default=32, metadata={"min": 1})
     fov_only: bool = True
     point_intensity: str = "tanh"
 
     def __post_init__(self) -> None:
+        check_fields(self)
+        if not self.classes:
+            raise ValueError("HostConfig.classes: a host detects at least one class")
         self.grid = BevGrid.from_dict(self.grid, "HostConfig.grid")
 
     @classmethod

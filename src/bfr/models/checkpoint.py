@@ -12,7 +12,7 @@ from typing import Any
 from safetensors.torch import load as load_safetensors
 from torch import nn
 
-from bfr.data._io import atomic_write_bytes, atomic_write_text, state_dict_bytes
+from bfr.data._io import atomic_write_bytes, atomic_write_text, check_fits, read_json, state_dict_bytes
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.bevfusion import BEVFusionHost
 from bfr.models.mome import MoMEHost
@@ -49,30 +49,31 @@ def read_host_meta(directory: str | os.PathLike) -> dict[str, Any]:
     path = Path(directory) / CONFIG
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no host config (is {directory} a host checkpoint folder?)")
-    try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: invalid JSON at line {e.lineno}: {e.msg}") from None
-    if "config" not in meta:
-        raise ValueError(f"{path}: missing field 'config'")
+    meta = read_json(path, "host config")
+    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
+        raise ValueError(f"{path}: missing field 'config' (an object of HostConfig fields)")
     return meta
 
 
 def load_host(directory: str | os.PathLike) -> FusionHost:
-    """Rebuild a host from ``host.json`` and load ``host.safetensors`` strictly; returned in eval mode."""
+    """Rebuild a host from ``host.json`` and load ``host.safetensors`` strictly; returned in eval mode.
+    The config is checked (types, ranges) and built on the meta device first, against the tensor shapes
+    in the weights' header, so a config that does not fit the weights allocates nothing."""
     meta = read_host_meta(directory)
-    host = build_host(HostConfig.from_dict(meta["config"]))
-    path = Path(directory) / WEIGHTS
+    config_path, path = Path(directory) / CONFIG, Path(directory) / WEIGHTS
+    try:
+        config = HostConfig.from_dict(meta["config"])
+    except ValueError as e:
+        raise ValueError(f"{config_path}: {e}") from None
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing host weights")
+    check_fits(lambda: build_host(config).state_dict(), path, config_path)
+    host = build_host(config)
     try:
         state = load_safetensors(path.read_bytes())
     except Exception as e:  # safetensors raises its own error types for truncated headers / data
         raise ValueError(f"{path}: not a readable safetensors file ({e})") from None
-    missing, unexpected = host.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise ValueError(f"{path}: weights do not match the config in {CONFIG}: "
-                         f"missing {missing[:5]}, unexpected {unexpected[:5]}")
+    host.load_state_dict(state)  # strict: check_shapes matched the names and shapes
     log.info("loaded %s host (%d parameters) from %s", host.config.model,
              sum(p.numel() for p in host.parameters()), directory)
     return host.eval()

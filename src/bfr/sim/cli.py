@@ -8,7 +8,9 @@ import logging
 
 from bfr.sim import NUSCENES_IMAGE_SCALE as IMAGE_SCALE
 from bfr.sim import NUSCENES_SAMPLES_PER_SCENE as SAMPLES_PER_SCENE
-from bfr.cli_fields import add_config_arguments, config_field, config_from_args
+from bfr.cli_fields import add_config_arguments, check_fields, config_field, config_from_args
+from bfr.data._io import check_output_folder, writer_lock
+from bfr.sim import MANIFEST
 
 log = logging.getLogger(__name__)
 
@@ -18,20 +20,23 @@ class SimConfig:
     """What ``bfr sim`` writes; each field's ``help`` is its flag's help."""
 
     out: str = config_field(help="dataset root to write (created if missing)")
-    train: int = config_field(help="number of training frames (ids 000000 ..; nuscenes: scenes sim-000000 ..)")
-    val: int = config_field(help="number of validation frames (ids 200000 ..; nuscenes: scenes sim-200000 ..)")
+    train: int = config_field(help="number of training frames (ids 000000 ..; nuscenes: scenes sim-000000 ..)", min=0)
+    val: int = config_field(help="number of validation frames (ids 200000 ..; nuscenes: scenes sim-200000 ..)", min=0)
     dev: int = config_field(0, help="number of dev frames for model selection, in neither train nor val "
-                            "(ids 100000 ..; nuscenes: scenes sim-100000 ..)")
+                            "(ids 100000 ..; nuscenes: scenes sim-100000 ..)", min=0)
     format: str = config_field("kitti", help="dataset layout: KITTI object layout or nuScenes tables",
                                choices=("kitti", "nuscenes"))
     samples_per_scene: int | None = config_field(
-        None, help=f"nuscenes only: key frames per scene, 2 Hz (none: {SAMPLES_PER_SCENE})")
+        None, help=f"nuscenes only: key frames per scene, 2 Hz (none: {SAMPLES_PER_SCENE})", min=1)
     image_scale: float | None = config_field(
         None, help=f"nuscenes only: image size as a share of nuScenes' 1600x900 (none: {IMAGE_SCALE}, "
-                   f"{round(1600 * IMAGE_SCALE)}x{round(900 * IMAGE_SCALE)})")
-    seed: int = config_field(0, help="world seed; same seed, same files")
-    workers: int = config_field(1, help="parallel worker processes (each frame / scene is independent)")
+                   f"{round(1600 * IMAGE_SCALE)}x{round(900 * IMAGE_SCALE)})", above=0, max=1)
+    seed: int = config_field(0, help="world seed; same seed, same files", min=0)
+    workers: int = config_field(1, help="parallel worker processes (each frame / scene is independent)", min=1)
     progress: bool = config_field(True, help="show the progress bar")
+
+    def __post_init__(self) -> None:
+        check_fields(self)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -61,24 +66,20 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"bfr sim needs the 'sim' extra (trimesh, embreex): pip install 'bfr[sim]' ({exc})") from exc
 
     cfg = config_from_args(SimConfig, args)
-    if min(cfg.train, cfg.val, cfg.dev) < 0 or cfg.workers < 1:
-        raise SystemExit("bfr sim: --train, --dev and --val must be >= 0 and --workers >= 1")
     common = dict(seed=cfg.seed, workers=cfg.workers, progress=cfg.progress, n_dev=cfg.dev)
     if cfg.format == "kitti":
         given = [flag for flag, value in (("--samples-per-scene", cfg.samples_per_scene),
                                           ("--image-scale", cfg.image_scale)) if value is not None]
         if given:
             raise ValueError(f"bfr sim: {', '.join(given)} only apply to --format nuscenes")
-        stats = write_dataset(cfg.out, cfg.train, cfg.val, **common)
-        unit = "frames"
+        write, unit = (lambda: write_dataset(cfg.out, cfg.train, cfg.val, **common)), "frames"
     else:
         samples = SAMPLES_PER_SCENE if cfg.samples_per_scene is None else cfg.samples_per_scene
         scale = IMAGE_SCALE if cfg.image_scale is None else cfg.image_scale
-        if samples < 1 or not 0 < scale <= 1:
-            raise ValueError("bfr sim: --samples-per-scene must be >= 1 and --image-scale in (0, 1]")
-        stats = write_nuscenes_dataset(cfg.out, cfg.train, cfg.val, samples_per_scene=samples,
-                                       image_scale=scale, **common)
-        unit = "samples"
+        write, unit = (lambda: write_nuscenes_dataset(cfg.out, cfg.train, cfg.val, samples_per_scene=samples,
+                                                      image_scale=scale, **common)), "samples"
+    with writer_lock(check_output_folder(cfg.out, [MANIFEST], "bfr sim")):  # one bfr sim at a time in a world
+        stats = write()
     log.info("bfr sim: %d %s generated, %d already present, in %s", stats["generated"], unit, stats["skipped"],
              cfg.out)
     return 0

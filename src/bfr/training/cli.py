@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bfr.cli_fields import add_config_arguments, command_line, config_from_args
+from bfr.cli_fields import add_config_arguments, bounded, command_line, config_from_args
 from bfr.training.finetune import FinetuneConfig
 from bfr.training.host import HostTrainConfig
 from bfr.training.repair import RepairTrainConfig
@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume-from", default=None, metavar="DIR",
                    help="continue from this epoch folder (e.g. a shipped src/bfr/assets/hosts/*-wip) instead of "
                    "the newest in --out; the training config must match the one saved there (default: none)")
-    p.add_argument("--stop-after-epoch", type=int, default=None,
+    p.add_argument("--stop-after-epoch", type=bounded(int, min=1), default=None,
                    help="end this run after that many epochs of the schedule (resume later with --resume; default: "
                    "run the whole schedule)")
     p.set_defaults(func=run_train_host)

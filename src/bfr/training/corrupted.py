@@ -13,7 +13,7 @@ from typing import Callable
 
 import torch
 
-from bfr.cli_fields import config_field
+from bfr.cli_fields import check_fields, config_field
 from bfr.corrupt.registry import parse_severities
 from bfr.corrupt.sampler import CorruptionSampler, EpochCorruption, suite_lidar_names
 from bfr.data.dataset import FrameDataset
@@ -31,25 +31,25 @@ class CorruptedTrainingConfig:
     host: str = config_field(help="host checkpoint folder (from `bfr train-host`)")
     data: str = config_field(help="dataset root: KITTI layout (training/, ImageSets/) or a nuScenes release (v1.0-*/)")
     out: str = config_field("runs/train", help="checkpoint folder")
-    epochs: int = config_field(6, help="passes over the training frames (6 as the paper)")
-    batch_size: int = config_field(4, help="frames per step and process")
-    weight_decay: float = config_field(0.01, help="AdamW weight decay")
-    camera_p: float = config_field(0.8, help="probability of a camera corruption (paper §4.1)")
-    compose_p: float = config_field(0.3, help="probability of composing a second camera corruption")
-    lidar_p: float = config_field(0.5, help="probability of a LiDAR corruption")
+    epochs: int = config_field(6, help="passes over the training frames (6 as the paper)", min=1)
+    batch_size: int = config_field(4, help="frames per step and process", min=1)
+    weight_decay: float = config_field(0.01, help="AdamW weight decay", min=0)
+    camera_p: float = config_field(0.8, help="probability of a camera corruption (paper §4.1)", min=0, max=1)
+    compose_p: float = config_field(0.3, help="probability of composing a second camera corruption", min=0, max=1)
+    lidar_p: float = config_field(0.5, help="probability of a LiDAR corruption", min=0, max=1)
     severities: tuple[int, ...] = config_field((1, 2, 3), help="training severities, e.g. 1-3 or 1,2",
-                                               parse=parse_severities)
+                                               parse=parse_severities, min=1)
     split: str = config_field("train", help="split to train on (KITTI: ImageSets/<split>.txt; nuScenes: a scene split)")
-    holdout: int = config_field(0, help="leave the last N frames of the split out (model selection)")
-    max_frames: int = config_field(0, help="train on the first N frames only (0: all)")
-    max_steps: int = config_field(0, help="stop after N optimizer steps (0: every epoch; smoke runs)")
-    seed: int = config_field(0, help="seed of corruptions, frame order and initialization")
-    threads: int = config_field(2, help="torch CPU threads per process")
-    workers: int = config_field(0, help="DataLoader worker processes")
-    grad_clip: float = config_field(10.0, help="gradient norm clip of the trained parameters (0: off)")
+    holdout: int = config_field(0, help="leave the last N frames of the split out (model selection)", min=0)
+    max_frames: int = config_field(0, help="train on the first N frames only (0: all)", min=0)
+    max_steps: int = config_field(0, help="stop after N optimizer steps (0: every epoch; smoke runs)", min=0)
+    seed: int = config_field(0, help="seed of corruptions, frame order and initialization", min=0)
+    threads: int = config_field(2, help="torch CPU threads per process", min=1)
+    workers: int = config_field(0, help="DataLoader worker processes", min=0)
+    grad_clip: float = config_field(10.0, help="gradient norm clip of the trained parameters (0: off)", min=0)
 
     def __post_init__(self) -> None:
-        self.severities = tuple(int(s) for s in self.severities)
+        check_fields(self)
 
 
 def training_lidar_names(root: str) -> list[str]:

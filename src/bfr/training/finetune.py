@@ -29,6 +29,7 @@ import dataclasses
 import logging
 import os
 import sys
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -38,7 +39,7 @@ from bfr.corrupt.sampler import CorruptionRecord
 from bfr.data.frame import Frame
 from bfr.models.base import FusionHost
 from bfr.runs import (
-    check_finite_loss, check_resumable, check_run_folder, latest_checkpoint, read_checkpoint, save_checkpoint,
+    check_finite_loss, check_resumable, latest_checkpoint, open_run_folder, read_checkpoint, save_checkpoint,
 )
 from bfr.training.corrupted import RESUME_MAY_CHANGE, CorruptedTrainingConfig, corrupted_batches
 from bfr.training.loop import RECORD_FIELDS, FitState, fit, memory_line
@@ -56,21 +57,25 @@ class FinetuneConfig(CorruptedTrainingConfig):
     :class:`~bfr.training.corrupted.CorruptedTrainingConfig`, shared with ``bfr repair``."""
 
     out: str = config_field("runs/finetune", help="checkpoint folder")
-    lr: float = config_field(FINETUNE_LR, help="constant AdamW learning rate of every host parameter")
+    lr: float = config_field(FINETUNE_LR, help="constant AdamW learning rate of every host parameter", above=0)
 
 
 def finetune_host(cfg: FinetuneConfig, resume: bool = True, command: str | None = None) -> FusionHost:
     """Fine-tune (or resume fine-tuning) every parameter of ``cfg.host``; returns the host after the
-    last epoch, in eval mode. See the module docstring."""
+    last epoch, in eval mode, holding the run folder's writer lock throughout. See the module docstring."""
+    torch.set_num_threads(cfg.threads)
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise ValueError("bfr finetune runs in one process; start it without torchrun")
+    with open_run_folder(cfg.out) as out:
+        return _finetune_host(cfg, out, resume, command)
+
+
+def _finetune_host(cfg: FinetuneConfig, out: Path, resume: bool, command: str | None) -> FusionHost:
     from bfr.host.freeze import fingerprint
     from bfr.models.checkpoint import load_host, save_host
     from bfr.training.host import make_optimizer
 
-    torch.set_num_threads(cfg.threads)
-    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
-        raise ValueError("bfr finetune runs in one process; start it without torchrun")
     torch.manual_seed(cfg.seed)
-    out = check_run_folder(cfg.out)
     host = load_host(cfg.host)
     source = {"host": cfg.host, "fingerprint": fingerprint(host)}
     opt = make_optimizer(host, cfg.lr, cfg.weight_decay)

@@ -28,7 +28,7 @@ from typing import Any, ClassVar, Iterator, Sequence
 import numpy as np
 import torch
 
-from bfr.cli_fields import config_field, parse_json_object
+from bfr.cli_fields import check_fields, config_field, parse_json_object
 from bfr.data.frame import Frame
 from bfr.data.layout import open_split
 from bfr.eval.hosts import evaluate_host
@@ -36,7 +36,7 @@ from bfr.models.augment import GlobalAugment
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.checkpoint import HOSTS, build_host, load_host, save_host
 from bfr.runs import (
-    check_finite_loss, check_resumable, check_run_folder, latest_checkpoint, read_checkpoint, save_checkpoint,
+    check_finite_loss, check_resumable, latest_checkpoint, open_run_folder, read_checkpoint, save_checkpoint,
 )
 from bfr.training.loop import FitState, fit
 
@@ -52,22 +52,23 @@ class HostTrainConfig:
     data: str = config_field(help="dataset root: KITTI layout (training/, ImageSets/) or a nuScenes release "
                                   "(v1.0-*/ tables, samples/; the mome host)")
     model: str = config_field("pointfusion", help="which host to train", choices=tuple(HOSTS))
-    epochs: int = config_field(10, help="total epochs of the schedule")
+    epochs: int = config_field(10, help="total epochs of the schedule", min=1)
     out: str = config_field("runs/host", help="checkpoint folder")
-    seed: int = config_field(0, help="seed of init, frame order and augmentation")
+    seed: int = config_field(0, help="seed of init, frame order and augmentation", min=0)
     lidar_only: bool = config_field(False, help="build the LiDAR-only twin (no image branch)")
-    batch_size: int = config_field(4, help="frames per step")
-    lr: float = config_field(2e-3, help="peak AdamW learning rate")
-    weight_decay: float = config_field(0.01, help="AdamW weight decay")
-    warmup_steps: int = config_field(200, help="linear warm-up steps")
-    grad_clip: float = config_field(10.0, help="gradient norm clip (0: off)")
+    batch_size: int = config_field(4, help="frames per step", min=1)
+    lr: float = config_field(2e-3, help="peak AdamW learning rate", above=0)
+    weight_decay: float = config_field(0.01, help="AdamW weight decay", min=0)
+    warmup_steps: int = config_field(200, help="linear warm-up steps", min=0)
+    grad_clip: float = config_field(10.0, help="gradient norm clip (0: off)", min=0)
     train_split: str = config_field("train", help="split to train on (KITTI: ImageSets/<split>.txt; nuScenes: "
                                                   "the scenes splits.json or the devkit's splits name)")
     val_split: str = config_field("val", help="split to validate on (as --train-split)")
-    max_frames: int = config_field(0, help="use only the first N train frames (0: all)")
+    max_frames: int = config_field(0, help="use only the first N train frames (0: all)", min=0)
     val_frames: int = config_field(200, help="evaluate on the first N val frames after each epoch (0: never): "
-                                             "KITTI R40 AP, or the mean detection loss for the nuScenes host")
-    threads: int = config_field(2, help="torch CPU threads")
+                                             "KITTI R40 AP, or the mean detection loss for the nuScenes host",
+                                  min=0)
+    threads: int = config_field(2, help="torch CPU threads", min=1)
     augment: bool = config_field(True, help="flip / rotation / scaling augmentation")
     host: dict[str, Any] = config_field(
         help='JSON object of HostConfig overrides, e.g. \'{"image_size": [96, 320]}\'', flag="--host-config",
@@ -75,6 +76,10 @@ class HostTrainConfig:
 
     #: Field names of older saved configs (``state.json``'s ``train_config``) -> their name now.
     RENAMED: ClassVar[dict[str, str]] = {"max_train_frames": "max_frames"}
+
+    def __post_init__(self) -> None:
+        check_fields(self)
+        self.host_config()  # the HostConfig overrides are checked when the config is made
 
     @classmethod
     def from_dict(cls, saved: dict[str, Any]) -> "HostTrainConfig":
@@ -135,10 +140,16 @@ def train_host(cfg: HostTrainConfig, resume: bool = False, command: str | None =
     ``stop_after_epoch`` ends this run (after its checkpoint) once that many epochs of the
     ``cfg.epochs`` schedule are done, as if killed there; ``resume=True`` continues from the newest
     checkpoint in ``cfg.out``, ``resume_from`` from a given epoch folder (e.g. a shipped one).
-    ``train_set`` / ``val_set`` (a ``FrameSource`` or a list of frames) replace the splits of ``cfg.data``."""
+    ``train_set`` / ``val_set`` (a ``FrameSource`` or a list of frames) replace the splits of ``cfg.data``.
+    The run folder's writer lock is held throughout."""
     torch.set_num_threads(cfg.threads)
-    out = check_run_folder(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    with open_run_folder(cfg.out) as out:
+        return _train_host(cfg, out, resume, command, stop_after_epoch, resume_from, train_set, val_set)
+
+
+def _train_host(cfg: HostTrainConfig, out: Path, resume: bool, command: str | None, stop_after_epoch: int | None,
+                resume_from: str | os.PathLike | None, train_set: Sequence[Frame] | None,
+                val_set: Sequence[Frame] | None) -> FusionHost:
     if train_set is None:
         train_set = open_split(cfg.data, cfg.train_split)
     n = len(train_set) if not cfg.max_frames else min(cfg.max_frames, len(train_set))

@@ -40,7 +40,7 @@ from bfr.data._io import atomic_write_text, state_dict_bytes
 from bfr.data.frame import Frame
 from bfr.repair.losses import camera_residual_loss, lidar_losses
 from bfr.runs import (
-    check_finite_loss, check_resumable, check_run_folder, latest_checkpoint, read_checkpoint, save_checkpoint,
+    check_finite_loss, check_resumable, latest_checkpoint, open_run_folder, read_checkpoint, save_checkpoint,
 )
 from bfr.training.corrupted import RESUME_MAY_CHANGE, CorruptedTrainingConfig, corrupted_batches
 from bfr.training.loop import RECORD_FIELDS, FitState, fit, memory_line
@@ -67,17 +67,21 @@ class RepairTrainConfig(CorruptedTrainingConfig):
 
     out: str = config_field("runs/repair", help="checkpoint folder")
     variant: str = config_field("cl", help="c = BFR-C, l = BFR-L, cl = both", choices=VARIANTS)
-    lr_camera: float | None = config_field(None, help=f"BFR-C learning rate (none: the recipe's, {_CAMERA['lr']})")
-    lr_lidar: float | None = config_field(None, help=f"BFR-L learning rate (none: the recipe's, {_LIDAR['lr']})")
+    lr_camera: float | None = config_field(None, help=f"BFR-C learning rate (none: the recipe's, {_CAMERA['lr']})",
+                                           above=0)
+    lr_lidar: float | None = config_field(None, help=f"BFR-L learning rate (none: the recipe's, {_LIDAR['lr']})",
+                                          above=0)
     lidar_gate: str | None = config_field(
         None, help=f"BFR-L gate kernel, the paper's Table 4 ablation (none: the recipe's, {_LIDAR['gate']})",
         choices=GATES)
     camera_residual_weight: float | None = config_field(
-        None, help=f"lambda_C of the clean-camera residual, eq. 8 (none: the recipe's, {_CAMERA['residual_weight']})")
+        None, help=f"lambda_C of the clean-camera residual, eq. 8 (none: the recipe's, {_CAMERA['residual_weight']})",
+        min=0)
     camera_residual_norm: str | None = config_field(
         None, help=f"eq. 8 scaled 'absolute' (the paper) or 'relative' to the features' energy (none: the "
                    f"recipe's, {_CAMERA['residual_norm']})", choices=RESIDUAL_NORMS)
-    bottleneck: int | None = config_field(None, help=f"BFR-C bottleneck width (none: the recipe's, {_CAMERA['bottleneck']})")
+    bottleneck: int | None = config_field(
+        None, help=f"BFR-C bottleneck width (none: the recipe's, {_CAMERA['bottleneck']})", min=1)
     lidar_boundary: str = config_field(
         "pillars", help="PointFusionHost's BFR-L boundary: 'pillars' (the stage's output, the recipe's) or "
                         "'points' (per-point features before the pillar max-pool)", choices=("pillars", "points"))
@@ -155,13 +159,19 @@ def build_optimizer(repaired: bfr.RepairedHost, weight_decay: float) -> torch.op
 
 
 def train_repair(cfg: RepairTrainConfig, resume: bool = True, command: str | None = None) -> bfr.RepairedHost:
-    """Train (or resume) a repair on a frozen host; returns the repaired host after the last epoch."""
-    from bfr.models.checkpoint import load_host
-
+    """Train (or resume) a repair on a frozen host; returns the repaired host after the last epoch.
+    Rank 0 holds the run folder's writer lock throughout."""
     torch.set_num_threads(cfg.threads)
     rank, world, device = distributed_context()
+    with open_run_folder(cfg.out, writer=rank == 0) as out:
+        return _train_repair(cfg, out, resume, command, rank, world, device)
+
+
+def _train_repair(cfg: RepairTrainConfig, out: Path, resume: bool, command: str | None, rank: int, world: int,
+                  device: torch.device) -> bfr.RepairedHost:
+    from bfr.models.checkpoint import load_host
+
     torch.manual_seed(cfg.seed)
-    out = check_run_folder(cfg.out)
     host = load_host(cfg.host).to(device)
     repaired = bfr.attach(host, cfg.repair_config(host)).to(device)
     opt = build_optimizer(repaired, cfg.weight_decay)
