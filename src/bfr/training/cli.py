@@ -30,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_config_arguments(p, HostTrainConfig)
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     p.add_argument("--resume-from", default=None, metavar="DIR",
-                   help="continue from this epoch folder (e.g. a shipped src/bfr/assets/hosts/*-wip) instead of "
+                   help="continue from this epoch folder (e.g. one kept under wip/ in the repository) instead of "
                    "the newest in --out; the training config must match the one saved there (default: none)")
     p.add_argument("--stop-after-epoch", type=bounded(int, min=1), default=None,
                    help="end this run after that many epochs of the schedule (resume later with --resume; default: "
