@@ -85,3 +85,37 @@ def test_the_check_fails_on_a_drifted_lock_and_names_the_line(tmp_path):
     done = subprocess.run([sys.executable, str(REPO / "requirements" / "check.py"), str(lock)],
                           capture_output=True, text=True)
     assert done.returncode == 1 and f"{lock}:1: not a 'name==version' line" in done.stderr
+
+
+REAL_LOCK = REPO / "requirements" / "real-hosts.lock.txt"
+
+
+def test_make_test_real_hosts_compiles_mmcv_once_then_installs_its_lock(project):
+    """``make test-real-hosts`` builds the mmcv wheel (CPU kernels, two jobs) only while its torch has none, then
+    installs .venv-real exactly from its own lock, checks it and runs tests/real_hosts without the OpenPCDet check."""
+    shutil.copy(REAL_LOCK, project / "requirements" / REAL_LOCK.name)
+    torch = lock_check.read_lock(REAL_LOCK)["torch"]
+    wheels = f"build/mmcv-wheels/torch-{torch}"
+    first = "\n".join(dry_run(project, "test-real-hosts")).replace("\\\n", "").splitlines()  # join continued lines
+    build = [line for line in first if "pip wheel" in line]
+    assert len(build) == 1 and build[0].startswith("MMCV_WITH_OPS=1 FORCE_CUDA=0 MAX_JOBS=2 ")
+    assert f"--no-binary mmcv -w {wheels} mmcv==2.1.0" in build[0]
+    (project / wheels).mkdir(parents=True)
+    (project / wheels / ".built").write_text("")
+    (project / ".venv-real" / "bin").mkdir(parents=True)
+    (project / ".venv-real" / "bin" / "python").write_text("")
+    again = dry_run(project, "test-real-hosts")
+    assert not any("pip wheel" in line for line in again)
+    assert [line for line in again if "pip install" in line] == [
+        f".venv-real/bin/python -m pip install -q --no-deps --find-links {wheels} --only-binary mmcv "
+        "-r requirements/real-hosts.lock.txt",
+        ".venv-real/bin/python -m pip install -q --no-deps --no-build-isolation -e ."]
+    assert again[-2:] == [".venv-real/bin/python requirements/check.py requirements/real-hosts.lock.txt",
+                          '.venv-real/bin/python -m pytest tests/real_hosts -m "not slow and not openpcdet"']
+
+
+def test_the_real_hosts_lock_pins_the_real_stack_and_no_torchvision():
+    pins = lock_check.read_lock(REAL_LOCK)
+    assert pins["torch"].startswith("2.13.0") and pins["mmcv"] == "2.1.0" and pins["mmdet"] == "3.3.0"
+    assert pins["mmdet3d"] == "1.4.0" and pins["spconv"].startswith("2.3.") and "mmengine" in pins
+    assert "torchvision" not in pins and "torchvision" not in lock_check.read_lock(REPO / "requirements" / "lock.txt")

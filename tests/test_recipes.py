@@ -70,7 +70,8 @@ class MVXStandIn(nn.Module):
         return self.pts_voxel_encoder(points, self.img_neck(self.img_backbone(img)))
 
 
-# ----- Focals Conv-F stand-in: backbone_3d.semseg -> {'layer1_feat2d'}, conv3/conv4 -> (sparse, batch_dict)
+# ----- Focals Conv-F stand-in: backbone_3d.semseg -> {'layer1_feat2d'}, conv3/conv4 -> (sparse, batch_dict, loss)
+#       as OpenPCDet's SparseSequentialBatchdict returns (tests/real_hosts/test_openpcdet_focalsconv.py runs the real one)
 class SemSeg(nn.Module):
     def __init__(self):
         super().__init__()
@@ -87,7 +88,8 @@ class SparseStage(nn.Module):
         self.norm = nn.BatchNorm1d(64)
 
     def forward(self, x, batch_dict=None):
-        return x.replace_feature(torch.relu(self.norm(self.linear(x.features)))), batch_dict
+        y = x.replace_feature(torch.relu(self.norm(self.linear(x.features))))
+        return y, batch_dict, y.features.new_zeros(())
 
 
 class Backbone3D(nn.Module):
@@ -101,8 +103,8 @@ class Backbone3D(nn.Module):
         img = self.semseg(batch_dict["images"])["layer1_feat2d"]
         x = batch_dict["voxels"]
         x = x.replace_feature(x.features + img.mean())
-        x3, batch_dict = self.conv3(x, batch_dict)
-        x4, batch_dict = self.conv4(x3, batch_dict)
+        x3, batch_dict, _ = self.conv3(x, batch_dict)
+        x4, batch_dict, _ = self.conv4(x3, batch_dict)
         return x4.features.sum(0)
 
 

@@ -7,10 +7,11 @@ the hosts' public code (mmdetection3d ``DynamicMVXFasterRCNN``, dvlab-research/F
 ``RepairConfig`` for ``bfr.attach``; ``recipe_for_host(host, variant)`` does the same for the
 project's reference hosts, reading channels and grid geometry from the host's own config.
 
-The recipes for the real hosts (``mvxnet``, ``focalsconv``, ``mome``) were checked only against
-stand-in modules with the same attribute paths and output types (tests/test_recipes.py), not
-against mmdetection3d / OpenPCDet / MoME themselves, which cannot run on a CPU-only machine
-(docs/reference-implementations.md, 'Real hosts: recipes checked against stand-ins').
+Each real-host recipe says in ``verified`` how it was checked: ``mvxnet`` on mmdetection3d 1.4.0's own
+MVX-Net (``make test-real-hosts``, docs/real-host-mvxnet.md), ``focalsconv`` on OpenPCDet's own Focals Conv-F
+backbone (``make test-openpcdet``, docs/real-host-focalsconv.md), both on a CPU with an identity certificate, a
+training step and a save / load round trip; ``mome`` only against a stand-in with the attribute paths and output
+types read from its code (tests/test_recipes.py, docs/real-host-mome.md), since MoME needs a GPU.
 """
 from __future__ import annotations
 
@@ -62,20 +63,26 @@ MVXNET = HostRecipe(
     name="mvxnet",
     camera=CameraRepairConfig(boundary="img_neck", channels=[256] * 5, bottleneck=64, lr=1e-3),
     caveats=(
-        "img_neck returns a tuple of 5 levels (strides 4-64); its only consumer in the KITTI config is "
-        "pts_voxel_encoder.fusion_layer (PointFusion), so repairing the neck output repairs what point "
-        "sampling reads.",
+        "img_neck (mmdet FPN, num_outs=5) returns a tuple of 5 levels (strides 4-64); its only consumer in the "
+        "KITTI config is pts_voxel_encoder.fusion_layer (PointFusion, img_levels 0-4), so repairing the neck "
+        "output repairs what point sampling reads.",
         "The paper transfers the locked BFR-C architecture with learning rate 1e-3 (§4.1).",
-        "DynamicVFE's DynamicScatter has no CPU kernel in mmcv: on CPU, replace "
-        "pts_voxel_encoder.vfe_scatter / cluster_scatter with a pure-torch scatter first.",
+        "The detector's forward in mode 'tensor' returns None (MVXTwoStageDetector._forward): certify the "
+        "identity on mode 'predict' or 'loss', passed positionally: check_identity=(inputs, data_samples, "
+        "'predict') with the data preprocessor's output.",
+        "mmcv 2.1.0 has CPU kernels for dynamic voxelisation and nms_rotated but not for DynamicScatter "
+        "(dynamic_point_to_voxel_forward / _backward), which pts_voxel_encoder.vfe_scatter and cluster_scatter "
+        "call: on a CPU supply that kernel in torch (docs/real-host-mvxnet.md).",
         "Under (MM)DistributedDataParallel the module names gain a 'module.' prefix.",
     ),
+    verified="mmdetection3d 1.4.0's DynamicMVXFasterRCNN from its KITTI config, random weights, on a CPU "
+             "(tests/real_hosts/test_mvxnet.py, make test-real-hosts)",
 )
 
 #: Focals Conv-F (OpenPCDet ``VoxelRCNN`` + ``VoxelBackBone8xFocal``): the 16-channel
 #: ``layer1_feat2d`` dict entry of ``backbone_3d.semseg`` (compact 16 -> 64 BFR-C instance) and the
 #: sparse stages ``backbone_3d.conv3`` / ``conv4``, whose outputs are ``(SparseConvTensor, batch_dict, loss)``
-#: tuples (``[0]`` selects the tensor; OpenPCDet's plain ``VoxelBackBone8x`` returns pairs).
+#: tuples in OpenPCDet (``[0]`` selects the tensor; the paper authors' own code returns pairs).
 FOCALSCONV = HostRecipe(
     name="focalsconv",
     camera=CameraRepairConfig(boundary="backbone_3d.semseg['layer1_feat2d']", channels=[16], bottleneck=64),
@@ -86,18 +93,31 @@ FOCALSCONV = HostRecipe(
                           candidates=["neighbour", "mlp"], hidden=16),
     ),
     caveats=(
-        "layer1_feat2d is an entry of the dict returned by backbone_3d.semseg; hook semseg, not "
-        "semseg.reduce_blocks.0, whose output PyramidFeat2D may detach_() in place.",
-        "conv3 / conv4 return (SparseConvTensor, batch_dict, loss) in VoxelBackBone8xFocal (pairs in "
-        "VoxelBackBone8x); the repair replaces element 0 with replace_feature, which keeps indices and the "
-        "cached rulebooks (indice_dict).",
+        "layer1_feat2d is an entry of the dict returned by backbone_3d.semseg (PyramidFeat2D), read by "
+        "backbone_3d.conv_focal_multimodal; hook semseg, not semseg.reduce_blocks.0, whose output "
+        "PyramidFeat2D may detach_() in place.",
+        "conv1-conv4 of VoxelBackBone8xFocal are SparseSequentialBatchdict stages returning (SparseConvTensor, "
+        "batch_dict, loss) in OpenPCDet ((SparseConvTensor, batch_dict) in dvlab-research/FocalsConv; [0] "
+        "selects the tensor in both); the repair replaces element 0 with replace_feature, which keeps indices "
+        "and the cached rulebooks (indice_dict). The stages of OpenPCDet's plain VoxelBackBone8x return the "
+        "SparseConvTensor itself: there the boundary is 'backbone_3d.conv3', without [0].",
         "On a torch without CUDA, call bfr.sparse.spconv_cpu_backward() once before training: spconv asks "
         "for a CUDA stream in its backward pass (traveller59/spconv#366).",
         "A repair that runs spconv SubMConv3d must use a new indice key (e.g. 'bfr_x3'); never reuse "
         "'subm3' at x_conv3, whose active set focal3 changed after subm3.",
-        "spconv CPU builds assert on bias in eval mode: keep spconv layers of the repair bias-free.",
-        "FocalSparseConv calls .cuda() in __init__: the host cannot be built without CUDA.",
+        "spconv 2.3's CPU kernels refuse a bias outside training mode ('cpu don't support act and bias'), for "
+        "the host's layers as for the repair's, and the identity check runs the host in eval mode: "
+        "VoxelBackBone8xFocal's spconv layers are bias-free (OpenPCDet's SparseBasicBlock is not); keep the "
+        "repair's bias-free too.",
+        "On a CPU the backbone is deterministic with one torch thread only (torch.set_num_threads(1)); with "
+        "more, its active voxel sets differ between two runs on the same input.",
+        "FocalSparseConv.__init__, SegTemplate.get_model and SegTemplate.forward call .cuda(): on a CPU, make "
+        "Tensor.cuda / Module.cuda no-ops while building and running the host (docs/real-host-focalsconv.md).",
+        "FocalSparseConv stops with spconv's 'only support int32' on a sparse input (600 points scattered over "
+        "the range), in eval and training mode: run it on full frames.",
     ),
+    verified="OpenPCDet's VoxelBackBone8xFocal (USE_IMG) in Voxel R-CNN's first stage from its KITTI config, "
+             "random weights, on a CPU (tests/real_hosts/test_openpcdet_focalsconv.py, make test-openpcdet)",
 )
 
 #: The paper's MoME BFR-C setting: the clean-camera residual with lambda_C = 1 (§3.4; 0 on the other hosts).
@@ -122,8 +142,9 @@ MOME = HostRecipe(
                           candidates=["adapter"], grid=BevGrid((-54.0, 54.0), (-54.0, 54.0), None, 0.6)),
     ),
     caveats=(
-        "Only img_neck level 0 (stride 16) reaches the head: MultiExpertDecoding zips img_feats with "
-        "the single-element pts_feats list, so a repair of level 1 after CPFPN has no effect on "
+        "Only img_neck level 0 (stride 16) reaches the head: MultiExpertDecoding.forward "
+        "(projects/mmdet3d_plugin/models/dense_heads/med.py) multi_apply-zips img_feats with the "
+        "single-element pts_feats list, so a repair of level 1 after CPFPN has no effect on "
         "predictions. Use recipe('mome', camera_boundary='img_neck[0]', camera_channels=[256]) to "
         "repair only the level that matters, or hook before the top-down merge.",
         "The point / range candidates need raw points; MoME receives them as the keyword argument "
@@ -133,6 +154,8 @@ MOME = HostRecipe(
         "extract_img_feat runs under auto_fp16: boundary tensors may be half precision in fp16 training.",
         "GPU-only legacy stack (mmcv 1.x, flash-attn, hard-coded .cuda()).",
     ),
+    verified="a stand-in with the attribute paths and output types of konyul/MoME's code "
+             "(tests/test_recipes.py, docs/real-host-mome.md)",
 )
 
 REAL_HOSTS: dict[str, HostRecipe] = {r.name: r for r in (MVXNET, FOCALSCONV, MOME)}
