@@ -2,13 +2,18 @@
 attach tests repair, the check that a repaired boundary is live, and the rule that CI skips no test."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
-
-import pytest
-import torch
 
 # One intra-op thread per test process: the suite's tensors are small, and two OpenMP threads fighting
 # over the same two cores made ops 3-5x slower; the Makefile runs two test processes instead (xdist).
+# The environment variable reaches the OpenMP runtimes that libraries bundle (spconv ships its own libgomp,
+# which torch.set_num_threads does not reach, and whose sparse convolutions then differ between two runs).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
+
 torch.set_num_threads(1)
 
 from _world import KITTI_FIXTURES, NUSCENES_FIXTURES, TESTVECTORS, fixture_dataset, tiny_host
