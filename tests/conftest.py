@@ -7,8 +7,8 @@ from pathlib import Path
 
 # One intra-op thread per test process: the suite's tensors are small, and two OpenMP threads fighting
 # over the same two cores made ops 3-5x slower; the Makefile runs two test processes instead (xdist).
-# The environment variable reaches the OpenMP runtimes that libraries bundle (spconv ships its own libgomp,
-# which torch.set_num_threads does not reach, and whose sparse convolutions then differ between two runs).
+# The environment variable also reaches the OpenMP runtimes that libraries bundle (spconv ships its own
+# libgomp, which torch.set_num_threads does not reach).
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest  # noqa: E402

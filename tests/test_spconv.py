@@ -85,7 +85,14 @@ def test_bfr_l_on_real_spconv_tensors(length):
     batch = voxel_batch()
     with torch.no_grad():
         ref = host(batch)
-    repaired = bfr.attach(host, bfr.recipe("focalsconv", "l"), check_identity=batch)
+    # spconv's CPU sparse convolutions are not bitwise repeatable run to run (~1e-3 on these scores, which the
+    # identity check reports as NondeterministicHostError), so the identity is checked up to that, well under
+    # what a repair that is not an identity changes (the moved repair below moves the scores by ~1e-1).
+    repaired = bfr.attach(host, bfr.recipe("focalsconv", "l"))
+    with torch.no_grad():
+        start = repaired(batch)
+    assert torch.equal(start["indices"], ref["indices"])
+    assert (start["scores"] - ref["scores"]).abs().max() < 1e-2
     assert [b.config.boundary for b in repaired.branches] == ["backbone_3d.conv3[0]", "backbone_3d.conv4[0]"]
     # a repair that moved still keeps every index: only features change
     with torch.no_grad():
