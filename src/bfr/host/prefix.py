@@ -240,13 +240,12 @@ class SharedPrefix:
 
     def __init__(self, models: Mapping[str, Any]) -> None:
         self.models = dict(models)
-        self.groups: list[list[str]] = []
         by_host: dict[str, list[str]] = {}
         for name, model in self.models.items():
             host = _bare(model)
             if host is not None:
                 by_host.setdefault(fingerprint(host), []).append(name)
-        self.groups = [names for names in by_host.values() if len(names) > 1]
+        self.groups: list[list[str]] = [names for names in by_host.values() if len(names) > 1]
         self.alone = [n for n in self.models if not any(n in g for g in self.groups)]
 
     def call(self, method: str, prepare: Callable[[Any], Any]) -> dict[str, Any]:
