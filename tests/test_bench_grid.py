@@ -100,6 +100,32 @@ def test_grid_pairs_models_resumes_and_shards(world, tmp_path):
     assert "figures/delta_ap.png" in page and "Average (AP_cor)" in page
 
 
+def test_grid_cells_hold_what_each_model_predicts_alone(world, tmp_path):
+    """The grid scores its models through one shared prefix per batch; every model's stored detections
+    are what that model predicts on its own, frame batch by frame batch."""
+    import torch
+
+    import bfr
+    from bfr.data.kitti import KittiDataset
+    from bfr.models.checkpoint import load_host
+
+    root, data, host_dir = world
+    cfg = grid_config(world, tmp_path / "run", corruptions=["gaussian_c"], severities=(1,))
+    run_grid(cfg, progress=False)
+    frames = [KittiDataset(data, split="val")[i] for i in range(2)]
+    alone = {"host": load_host(host_dir).eval(),
+             "moved": bfr.load_repair(load_host(host_dir), root / "perturbed").eval()}
+    stored = {m: read(cell_dir(cfg.out, CLEAN, 0) / f"{m}.json")["detections"] for m in alone}
+    for m, model in alone.items():
+        with torch.no_grad():
+            preds = model.predict(model.preprocess(frames))
+        assert len(stored[m]) == len(preds) == 2
+        for got, want in zip(stored[m], preds):
+            np.testing.assert_array_equal(np.asarray(got["score"]), want["score"])
+            np.testing.assert_array_equal(np.asarray(got["location"]), want["location"])
+    assert stored["moved"] != stored["host"]
+
+
 def test_table_numbers_and_marks_from_known_cells(tmp_path):
     """AP_cor, RCE and the best / second-best marks on a hand-made run with known APs."""
     ap = {"host": {CLEAN: 80.0, "fog": (40.0, 20.0), "snow": (60.0, 50.0)},

@@ -1,10 +1,13 @@
 """The paper's Table 1 constants and the difficulty-profile comparison."""
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
-from bfr.bench.paper import KITTI_C_TABLE1, PAPER_HOSTS, difficulty_profile, format_profile, paper_drops
+from bfr.bench.paper import KITTI_C_TABLE1, PAPER_HOSTS, difficulty_profile, format_profile, paper_drops, spearman
 from bfr.corrupt import names
 
 
@@ -97,3 +100,21 @@ def test_profile_over_severities_1_to_5_with_its_targets(tmp_path, capsys):
     two = json.loads((tmp_path / "difficulty_profile.json").read_text())
     assert [r["name"] for r in two["rows"]] == ["snow", "fog", "crosstalk", "gaussian_c"]
     assert "as the mean over severities 1-5" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("a, b", [
+    ([3.0, 1.0, 2.0, 5.0], [30.0, 10.0, 25.0, 40.0]),          # same order: 1
+    ([1.0, 2.0, 2.0, 3.0, 7.0], [5.0, 1.0, 1.0, 0.5, 2.0]),     # ties in both
+    ([0.1, -4.0, 2.5, 2.5, 2.5, 9.0], [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]),
+])
+def test_spearman_matches_scipy(a, b):
+    from scipy.stats import spearmanr
+
+    assert spearman(a, b) == pytest.approx(spearmanr(a, b).statistic, abs=1e-12)
+
+
+def test_spearman_of_a_constant_sample_is_nan_and_grid_scoring_does_not_import_scipy_stats():
+    assert np.isnan(spearman([1.0, 1.0, 1.0], [1.0, 2.0, 3.0]))
+    code = "import sys, bfr.bench.grid, bfr.bench.paper; print('scipy.stats' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"

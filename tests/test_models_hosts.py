@@ -98,7 +98,7 @@ def test_sample_at_is_bilinear_on_a_ramp():
     (u + 0.5) / s - 0.5 in the interior; outside the image it gives 0."""
     ramp = torch.arange(20, dtype=torch.float32).view(1, 1, 20).expand(1, 6, 20).clone()
     uv = torch.tensor([[10.0, 5.0], [33.3, 12.0], [70.0, 20.0], [-50.0, 3.0]])
-    got = sample_at(ramp, uv, image_size=(24, 80))[:, 0]
+    got = sample_at([ramp], uv, image_size=(24, 80))[:, 0]
     expect = torch.tensor([(10.5 / 4 - 0.5), (33.8 / 4 - 0.5), (70.5 / 4 - 0.5), 0.0])
     torch.testing.assert_close(got, expect)
 

@@ -45,12 +45,14 @@ class SparseTensor:
         return dataclasses.replace(self, features=features)
 
     def dense(self) -> torch.Tensor:
-        """Scatter to a dense (B, C, *spatial_shape) tensor (zeros at inactive sites)."""
+        """Scatter to a dense (B, C, *spatial_shape) tensor (zeros at inactive sites), channels last in
+        memory (``torch.channels_last`` for a 2D grid): the features are scattered as rows of C, and CPU
+        convolutions (oneDNN) run faster on that layout than on a copy to (B, C, H, W) order."""
         b, c = self.batch_size, self.features.shape[1]
         out = self.features.new_zeros((b, *self.spatial_shape, c))
         idx = self.indices.long()
         out[tuple(idx.unbind(1))] = self.features
-        return out.movedim(-1, 1).contiguous()
+        return out.movedim(-1, 1)
 
 
 def _no_stream() -> int:

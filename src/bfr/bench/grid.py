@@ -61,6 +61,7 @@ from bfr.corrupt import apply, names, parse_severities
 from bfr.data._io import (
     atomic_write_text, check_name, check_output_folder, read_json, refuse_symlink, writer_lock,
 )
+from bfr.host.prefix import SharedPrefix
 from bfr.repair.gates import Routing
 
 log = logging.getLogger(__name__)
@@ -630,14 +631,13 @@ def run_cell(cfg: GridConfig, models: Mapping[str, Any], corruption: str, severi
     gts, ids, batch_frames = [], [], []
     label = f"{corruption} s{severity}" if corruption != CLEAN else CLEAN
 
+    shared = SharedPrefix({m: models[m] for m in todo})  # the host's prefix once per batch for all its copies
+
     def flush() -> None:
+        with torch.no_grad():
+            preds = shared.call("predict", lambda model: model.preprocess(batch_frames), seconds)
         for m in todo:
-            model = models[m]
-            t0 = time.perf_counter()
-            with torch.no_grad():
-                preds = model.predict(model.preprocess(batch_frames))
-            seconds[m] += time.perf_counter() - t0
-            dts[m] += [fmt.detections(f, p) for f, p in zip(batch_frames, preds)]
+            dts[m] += [fmt.detections(f, p) for f, p in zip(batch_frames, preds[m])]
         batch_frames.clear()
 
     # the inner bar only on a terminal: nested bars write cursor-up escapes into redirected logs

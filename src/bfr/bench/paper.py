@@ -19,7 +19,6 @@ import os
 from typing import Mapping, Sequence
 
 import numpy as np
-from scipy.stats import spearmanr
 
 #: name -> (MVX-Net repro., Focals Conv-F repro.), Table 1 of the paper.
 KITTI_C_TABLE1: dict[str, tuple[float, float]] = {
@@ -89,6 +88,26 @@ def paper_drops(host: str) -> dict[str, float]:
     return {name: round(clean - aps[j], 2) for name, aps in KITTI_C_TABLE1.items() if name != "clean"}
 
 
+def spearman(a: Sequence[float], b: Sequence[float]) -> float:
+    """Spearman's rank correlation of two (N,) samples: the Pearson correlation of their ranks, tied
+    values sharing their mean rank (Spearman, Am. J. Psychol. 15, 1904; ``scipy.stats.spearmanr``'s
+    definition). NaN when either sample is constant. Written out so that scoring a grid does not import
+    scipy.stats (about a second of start-up)."""
+    ra, rb = _mean_ranks(a), _mean_ranks(b)
+    if len(ra) != len(rb):
+        raise ValueError(f"spearman: samples of {len(ra)} and {len(rb)} values")
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    norm = np.sqrt((ra * ra).sum() * (rb * rb).sum())
+    return float((ra * rb).sum() / norm) if norm > 0 else float("nan")
+
+
+def _mean_ranks(x: Sequence[float]) -> np.ndarray:
+    """(N,) 1-based ranks of ``x``, ties given the mean of the ranks they span."""
+    _, inverse, counts = np.unique(np.asarray(x, dtype=np.float64), return_inverse=True, return_counts=True)
+    last = np.cumsum(counts)
+    return (last - (counts - 1) / 2.0)[inverse]
+
+
 def difficulty_profile(clean: float, corrupted: Mapping[str, float]) -> dict:
     """A host's drop per corruption beside the paper's hosts'.
 
@@ -105,7 +124,7 @@ def difficulty_profile(clean: float, corrupted: Mapping[str, float]) -> dict:
     drops = {n: clean - corrupted[n] for n in names}
     paper = {h: paper_drops(h) for h in PAPER_HOSTS}
     rows = [{"name": n, "drop": drops[n], **{h: paper[h][n] for h in PAPER_HOSTS}} for n in names]
-    rho = {h: (float(spearmanr([drops[n] for n in names], [paper[h][n] for n in names]).statistic)
+    rho = {h: (spearman([drops[n] for n in names], [paper[h][n] for n in names])
                if len(names) >= 3 else float("nan")) for h in PAPER_HOSTS}
     return {"rows": rows, "spearman": rho}
 

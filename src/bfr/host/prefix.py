@@ -16,6 +16,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import dataclasses
+import time
 from typing import Any, Callable, Iterable, Iterator, Mapping
 
 import torch
@@ -248,28 +249,57 @@ class SharedPrefix:
         self.groups: list[list[str]] = [names for names in by_host.values() if len(names) > 1]
         self.alone = [n for n in self.models if not any(n in g for g in self.groups)]
 
-    def call(self, method: str, prepare: Callable[[Any], Any]) -> dict[str, Any]:
+    def call(self, method: str, prepare: Callable[[Any], Any],
+             seconds: dict[str, float] | None = None) -> dict[str, Any]:
         """``{name: getattr(model, method)(prepare(model))}`` for every model. ``prepare(model)`` makes its
-        input (e.g. ``lambda m: m.preprocess(frames)``); within a group it runs once, for the first model."""
-        out = {n: getattr(self.models[n], method)(prepare(self.models[n])) for n in self.alone}
+        input (e.g. ``lambda m: m.preprocess(frames)``); within a group it runs once, for the first model.
+        ``seconds``, when given, gains each model's wall time: its own part, the group's input and
+        prefix counted for the group's first model."""
+        clock = _Clock(seconds)
+        out = {}
+        for n in self.alone:
+            with clock(n):
+                out[n] = getattr(self.models[n], method)(prepare(self.models[n]))
         for names in self.groups:
-            out.update(self._call_group(names, method, prepare(self.models[names[0]])))
+            with clock(names[0]):
+                batch = prepare(self.models[names[0]])
+            out.update(self._call_group(names, method, batch, clock))
         return {n: out[n] for n in self.models}
 
-    def _call_group(self, names: list[str], method: str, batch: Any) -> dict[str, Any]:
+    def _call_group(self, names: list[str], method: str, batch: Any, clock: "_Clock") -> dict[str, Any]:
         repaired = [n for n in names if _is_repaired(self.models[n])]
         bare = [n for n in names if n not in repaired]
         sets = {n: boundary_set(self.models[n]) for n in repaired}
         recorder = self.models[bare[0]] if bare else self.models[repaired[0]].host
-        result, record = record_prefix(recorder, lambda: getattr(recorder, method)(batch), sets.values(),
-                                       need_result=bool(bare))
+        with clock(names[0]):
+            result, record = record_prefix(recorder, lambda: getattr(recorder, method)(batch), sets.values(),
+                                           need_result=bool(bare))
         out = {bare[0]: result} if bare else {}
-        out.update({n: getattr(self.models[n], method)(batch) for n in bare[1:]})
+        for n in bare[1:]:
+            with clock(n):
+                out[n] = getattr(self.models[n], method)(batch)
         for n in repaired:
             model = self.models[n]
-            try:
-                with replaying(model.host, record.reusable(sets[n])):
+            with clock(n):
+                try:
+                    with replaying(model.host, record.reusable(sets[n])):
+                        out[n] = getattr(model, method)(batch)
+                except PrefixMismatch:
                     out[n] = getattr(model, method)(batch)
-            except PrefixMismatch:
-                out[n] = getattr(model, method)(batch)
         return out
+
+
+class _Clock:
+    """``with clock(name):`` adds the block's wall time to ``seconds[name]`` (nothing when ``seconds`` is None)."""
+
+    def __init__(self, seconds: dict[str, float] | None) -> None:
+        self.seconds = seconds
+
+    @contextlib.contextmanager
+    def __call__(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            if self.seconds is not None:
+                self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0

@@ -78,7 +78,7 @@ class CameraToBEV(nn.Module):
         for v in range(lidar2img.shape[0]):
             uv, depth = project(self.points, lidar2img[v])
             valid = (depth > MIN_DEPTH).to(uv.dtype).view(z, 1, ny, nx)
-            feats = torch.cat([sample_at(f[v], uv, image_size) for f in levels], dim=1)  # (Z*ny*nx, C)
+            feats = sample_at([f[v] for f in levels], uv, image_size)  # (Z*ny*nx, C)
             feats = feats.T.reshape(-1, z, ny, nx).transpose(0, 1) * valid  # (Z, C, ny, nx)
             total = feats.sum(0) if total is None else total + feats.sum(0)
             count = valid.sum(0) if count is None else count + valid.sum(0)
@@ -96,7 +96,7 @@ class CameraToBEV(nn.Module):
         for v in range(lidar2img.shape[0]):
             uv, depth = project(self.points, lidar2img[v])
             index = torch.nonzero(visible(uv, depth, image_size), as_tuple=True)[0]
-            feats = torch.cat([sample_at(f[v], uv[index], image_size, "border") for f in levels], dim=1)  # (n, C)
+            feats = sample_at([f[v] for f in levels], uv[index], image_size, "border")  # (n, C)
             cell = index % (ny * nx)
             total = total.index_add(0, cell, feats)
             count = count.index_add(0, cell, torch.ones_like(cell, dtype=count.dtype))

@@ -8,6 +8,8 @@ resized image and composed with the inverse of any global 3D augmentation, the w
 """
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
 import torch.nn.functional as F
 
@@ -29,20 +31,35 @@ def project(xyz: torch.Tensor, lidar2img: torch.Tensor) -> tuple[torch.Tensor, t
     return uv, depth
 
 
-def sample_at(feature: torch.Tensor, uv: torch.Tensor, image_size: tuple[int, int],
+def sample_at(maps: Sequence[torch.Tensor], uv: torch.Tensor, image_size: tuple[int, int],
               padding_mode: str = "zeros") -> torch.Tensor:
-    """Bilinearly sample a (C, h, w) map at pixel coordinates of the (H, W) input image.
+    """Bilinearly sample (C_l, h_l, w_l) maps at pixel coordinates of the (H, W) input image.
 
-    The map covers the image exactly (stride H / h), so pixel u maps to normalized
-    ``2 (u + 0.5) / W - 1`` with ``align_corners=False``. Outside the map's pixel centres:
+    Each map covers the image exactly (stride H / h), so pixel u maps to normalized
+    ``2 (u + 0.5) / W - 1`` with ``align_corners=False``. Outside a map's pixel centres:
     ``padding_mode`` of ``grid_sample`` (``"zeros"``: blends towards zero within half a map pixel of the
-    border and reads zero beyond; ``"border"``: the nearest border value). Returns (N, C).
+    border and reads zero beyond; ``"border"``: the nearest border value). Returns (N, sum C_l), the
+    maps' channels side by side: a transposed view of a contiguous (sum C_l, N) tensor, the layout
+    ``grid_sample`` writes (a ``Linear`` reads the view without a copy).
     """
+    out = maps[0].new_empty((sum(m.shape[0] for m in maps), uv.shape[0]))
+    _sample_into(out, maps, uv, image_size, padding_mode)
+    return out.T
+
+
+def _sample_into(out: torch.Tensor, maps: Sequence[torch.Tensor], uv: torch.Tensor, image_size: tuple[int, int],
+                 padding_mode: str = "zeros", weight: torch.Tensor | None = None) -> None:
+    """Write :func:`sample_at`'s samples, channels first, into ``out`` (sum C_l, N), times ``weight`` (N,)
+    when given. Slice assignment keeps autograd's graph and avoids ``torch.cat`` along the points, which
+    is several times slower than a row copy on a CPU."""
     h_img, w_img = image_size
-    grid = torch.stack([2 * (uv[:, 0] + 0.5) / w_img - 1, 2 * (uv[:, 1] + 0.5) / h_img - 1], dim=-1)
-    out = F.grid_sample(feature.unsqueeze(0), grid.view(1, 1, -1, 2), mode="bilinear",
-                        padding_mode=padding_mode, align_corners=False)
-    return out[0, :, 0].T
+    grid = torch.stack([2 * (uv[:, 0] + 0.5) / w_img - 1, 2 * (uv[:, 1] + 0.5) / h_img - 1], dim=-1).view(1, 1, -1, 2)
+    c0 = 0
+    for m in maps:
+        sampled = F.grid_sample(m.unsqueeze(0), grid, mode="bilinear", padding_mode=padding_mode,
+                                align_corners=False)[0, :, 0]
+        out[c0:c0 + m.shape[0]] = sampled if weight is None else sampled * weight
+        c0 += m.shape[0]
 
 
 def sample_levels(levels: tuple[torch.Tensor, ...], xyz: list[torch.Tensor], lidar2img: torch.Tensor,
@@ -53,15 +70,18 @@ def sample_levels(levels: tuple[torch.Tensor, ...], xyz: list[torch.Tensor], lid
         levels: tuple of (B, C_l, h_l, w_l) maps. xyz: B tensors (N_b, 3), sample by sample.
         lidar2img: (B, 3, 4). image_size: (H, W) of the input image.
     Returns:
-        (sum N_b, sum C_l) in the order of ``xyz``; rows of points behind the camera or outside the
-        image are zero.
+        (sum N_b, sum C_l) in the order of ``xyz`` (a transposed view, as :func:`sample_at`); rows of
+        points behind the camera or outside the image are zero.
     """
-    out = []
+    out = levels[0].new_empty((sum(f.shape[1] for f in levels), sum(p.shape[0] for p in xyz)))
+    start = 0
     for b, pts in enumerate(xyz):
         uv, depth = project(pts, lidar2img[b])
-        feats = torch.cat([sample_at(f[b], uv, image_size) for f in levels], dim=1)
-        out.append(feats * (depth > MIN_DEPTH).unsqueeze(1).to(feats.dtype))
-    return torch.cat(out)
+        end = start + pts.shape[0]
+        _sample_into(out[:, start:end], [f[b] for f in levels], uv, image_size,
+                     weight=(depth > MIN_DEPTH).to(out.dtype))
+        start = end
+    return out.T
 
 
 def in_view(xyz: torch.Tensor, lidar2img: torch.Tensor, image_size: tuple[int, int]) -> torch.Tensor:
