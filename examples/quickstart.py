@@ -5,19 +5,18 @@
 The README's quickstart is this file from the imports on; tests/test_quickstart.py runs it.
 """
 import tempfile
-from pathlib import Path
 
 import torch
 
 import bfr
 import bfr.corrupt
-from bfr.models import load_host
 from bfr.sim.generate import generate_frame
 
 torch.manual_seed(0); torch.set_num_threads(1)  # one thread: bit-reproducible CPU kernels
 
-# A trained host shipped with the package, and one frame of the synthetic KITTI-format world.
-host = load_host(Path(bfr.__file__).parent / "assets" / "hosts" / "pointfusion")
+# A trained host shipped with the package, by name (`bfr models` lists them), and one frame of the synthetic
+# KITTI-format world.
+host = bfr.load_host("pointfusion")
 frame = generate_frame(seed=7, k=0).frame
 batch = host.preprocess([frame])
 

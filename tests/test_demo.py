@@ -20,7 +20,7 @@ def tiny_assets(tmp_path, monkeypatch):
     """Ship a tiny untrained host and identity repairs in place of the package assets."""
     host_dir = tiny_host(tmp_path / "assets" / demo.DEMO_HOST)
     host = load_host(host_dir)
-    for name, rel in demo.DEMO_REPAIRS.items():  # "BFR-CL": "repairs/..."
+    for name, rel in demo.DEMO_REPAIRS.items():  # "BFR-CL": "pointfusion-cl"
         variant = name.removeprefix("BFR-").lower()
         repaired = bfr.attach(load_host(host_dir), recipe_for_host(host, variant, bottleneck=8))
         repaired.save_repair(tmp_path / "assets" / rel)

@@ -37,9 +37,12 @@ _EXPORTS = {
     "recipe_for_host": "bfr.host.recipes",
     "Selector": "bfr.host.selectors",
     "SelectorError": "bfr.host.selectors",
+    "load_host": "bfr.models.checkpoint",
     "CameraRepair": "bfr.repair",
     "InnovationRouter": "bfr.repair",
     "LidarRepair": "bfr.repair",
+    "model_folder": "bfr.zoo",
+    "shipped_models": "bfr.zoo",
 }
 
 __all__ = sorted(_EXPORTS)
@@ -51,7 +54,9 @@ if TYPE_CHECKING:
     from bfr.data.bev import BevGrid
     from bfr.host.recipes import recipe, recipe_for_host
     from bfr.host.selectors import Selector, SelectorError
+    from bfr.models.checkpoint import load_host
     from bfr.repair import CameraRepair, InnovationRouter, LidarRepair
+    from bfr.zoo import model_folder, shipped_models
 
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

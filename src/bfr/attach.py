@@ -30,6 +30,7 @@ from bfr.host.freeze import fingerprint, freeze, set_host_mode, tensor_signature
 from bfr.host.selectors import Selector, SelectorError
 from bfr.repair.camera import CameraRepair
 from bfr.sparse import is_sparse
+from bfr.zoo import model_folder
 
 log = logging.getLogger(__name__)
 
@@ -443,7 +444,9 @@ def _describe_host_difference(stored: dict[str, Any], host: nn.Module) -> str:
 
 
 def load_repair(host: nn.Module, directory: str | os.PathLike, strict: bool = True) -> RepairedHost:
-    """Rebuild the repair saved in ``directory`` on ``host`` and load its weights.
+    """Rebuild the repair saved in ``directory`` on ``host`` and load its weights. ``directory`` is a repair
+    folder or the name of a shipped repair (``"pointfusion-cl"``; ``bfr models`` lists them,
+    :func:`bfr.zoo.model_folder`).
 
     Refuses (``RepairCheckpointError``) a missing or damaged file, weights with NaN / inf values and
     a host whose fingerprint differs from the one the repair was trained on (``strict=False`` only
@@ -452,7 +455,7 @@ def load_repair(host: nn.Module, directory: str | os.PathLike, strict: bool = Tr
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
-    d = Path(directory)
+    d = model_folder(directory, "repair")
     meta_path, weights_path = d / CONFIG_FILE, d / WEIGHTS_FILE
     if not meta_path.is_file():
         raise RepairCheckpointError(f"{meta_path}: missing (not a BFR repair directory)")

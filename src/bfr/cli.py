@@ -23,6 +23,7 @@ USER_ERRORS = (ValueError, KeyError, OSError)
 #: lists them (``tests/test_cli_flags.py`` checks this table against what each module registers).
 COMMAND_MODULES = {
     "bfr.demo": ("demo",),
+    "bfr.zoo": ("models",),
     "bfr.sim.cli": ("sim",),
     "bfr.data.cli": ("data",),
     "bfr.corrupt.cli": ("corrupt",),

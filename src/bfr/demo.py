@@ -17,17 +17,17 @@ from __future__ import annotations
 
 import argparse
 import logging
-from importlib import resources
 from pathlib import Path
 
 import bfr
 from bfr.cli_fields import bounded
+from bfr.zoo import shipped_models
 
 log = logging.getLogger(__name__)
 
-#: The shipped reference host and its repairs (``bfr/assets``; see its README for how each was made).
-DEMO_HOST = "hosts/pointfusion"
-DEMO_REPAIRS = {"BFR-C": "repairs/pointfusion-c", "BFR-L": "repairs/pointfusion-l", "BFR-CL": "repairs/pointfusion-cl"}
+#: The shipped reference host and its repairs, by name (``bfr models``; each folder's README says how it was made).
+DEMO_HOST = "pointfusion"
+DEMO_REPAIRS = {"BFR-C": "pointfusion-c", "BFR-L": "pointfusion-l", "BFR-CL": "pointfusion-cl"}
 #: Validation frames the demo generates and scores: enough moderate Cars (> 40) for AP_R40 to reach
 #: 100 (``bfr.eval.kitti`` ceiling rule), few enough for about 5 minutes on 2 cores.
 DEMO_FRAMES = 40
@@ -39,10 +39,10 @@ DEMO_THREADS = 1
 DEMO_WORKERS = 2
 
 
-def asset(relative: str) -> Path | None:
-    """A shipped checkpoint folder of the package, or None when it is not shipped."""
-    path = Path(str(resources.files("bfr") / "assets" / relative))
-    return path if path.is_dir() and any(path.iterdir()) else None
+def asset(name: str) -> Path | None:
+    """The folder of the shipped model ``name`` (:func:`bfr.zoo.shipped_models`), or None when this build
+    does not ship it."""
+    return shipped_models().get(name)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -97,9 +97,9 @@ def run(args: argparse.Namespace) -> int:
           f"in {data}")
     write_dataset(data, 0, args.frames, seed=args.world_seed, workers=args.workers)
     host = asset(DEMO_HOST)
-    repairs = {name: asset(rel) for name, rel in DEMO_REPAIRS.items()}
+    repairs = {label: asset(name) for label, name in DEMO_REPAIRS.items()}
     if host is None:
-        print(f"[3/3] skipped: no shipped host checkpoint under bfr/assets/{DEMO_HOST} in this build")
+        print(f"[3/3] skipped: no shipped host checkpoint {DEMO_HOST!r} (bfr/assets/hosts) in this build")
         return 0
     models = [ModelSpec("host")] + [ModelSpec(n, str(p)) for n, p in repairs.items() if p is not None]
     severities = (1, 2, 3, 4, 5) if args.full else (2,)

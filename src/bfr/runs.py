@@ -30,6 +30,7 @@ from bfr.data._io import (
     OutputFolderError, atomic_write_bytes, atomic_write_text, check_output_folder, folder_written_whole, read_json,
     writer_lock,
 )
+from bfr.zoo import model_folder
 
 LATEST = "latest.json"
 OPTIMIZER = "optimizer.safetensors"
@@ -82,17 +83,19 @@ def _resolve_checkpoint_dir(path: str | os.PathLike, config_file: str, what: str
 
 
 def resolve_repair_dir(path: str | os.PathLike) -> Path:
-    """A repair folder (``repair.json``), or a repair training run's folder (its latest epoch)."""
+    """A repair folder (``repair.json``), a repair training run's folder (its latest epoch), or a shipped
+    repair's name (:func:`bfr.zoo.model_folder`)."""
     from bfr.attach import CONFIG_FILE, RepairCheckpointError
 
-    return _resolve_checkpoint_dir(path, CONFIG_FILE, "repair", RepairCheckpointError)
+    return _resolve_checkpoint_dir(model_folder(path, "repair"), CONFIG_FILE, "repair", RepairCheckpointError)
 
 
 def resolve_host_dir(path: str | os.PathLike) -> Path:
-    """A host checkpoint folder (``host.json``), or a host training or fine-tuning run's folder (its latest epoch)."""
+    """A host checkpoint folder (``host.json``), a host training or fine-tuning run's folder (its latest epoch),
+    or a shipped host's name (:func:`bfr.zoo.model_folder`)."""
     from bfr.models.checkpoint import CONFIG
 
-    return _resolve_checkpoint_dir(path, CONFIG, "host checkpoint", FileNotFoundError)
+    return _resolve_checkpoint_dir(model_folder(path, "host"), CONFIG, "host checkpoint", FileNotFoundError)
 
 
 def check_run_folder(out: str | os.PathLike) -> Path:

@@ -75,9 +75,10 @@ class DiagnoseConfig:
     """What ``bfr diagnose`` measures (saved in ``diagnose.json``); the frame fields are those of
     :class:`~bfr.bench.grid.GridConfig` and read frames the same way (:func:`bfr.bench.grid.frames_of`)."""
 
-    host: str = config_field(help="host checkpoint folder")
-    repair: tuple[str, ...] = config_field(help="a repair folder or training run, [NAME=]DIR (repeatable; NAME "
-                                           "defaults to BFR-<variant>)", repeat=True)
+    host: str = config_field(help="host checkpoint folder, or a shipped host's name (`bfr models`)")
+    repair: tuple[str, ...] = config_field(help="a repair folder or training run, or a shipped repair's name "
+                                           "(`bfr models`), [NAME=]DIR (repeatable; NAME defaults to "
+                                           "BFR-<variant>)", repeat=True)
     data: str = config_field(help="clean dataset root: KITTI layout or a nuScenes release (v1.0-*/)")
     out: str = config_field(help="output folder (diagnose.json, diagnose.md); may be a `bfr grid` run folder")
     split: str = config_field("dev", help="ImageSets split, or a split of a nuScenes root's splits.json "

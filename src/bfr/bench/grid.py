@@ -105,7 +105,7 @@ class GridConfig:
     is its ``bfr grid`` flag's help. ``models`` (the host, repaired variants and baselines) comes from
     ``--repair`` / ``--baseline`` / ``--tent``."""
 
-    host: str = config_field(help="host checkpoint folder")
+    host: str = config_field(help="host checkpoint folder, or a shipped host's name (`bfr models`)")
     models: list[ModelSpec] = config_field(help="the scored models")
     data: str = config_field(help="clean KITTI-layout root or nuScenes release (table layout)")
     suite: str = config_field("kitti-c", help="corruption suite (`bfr corrupt list`; nuscenes-c: the paper's "
@@ -783,10 +783,12 @@ def register(sub: Any) -> None:
         "its share of the cells.")
     add_config_arguments(p, GridConfig, skip=("models",))
     p.add_argument("--repair", action="append", default=[], metavar="[NAME=]DIR",
-                   help="a repair folder or training run (repeatable; NAME defaults to BFR-<variant>; default: none)")
+                   help="a repair folder or training run, or a shipped repair's name (`bfr models`) (repeatable; "
+                   "NAME defaults to BFR-<variant>; default: none)")
     p.add_argument("--baseline", action="append", default=[], metavar="NAME=HOST_DIR",
-                   help="another host checkpoint folder or training run scored as model NAME, e.g. a `bfr finetune` "
-                   "run (repeatable); it must detect the host's classes (default: none)")
+                   help="another host checkpoint folder or training run (or a shipped host's name, `bfr models`) "
+                   "scored as model NAME, e.g. a `bfr finetune` run (repeatable); it must detect the host's classes "
+                   "(default: none)")
     p.add_argument("--tent", action="store_true",
                    help=f"also score the host adapted by Tent (model {TENT!r}: one Adam step per batch on the "
                    "normalization layers' affine parameters against the heatmap entropy, reset in every cell; "

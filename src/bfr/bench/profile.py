@@ -29,9 +29,10 @@ from bfr.cli_fields import add_config_arguments, check_fields, config_field, con
 class ProfileConfig:
     """What ``bfr profile`` measures; each field's ``help`` is its flag's help."""
 
-    host: str = config_field(help="host checkpoint folder")
+    host: str = config_field(help="host checkpoint folder, or a shipped host's name (`bfr models`)")
     data: str = config_field(help="dataset root whose frames are fed: KITTI layout or a nuScenes release")
-    repair: tuple[str, ...] = config_field((), help="repair folder, [NAME=]DIR (repeatable)", repeat=True)
+    repair: tuple[str, ...] = config_field((), help="repair folder or training run, or a shipped repair's name "
+                                           "(`bfr models`), [NAME=]DIR (repeatable)", repeat=True)
     split: str = config_field("val", help="ImageSets split")
     batch_size: int = config_field(1, help="frames per call (--batch is the old spelling)", aliases=("--batch",), min=1)
     repeats: int = config_field(20, help="timed repeats", min=1)

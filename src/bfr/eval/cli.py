@@ -66,7 +66,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "release with the devkit's mAP / NDS (bfr.eval.nuscenes). Clean, with every camera image black (the "
         "camera ablation) and, for a nuScenes host, with an empty point cloud (the LiDAR ablation). Writes all "
         "metrics as JSON.")
-    e.add_argument("--host", required=True, help="host checkpoint folder")
+    e.add_argument("--host", required=True, help="host checkpoint folder, or a shipped host's name (`bfr models`)")
     e.add_argument("--data", required=True, help="dataset root: KITTI layout or a nuScenes release (v1.0-*/)")
     e.add_argument("--split", default="val", help="split: KITTI ImageSets/<split>.txt or a nuScenes scene split "
                    "(default val)")

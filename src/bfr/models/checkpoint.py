@@ -17,6 +17,7 @@ from bfr.models.base import FusionHost, HostConfig
 from bfr.models.bevfusion import BEVFusionHost
 from bfr.models.mome import MoMEHost
 from bfr.models.pointfusion import PointFusionHost
+from bfr.zoo import model_folder
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +46,10 @@ def save_host(host: FusionHost, directory: str | os.PathLike, **provenance: Any)
 
 
 def read_host_meta(directory: str | os.PathLike) -> dict[str, Any]:
-    """The parsed ``host.json`` of a checkpoint folder (clear errors for missing / broken files)."""
-    path = Path(directory) / CONFIG
+    """The parsed ``host.json`` of a checkpoint folder, or of a shipped host by name (``bfr models``; clear
+    errors for missing / broken files)."""
+    directory = model_folder(directory, "host")
+    path = directory / CONFIG
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no host config (is {directory} a host checkpoint folder?)")
     meta = read_json(path, "host config")
@@ -57,10 +60,13 @@ def read_host_meta(directory: str | os.PathLike) -> dict[str, Any]:
 
 def load_host(directory: str | os.PathLike) -> FusionHost:
     """Rebuild a host from ``host.json`` and load ``host.safetensors`` strictly; returned in eval mode.
-    The config is checked (types, ranges) and built on the meta device first, against the tensor shapes
-    in the weights' header, so a config that does not fit the weights allocates nothing."""
+    ``directory`` is a host checkpoint folder or the name of a shipped host (``"pointfusion"``; ``bfr models``
+    lists them, :func:`bfr.zoo.model_folder`). The config is checked (types, ranges) and built on the meta
+    device first, against the tensor shapes in the weights' header, so a config that does not fit the
+    weights allocates nothing."""
+    directory = model_folder(directory, "host")
     meta = read_host_meta(directory)
-    config_path, path = Path(directory) / CONFIG, Path(directory) / WEIGHTS
+    config_path, path = directory / CONFIG, directory / WEIGHTS
     try:
         config = HostConfig.from_dict(meta["config"])
     except ValueError as e:

@@ -28,7 +28,8 @@ class CorruptedTrainingConfig:
     """The host, the frames, the corruption sampler and the schedule of a training on corrupted frames
     (each field's ``help`` is its flag's help); the trainings add what they optimize."""
 
-    host: str = config_field(help="host checkpoint folder (from `bfr train-host`)")
+    host: str = config_field(help="host checkpoint folder (from `bfr train-host`), or a shipped host's name "
+                             "(`bfr models`)")
     data: str = config_field(help="dataset root: KITTI layout (training/, ImageSets/) or a nuScenes release (v1.0-*/)")
     out: str = config_field("runs/train", help="checkpoint folder")
     epochs: int = config_field(6, help="passes over the training frames (6 as the paper)", min=1)
