@@ -49,11 +49,12 @@ import torch
 from tqdm import tqdm
 
 import bfr
-from bfr.bench.grid import CLEAN, dataset_of, frame_range, frames_of, model_specs
+from bfr.bench.grid import CLEAN, HOST, dataset_of, frame_range, frames_of, model_specs
 from bfr.bench.paper import PAPER_SUITES, paper_cells, suite_groups
 from bfr.cli_fields import add_config_arguments, check_fields, command_line, config_field, config_from_args, parse_names
 from bfr.corrupt import info, names
 from bfr.data._io import atomic_write_text, check_output_folder
+from bfr.host.prefix import SharedPrefix
 from bfr.host.selectors import Selector
 from bfr.repair.gates import Routing
 from bfr.sparse import is_sparse
@@ -312,9 +313,10 @@ class _Model:
     rho: dict[tuple[str, str], list[np.ndarray]] = dataclasses.field(default_factory=dict)
 
 
-def _forward(model: torch.nn.Module, frame: Any) -> None:
+def _forward(models: SharedPrefix, frame: Any) -> None:
+    """Every model on ``frame``, the host's prefix once (their readers then hold this frame's tensors)."""
     with torch.no_grad():
-        model.predict(model.preprocess([frame]))
+        models.call("predict", lambda model: model.preprocess([frame]))
 
 
 def load_models(cfg: DiagnoseConfig) -> tuple[torch.nn.Module, BoundaryReader, list[_Model]]:
@@ -356,27 +358,24 @@ def _frames(cfg: DiagnoseConfig, cells: Sequence[tuple[str, int]]
     return ids[CLEAN], pairs()
 
 
-def _collect(model: _Model, clean: dict[str, Sites], corrupted: dict[str, dict[str, Sites]],
-             frame: Any, frames: dict[str, Any]) -> None:
-    """Run ``model`` on a frame clean and corrupted and add the frame's statistics to it; ``clean`` /
-    ``corrupted``: the bare host's boundary tensors on the same inputs."""
-    _forward(model.repaired, frame)
-    rep_clean = {p.key: model.boundaries.sites(p) for p in model.probes}
+def _collect(model: _Model, clean: dict[str, Sites], rep_clean: dict[str, Sites], corruption: str | None = None,
+             corrupted: dict[str, Sites] | None = None) -> None:
+    """Add the statistics of ``model``'s last forward to it: on a clean frame (``corruption`` None; ``clean``
+    and ``rep_clean`` the bare host's and the model's boundary tensors on it), or on its ``corruption`` copy
+    (``corrupted``: the bare host's boundary tensors on that copy; the model's are read now)."""
+    key = CLEAN if corruption is None else corruption
     for name, (w, rho) in model.routing.last.items():
-        model.weights.setdefault((name, CLEAN), []).append(w)
-        model.rho.setdefault((name, CLEAN), []).append(rho)
+        model.weights.setdefault((name, key), []).append(w)
+        model.rho.setdefault((name, key), []).append(rho)
     for p in model.probes:
-        for k, v in clean_stats(clean[p.key], rep_clean[p.key]).items():
-            model.clean.setdefault(p.key, {}).setdefault(k, []).append(v)
-    for c, corrupted_frame in frames.items():
-        _forward(model.repaired, corrupted_frame)
-        for p in model.probes:
-            stats = paired_stats(clean[p.key], rep_clean[p.key], corrupted[c][p.key], model.boundaries.sites(p))
-            for k, v in stats.items():
-                model.paired.setdefault((p.key, c), {}).setdefault(k, []).append(v)
-        for name, (w, rho) in model.routing.last.items():
-            model.weights.setdefault((name, c), []).append(w)
-            model.rho.setdefault((name, c), []).append(rho)
+        if corruption is None:
+            stats = clean_stats(clean[p.key], rep_clean[p.key])
+            target = model.clean.setdefault(p.key, {})
+        else:
+            stats = paired_stats(clean[p.key], rep_clean[p.key], corrupted[p.key], model.boundaries.sites(p))
+            target = model.paired.setdefault((p.key, corruption), {})
+        for k, v in stats.items():
+            target.setdefault(k, []).append(v)
 
 
 def _routing_result(model: _Model, corruptions: Sequence[str], suite: str) -> dict[str, Any]:
@@ -429,15 +428,18 @@ def run_diagnose(cfg: DiagnoseConfig, command: str | None = None, progress: bool
              severity_text(cells))
     t0 = time.perf_counter()
     selectors = {p.key: p for m in models for p in m.probes}
+    shared = SharedPrefix({HOST: host, **{m.name: m.repaired for m in models}})
     for frame, frames in tqdm(pairs, total=len(frame_ids), desc="diagnose", unit="frame", disable=not progress):
-        _forward(host, frame)
+        _forward(shared, frame)
         clean = {k: reader.sites(p) for k, p in selectors.items()}
-        corrupted = {}
-        for c, corrupted_frame in frames.items():
-            _forward(host, corrupted_frame)
-            corrupted[c] = {k: reader.sites(p) for k, p in selectors.items()}
+        rep_clean = {m.name: {p.key: m.boundaries.sites(p) for p in m.probes} for m in models}
         for model in models:
-            _collect(model, clean, corrupted, frame, frames)
+            _collect(model, clean, rep_clean[model.name])
+        for c, corrupted_frame in frames.items():
+            _forward(shared, corrupted_frame)
+            corrupted = {k: reader.sites(p) for k, p in selectors.items()}
+            for model in models:
+                _collect(model, clean, rep_clean[model.name], c, corrupted)
     seconds = time.perf_counter() - t0
     config = dataclasses.asdict(cfg)
     result = {"command": command or command_line("bfr diagnose", cfg, always=COMMAND_FIELDS),
