@@ -119,3 +119,22 @@ def test_the_real_hosts_lock_pins_the_real_stack_and_no_torchvision():
     assert pins["torch"].startswith("2.13.0") and pins["mmcv"] == "2.1.0" and pins["mmdet"] == "3.3.0"
     assert pins["mmdet3d"] == "1.4.0" and pins["spconv"].startswith("2.3.") and "mmengine" in pins
     assert "torchvision" not in pins and "torchvision" not in lock_check.read_lock(REPO / "requirements" / "lock.txt")
+
+
+def test_make_bench_runs_every_benchmark_script_and_refuses_an_unlisted_one(tmp_path):
+    """``make bench`` runs ``benchmarks/run_all.py``: it lists every script of the folder (a new benchmark
+    nobody added to its table stops it), and ``--only`` names an unknown one."""
+    listed = subprocess.run([sys.executable, "benchmarks/run_all.py", "--list"], cwd=REPO, capture_output=True,
+                            text=True, check=True).stdout
+    scripts = sorted(p.name for p in (REPO / "benchmarks").glob("*.py") if p.name != "run_all.py")
+    assert sorted(line.split()[0].removeprefix("benchmarks/") for line in listed.splitlines()) == scripts
+    make = subprocess.run(["make", "-n", "bench"], cwd=REPO, capture_output=True, text=True, check=True).stdout
+    assert "benchmarks/run_all.py" in make
+    copy = tmp_path / "benchmarks"
+    shutil.copytree(REPO / "benchmarks", copy)
+    (copy / "new_one.py").write_text("print('hi')\n")
+    ran = subprocess.run([sys.executable, str(copy / "run_all.py"), "--list"], capture_output=True, text=True)
+    assert ran.returncode == 2 and "new_one" in ran.stderr
+    ran = subprocess.run([sys.executable, "benchmarks/run_all.py", "--only", "nope"], cwd=REPO, capture_output=True,
+                         text=True)
+    assert ran.returncode == 2 and "unknown benchmark(s) nope" in ran.stderr
