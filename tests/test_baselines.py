@@ -150,7 +150,8 @@ def test_a_baseline_must_detect_the_host_classes(tiny_world, tmp_path):
 
     data, host_dir = tiny_world
     other = save_host(build_host(HostConfig.from_dict({**TINY_HOST, "classes": ["Car", "Pedestrian"]})), tmp_path / "o")
-    cfg = GridConfig(host=str(host_dir), models=model_specs([], [f"other={other}"]), data=str(data), out=str(tmp_path / "r"))
+    cfg = GridConfig(host=str(host_dir), models=model_specs([], [f"other={other}"]), data=str(data),
+                     out=str(tmp_path / "r"))
     with pytest.raises(ValueError, match="other=.*detects \\['Car', 'Pedestrian'\\].*same classes"):
         run_grid(cfg, progress=False)
     with pytest.raises(ValueError, match="NAME=HOST_DIR"):
@@ -159,8 +160,10 @@ def test_a_baseline_must_detect_the_host_classes(tiny_world, tmp_path):
 
 def test_grid_scores_baselines_and_tent_beside_the_host(tiny_world, tmp_path):
     from bfr.baselines.tent import TENT_LR, norm_layers
-    from bfr.bench.grid import TENT, GridConfig, cell_dir, model_specs, run_grid
-    from bfr.bench.report import grid_command, write_report
+    from bfr.bench.grid import GridConfig, model_specs, run_grid
+    from bfr.bench.layout import TENT, cell_dir
+    from bfr.bench.provenance import grid_command
+    from bfr.bench.report import write_report
 
     data, host_dir = tiny_world
     finetune_host(finetune_config(tiny_world, tmp_path / "ft", epochs=1, max_steps=1), resume=False)
@@ -210,3 +213,29 @@ def test_grid_scores_baselines_and_tent_beside_the_host(tiny_world, tmp_path):
     command = grid_command(json.loads((tmp_path / "run" / "grid.json").read_text())["config"])
     assert f"--baseline 'ft={tmp_path / 'ft'}'" in command or f"--baseline ft={tmp_path / 'ft'}" in command
     assert f"--tent --tent-lr {TENT_LR}" in command
+
+
+def test_tent_on_a_repaired_host_adapts_the_host_norms_only(tiny_world):
+    """Tent on a repaired host: one step moves affine parameters of the frozen host's normalization layers
+    (its copy), none of the repair's parameters, and none of the host's other weights."""
+    import bfr
+    from bfr.baselines.tent import Tent
+    from bfr.data.kitti import KittiDataset
+    from bfr.host.recipes import recipe_for_host
+    from bfr.models.checkpoint import load_host
+
+    data, host_dir = tiny_world
+    repaired = bfr.attach(load_host(host_dir), recipe_for_host(load_host(host_dir), "cl", bottleneck=8))
+    with torch.no_grad():
+        for branch in repaired.branches:
+            for p in branch.module.parameters():
+                p.add_(0.1 * torch.randn_like(p))
+    before = {k: v.clone() for k, v in repaired.state_dict().items()}
+    norm_names = {f"host.{name}.{p}" for name, m in repaired.host.named_modules()
+                  if isinstance(m, (torch.nn.BatchNorm1d, torch.nn.BatchNorm2d)) for p in ("weight", "bias")}
+    tent = Tent(repaired)
+    frames = [KittiDataset(data, split="train")[i] for i in range(2)]
+    tent.predict(tent.preprocess(frames))
+    after = repaired.state_dict()
+    moved = {k for k in after if k in before and not torch.equal(before[k], after[k])}
+    assert moved and moved <= norm_names, sorted(moved - norm_names)[:5]

@@ -33,6 +33,8 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from bfr.attach import RepairedHost
+
 #: Adam learning rate of the paper's CIFAR experiments.
 TENT_LR = 1e-3
 #: Normalization layers whose affine parameters Tent adapts.
@@ -62,13 +64,17 @@ class Tent:
     step on the normalization layers' affine parameters against :func:`heatmap_entropy` of the
     heatmap, and returns the KITTI-format detections of that forward (see the module docstring).
     The host is changed in place (its BatchNorm running statistics are dropped); give Tent its own copy.
+
+    ``host`` may be a repaired host (``bfr.RepairedHost``): Tent then adapts the normalization layers of
+    its frozen host only, at test time, and the repair runs as trained (its own normalization layers keep
+    their statistics): the repair and Tent act on different parameters, so the two combine.
     """
 
     def __init__(self, host: nn.Module, lr: float = TENT_LR) -> None:
         self.host, self.lr = host.eval(), lr
         for p in host.parameters():
             p.requires_grad_(False)
-        self.norms = norm_layers(host)
+        self.norms = norm_layers(host.host if isinstance(host, RepairedHost) else host)
         for m in self.norms:
             if isinstance(m, nn.modules.batchnorm._BatchNorm):
                 m.track_running_stats, m.running_mean, m.running_var = False, None, None
