@@ -48,6 +48,8 @@ def test_finetune_trains_every_host_parameter_and_resumes_bit_identically(tiny_w
     assert meta["trainable_parameters"] == sum(p.numel() for p in host.parameters())
     state = json.loads((whole / "state.json").read_text())
     assert state["history"][0]["peak_rss_mb"] > 0 and state["config"]["camera_p"] == 1.0
+    record = state["history"][0]
+    assert 0 < record["cpu_seconds"] and record["cpu_seconds"] < 4 * record["seconds"] + 1  # the process's CPU time
     untouched = load_file(str(host_dir / "host.safetensors"))
     assert all(torch.equal(untouched[k], v) for k, v in source.items())  # the source host is not written
 

@@ -19,7 +19,7 @@ import torch
 from tqdm import tqdm
 
 #: The fields of a history record besides the means of the logged terms.
-RECORD_FIELDS = ("epoch", "step", "steps", "seconds", "frames_per_s", "peak_rss_mb", "peak_cuda_mb")
+RECORD_FIELDS = ("epoch", "step", "steps", "seconds", "cpu_seconds", "frames_per_s", "peak_rss_mb", "peak_cuda_mb")
 
 #: ``step(batch) -> (loss to minimize, {name: scalar tensor to log})``.
 Step = Callable[[Any], "tuple[torch.Tensor, dict[str, torch.Tensor]]"]
@@ -77,7 +77,8 @@ def fit(
         step: the loss of one batch and the terms to log (their epoch means go into the history).
         parameters: the trainable parameters (their gradient norm is clipped to ``grad_clip`` when > 0).
         end_epoch: ``end_epoch(state, record)`` after each epoch, once ``record`` (``epoch``, ``step``,
-            ``steps``, ``seconds``, ``frames_per_s`` when batches are lists, the peak memory of
+            ``steps``, ``seconds`` of wall time, ``cpu_seconds`` of the process (all its threads; other jobs
+            on the machine do not inflate it), ``frames_per_s`` when batches are lists, the peak memory of
             :func:`peak_memory_mb`, the term means) is in
             ``state.history``: validation, logging and the checkpoint. It may add fields to ``record``.
         lr_at: the learning rate of global step ``s`` for every parameter group (None: left as set).
@@ -94,7 +95,7 @@ def fit(
             train_mode()
         sums: dict[str, float] = {}
         steps = frames = 0
-        t0 = time.time()
+        t0, cpu0 = time.time(), time.process_time()
         bar = tqdm(batches(epoch), desc=f"{desc} {epoch + 1}/{epochs}", total=steps_per_epoch,
                    dynamic_ncols=True, disable=not progress)
         stop = False
@@ -125,7 +126,7 @@ def fit(
         elapsed = time.time() - t0
         state.epoch = epoch + 1
         record: dict[str, Any] = {"epoch": state.epoch, "step": state.step, "steps": steps,
-                                  "seconds": round(elapsed, 1)}
+                                  "seconds": round(elapsed, 1), "cpu_seconds": round(time.process_time() - cpu0, 1)}
         if frames:
             record["frames_per_s"] = round(frames / max(elapsed, 1e-9), 2)
         record.update(peak_memory_mb())
