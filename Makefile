@@ -12,7 +12,7 @@ STAMP := $(VENV)/.installed
 # dependencies (the [nuscenes] extra lists the modules it imports), here and in the lock.
 DEVKIT := nuscenes-devkit==1.2.0
 
-.PHONY: demo test venv lock check-lock bench clean
+.PHONY: demo test lint venv lock check-lock bench clean
 .PHONY: venv-real-hosts check-lock-real-hosts test-real-hosts lock-real-hosts test-openpcdet
 
 $(BIN)/python:
@@ -32,8 +32,12 @@ check-lock: $(STAMP)
 demo: check-lock
 	$(BIN)/bfr demo
 
+# ruff's pyflakes and pycodestyle rules ([tool.ruff] in pyproject.toml); `make test` runs it first.
+lint: check-lock
+	$(BIN)/python -m ruff check src tests benchmarks examples
+
 # Two test processes (pytest-xdist) fill the two cores of CI; each runs torch with one thread.
-test: check-lock
+test: lint
 	$(BIN)/python -m pytest -n 2
 
 bench: check-lock

@@ -93,7 +93,8 @@ def scan_frame(seed: int = 0) -> Frame:
     meta = {"dataset": "kitti", "forward_axis": "x", "image_shape": image.shape[:2]}
     # the previous sample (MultiCorrupt temporal misalignment swaps it in): the same scan, jittered
     prev = Frame("bench-prev", points + g.normal(0, 0.05, points.shape).astype(np.float32),
-                 {"image_2": image[:, ::-1].copy()}, calib=calib, boxes=Boxes3D(boxes), meta=dict(meta, prev_frame=None))
+                 {"image_2": image[:, ::-1].copy()}, calib=calib, boxes=Boxes3D(boxes),
+                 meta=dict(meta, prev_frame=None))
     return Frame("bench", points, {"image_2": image}, calib=calib, boxes=Boxes3D(boxes),
                  meta=dict(meta, prev_frame=prev))
 
@@ -165,7 +166,8 @@ def main(argv: list[str] | None = None) -> int:
           "with the load re-measured before each entry by one reference zoom layer\n")
 
     rows = []
-    print(f"| {'corruption':24s} | modality    | s | median ms | load | idle ms | target ms | ok | ref s  | ref / idle |\n"
+    print(f"| {'corruption':24s} | modality    | s | median ms | load | idle ms | target ms | ok | ref s  "
+          "| ref / idle |\n"
           f"|{'-' * 26}|-------------|---|-----------|------|---------|-----------|----|--------|------------|")
     for name in args.names or names():
         load = load_now()
@@ -187,7 +189,8 @@ def main(argv: list[str] | None = None) -> int:
             row.update(median_ms=round(ms, 2), idle_ms=round(idle, 2), load=round(load, 2), ok=idle <= row["target_ms"],
                        speedup_vs_reference=None if ref is None else round(1e3 * ref / idle, 1))
             rows.append(row)
-            print(f"| {name:24s} | {row['modality']:11s} | {s} | {ms:9.1f} | {load:4.1f} | {idle:7.1f} | {row['target_ms']:9.0f} | "
+            print(f"| {name:24s} | {row['modality']:11s} | {s} | {ms:9.1f} | {load:4.1f} | {idle:7.1f} | "
+                  f"{row['target_ms']:9.0f} | "
                   f"{'ok' if row['ok'] else 'NO':2s} | {'-' if ref is None else f'{ref:.2f}':>6s} | "
                   f"{'-' if ref is None else str(row['speedup_vs_reference']) + 'x':>10s} |", flush=True)
     missed = [r for r in rows if not r["ok"]]

@@ -1,18 +1,17 @@
 """Which part of KITTI-C Crosstalk costs a host its AP: the displaced positions or the intensity noise.
 
-    .venv/bin/python benchmarks/crosstalk_parts.py --host src/bfr/assets/hosts/pointfusion \
+    .venv/bin/python benchmarks/crosstalk_parts.py --host pointfusion \
         --data data/v4 [--frames 150] [--severity 2]
 
 Crosstalk (3D_Corruptions_AD ``lidar_crosstalk_noise``) adds N(0, 3^2) to x, y, z and intensity of a
 share r of the points. This scores the host on the first ``--frames`` val frames clean, under the
 registry's Crosstalk, and under the same draw split into its parts (positions only, intensity only,
 the rows dropped instead), plus two probes of the host's reliance on intensity (every intensity 0;
-every intensity the frame's mean). Prints Car 3D AP_R40 (moderate) and the drop against clean.
+every intensity the frame's mean). Prints Car 3D AP_R40 (moderate), the drop and the retention against clean.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 
 import numpy as np
 import torch
@@ -20,11 +19,9 @@ import torch
 from bfr.corrupt.entries.lidar import CROSSTALK
 from bfr.corrupt.lidar import random_rows
 from bfr.corrupt.registry import apply
-from bfr.data.kitti import KittiDataset
-from bfr.eval.hosts import evaluate_host
 from bfr.models.checkpoint import load_host
 
-METRIC = "Car_3d/moderate_R40"
+from _input_parts import print_table, val_frames, with_points
 
 
 def crosstalk_part(points: np.ndarray, part: str, severity: int, rng: np.random.Generator) -> np.ndarray:
@@ -41,35 +38,28 @@ def crosstalk_part(points: np.ndarray, part: str, severity: int, rng: np.random.
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--host", required=True, help="host checkpoint folder")
+    ap.add_argument("--host", required=True, help="host checkpoint folder or shipped host name")
     ap.add_argument("--data", required=True, help="KITTI-layout root with a val split")
     ap.add_argument("--frames", type=int, default=150, help="first N val frames (default 150)")
     ap.add_argument("--severity", type=int, default=2, help="Crosstalk severity (default 2)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     host = load_host(args.host)
-    val = KittiDataset(args.data, split="val")
-    frames = [val[i] for i in range(min(args.frames, len(val)))]
-
-    def with_points(fn):
-        return [dataclasses.replace(f, points=fn(f.points, np.random.default_rng(i))) for i, f in enumerate(frames)]
-
+    frames = val_frames(args.data, args.frames)
+    part = {name: with_points(frames, lambda f, g, name=name: crosstalk_part(f.points, name, args.severity, g))
+            for name in ("xyz", "intensity", "drop")}
     variants = {
         "clean": frames,
         "crosstalk (registry)": [apply(f, "crosstalk", args.severity) for f in frames],
-        "positions only": with_points(lambda p, g: crosstalk_part(p, "xyz", args.severity, g)),
-        "intensity only": with_points(lambda p, g: crosstalk_part(p, "intensity", args.severity, g)),
-        "rows dropped instead": with_points(lambda p, g: crosstalk_part(p, "drop", args.severity, g)),
-        "every intensity 0": with_points(lambda p, g: np.concatenate([p[:, :3], 0 * p[:, 3:4]], 1)),
-        "every intensity = frame mean": with_points(
-            lambda p, g: np.concatenate([p[:, :3], np.full_like(p[:, 3:4], p[:, 3].mean())], 1)),
+        "positions only": part["xyz"],
+        "intensity only": part["intensity"],
+        "rows dropped instead": part["drop"],
+        "every intensity 0": with_points(frames, lambda f, g: np.concatenate(
+            [f.points[:, :3], 0 * f.points[:, 3:4]], 1)),
+        "every intensity = frame mean": with_points(frames, lambda f, g: np.concatenate(
+            [f.points[:, :3], np.full_like(f.points[:, 3:4], f.points[:, 3].mean())], 1)),
     }
-    print(f"| input ({len(frames)} val frames, severity {args.severity}) | {METRIC} | drop |\n|---|---|---|")
-    clean = None
-    for name, fs in variants.items():
-        ap_ = evaluate_host(host, fs, progress=False)[METRIC]
-        clean = ap_ if clean is None else clean
-        print(f"| {name} | {ap_:.2f} | {clean - ap_:.2f} |", flush=True)
+    print_table(host, variants, f"input ({len(frames)} val frames, severity {args.severity})")
 
 
 if __name__ == "__main__":

@@ -34,7 +34,8 @@ VARIANTS = {
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(KITTI), help="KITTI-layout root (default: the real fixture frames in tests/data/fixtures)")
+    ap.add_argument("--data", default=str(KITTI),
+                    help="KITTI-layout root (default: the real fixture frames in tests/data/fixtures)")
     ap.add_argument("--split", default="val", help="ImageSets split to read frames from")
     ap.add_argument("--repeats", type=int, default=5, help="timed repeats per variant (median reported)")
     ap.add_argument("--batch", type=int, default=4, help="frames per step")

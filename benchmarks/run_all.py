@@ -20,11 +20,12 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 
 #: Script (without ``.py``) -> its arguments here, or why it is not run here. Every ``*.py`` of this folder
-#: except this one is listed.
+#: except this one and the shared ``_*.py`` modules is listed.
 BENCHMARKS: dict[str, list[str] | str] = {
     "corruptions": ["--quick"],
     "weather": [],
     "crosstalk_parts": "needs a generated world with a val split: see its docstring for the command",
+    "lisa_parts": "needs a generated world with a val split: see its docstring for the command",
     "data_layer": [],
     "kitti_eval": [],
     "sim": [],
@@ -42,7 +43,7 @@ def main() -> int:
     ap.add_argument("--list", action="store_true", help="print the benchmarks and their arguments, run nothing "
                     "(default off)")
     args = ap.parse_args()
-    missing = sorted({p.stem for p in HERE.glob("*.py")} - set(BENCHMARKS) - {Path(__file__).stem})
+    missing = sorted({p.stem for p in HERE.glob("[!_]*.py")} - set(BENCHMARKS) - {Path(__file__).stem})
     if missing:
         print(f"run_all.py: benchmarks not listed in BENCHMARKS: {', '.join(missing)}", file=sys.stderr)
         return 2

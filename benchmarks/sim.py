@@ -186,7 +186,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=8, help="frames to time (default: 8; 0 skips)")
     parser.add_argument("--difficulty", type=int, default=0, help="also count Car difficulties over N frames")
-    parser.add_argument("--nuscenes", type=int, default=0, help="also time N samples of the nuScenes world (default: 0)")
+    parser.add_argument("--nuscenes", type=int, default=0,
+                        help="also time N samples of the nuScenes world (default: 0)")
     parser.add_argument("--separability", type=int, default=0,
                         help="also fit Car-vs-clutter classifiers on LiDAR / camera features of N frames")
     args = parser.parse_args(argv)

@@ -31,7 +31,8 @@ def main() -> None:
         sim.append(in_view(generate_frame(args.seed, k).frame))
     r, s = reflectance_profile(real), reflectance_profile(sim)
     rows = [("returns in view", "n", "{:,}"), ("zero share", "zero", "{:.1%}"), ("q10 / q50 / q90", None, None),
-            ("zero share in Car boxes", "zero_in_car", "{:.1%}"), ("zero share outside boxes", "zero_off_box", "{:.1%}"),
+            ("zero share in Car boxes", "zero_in_car", "{:.1%}"),
+            ("zero share outside boxes", "zero_off_box", "{:.1%}"),
             ("median in Car boxes", "median_in_car", "{:.2f}")]
     print(f"| statistic | KITTI 000008 | bfr sim ({args.frames} val frames, seed {args.seed}) |\n|---|---|---|")
     for label, key, fmt in rows:

@@ -165,7 +165,8 @@ def world_record(frame) -> dict[str, np.ndarray]:
 def world_outputs() -> dict[str, np.ndarray]:
     from bfr.sim.generate import generate_frame
 
-    return {f"{k}/{name}": value for k in WORLD_FRAMES for name, value in world_record(generate_frame(0, k).frame).items()}
+    return {f"{k}/{name}": value for k in WORLD_FRAMES
+            for name, value in world_record(generate_frame(0, k).frame).items()}
 
 
 def _far_share(a: np.ndarray, b: np.ndarray, radius: float = 1e-3) -> float:

@@ -16,7 +16,7 @@ import torch  # noqa: E402
 
 torch.set_num_threads(1)
 
-from _world import KITTI_FIXTURES, NUSCENES_FIXTURES, TESTVECTORS, fixture_dataset, tiny_host
+from _world import KITTI_FIXTURES, NUSCENES_FIXTURES, TESTVECTORS, fixture_dataset, tiny_host  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -7,8 +7,12 @@ import json
 import numpy as np
 import pytest
 
-from bfr.bench.grid import CLEAN, GridConfig, cell_dir, model_specs, parse_shard, run_grid
-from bfr.bench.report import Run, render_table, summary, table_rows, write_report
+from bfr.bench.grid import GridConfig, model_specs, parse_shard, run_grid
+from bfr.bench.layout import CLEAN, cell_dir
+from bfr.bench.load import Run
+from bfr.bench.report import write_report
+from bfr.bench.stats import summary
+from bfr.bench.tables import render_table, table_rows
 
 from _world import fixture_dataset, identity_and_perturbed_repairs
 

@@ -10,9 +10,10 @@ import pytest
 pytest.importorskip("nuscenes.eval.detection.algo", reason="needs the optional nuscenes-devkit")
 
 import bfr  # noqa: E402
-from bfr.bench.grid import CLEAN, GridConfig, ModelSpec, cell_dir, data_format, nuscenes_version, run_grid  # noqa: E402
+from bfr.bench.grid import CLEAN, GridConfig, ModelSpec, cell_dir, run_grid  # noqa: E402
 from bfr.bench.report import write_report  # noqa: E402
 from bfr.config import CameraRepairConfig, RepairConfig  # noqa: E402
+from bfr.data.layout import DataLayout, detect  # noqa: E402
 from bfr.data.nuscenes import NuScenesDataset  # noqa: E402
 from bfr.eval.nuscenes import NuScenesEvaluator, evaluate_frames, evaluate_nuscenes  # noqa: E402
 
@@ -43,7 +44,8 @@ def models(root):
 
 def config(world, suite, names, out) -> GridConfig:
     root, data = world
-    specs = [ModelSpec("host"), ModelSpec("ident", repair=str(root / "identity")), ModelSpec("moved", host="jitter-1.2")]
+    specs = [ModelSpec("host"), ModelSpec("ident", repair=str(root / "identity")),
+             ModelSpec("moved", host="jitter-1.2")]
     return GridConfig(host="test-double", models=specs, data=str(data), suite=suite, corruptions=names, out=str(out),
                       batch_size=3)
 
@@ -76,7 +78,7 @@ def test_grid_detects_the_format_and_runs_the_tables_cells(runs, world):
     assert spec["cells"] == [[CLEAN, 0], ["beam_reduction", 1], ["camera_view_drop", 6], ["object_failure", 1]]
     spec_c = read(world[0] / "nuscenes-c" / "grid.json")
     assert spec_c["cells"] == [[CLEAN, 0], ["fov_lost", 2], ["gaussian_c", 2]]
-    assert data_format(world[1]) == "nuscenes"
+    assert detect(world[1]) == DataLayout("nuscenes", "v1.0-bfr-sim")
 
 
 def test_identity_repair_gives_identical_cells_and_corruptions_change_scores(runs):
@@ -177,7 +179,8 @@ def test_table2_rce_and_rows_from_the_cell_files(runs, reports):
     host_clean = f"{100 * cell_files(cfg, CLEAN, 0)['host']['metrics']['mean_ap']:.2f}"
     assert host_clean in table.splitlines()[2]
     tex = (reports["nuscenes-c"] / "table.tex").read_text()
-    assert "\\multirow{2}{*}{\\textbf{Sensor}} & FOV Lost" in tex and tex.count("\\midrule") == 3  # header, clean, Sensor
+    assert "\\multirow{2}{*}{\\textbf{Sensor}} & FOV Lost" in tex
+    assert tex.count("\\midrule") == 3  # header, clean, Sensor
 
 
 def test_table2_names_are_the_papers_rows():
@@ -226,15 +229,15 @@ def test_table3_ratio_from_the_cell_files_and_zero_deltas_of_the_identity(runs, 
 
 
 def test_format_detection_and_errors(tmp_path, kitti_fixture_root, world):
-    assert data_format(kitti_fixture_root) == "kitti"
+    assert detect(kitti_fixture_root) == DataLayout("kitti")
     layout = tmp_path / "release"
     for version in ("v1.0-mini", "v1.0-trainval"):
         (layout / version).mkdir(parents=True)
         (layout / version / "sample.json").write_text("[]")
-    assert data_format(layout) == "nuscenes"  # no manifest: from the layout
-    with pytest.raises(ValueError, match="several folders.*--version"):
-        nuscenes_version(layout, None)
-    assert nuscenes_version(layout, "v1.0-mini") == "v1.0-mini"
+    with pytest.raises(ValueError, match=r"several nuScenes releases \['v1.0-mini', 'v1.0-trainval'\].*--version"):
+        detect(layout, version_flag="--version")  # no manifest: from the layout
+    assert detect(layout, version="v1.0-mini") == DataLayout("nuscenes", "v1.0-mini")
+    assert detect(layout, format="kitti") == DataLayout("kitti")
     cfg = config(world, "nuscenes-c", C_NAMES, tmp_path / "run")
     with pytest.raises(ValueError, match="--kittic"):
         run_grid(GridConfig(**{**cfg.__dict__, "kittic": str(kitti_fixture_root)}), progress=False,

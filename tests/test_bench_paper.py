@@ -39,7 +39,8 @@ def host_cell(run, corruption, severity, ap):
     """A cell's host result as `bfr grid` writes it (only the primary metric)."""
     import json
 
-    from bfr.bench.grid import PRIMARY_METRIC, cell_dir
+    from bfr.bench.layout import cell_dir
+    from bfr.bench.paper import PRIMARY_METRIC
 
     folder = cell_dir(run, corruption, severity)
     folder.mkdir(parents=True)

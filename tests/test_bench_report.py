@@ -15,10 +15,16 @@ import pytest
 from PIL import Image
 
 import bfr
-from bfr.bench import report
-from bfr.bench.grid import CLEAN, GridConfig, cell_dir, model_specs, run_grid
-from bfr.bench.report import (COLUMN_WIDTH, PAGE_WIDTH, PAPER_DPI, Run, figure_delta_heatmap, figure_diagnostics,
-                              figure_severity, render_table, summary, table_rows, write_report)
+from bfr.bench import figures
+from bfr.bench.figures import (COLUMN_WIDTH, PAGE_WIDTH, PAPER_DPI, figure_delta_heatmap, figure_diagnostics,
+                               figure_severity, qualitative_caption, qualitative_frames)
+from bfr.bench.grid import GridConfig, model_specs, run_grid
+from bfr.bench.layout import CLEAN, cell_dir
+from bfr.bench.load import Run
+from bfr.bench.paper import KITTI_C_GROUPS
+from bfr.bench.report import write_report
+from bfr.bench.stats import summary
+from bfr.bench.tables import render_table, table_rows
 from bfr.eval.kitti import KittiEvaluator
 
 from _world import fixture_dataset, identity_and_perturbed_repairs
@@ -64,9 +70,9 @@ def captured(monkeypatch):
         fig.savefig(path, dpi=PAPER_DPI)
         return path
 
-    monkeypatch.setattr(report, "_save", keep)
+    monkeypatch.setattr(figures, "_save", keep)
     yield figs
-    report._plt().close("all")
+    figures._plt().close("all")
 
 
 def png_size_dpi(path: Path) -> tuple[tuple[int, int], tuple[float, float]]:
@@ -75,7 +81,8 @@ def png_size_dpi(path: Path) -> tuple[tuple[int, int], tuple[float, float]]:
 
 
 def test_delta_heat_map_is_a_titled_column_figure_at_300_dpi(tmp_path, captured):
-    names = list(report.GROUPS["Weather"] + report.GROUPS["Sensor"] + report.GROUPS["Motion"] + report.GROUPS["Object"])
+    names = list(KITTI_C_GROUPS["Weather"] + KITTI_C_GROUPS["Sensor"] + KITTI_C_GROUPS["Motion"]
+                 + KITTI_C_GROUPS["Object"])
     d = fake_deltas(["BFR-C", "BFR-L", "BFR-CL"], names)
     path = figure_delta_heatmap(d, tmp_path / "delta.png")
     (w, h), dpi = png_size_dpi(path)
@@ -99,7 +106,8 @@ def test_severity_panels_adapt_to_the_corruption_count(tmp_path, captured, n_cor
     assert len(visible) == n_corruptions  # no empty panels
     assert fig.axes[0].get_gridspec().ncols == cols and fig.axes[0].get_gridspec().nrows == rows
     (w, _), dpi = png_size_dpi(path)
-    assert w == round((PAGE_WIDTH if cols > 2 else COLUMN_WIDTH) * PAPER_DPI) and dpi[0] == pytest.approx(PAPER_DPI, abs=0.5)
+    assert w == round((PAGE_WIDTH if cols > 2 else COLUMN_WIDTH) * PAPER_DPI)
+    assert dpi[0] == pytest.approx(PAPER_DPI, abs=0.5)
     assert "Car 3D@0.7 AP_R40 (moderate)" in fig.get_suptitle()
     assert all(ax.get_ylabel() in ("", "AP_R40 (%)") for ax in visible) and visible[0].get_ylabel() == "AP_R40 (%)"
     assert any(ax.get_xlabel() == "severity" for ax in visible)
@@ -172,14 +180,14 @@ def test_qualitative_frames_are_random_with_a_seed_unless_recovery_is_asked(tmp_
             (cell / f"{m}.json").write_text(json.dumps({"metrics": {}, "frame_ids": [str(i) for i in range(10)],
                                                          "detections": dets}))
     run = Run.load(folder)
-    assert report._qualitative_frames(run, "A", 1, "recovery", 0) == [("fog", 1, 7)]
-    first = report._qualitative_frames(run, "A", 3, "random", 0)
-    assert first == report._qualitative_frames(run, "A", 3, "random", 0)  # seeded
-    assert len(set(first)) == 3 and first != report._qualitative_frames(run, "A", 3, "random", 1)
-    assert "random" in report.qualitative_caption("random", 0) and "seed 0" in report.qualitative_caption("random", 0)
-    assert "best case" in report.qualitative_caption("recovery", 0)
+    assert qualitative_frames(run, "A", 1, "recovery", 0) == [("fog", 1, 7)]
+    first = qualitative_frames(run, "A", 3, "random", 0)
+    assert first == qualitative_frames(run, "A", 3, "random", 0)  # seeded
+    assert len(set(first)) == 3 and first != qualitative_frames(run, "A", 3, "random", 1)
+    assert "random" in qualitative_caption("random", 0) and "seed 0" in qualitative_caption("random", 0)
+    assert "best case" in qualitative_caption("recovery", 0)
     with pytest.raises(ValueError, match="qualitative selection"):
-        report._qualitative_frames(run, "A", 1, "best", 0)
+        qualitative_frames(run, "A", 1, "best", 0)
 
 
 # ----- a real (tiny) grid: the written report and its HTML page -------------------------------------

@@ -94,7 +94,8 @@ def test_grid_flags_build_the_grid_config():
                              out="o", split="dev", kittic="k", max_frames=5, holdout=2, batch_size=3, seed=4,
                              classes=("Car", "Cyclist"), corruptions=["fog"])
     defaults = config_from_args(GridConfig, parser.parse_args(["grid", "--host", "h", "--data", "d"]), models=[])
-    assert (defaults.severities, defaults.classes, defaults.corruptions, defaults.batch_size) == ((2,), ("Car",), None, 8)
+    assert (defaults.severities, defaults.classes, defaults.corruptions, defaults.batch_size) == \
+        ((2,), ("Car",), None, 8)
 
 
 def test_corrupt_profile_and_sim_flags_build_their_configs():
@@ -139,8 +140,9 @@ def test_the_reports_grid_command_parses_back_to_the_run_config():
     """``bfr report``'s "grid command (equivalent)" is the ``GridConfig`` again when ``bfr grid`` parses it."""
     import shlex
 
-    from bfr.bench.grid import TENT, model_specs
-    from bfr.bench.report import grid_command
+    from bfr.bench.grid import model_specs
+    from bfr.bench.layout import TENT
+    from bfr.bench.provenance import grid_command
 
     saved = {"host": "/h", "data": "/d", "suite": "kitti-c", "severities": [1, 2], "out": "/o dir", "split": "dev",
              "kittic": "/k", "max_frames": 5, "holdout": 3, "batch_size": 2, "seed": 4, "classes": ["Car", "Cyclist"],
@@ -158,7 +160,7 @@ def test_a_nuscenes_grids_command_leaves_the_ground_truth_classes_to_the_default
     """A nuScenes grid saves ``classes`` empty (the detection classes with ground truth, what the default
     ``--classes`` means on nuScenes data): its command has no ``--classes`` and keeps ``--format``."""
     from bfr.bench.grid import KITTI_CLASSES
-    from bfr.bench.report import grid_command
+    from bfr.bench.provenance import grid_command
 
     saved = {"host": "/h", "data": "/d", "suite": "nuscenes-c", "severities": [2], "out": "/o", "split": "val",
              "seed": 0, "classes": [], "format": "nuscenes", "models": [{"name": "host"}]}
@@ -166,3 +168,12 @@ def test_a_nuscenes_grids_command_leaves_the_ground_truth_classes_to_the_default
     assert "--classes" not in words and words[words.index("--format") + 1] == "nuscenes"
     args = build_parser().parse_args(words[1:])
     assert config_from_args(GridConfig, args, models=[]).classes == KITTI_CLASSES
+
+
+@pytest.mark.parametrize("argv", [["grid", "--host", "h", "--data", "d"], ["sim", "--out", "o", "--train", "1",
+                                                                           "--val", "1"]])
+def test_progress_bars_switch_off_alike(argv):
+    """``bfr grid`` and ``bfr sim`` show their bars by default and take ``--no-progress``."""
+    parser = build_parser()
+    assert parser.parse_args(argv).progress is True
+    assert parser.parse_args(argv + ["--no-progress"]).progress is False

@@ -139,7 +139,8 @@ def test_spatial_misalignment_kitti_perturbs_only_the_extrinsic():
     ref = frame.calib.Tr_velo_to_cam
     shifts = []
     for s, (st, sr) in enumerate(zip((0.04, 0.08, 0.12, 0.16, 0.20), (0.004, 0.008, 0.012, 0.016, 0.020)), start=1):
-        draws = np.stack([apply(frame, "spatial_misalignment", s, seed=k).calib.Tr_velo_to_cam - ref for k in range(300)])
+        draws = np.stack([apply(frame, "spatial_misalignment", s, seed=k).calib.Tr_velo_to_cam - ref
+                          for k in range(300)])
         assert abs(draws[:, :, :3].std() - sr) < 0.1 * sr
         assert abs(draws[:, :, 3].std() - st) < 0.1 * st
         out = apply(frame, "spatial_misalignment", s, seed=0)
@@ -148,7 +149,8 @@ def test_spatial_misalignment_kitti_perturbs_only_the_extrinsic():
         np.testing.assert_array_equal(out.calib.P2, frame.calib.P2)
         np.testing.assert_array_equal(out.calib.R0_rect, frame.calib.R0_rect)
         uv0, _ = frame.calib.lidar_to_img(frame.points[::20])
-        uv = [apply(frame, "spatial_misalignment", s, seed=k).calib.lidar_to_img(frame.points[::20])[0] for k in range(30)]
+        uv = [apply(frame, "spatial_misalignment", s, seed=k).calib.lidar_to_img(frame.points[::20])[0]
+              for k in range(30)]
         shifts.append(np.mean([np.median(np.linalg.norm(u - uv0, axis=1)) for u in uv]))
     assert np.all(np.diff(shifts) > 0)
 

@@ -110,7 +110,8 @@ def test_missing_camera_rate():
     cams = {f"CAM_{i}": np.full((4, 4, 3), 200, np.uint8) for i in range(6)}
     frame = synthetic_frame().replace(images=cams)
     for s, p in enumerate((0.2, 0.4, 0.6), start=1):
-        black = [not img.any() for seed in range(50) for img in apply(frame, "mc_missing_camera", s, seed=seed).images.values()]
+        black = [not img.any() for seed in range(50)
+                 for img in apply(frame, "mc_missing_camera", s, seed=seed).images.values()]
         assert abs(np.mean(black) - p) < 0.08  # 300 Bernoulli draws: sd <= 0.03
 
 
@@ -130,8 +131,8 @@ def test_motion_blur_offset_and_jitter():
 
 def test_snow_and_fog_grow_with_level():
     frame = kitti_frame("000008")
-    snow_change = [np.abs(apply(frame, "mc_snow", s, seed=0).images["image_2"].astype(int) - frame.images["image_2"]).mean()
-                   for s in (1, 2, 3)]
+    snow_change = [np.abs(apply(frame, "mc_snow", s, seed=0).images["image_2"].astype(int)
+                          - frame.images["image_2"]).mean() for s in (1, 2, 3)]
     assert snow_change[0] < snow_change[1] < snow_change[2]
     assert len(apply(frame, "mc_snow", 3, seed=0).points) < len(frame.points)
     r0 = np.linalg.norm(frame.points[:, :3], axis=1)

@@ -7,7 +7,6 @@ Monte Carlo (Kilic et al.; 3D_Corruptions_AD ``utils/lisa.py``), and hand-comput
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -301,7 +300,8 @@ def test_lisa_degenerate_points():
 
 def test_camera_parts_reject_non_uint8_images():
     bad = np.zeros((64, 64, 3), np.float32)
-    for fn, arg in ((weather.snow_image, weather_entries.SNOW_LAYER[0]), (weather.rain_image, weather_entries.RAIN_DENSITY[0]),
+    for fn, arg in ((weather.snow_image, weather_entries.SNOW_LAYER[0]),
+                    (weather.rain_image, weather_entries.RAIN_DENSITY[0]),
                     (weather.fog_image, weather_entries.FOG_FRACTAL[0]), (weather.sun_flare, 30)):
         with pytest.raises(ValueError, match="uint8"):
             fn(bad, arg, np.random.default_rng(0))
@@ -418,7 +418,8 @@ def test_fog_camera_keeps_the_predicted_contrast():
     for s in range(1, 6):
         c, _ = weather_entries.FOG_FRACTAL[s - 1]
         g = weather_entries.FOG_GRAY[s - 1]
-        out = weather.kittic_tone(weather.fog_image(image, weather_entries.FOG_FRACTAL[s - 1], np.random.default_rng(s)), g, None)
+        fogged = weather.fog_image(image, weather_entries.FOG_FRACTAL[s - 1], np.random.default_rng(s))
+        out = weather.kittic_tone(fogged, g, None)
         assert 1 - _contrast_lost(image, out) == pytest.approx((1 - g) * m / (m + c), abs=0.01)
 
 

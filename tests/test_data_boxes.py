@@ -99,7 +99,8 @@ def test_000008_projected_boxes_match_label_2d_boxes(frame8):
     projected = boxes.project_to_image(calib, image_shape=(375, 1242))
     diff = np.abs(projected - cars["bbox"])
     assert diff.max() < 1.0, diff
-    ix = np.clip(np.minimum(projected[:, 2:], cars["bbox"][:, 2:]) - np.maximum(projected[:, :2], cars["bbox"][:, :2]), 0, None)
+    ix = np.clip(np.minimum(projected[:, 2:], cars["bbox"][:, 2:]) - np.maximum(projected[:, :2], cars["bbox"][:, :2]),
+                 0, None)
     inter = ix[:, 0] * ix[:, 1]
     area = lambda b: (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])  # noqa: E731
     iou = inter / (area(projected) + area(cars["bbox"]) - inter)

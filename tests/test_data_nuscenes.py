@@ -10,8 +10,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from bfr.data import DataFormatError, points_in_boxes
-from bfr.data.nuscenes import (CAMERAS, DETECTION_CLASSES, IGNORE, NuScenesDataset, load_nuscenes_sample,
-                               quaternion_to_matrix, read_sample_info)
+from bfr.data.nuscenes import (CAMERAS, DETECTION_CLASSES, IGNORE, NuScenesDataset, quaternion_to_matrix,
+                               read_sample_info)
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,11 @@ from bfr.bench.grid import CLEAN, GridConfig, cell_dir, model_specs, run_grid
 from bfr.bench.report import Run
 from bfr.cli import main
 
+import test_bench_grid
 from _world import tiny_host
-from test_bench_grid import world  # noqa: F401  (the fixture: data, tiny host, identity + perturbed repairs)
+
+#: The fixture of test_bench_grid.py: data, tiny host, identity + perturbed repairs.
+world = test_bench_grid.world
 
 
 def config(world, out, repairs=None, **kw) -> GridConfig:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import shutil
 
-import numpy as np
 import pytest
 from PIL import Image
 
@@ -55,7 +54,7 @@ def test_image_that_does_not_fit_its_calibration(root, capsys):
 def test_bad_label_dimensions_are_refused_by_dataset_info_and_corrupt(root, tmp_path, capsys, value, message):
     label = root / "training" / "label_2" / "000008.txt"
     replace_in_line(label, 2, 9, value)  # the second object's width
-    with pytest.raises(DataFormatError, match=rf"000008.txt:2: column 10 \(width\)"):
+    with pytest.raises(DataFormatError, match=r"000008.txt:2: column 10 \(width\)"):
         KittiDataset(root, "val")["000008"]
     assert main(["data", "info", str(root), "--no-images"]) == 1
     assert message in capsys.readouterr().out

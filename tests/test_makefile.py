@@ -19,6 +19,7 @@ pytestmark = pytest.mark.skipif(shutil.which("make") is None, reason="make is no
 INSTALL = [".venv/bin/python -m pip install -q --no-deps -r requirements/lock.txt",
            ".venv/bin/python -m pip install -q --no-deps --no-build-isolation -e ."]
 CHECK = ".venv/bin/python requirements/check.py requirements/lock.txt"
+LINT = ".venv/bin/python -m ruff check src tests benchmarks examples"
 
 
 @pytest.fixture()
@@ -42,10 +43,10 @@ def dry_run(folder: Path, target: str) -> list[str]:
 
 
 def test_make_demo_and_make_test_install_the_lock_then_check_it(project):
-    for target, run in (("demo", ".venv/bin/bfr demo"), ("test", ".venv/bin/python -m pytest -n 2")):
+    for target, run in (("demo", [".venv/bin/bfr demo"]), ("test", [LINT, ".venv/bin/python -m pytest -n 2"])):
         lines = dry_run(project, target)
         assert [line for line in lines if "pip install" in line] == INSTALL
-        assert lines[-2:] == [CHECK, run]
+        assert lines[-1 - len(run):] == [CHECK, *run]
 
 
 def test_nothing_is_installed_when_nothing_changed(project):
@@ -61,7 +62,8 @@ def test_nothing_is_installed_when_nothing_changed(project):
 
 def test_the_lock_pins_every_package_exactly():
     pins = lock_check.read_lock(REPO / "requirements" / "lock.txt")
-    assert {"torch", "numpy", "embreex", "pillow", "scipy", "nuscenes-devkit", "pytest", "pip", "setuptools"} <= set(pins)
+    assert {"torch", "numpy", "embreex", "pillow", "scipy", "nuscenes-devkit", "pytest", "pip", "setuptools",
+            "ruff"} <= set(pins)
     assert pins["torch"].startswith("2.13.0")
     text = (REPO / "requirements" / "lock.txt").read_text()
     assert all("==" in line for line in text.splitlines() if line.strip() and not line.startswith("#"))
@@ -70,7 +72,8 @@ def test_the_lock_pins_every_package_exactly():
 def test_drift_names_each_package():
     lock = {"numpy": "2.4.6", "torch": "2.13.0+cpu", "tqdm": "4.70.2"}
     have = {"numpy": "2.4.5", "torch": "2.13.0+cpu", "six": "1.16.0", "bfr": "0.1.0"}
-    assert lock_check.drift(lock, have) == ["numpy: locked 2.4.6, installed 2.4.5", "tqdm: locked 4.70.2, not installed",
+    assert lock_check.drift(lock, have) == ["numpy: locked 2.4.6, installed 2.4.5",
+                                            "tqdm: locked 4.70.2, not installed",
                                             "six: installed 1.16.0, not in the lock"]
     assert lock_check.normalize("typing_extensions") == lock_check.normalize("Typing.Extensions") == "typing-extensions"
 
@@ -126,7 +129,7 @@ def test_make_bench_runs_every_benchmark_script_and_refuses_an_unlisted_one(tmp_
     nobody added to its table stops it), and ``--only`` names an unknown one."""
     listed = subprocess.run([sys.executable, "benchmarks/run_all.py", "--list"], cwd=REPO, capture_output=True,
                             text=True, check=True).stdout
-    scripts = sorted(p.name for p in (REPO / "benchmarks").glob("*.py") if p.name != "run_all.py")
+    scripts = sorted(p.name for p in (REPO / "benchmarks").glob("[!_]*.py") if p.name != "run_all.py")
     assert sorted(line.split()[0].removeprefix("benchmarks/") for line in listed.splitlines()) == scripts
     make = subprocess.run(["make", "-n", "bench"], cwd=REPO, capture_output=True, text=True, check=True).stdout
     assert "benchmarks/run_all.py" in make

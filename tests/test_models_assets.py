@@ -9,7 +9,6 @@ import pytest
 import torch
 
 import bfr
-from bfr.data.kitti import KittiDataset
 from bfr.models import load_host
 from bfr.training.cli import host_command_line
 from bfr.training.host import HostTrainConfig
@@ -116,11 +115,13 @@ def test_the_shipped_fusion_host_needs_its_camera_and_beats_its_lidar_only_twin(
     """The camera targets on the reference world (each figure is re-checked against a fresh
     evaluation by ``test_shipped_checkpoint_reproduces_its_recorded_ap``): zeroing the camera costs
     >= 5 AP, and the fusion host beats its LiDAR-only twin, trained with the same budget, by >= 3."""
-    fusion, twin = (json.loads((ASSETS / name / REFERENCE).read_text()) for name in ("pointfusion", "pointfusion-lidar"))
+    fusion, twin = (json.loads((ASSETS / name / REFERENCE).read_text())
+                    for name in ("pointfusion", "pointfusion-lidar"))
     key = "Car_3d/moderate_R40"
     assert fusion["clean"][key] - fusion["camera_zeroed"][key] >= 5
     assert fusion["clean"][key] - twin["clean"][key] >= 3
-    meta = {name: json.loads((ASSETS / name / "host.json").read_text()) for name in ("pointfusion", "pointfusion-lidar")}
+    meta = {name: json.loads((ASSETS / name / "host.json").read_text())
+            for name in ("pointfusion", "pointfusion-lidar")}
     assert meta["pointfusion"]["epoch"] == meta["pointfusion-lidar"]["epoch"]  # the same budget
     assert meta["pointfusion"]["seed"] == meta["pointfusion-lidar"]["seed"]
     assert {**meta["pointfusion-lidar"]["config"], "use_camera": True} == meta["pointfusion"]["config"]

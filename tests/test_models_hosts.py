@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from bfr.data.kitti import KittiDataset, read_label
-from bfr.data.bev import BevGrid
+from bfr.geometry import BevGrid
 from bfr.models import BEVFusionHost, HostConfig, PointFusionHost, load_host, save_host
 from bfr.models.augment import transform_frame
 from bfr.models.heads import build_targets, circle_nms, decode, focal_loss, gaussian_radius

@@ -115,7 +115,8 @@ def test_multi_view_lift_averages_the_views_that_see_each_cell(host, frame):
     lift = CameraToBEV(grid, heights, 2, 2, in_image_only=True)
     lift.reduce = torch.nn.Identity()
     values = torch.arange(1.0, 7.0)  # view v reads v + 1 on level 0 and 10 (v + 1) on level 1
-    levels = (values.view(6, 1, 1, 1).expand(6, 1, 4, 11).clone(), 10 * values.view(6, 1, 1, 1).expand(6, 1, 2, 6).clone())
+    levels = (values.view(6, 1, 1, 1).expand(6, 1, 4, 11).clone(),
+              10 * values.view(6, 1, 1, 1).expand(6, 1, 2, 6).clone())
     lidar2img = host.preprocess([frame])["lidar2img"]
     got = lift(levels, lidar2img, (64, 176))[0]  # (2, ny, nx)
 
@@ -317,9 +318,10 @@ def test_dataset_split_reads_the_splits_file(nuscenes_root, frame):
 
 def test_open_split_picks_the_reader_by_layout(nuscenes_root, kitti_fixture_root, tmp_path):
     from bfr.data.kitti import KittiDataset
-    from bfr.data.layout import nuscenes_version, open_split
+    from bfr.data.layout import DataLayout, detect, open_split
 
-    assert nuscenes_version(nuscenes_root) == "v1.0-mini" and nuscenes_version(kitti_fixture_root) is None
+    assert detect(nuscenes_root) == DataLayout("nuscenes", "v1.0-mini")
+    assert detect(kitti_fixture_root) == DataLayout("kitti")
     assert isinstance(open_split(nuscenes_root, "val"), NuScenesDataset)
     assert isinstance(open_split(kitti_fixture_root, "val"), KittiDataset)
     for version in ("v1.0-mini", "v1.0-trainval"):

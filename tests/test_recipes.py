@@ -71,7 +71,8 @@ class MVXStandIn(nn.Module):
 
 
 # ----- Focals Conv-F stand-in: backbone_3d.semseg -> {'layer1_feat2d'}, conv3/conv4 -> (sparse, batch_dict, loss)
-#       as OpenPCDet's SparseSequentialBatchdict returns (tests/real_hosts/test_openpcdet_focalsconv.py runs the real one)
+#       as OpenPCDet's SparseSequentialBatchdict returns (tests/real_hosts/test_openpcdet_focalsconv.py runs the
+#       real one)
 class SemSeg(nn.Module):
     def __init__(self):
         super().__init__()

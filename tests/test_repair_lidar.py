@@ -14,8 +14,7 @@ import torch
 from torch import nn
 
 from bfr.config import LidarRepairConfig, RepairConfig
-from bfr.data.bev import BevGrid
-from bfr.data.range_image import RangeImageSpec, spherical_projection
+from bfr.geometry import BevGrid, RangeImageSpec, spherical_projection
 from bfr.repair import candidates
 from bfr.repair.candidates import (
     RangeCandidate,
@@ -364,7 +363,8 @@ class ShiftCandidate(nn.Module):
 def test_module_writeback_with_shifted_candidates(kind):
     """gamma != 0, B_e = B_0 + c_e, constant gate: B' - B_0 = gamma * sum_e softmax(beta)_e c_e."""
     torch.manual_seed(0)
-    cfg = dense_cfg(candidates=["adapter", "point"], gate="constant") if kind == "dense" else sparse_cfg(gate="constant")
+    cfg = (dense_cfg(candidates=["adapter", "point"], gate="constant") if kind == "dense"
+           else sparse_cfg(gate="constant"))
     m = build_lidar_repair(cfg)
     c = [torch.linspace(-1, 1, 8), torch.arange(8.0)]
     for name, shift in zip(list(m.candidates), c):

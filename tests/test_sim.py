@@ -95,7 +95,8 @@ def test_2d_boxes_agree_with_3d_projection(dataset, sims):
         proj = boxes.project_to_image(calib, (375, 1242))
         # vehicles only: a thin cyclist or pedestrian seen end-on fills little of its box's projection
         vehicle = np.isin(annos["name"], ["Car", "Van", "Truck"])
-        clear = vehicle & (annos["occluded"] == 0) & (annos["truncated"] == 0) & (annos["bbox"][:, 3] - annos["bbox"][:, 1] > 20)
+        tall = annos["bbox"][:, 3] - annos["bbox"][:, 1] > 20
+        clear = vehicle & (annos["occluded"] == 0) & (annos["truncated"] == 0) & tall
         for k in np.flatnonzero(clear):
             assert _iou(annos["bbox"][k], proj[k]) > 0.7, (annos["name"][k], annos["bbox"][k], proj[k])
             checked += 1

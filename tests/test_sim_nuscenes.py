@@ -138,7 +138,8 @@ def test_gt_boxes_land_on_their_pixels(root, frames, fixture_info):
     # the reader's chain gives the fixture's lidar2cam rotations (same rig; the fixture's ego moved a little
     # between its LiDAR and camera timestamps)
     for cam in CAMERAS:
-        assert np.allclose(frame.calib.cameras[cam].lidar2cam[:3, :3], np.array(fixture_info["images"][cam]["lidar2cam"])[:3, :3], atol=5e-3)
+        assert np.allclose(frame.calib.cameras[cam].lidar2cam[:3, :3],
+                           np.array(fixture_info["images"][cam]["lidar2cam"])[:3, :3], atol=5e-3)
     k = SPLIT_STREAMS["val"] * STREAM_SIZE
     world, motion = sim.plan_scene(SEED, k)
     sample = sim.render_sample(world, motion, 0, sim.sample_rng(SEED, k, 0), SCALE)
@@ -151,7 +152,8 @@ def test_gt_boxes_land_on_their_pixels(root, frames, fixture_info):
         for cam in CAMERAS:
             mask = sample.instance[cam] == ann["index"]
             rows, cols = np.nonzero(mask)
-            if mask.sum() < 40 or not (0 < cols.min() and cols.max() < mask.shape[1] - 1 and rows.max() < mask.shape[0] - 1):
+            if mask.sum() < 40 or not (0 < cols.min() and cols.max() < mask.shape[1] - 1
+                                       and rows.max() < mask.shape[0] - 1):
                 continue  # too small, or cut by the image border (its centre may lie outside)
             (u, v), depth = (x[0] for x in frame.calib.lidar_to_img(np.asarray(frame.boxes)[row:row + 1, :3], cam))
             assert depth > 0 and cols.min() - 2 <= u <= cols.max() + 2 and rows.min() - 2 <= v <= rows.max() + 2, cam

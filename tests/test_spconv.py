@@ -64,8 +64,9 @@ class SpconvHost(nn.Module):
 
 def voxel_batch(seed: int = 0, n: int = 400) -> dict:
     g = torch.Generator().manual_seed(seed)
-    coords = torch.unique(torch.cat([torch.randint(0, 2, (n, 1), generator=g),
-                                     torch.stack([torch.randint(0, s, (n,), generator=g) for s in SHAPE], 1)], 1), dim=0)
+    batch = torch.randint(0, 2, (n, 1), generator=g)  # drawn first, then the cells
+    cells = torch.stack([torch.randint(0, s, (n,), generator=g) for s in SHAPE], 1)
+    coords = torch.unique(torch.cat([batch, cells], 1), dim=0)
     return {"features": torch.randn(len(coords), 4, generator=g), "indices": coords.int(), "batch_size": 2}
 
 

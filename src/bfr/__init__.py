@@ -32,7 +32,7 @@ _EXPORTS = {
     "CameraRepairConfig": "bfr.config",
     "LidarRepairConfig": "bfr.config",
     "RepairConfig": "bfr.config",
-    "BevGrid": "bfr.data.bev",
+    "BevGrid": "bfr.geometry",
     "recipe": "bfr.host.recipes",
     "recipe_for_host": "bfr.host.recipes",
     "Selector": "bfr.host.selectors",
@@ -51,7 +51,7 @@ if TYPE_CHECKING:
     from bfr.attach import (Branch, IdentityError, IdentityReport, NondeterministicHostError, RepairCheckpointError,
                             RepairedHost, attach, load_repair)
     from bfr.config import CameraRepairConfig, LidarRepairConfig, RepairConfig
-    from bfr.data.bev import BevGrid
+    from bfr.geometry import BevGrid
     from bfr.host.recipes import recipe, recipe_for_host
     from bfr.host.selectors import Selector, SelectorError
     from bfr.models.checkpoint import load_host

@@ -15,9 +15,12 @@ import importlib
 import logging
 import sys
 
-#: Exceptions that report a user mistake (malformed input, bad flag or name, unusable folder); their
-#: message names the file, line, key or flag. Anything else is a bug and keeps its traceback.
-USER_ERRORS = (ValueError, KeyError, OSError)
+from bfr.data.errors import UnknownNameError
+
+#: Exceptions that report a user mistake (malformed input, bad flag, unknown name, unusable folder); their
+#: message names the file, line, key or flag. Anything else (a bare ``KeyError`` included) is a bug and
+#: keeps its traceback.
+USER_ERRORS = (ValueError, OSError, UnknownNameError)
 
 #: Modules that contribute sub-commands -> the sub-commands each adds, in the order ``bfr --help``
 #: lists them (``tests/test_cli_flags.py`` checks this table against what each module registers).
@@ -27,7 +30,8 @@ COMMAND_MODULES = {
     "bfr.sim.cli": ("sim",),
     "bfr.data.cli": ("data",),
     "bfr.corrupt.cli": ("corrupt",),
-    "bfr.eval.cli": ("eval", "eval-host"),
+    "bfr.eval.cli": ("eval",),
+    "bfr.models.cli": ("eval-host",),
     "bfr.training.cli": ("train-host", "repair", "finetune"),
     "bfr.bench.grid": ("grid",),
     "bfr.bench.report": ("report",),
@@ -117,7 +121,7 @@ def _close_progress_bars() -> None:
 
 
 def error_message(exc: BaseException) -> str:
-    """The one-line message of a user error (a ``KeyError`` without its quotes)."""
+    """The one-line message of a user error (a ``KeyError``'s without its quotes)."""
     text = exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)
     return " ".join(str(text).split()) or type(exc).__name__
 

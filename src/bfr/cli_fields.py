@@ -22,7 +22,7 @@ import math
 import shlex
 import types
 import typing
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, ClassVar, Iterable, Protocol
 
 
 def config_field(default: Any = dataclasses.MISSING, *, help: str, **metadata: Any) -> Any:
@@ -85,7 +85,13 @@ def _hints(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 
 
-def check_fields(config: Any) -> None:
+class DataclassInstance(Protocol):
+    """An instance of any dataclass (a command's or a model's config)."""
+
+    __dataclass_fields__: ClassVar[dict[str, Any]]
+
+
+def check_fields(config: DataclassInstance) -> None:
     """Check every field of the dataclass instance ``config`` against its annotation and bounds, and
     normalize it: ``int`` (an integral float such as JSON's ``64.0`` becomes an int; a bool or a string
     is refused), ``float`` (finite), ``str``, ``bool``, ``dict``, tuples and lists of those (a list
@@ -240,7 +246,7 @@ def config_from_args(cls: type, args: argparse.Namespace, **changes: Any) -> Any
     return cls(**{**values, **changes})
 
 
-def command_line(command: str, config: Any, always: Iterable[str] = (), skip: Iterable[str] = ()) -> str:
+def command_line(command: str, config: DataclassInstance, always: Iterable[str] = (), skip: Iterable[str] = ()) -> str:
     """``command`` with the flags that rebuild ``config``: the fields in ``always``, then every other
     field that differs from its default (booleans and ``metadata["format"]`` fields last), except ``skip``
     (fields that are no flag)."""

@@ -13,8 +13,7 @@ import json
 from typing import Any
 
 from bfr.cli_fields import check_fields
-from bfr.data.bev import BevGrid
-from bfr.data.range_image import RangeImageSpec
+from bfr.geometry import BevGrid, RangeImageSpec
 
 #: Candidate builders of BFR-L per boundary kind (``LidarRepairConfig.candidates``); the first is
 #: the default of its kind.
@@ -82,13 +81,13 @@ class LidarRepairConfig:
         anchor_logit: initial beta_0 (candidate logits start at 0).
         hidden: projection width d of the router (16 in the sparse instance).
         points: selector of the raw points the point / range routes read (None when unused).
-        grid: the BEV grid the point / range routes scatter into (a :class:`~bfr.data.bev.BevGrid`;
+        grid: the BEV grid the point / range routes scatter into (a :class:`~bfr.geometry.BevGrid`;
             dicts in its ``to_dict()`` form or ``{"range": [x0, y0, x1, y1], "cell": [dx, dy]}`` are
             converted), None when those routes are unused.
         lr: learning rate of this branch (paper §4.1: 2e-4).
         candidate_hidden: width of the candidate builders (None: 64 for the dense routes, ``channels``
             for the sparse candidates).
-        range_image: range route geometry (a :class:`~bfr.data.range_image.RangeImageSpec`; a dict of
+        range_image: range route geometry (a :class:`~bfr.geometry.RangeImageSpec`; a dict of
             its fields or None is converted, missing fields take its defaults).
         sparse_dims: spatial dims D of the sparse indices (N, 1 + D) (3 for voxels, 2 for pillars).
         balance_weight, layerscale_weight, residual_weight, teacher_weight: auxiliary loss weights

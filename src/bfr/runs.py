@@ -26,6 +26,7 @@ from typing import Any, Callable, Iterator, Mapping
 import torch
 from safetensors.torch import load as load_safetensors, save as save_safetensors
 
+from bfr.cli_fields import DataclassInstance
 from bfr.data._io import (
     OutputFolderError, atomic_write_bytes, atomic_write_text, check_output_folder, folder_written_whole, read_json,
     writer_lock,
@@ -137,7 +138,7 @@ def check_finite_loss(loss: torch.Tensor, step: int, out: str | os.PathLike) -> 
                                  "lower the learning rate or check the data")
 
 
-def check_resumable(folder: Path, key: str, config: Any, may_change: set[str],
+def check_resumable(folder: Path, key: str, config: DataclassInstance, may_change: set[str],
                     renamed: Mapping[str, str] | None = None) -> None:
     """Refuse to resume from ``folder`` when its ``state.json[key]`` differs from the dataclass ``config``
     in any field outside ``may_change`` (where the run writes, how long it runs, how many cores);

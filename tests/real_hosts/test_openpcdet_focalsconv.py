@@ -88,7 +88,8 @@ def openpcdet_on_cpu(root: Path) -> Iterator[None]:
         # torchvision/_meta_registrations.py then registers fake kernels for nms / qnms, which must exist.
         for op in ("nms", "qnms"):
             with contextlib.suppress(RuntimeError):  # declared already (by torchvision's kernels or an earlier run)
-                torch.library.define(f"torchvision::{op}", "(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
+                torch.library.define(f"torchvision::{op}",
+                                     "(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
         # .cuda() as a no-op: FocalSparseConv.__init__ moves its constant tensors with Tensor.cuda(), and
         # SemanticSeg/sem_deeplabv3.py SegTemplate.get_model / SegTemplate.forward call model.cuda() / images.cuda().
         mp.setattr(torch.Tensor, "cuda", lambda self, *args, **kwargs: self)
@@ -122,7 +123,8 @@ class VoxelRCNNFirstStage(nn.Module):
         self.voxel_size = np.array(processor.VOXEL_SIZE, dtype=np.float32)
         self.max_points_per_voxel = processor.MAX_POINTS_PER_VOXEL
         self.max_voxels = processor.MAX_NUMBER_OF_VOXELS["test"]
-        grid_size = np.round((self.point_cloud_range[3:] - self.point_cloud_range[:3]) / self.voxel_size).astype(np.int64)
+        extent = self.point_cloud_range[3:] - self.point_cloud_range[:3]
+        grid_size = np.round(extent / self.voxel_size).astype(np.int64)
         geometry = dict(grid_size=grid_size, voxel_size=self.voxel_size, point_cloud_range=self.point_cloud_range)
         model = cfg.MODEL
         self.vfe = MeanVFE(model.VFE, num_point_features=4, **geometry)

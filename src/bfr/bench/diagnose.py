@@ -19,8 +19,8 @@ C and the repaired tensor C' that the host's suffix reads; delta = C' - C. Per f
 Cosines and norms flatten a frame's whole tensor at the boundary (all camera views of a level). A sparse
 boundary's sites (pillars) differ between the clean and the corrupted cloud: the paired quantities
 (``cos_offset``, ``cos_restore``, ``shift``) use the sites present in both, matched by their index rows,
-and ``shared`` is their share of the sites of either (intersection over union; 1 for a dense map). The frame means leave out frames where a
-quantity is undefined (a cosine of a zero delta); with none left it is ``None``.
+and ``shared`` is their share of the sites of either (intersection over union; 1 for a dense map). The frame
+means leave out frames where a quantity is undefined (a cosine of a zero delta); with none left it is ``None``.
 
 Per repair also: ``gamma`` (mean and max |gamma| per level / boundary, from the weights), and per BFR-L
 boundary the routing (:class:`~bfr.repair.gates.Routing`, read by a hook on the router): the mean weight
@@ -41,7 +41,6 @@ import logging
 import shlex
 import sys
 import time
-from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 import numpy as np
@@ -506,7 +505,8 @@ def markdown_tables(result: dict[str, Any]) -> list[tuple[str, str]]:
         tables.append(("BFR-L routing: mean weight of each source and rho (normalized entropy, anchor weight w0), "
                        "averaged over a frame's sites, and rho's AUROC for corrupted against clean frames (0.5: "
                        "chance; below 0.5: inverted).", "\n".join(rows)))
-        rows = ["| repair | boundary | family | corruptions | AUROC entropy | AUROC w0 |", "|---|---|---|---|---:|---:|"]
+        rows = ["| repair | boundary | family | corruptions | AUROC entropy | AUROC w0 |",
+                "|---|---|---|---|---:|---:|"]
         for name, key, r in routing:
             for f, fam in r["families"].items():
                 rows.append(f"| {name} | {key} | {f} | {', '.join(fam['corruptions'])} | {_f(fam['auroc'][0])} | "

@@ -7,8 +7,8 @@ folder) and every model scores the *same* corrupted frames, so comparisons are p
 
 The data is a KITTI-layout root (Car AP_R40, ``bfr.eval.kitti``) or a nuScenes release in the table
 layout (``bfr sim --format nuscenes``; mAP / NDS / per-class AP through the devkit,
-``bfr.eval.nuscenes``): :func:`data_format` tells them apart from the root's ``bfr_sim.json`` manifest
-or its layout, and a :class:`KittiFormat` / :class:`NuScenesFormat` reads the frames, writes the ground
+``bfr.eval.nuscenes``): :func:`bfr.data.layout.detect` tells them apart from the root's ``bfr_sim.json``
+manifest or its layout, and a :class:`KittiFormat` / :class:`NuScenesFormat` reads the frames, writes the ground
 truth and detections and scores a cell. Suite ``nuscenes-c`` runs the paper's Table 2 subset of 21
 corruptions and ``nuscenes-r`` the six failures of Table 3 at their table settings
 (``bfr.bench.paper``). The models
@@ -37,6 +37,7 @@ devkit's serialized ``DetectionMetrics`` (``mean_ap``, ``nd_score``, ``mean_dist
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import functools
 import hashlib
@@ -48,31 +49,30 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Protocol, Sequence
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 import bfr
-from bfr.bench.paper import PAPER_SUITES, paper_cells
+from bfr.bench.layout import (
+    CLEAN, GT, GT_KEYS, HOST, RESERVED_NAMES, RESULT_KEYS, TENT, annos_to_json, cell_dir, read_cell_file,
+)
+from bfr.bench.paper import (
+    PAPER_SUITES, PRIMARY_METRIC, format_profile, format_targets, paper_cells, profile_of_run, profile_targets,
+)
 from bfr.cli_fields import add_config_arguments, bounded, check_fields, config_field, config_from_args, parse_names
 from bfr.corrupt import apply, names, parse_severities
 from bfr.data._io import (
     atomic_write_text, check_name, check_output_folder, read_json, refuse_symlink, writer_lock,
 )
+from bfr.data.layout import DataLayout, detect
 from bfr.host.prefix import SharedPrefix
 from bfr.repair.gates import Routing
 
 log = logging.getLogger(__name__)
 
-CLEAN = "clean"
-#: The model name of the grid's bare host, and the name of each cell's ground-truth file (``gt.json``).
-HOST, GT = "host", "gt"
-#: Names no other model may have: a cell's files and folders are named by them.
-RESERVED_NAMES = (GT, HOST, CLEAN)
-#: The metric the paper's KITTI-C tables report: Car 3D AP_R40 at moderate difficulty.
-PRIMARY_METRIC = "Car_3d/moderate_R40"
 #: The classes a KITTI grid evaluates by default.
 KITTI_CLASSES = ("Car",)
 
@@ -183,25 +183,6 @@ def merge_configs(old: GridConfig, new: GridConfig, where: str | os.PathLike) ->
                                severities=tuple(sorted(set(old.severities) | set(new.severities))))
 
 
-def cell_dir(run: str | os.PathLike, corruption: str, severity: int) -> Path:
-    return Path(run) / "cells" / f"{corruption}_s{severity}"
-
-
-#: The keys of a cell's result file that its readers need, and those of its ``gt.json``.
-RESULT_KEYS = ("frame_ids", "metrics", "detections")
-GT_KEYS = ("gt",)
-
-
-def read_cell_file(path: str | os.PathLike, keys: Sequence[str] = RESULT_KEYS) -> dict[str, Any]:
-    """A cell's result file (or, with ``keys=GT_KEYS``, its ``gt.json``); one that is truncated, empty or
-    lacks a key is a ``ValueError`` naming the file and what is wrong (a rerun of ``bfr grid`` recomputes it)."""
-    record = read_json(path, "cell file")
-    missing = [k for k in keys if k not in record] if isinstance(record, dict) else list(keys)
-    if missing:
-        raise ValueError(f"{path}: not a complete cell file (no {', '.join(repr(k) for k in missing)})")
-    return record
-
-
 def parse_shard(text: str | None) -> tuple[int, int]:
     """``"i/n"`` -> (i, n); None -> the torchrun rank and world size, or (0, 1)."""
     if text is None:
@@ -213,26 +194,6 @@ def parse_shard(text: str | None) -> tuple[int, int]:
     if not 0 <= i < n:
         raise ValueError(f"--shard {text!r}: need 0 <= i < n")
     return i, n
-
-
-def annos_to_json(annos: Mapping[str, np.ndarray]) -> dict[str, list]:
-    """A KITTI annos dict as JSON lists (float32 precision is kept: values are stored as floats)."""
-    return {k: np.asarray(v).tolist() for k, v in annos.items()}
-
-
-def annos_from_json(d: Mapping[str, list]) -> dict[str, np.ndarray]:
-    """Inverse of :func:`annos_to_json`, with the dtypes the evaluator expects."""
-    out = {}
-    for k, v in d.items():
-        if k == "name":
-            out[k] = np.asarray(v, dtype=str) if v else np.zeros(0, dtype="<U10")
-        elif k == "occluded":
-            out[k] = np.asarray(v, dtype=np.int64)
-        else:
-            width = {"bbox": 4, "dimensions": 3, "location": 3, "boxes_lidar": 7}.get(k)
-            arr = np.asarray(v, dtype=np.float64)
-            out[k] = arr.reshape(-1, width) if width else arr
-    return out
 
 
 class Diagnostics:
@@ -292,8 +253,9 @@ def load_models(cfg: GridConfig) -> dict[str, Any]:
     reference = read_host_meta(cfg.host)["config"].get("classes", HostConfig.classes)
     for spec in cfg.models:
         if spec.host and tuple(models[spec.name].config.classes) != tuple(reference):
-            raise ValueError(f"--baseline {spec.name}={spec.host}: it detects {list(models[spec.name].config.classes)}, "
-                             f"the host {cfg.host} detects {list(reference)}; a baseline needs the same classes")
+            raise ValueError(f"--baseline {spec.name}={spec.host}: it detects "
+                             f"{list(models[spec.name].config.classes)}, the host {cfg.host} detects "
+                             f"{list(reference)}; a baseline needs the same classes")
     return models
 
 
@@ -348,10 +310,6 @@ def cell_inputs(cfg: GridConfig, models: Mapping[str, Any], host_fp: str, data_f
     return inputs
 
 
-#: The model name of ``bfr grid --tent``.
-TENT = "Tent"
-
-
 def model_specs(repairs: Sequence[str], baselines: Sequence[str] = (), tent_lr: float | None = None) -> list[ModelSpec]:
     """The bare host first, then ``repairs`` (``"NAME=DIR" | "DIR"``: unnamed repairs are named by
     variant), ``baselines`` (``"NAME=HOST_DIR"``) and, when ``tent_lr`` is given, Tent."""
@@ -384,7 +342,21 @@ def model_specs(repairs: Sequence[str], baselines: Sequence[str] = (), tent_lr: 
     return specs
 
 
-def dataset_of(cfg: Any, corruption: str, severity: int) -> Any:
+class FrameSettings(Protocol):
+    """The frame fields of a config that reads cells the grid's way (:class:`GridConfig`, ``bfr diagnose``'s
+    ``DiagnoseConfig``): the clean root and its nuScenes release, the split and which of its frames, and
+    where the corrupted frames come from. A ``format`` attribute, where the config has one, is used too."""
+
+    data: str
+    version: str | None
+    split: str
+    kittic: str | None
+    max_frames: int
+    holdout: int
+    seed: int
+
+
+def dataset_of(cfg: FrameSettings, corruption: str, severity: int) -> Any:
     """The dataset a cell reads: the clean one, or the KITTI-C copy of the corruption.
 
     ``cfg``: a :class:`GridConfig`, or any config with its frame fields ``data``, ``split``, ``kittic``,
@@ -400,7 +372,7 @@ class KittiFormat:
     primary_metric = PRIMARY_METRIC
 
     @staticmethod
-    def dataset(cfg: Any, corruption: str, severity: int) -> Any:
+    def dataset(cfg: FrameSettings, corruption: str, severity: int) -> Any:
         from bfr.corrupt.cli import check_copy
         from bfr.data.kitti import KittiDataset
 
@@ -422,7 +394,7 @@ class KittiFormat:
     to_json = staticmethod(annos_to_json)
 
     @staticmethod
-    def evaluate(cfg: Any, gts: Sequence[Any], dts: Sequence[Any], ids: Sequence[str]) -> dict[str, Any]:
+    def evaluate(cfg: GridConfig, gts: Sequence[Any], dts: Sequence[Any], ids: Sequence[str]) -> dict[str, Any]:
         from bfr.eval.kitti import evaluate
 
         return evaluate(gts, dts, classes=cfg.classes)
@@ -439,11 +411,11 @@ class NuScenesFormat:
     primary_metric = "mean_ap"
 
     @staticmethod
-    def dataset(cfg: Any, corruption: str, severity: int) -> Any:
+    def dataset(cfg: FrameSettings, corruption: str, severity: int) -> Any:
         if getattr(cfg, "kittic", None):
             raise ValueError(f"--kittic {cfg.kittic}: a KITTI-C copy cannot hold nuScenes frames; nuScenes "
                              "cells are corrupted on the fly")
-        version = nuscenes_version(cfg.data, cfg.version)
+        version = layout_of(cfg).version
         tables = Path(cfg.data).resolve() / version
         return _nuscenes_dataset(str(tables.parent), version, cfg.split, (tables / "sample.json").stat().st_mtime_ns)
 
@@ -480,7 +452,7 @@ class NuScenesFormat:
         return record
 
     @staticmethod
-    def evaluate(cfg: Any, gts: Sequence[dict], dts: Sequence[list], ids: Sequence[str]) -> dict[str, Any]:
+    def evaluate(cfg: GridConfig, gts: Sequence[dict], dts: Sequence[list], ids: Sequence[str]) -> dict[str, Any]:
         return nuscenes_metrics(ids, gts, dts, cfg.classes)
 
 
@@ -516,56 +488,29 @@ def _nuscenes_dataset(root: str, version: str, split: str, stamp: int) -> Any:
 FORMATS = {"kitti": KittiFormat, "nuscenes": NuScenesFormat}
 
 
-def data_format(root: str | os.PathLike) -> str:
-    """The format of a dataset root: its ``bfr_sim.json`` manifest's ``format`` when it has one, else
-    ``"nuscenes"`` when a folder under it holds a nuScenes ``sample.json`` table, else ``"kitti"``."""
-    from bfr.sim import MANIFEST
-
-    root = Path(root)
-    manifest = root / MANIFEST
-    if manifest.is_file():
-        try:
-            return str(json.loads(manifest.read_text()).get("format", "kitti"))
-        except (ValueError, AttributeError) as exc:
-            raise ValueError(f"{manifest}: not a bfr sim manifest ({exc})") from None
-    if root.is_dir() and any((p / "sample.json").is_file() for p in root.iterdir() if p.is_dir()):
-        return "nuscenes"
-    return "kitti"
+def layout_of(cfg: FrameSettings) -> DataLayout:
+    """The format and nuScenes release of a config's data (:func:`bfr.data.layout.detect`, from its
+    ``format`` and ``version`` when set)."""
+    return detect(cfg.data, getattr(cfg, "format", None), cfg.version, version_flag="--version")
 
 
-def format_of(cfg: Any) -> type:
-    """The :data:`FORMATS` entry of a config's data (its ``format``, else :func:`data_format`)."""
-    name = getattr(cfg, "format", None) or data_format(cfg.data)
-    if name not in FORMATS:
-        raise ValueError(f"format {name!r}: expected one of {', '.join(FORMATS)}")
-    return FORMATS[name]
-
-
-def nuscenes_version(root: str | os.PathLike, version: str | None) -> str:
-    """``version``, else the one folder of ``root`` that holds a ``sample.json`` table."""
-    if version:
-        return version
-    found = sorted(p.name for p in Path(root).iterdir() if (p / "sample.json").is_file()) if Path(root).is_dir() else []
-    if len(found) != 1:
-        raise ValueError(f"{root}: {'no folder' if not found else 'several folders (' + ', '.join(found) + ')'} "
-                         "with nuScenes tables (sample.json); give the table folder with --version")
-    return found[0]
+def format_of(cfg: FrameSettings) -> type:
+    """The :data:`FORMATS` entry of a config's data (:func:`layout_of`)."""
+    return FORMATS[layout_of(cfg).format]
 
 
 def resolve_format(cfg: GridConfig) -> GridConfig:
     """``cfg`` with its data format settled: a KITTI grid as it always was (format and version None, so
     its ``grid.json`` keeps its keys), a nuScenes grid with ``format``, ``version`` and ``classes`` (the
     KITTI default Car becomes empty: the classes with ground truth) recorded."""
-    fmt = format_of(cfg)
-    if fmt is KittiFormat:
-        if cfg.version is not None:
-            raise ValueError(f"--version {cfg.version}: only nuScenes data has table folders")
+    layout = layout_of(cfg)
+    if layout.format == KittiFormat.name:
         return dataclasses.replace(cfg, format=None)
     classes = () if tuple(cfg.classes) == KITTI_CLASSES else tuple(cfg.classes)
-    return dataclasses.replace(cfg, format=fmt.name, version=nuscenes_version(cfg.data, cfg.version), classes=classes)
+    return dataclasses.replace(cfg, format=layout.format, version=layout.version, classes=classes)
 
 
-def frame_range(cfg: Any, n_frames: int) -> range:
+def frame_range(cfg: FrameSettings, n_frames: int) -> range:
     """Which of a split's ``n_frames`` frames a cell scores: the ``holdout`` last, then the first
     ``max_frames`` of those."""
     first = max(n_frames - cfg.holdout, 0) if cfg.holdout else 0
@@ -573,7 +518,7 @@ def frame_range(cfg: Any, n_frames: int) -> range:
     return range(first, first + n)
 
 
-def frames_of(cfg: Any, corruption: str, severity: int, ds: Any = None) -> Iterable[Any]:
+def frames_of(cfg: FrameSettings, corruption: str, severity: int, ds: Any = None) -> Iterable[Any]:
     """The frames of a cell (``ds``: its :func:`dataset_of`, opened here when None), corrupted on the fly
     with ``cfg.seed`` unless read from a KITTI-C copy."""
     ds = dataset_of(cfg, corruption, severity) if ds is None else ds
@@ -797,6 +742,8 @@ def register(sub: Any) -> None:
                    help="Tent's Adam learning rate (default: 1e-3, the Tent paper's CIFAR setting)")
     p.add_argument("--shard", default=None, metavar="i/n", help="run only cells i, i+n, ... (default: torchrun rank)")
     p.add_argument("--threads", type=bounded(int, min=1), default=2, help="torch CPU threads (default: 2)")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
+                   help="show the progress bars (default: on)")
     p.set_defaults(func=run)
 
 
@@ -808,7 +755,7 @@ def run(args: Any) -> int:
         raise ValueError("--tent-lr: give --tent as well")
     tent_lr = (TENT_LR if args.tent_lr is None else args.tent_lr) if args.tent else None
     cfg = config_from_args(GridConfig, args, models=model_specs(args.repair, args.baseline, tent_lr))
-    run_grid(cfg, parse_shard(args.shard))
+    run_grid(cfg, parse_shard(args.shard), progress=args.progress)
     if cfg.suite == "kitti-c" and 2 in cfg.severities and "Car" in cfg.classes:  # the profile is in Car AP
         print_profile(cfg.out)
     return 0
@@ -819,8 +766,6 @@ def print_profile(run: str | os.PathLike) -> None:
     once every severity 1-5 is there, as the mean over them with the targets a realistic host meets; write
     them to ``RUN/difficulty_profile.{md,json}`` (``_s1-5`` for the mean). Silent while cells are missing
     (other shards)."""
-    from bfr.bench.paper import format_profile, format_targets, profile_of_run, profile_targets
-
     for severities, suffix in (((2,), ""), ((1, 2, 3, 4, 5), "_s1-5")):
         profile = profile_of_run(run, severities)
         if profile is None:

@@ -30,15 +30,22 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from bfr.bench.grid import CLEAN, nuscenes_metrics
-from bfr.bench.paper import NUSCENES_C_TABLE2, NUSCENES_R_TABLE3, PAPER_SUITES
-from bfr.bench.report import (LABELS, Run, _ci, _ranks, _STYLE, _table_html, provenance, render_parameters)
+from bfr.bench.layout import CLEAN
+from bfr.bench.load import Run
+from bfr.bench.page import STYLE, table_html
+from bfr.bench.paper import LABELS, NUSCENES_C_TABLE2, NUSCENES_R_TABLE3, PAPER_SUITES
+from bfr.bench.provenance import provenance
+from bfr.bench.stats import ranks
+from bfr.bench.tables import ci, render_parameters
+from bfr.corrupt import names as suite_corruptions
 from bfr.data._io import atomic_write_text
+from bfr.eval.bootstrap import bootstrap_delta
+from bfr.eval.robustness import performance_ratio, rce
 
 
 #: The devkit metrics of the tables, and their column names.
 METRICS = {"mean_ap": "mAP", "nd_score": "NDS"}
-#: Row names of Table 2 beyond ``report.LABELS``.
+#: Row names of Table 2 beyond Table 1's (``bfr.bench.paper.LABELS``).
 NUSCENES_LABELS = {**LABELS, "fov_lost": "FOV Lost", "motion_compensation": "Compensation"}
 #: Table 3's failures on the LiDAR side (the others are camera failures).
 LIDAR_FAILURES = ("beam_reduction", "lidar_drop", "limited_fov", "object_failure")
@@ -79,6 +86,9 @@ class CellScores:
             if cell not in self.ground_truth:
                 self.ground_truth[cell] = self.run.gt_json(*cell)
             record = self.run.cells[(model, *cell)]
+            # bfr.bench.grid imports torch, which `import bfr.bench.report` does without: loaded for a resample
+            from bfr.bench.grid import nuscenes_metrics
+
             self.evaluators[(model, cell)] = nuscenes_metrics(record["frame_ids"], self.ground_truth[cell],
                                                               record["detections"], self.classes, evaluator=True)
         return self.evaluators[(model, cell)]
@@ -106,8 +116,6 @@ def quantities(run: Run) -> dict[tuple[str, ...], Quantity]:
     """The reported numbers of one model as functions of its cell metrics, keyed ``(what, metric)`` or
     ``(what, corruption, metric)``: ``clean``; per ``corruption``; Table 2: ``cor`` (the mean over all
     corrupted cells: mAP_cor / NDS_cor) and ``rce``; Table 3: ``ratio`` (R) and ``mean`` (over failures)."""
-    from bfr.eval.robustness import performance_ratio, rce
-
     cells = corrupted_cells(run)
     every = [cell for group in cells.values() for cell in group]
     out: dict[tuple[str, ...], Quantity] = {}
@@ -137,8 +145,6 @@ def deltas(run: Run, scores: CellScores, n: int = 1000, seed: int = 0,
            bar: Any = None) -> dict[str, dict[tuple[str, ...], tuple[float, float, float]]]:
     """Each model after the first (the host) against the host: (delta, lo, hi) of every quantity, a paired
     bootstrap over samples (the same resample of samples in every cell and for both models)."""
-    from bfr.eval.bootstrap import bootstrap_delta
-
     host, qs = run.models[0], quantities(run)
     out = {}
     for m in run.models[1:]:
@@ -172,17 +178,15 @@ def table2_rows(run: Run, stats: Mapping[str, Mapping[tuple[str, ...], float]]) 
 def average_label(run: Run) -> str:
     """Row label of the mean over corruptions: mAP_cor / NDS_cor when the run covers its suite (Table
     2's 21 on ``nuscenes-c``)."""
-    from bfr.corrupt import names
-
     suite = run.config.get("suite", "")
-    n, total = len(corrupted_cells(run)), len(PAPER_SUITES.get(suite) or names(suite))
+    n, total = len(corrupted_cells(run)), len(PAPER_SUITES.get(suite) or suite_corruptions(suite))
     return "Average (mAP_cor, NDS_cor)" if n >= total else f"Average of {n} of {total} corruptions"
 
 
 def _marked(values: list[float], higher: bool, fmt: str) -> list[str]:
     mark = {"markdown": ("**{}**", "*{}*"), "latex": ("\\textbf{{{}}}", "\\underline{{{}}}")}[fmt]
-    ranks = _ranks(values, higher) if len(values) > 1 else [2] * len(values)
-    return [mark[r].format(f"{v:.2f}") if r < 2 else f"{v:.2f}" for v, r in zip(values, ranks)]
+    marks = ranks(values, higher) if len(values) > 1 else [2] * len(values)
+    return [mark[r].format(f"{v:.2f}") if r < 2 else f"{v:.2f}" for v, r in zip(values, marks)]
 
 
 def render_table2(run: Run, stats: Mapping[str, Mapping[tuple[str, ...], float]], fmt: str) -> str:
@@ -211,14 +215,16 @@ def render_table2(run: Run, stats: Mapping[str, Mapping[tuple[str, ...], float]]
              "".join(f"\\cmidrule(lr){{{3 + i * k}-{2 + (i + 1) * k}}}" for i in range(len(models))),
              " & & " + " & ".join(METRICS[j] for _ in models for j in METRICS) + " \\\\", "\\midrule"]
     middle = rows[1:-2]
-    sections = [rows[:1]] + [[r for r in middle if r[0] == g] for g in dict.fromkeys(r[0] for r in middle)] + [rows[-2:]]
+    sections = ([rows[:1]] + [[r for r in middle if r[0] == g] for g in dict.fromkeys(r[0] for r in middle)]
+                + [rows[-2:]])
     for section in sections:
         for i, (group, name, _, _) in enumerate(section):
             values = [cells_of[name][j][m] for m in range(len(models)) for j in range(len(METRICS))]
             if not group:  # a row of its own: clean, average, RCE
                 head = f"\\multicolumn{{2}}{{c}}{{{_tex(name)}}}"
             else:
-                head = (f"\\multirow{{{len(section)}}}{{*}}{{\\textbf{{{group}}}}}" if i == 0 else "") + " & " + _tex(name)
+                head = ((f"\\multirow{{{len(section)}}}{{*}}{{\\textbf{{{group}}}}}" if i == 0 else "")
+                        + " & " + _tex(name))
             lines.append(head + " & " + " & ".join(values) + " \\\\")
         lines.append("\\midrule")
     lines[-1:] = ["\\bottomrule", "\\end{tabular}"]
@@ -276,7 +282,7 @@ def render_deltas(d: Mapping[str, Mapping[tuple[str, ...], tuple[float, float, f
         prefixes = list(dict.fromkeys(key[:-1] for key in entry))
         for prefix in prefixes:
             what = label(prefix[1]) if prefix[0] == "corruption" else QUANTITY_LABELS[prefix[0]]
-            lines.append("| " + " | ".join([m, what] + [_ci(entry[(*prefix, k)]) for k in METRICS]) + " |")
+            lines.append("| " + " | ".join([m, what] + [ci(entry[(*prefix, k)]) for k in METRICS]) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -327,17 +333,17 @@ def render_html(run: Run, table: str, table_md: str, deltas_md: str, parameters_
                    "corruption (rows, mean over severities), the mean over corruptions and RCE = 100 (1 - cor "
                    "/ clean) (lower is better), in percent. Best of a row in bold, second best underlined.")
     page = ["<!doctype html><html lang='en'><head><meta charset='utf-8'><title>bfr nuScenes robustness report"
-            "</title>", f"<style>{_STYLE}</style></head><body>", "<h1>Robustness report (nuScenes)</h1>",
+            "</title>", f"<style>{STYLE}</style></head><body>", "<h1>Robustness report (nuScenes)</h1>",
             f"<p>{esc(str(run.folder))}: {len(run.models)} models ({esc(', '.join(run.models))}) on "
             f"{run.n_frames()} samples, {len(corrupted_cells(run))} corruptions of suite "
             f"{esc(str(run.config.get('suite', '?')))}.</p>",
-            f"<h2>Results in the layout of the paper's Table {table}</h2>", _table_html(table_md, caption, True)]
+            f"<h2>Results in the layout of the paper's Table {table}</h2>", table_html(table_md, caption, True)]
     if deltas_md:
         page += ["<h2>Differences against the host</h2>",
-                 _table_html(deltas_md, "Each model minus the frozen host, with a 95% paired bootstrap interval "
+                 table_html(deltas_md, "Each model minus the frozen host, with a 95% paired bootstrap interval "
                              "over samples (the same resampled samples in every cell).")]
     if parameters_md:
-        page += ["<h2>Trained parameters</h2>", _table_html(parameters_md, "Parameters each model's method trains.")]
+        page += ["<h2>Trained parameters</h2>", table_html(parameters_md, "Parameters each model's method trains.")]
     page += ["<h2>Provenance</h2>", "<table class='prov'><caption>What this report was computed from.</caption>"]
     page += [f"<tr><th>{esc(k)}</th><td>{esc(v)}</td></tr>" for k, v in prov]
     page += ["</table>", "</body></html>"]

@@ -7,6 +7,9 @@ columns "MVX-Net (repro.)" and "Focals Conv-F (repro.)"), keyed by this project'
 minus corrupted AP) beside theirs with Spearman's rank correlation: whether the corruptions that
 hurt real hosts most also hurt ours most.
 
+``KITTI_C_GROUPS`` and ``LABELS``: Table 1's row groups and row names, in which ``bfr report`` lays out
+a KITTI grid (``grouped_corruptions``, ``label``); ``PRIMARY_METRIC``: the metric Table 1 reports.
+
 ``NUSCENES_C_TABLE2`` and ``NUSCENES_R_TABLE3``: the corruptions of the paper's nuScenes tables (Table
 2, "nuScenes-C mAP under common corruptions", and Table 3, "nuScenes-R robustness under structured
 sensor failures"), which the ``nuscenes-c`` / ``nuscenes-r`` grids run (``PAPER_SUITES``,
@@ -19,6 +22,11 @@ import os
 from typing import Mapping, Sequence
 
 import numpy as np
+
+from bfr.bench.layout import CLEAN, HOST, cell_dir
+
+#: The metric the paper's KITTI-C tables report: Car 3D AP_R40 at moderate difficulty.
+PRIMARY_METRIC = "Car_3d/moderate_R40"
 
 #: name -> (MVX-Net repro., Focals Conv-F repro.), Table 1 of the paper.
 KITTI_C_TABLE1: dict[str, tuple[float, float]] = {
@@ -33,6 +41,31 @@ KITTI_C_TABLE1: dict[str, tuple[float, float]] = {
 }
 #: The paper's hosts, in the column order of ``KITTI_C_TABLE1``.
 PAPER_HOSTS = ("MVX-Net", "Focals Conv-F")
+#: Row groups of the paper's Table 1 (KITTI-C corruption names of ``bfr.corrupt``).
+KITTI_C_GROUPS: dict[str, tuple[str, ...]] = {
+    "Weather": ("snow", "rain", "fog", "strong_sunlight"),
+    "Sensor": ("density", "cutout", "crosstalk", "gaussian_l", "uniform_l", "impulse_l",
+               "gaussian_c", "uniform_c", "impulse_c"),
+    "Motion": ("moving_object", "motion_blur"),
+    "Object": ("local_density", "local_cutout", "local_gaussian", "local_uniform", "local_impulse"),
+}
+#: Display names as in the paper's table.
+LABELS = {"strong_sunlight": "S.L.", "gaussian_l": "Gaussian (L)", "uniform_l": "Uniform (L)",
+          "impulse_l": "Impulse (L)", "gaussian_c": "Gaussian (C)", "uniform_c": "Uniform (C)",
+          "impulse_c": "Impulse (C)", "moving_object": "Moving Obj.", "motion_blur": "Motion Blur"}
+
+
+def label(name: str) -> str:
+    return LABELS.get(name, name.replace("_", " ").title())
+
+
+def grouped_corruptions(corruptions: Sequence[str]) -> dict[str, list[str]]:
+    """The run's corruptions in the paper's row groups and order (others last, under "Other")."""
+    grouped = {g: [c for c in names if c in corruptions] for g, names in KITTI_C_GROUPS.items()}
+    other = [c for c in corruptions if not any(c in v for v in grouped.values())]
+    if other:
+        grouped["Other"] = other
+    return {g: v for g, v in grouped.items() if v}
 
 
 #: Rows of the paper's Table 2, in its groups and order: "the 21-corruption subset of RoboFusion Table 15"
@@ -63,14 +96,12 @@ PAPER_SUITES: dict[str, tuple[str, ...]] = {
 
 def suite_groups(suite: str) -> dict[str, tuple[str, ...]]:
     """The row groups of a suite's table: Table 2's for ``nuscenes-c``, Table 3's failures as one group
-    for ``nuscenes-r``, Table 1's (``bfr.bench.report.GROUPS``) otherwise."""
+    for ``nuscenes-r``, Table 1's (``KITTI_C_GROUPS``) otherwise."""
     if suite == "nuscenes-c":
         return NUSCENES_C_TABLE2
     if suite == "nuscenes-r":
         return {"Failures": tuple(NUSCENES_R_TABLE3)}
-    from bfr.bench.report import GROUPS
-
-    return GROUPS
+    return KITTI_C_GROUPS
 
 
 def paper_cells(suite: str, corruptions: Sequence[str], severities: Sequence[int]) -> list[tuple[str, int]]:
@@ -182,13 +213,11 @@ def format_profile(profile: dict) -> str:
     return "\n".join(lines)
 
 
-def profile_of_run(run: str | os.PathLike, severities: Sequence[int] = (2,), model: str = "host") -> dict | None:
+def profile_of_run(run: str | os.PathLike, severities: Sequence[int] = (2,), model: str = HOST) -> dict | None:
     """``difficulty_profile`` of ``model`` in a ``bfr grid`` folder from its clean cell and its KITTI-C
     cells (Car 3D AP_R40 moderate), each corruption's AP the mean over ``severities`` (the paper's Table 1
     rows are means over severities 1-5; a corruption missing one of them is left out); the result also
     holds ``"clean"`` and ``"severities"``. None when the clean cell or every Table 1 row is missing."""
-    from bfr.bench.grid import CLEAN, PRIMARY_METRIC, cell_dir
-
     def ap(corruption: str, sev: int) -> float | None:
         path = cell_dir(run, corruption, sev) / f"{model}.json"
         return json.loads(path.read_text())["metrics"][PRIMARY_METRIC] if path.is_file() else None

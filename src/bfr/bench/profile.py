@@ -21,6 +21,8 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
+from tqdm import tqdm
 
 from bfr.cli_fields import add_config_arguments, check_fields, config_field, config_from_args
 
@@ -76,8 +78,6 @@ def peak_rss_mb() -> float:
 
 def gflops(fn: Callable[[], Any]) -> float:
     """GFLOPs of one call, counted by ``FlopCounterMode`` (matmuls and convolutions)."""
-    from torch.utils.flop_counter import FlopCounterMode
-
     counter = FlopCounterMode(display=False)
     with counter:
         fn()
@@ -118,8 +118,8 @@ def profile(host: str, repairs: Sequence[str], data: str, split: str = "val", ba
     """One row per model (the host first): params, plug-in params, latency, FPS, memory, GFLOPs.
 
     ``progress``: one bar over loading, the timed repeats, FLOP counting and the memory runs."""
-    from tqdm import tqdm
-
+    # bfr.bench.grid loads the corruption suite, which the timers this module lends the benchmarks
+    # (median_ms, rss_mb) and its peak-memory child process do without
     from bfr.bench.grid import model_specs
 
     specs = model_specs(list(repairs))

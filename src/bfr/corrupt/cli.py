@@ -37,6 +37,7 @@ from bfr.data._io import (
     atomic_savefig, atomic_write_bytes, atomic_write_text, check_output_folder, files_fingerprint, read_json,
     refuse_symlink, temporary_path, writer_lock,
 )
+from bfr.data.errors import UnknownNameError
 from bfr.data.kitti import (
     KITTIC_DIRNAME, PARTS, KittiDataset, boxes_to_annos, kittic_frame_dir, write_imagesets, write_kittic_frame,
 )
@@ -370,9 +371,9 @@ def run_corrupt(args: CorruptConfig) -> int:
 
 
 def _bev(ax, frame: Frame, title: str, extent: float) -> Any:
-    """Bird's-eye view in the report's orientation (``bfr.bench.report.bev_coords``: forward up, right
-    to the right); points coloured by intensity, ground-truth box outlines. Returns the scatter."""
-    from bfr.bench.report import bev_coords, label_bev_axes
+    """Bird's-eye view in the orientation of every bfr figure (``bfr.data.plot.bev_coords``: forward up,
+    right to the right); points coloured by intensity, ground-truth box outlines. Returns the scatter."""
+    from bfr.data.plot import bev_coords, label_bev_axes
 
     forward = frame.meta.get("forward_axis", "x")
     pts = frame.points
@@ -403,7 +404,7 @@ def _load_frame(data: Path, split: str, frame_id: str | None) -> Frame:
     if info_json.is_file():
         frame = read_sample_info(info_json)
         if frame_id is not None and frame_id != frame.frame_id:
-            raise KeyError(f"{info_json} holds sample {frame.frame_id!r}, not {frame_id!r}")
+            raise UnknownNameError(f"{info_json} holds sample {frame.frame_id!r}, not {frame_id!r}")
         return frame
     if frame_id is None:
         raise SystemExit("error: bfr corrupt show: --frame is required for a KITTI root")

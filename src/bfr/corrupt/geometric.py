@@ -170,8 +170,8 @@ def _visible_edges(box: np.ndarray) -> np.ndarray:
 
 def warp_patch(image: np.ndarray, src_uv: np.ndarray, dst_uv: np.ndarray) -> np.ndarray:
     """Move image content at ``src_uv`` (K, 2) to ``dst_uv`` inside a patch: the bounding rectangle of
-    both point sets grown by 50 %, whose border stays fixed (``_BORDER_ANCHORS`` points per side). Output pixels sample the input (bilinear,
-    border clamped) at the spline mapping dst -> src (backward warping)."""
+    both point sets grown by 50 %, whose border stays fixed (``_BORDER_ANCHORS`` points per side). Output
+    pixels sample the input (bilinear, border clamped) at the spline mapping dst -> src (backward warping)."""
     h, w = image.shape[:2]
     lo, hi = np.minimum(src_uv.min(0), dst_uv.min(0)), np.maximum(src_uv.max(0), dst_uv.max(0))
     grow = 0.25 * (hi - lo)

@@ -16,6 +16,8 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from bfr.data.errors import UnknownNameError
+
 MODALITIES = ("lidar", "camera", "both", "calibration")
 
 
@@ -63,7 +65,7 @@ def names(suite: str | None = None) -> list[str]:
     out = [n for n, i in _REGISTRY.items() if suite is None or suite in i.suites]
     if suite is not None and not out:
         known = sorted({s for i in _REGISTRY.values() for s in i.suites})
-        raise KeyError(f"unknown suite {suite!r}; known suites: {', '.join(known)}")
+        raise UnknownNameError(f"unknown suite {suite!r}; known suites: {', '.join(known)}")
     return out
 
 
@@ -75,7 +77,7 @@ def info(name: str) -> CorruptionInfo:
         close = difflib.get_close_matches(str(name).lower(), list(_REGISTRY), n=3, cutoff=0.6)
         hint = f"did you mean {' or '.join(repr(c) for c in close)}?" if close else \
             f"none is close; {len(_REGISTRY)} are known (bfr.corrupt.names() lists them)"
-        raise KeyError(f"unknown corruption {name!r}; {hint}") from None
+        raise UnknownNameError(f"unknown corruption {name!r}; {hint}") from None
 
 
 def check_severity(severity: Any) -> int:

@@ -1,7 +1,8 @@
-"""Data layer: frames, calibration, boxes, the BEV grid, KITTI / KITTI-C / nuScenes readers and writers.
+"""Data layer: frames, calibration, boxes, KITTI / KITTI-C / nuScenes readers and writers (the BEV grid and
+range-image geometry are :mod:`bfr.geometry`'s).
 
 The names below load their module on first use (PEP 562): the readers and the evaluators import
-``bfr.data`` without importing torch, which only the BEV grid, range images and ``FrameDataset`` need.
+``bfr.data`` without importing torch, which only ``FrameDataset`` needs.
 """
 from __future__ import annotations
 
@@ -11,7 +12,6 @@ from bfr._lazy import lazy_exports
 
 #: public name -> the module that defines it.
 _EXPORTS = {
-    "BevGrid": "bfr.data.bev",
     "Boxes3D": "bfr.data.boxes",
     "points_in_boxes": "bfr.data.boxes",
     "KittiCalib": "bfr.data.calib",
@@ -20,19 +20,16 @@ _EXPORTS = {
     "FrameDataset": "bfr.data.dataset",
     "DataFormatError": "bfr.data.errors",
     "Frame": "bfr.data.frame",
-    "RangeImageSpec": "bfr.data.range_image",
 }
 
 __all__ = sorted(_EXPORTS)
 
 if TYPE_CHECKING:
-    from bfr.data.bev import BevGrid
     from bfr.data.boxes import Boxes3D, points_in_boxes
     from bfr.data.calib import KittiCalib, NuScenesCalib, NuScenesCameraCalib
     from bfr.data.dataset import FrameDataset
     from bfr.data.errors import DataFormatError
     from bfr.data.frame import Frame
-    from bfr.data.range_image import RangeImageSpec
 
 
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

@@ -35,7 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     info.add_argument("root", type=Path, help="a KITTI root (with ImageSets/ and training/) or a nuScenes "
                       "sample_info.json file")
     info.add_argument("--split", default="val", help="ImageSets split to read (default: val)")
-    info.add_argument("--corruption", default=None, help="KITTI-C corruption name (with --severity; default: the clean frames)")
+    info.add_argument("--corruption", default=None,
+                      help="KITTI-C corruption name (with --severity; default: the clean frames)")
     info.add_argument("--severity", type=bounded(int, min=1), default=None,
                       help="KITTI-C severity 1-5 (with --corruption; default: none)")
     info.add_argument("--kittic-root", type=Path, default=None,

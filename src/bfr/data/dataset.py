@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from bfr.data.frame import Frame, FrameSource
+from bfr.data.frame import Frame
 
 
 Transform = Callable[[Frame, np.random.Generator], Frame]

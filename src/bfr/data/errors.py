@@ -18,3 +18,11 @@ class DataFormatError(ValueError):
         self.line = line
         where = f"{self.path}:{line}" if line is not None else str(self.path)
         super().__init__(f"{where}: {message}")
+
+
+class UnknownNameError(KeyError):
+    """A name or id given by the user is not known (a corruption, a suite, a frame id). The message names
+    it and what is known instead; ``str()`` is that message (a plain ``KeyError`` would quote it)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0]) if self.args else ""

@@ -11,6 +11,8 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
+from bfr.data.errors import UnknownNameError
+
 
 @dataclasses.dataclass(frozen=True)
 class Frame:
@@ -67,7 +69,7 @@ class FrameSource:
         """The frame id of ``key`` (a position or an id); KeyError for an unknown id."""
         if isinstance(key, str):
             if key not in self._positions:
-                raise KeyError(f"frame id {key!r} is not in {self.source_name}")
+                raise UnknownNameError(f"frame id {key!r} is not in {self.source_name}")
             return key
         return self.frame_ids[key]
 

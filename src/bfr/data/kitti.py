@@ -59,6 +59,13 @@ LABEL_DECIMALS, RESULT_DECIMALS = 2, 4
 KITTIC_DIRNAME = "kitti_c"
 #: File name pattern of each frame part.
 PARTS = {"velodyne": "{}.bin", "image_2": "{}.png", "calib": "{}.txt", "label_2": "{}.txt"}
+#: The benchmark's difficulties and what a ground-truth object of each must meet (devkit readme; OpenPCDet
+#: ``kitti_object_eval_python/eval.py``, ``clean_data``): a 2D box taller than ``MIN_HEIGHT`` pixels, at most
+#: ``MAX_OCCLUSION`` occluded and ``MAX_TRUNCATION`` truncated.
+DIFFICULTIES = ("easy", "moderate", "hard")
+MIN_HEIGHT = (40, 25, 25)
+MAX_OCCLUSION = (0, 1, 2)
+MAX_TRUNCATION = (0.15, 0.3, 0.5)
 
 
 # ----- labels and results -----------------------------------------------------------------------

@@ -79,9 +79,9 @@ def read_sample_info(
     """Read an mmdet3d v1.1-style info JSON (``{"metainfo": ..., "sample": {...}}``, the layout of the
     shared fixture) into a ``Frame``: points (N, 5), the six camera images, ``NuScenesCalib``, the
     annotated boxes, ``labels`` (``name``, ``attribute`` (all '': info files carry none),
-    ``bbox_label``, ``velocity`` (M, 2) LiDAR frame, ``num_lidar_pts``, ``num_radar_pts``, ``valid``) and ``meta`` (``forward_axis="y"``, token,
-    timestamps, ``cam_instances``). Files are looked up under ``data_root/samples/<sensor>/``
-    (``data_root`` defaults to the JSON's folder)."""
+    ``bbox_label``, ``velocity`` (M, 2) LiDAR frame, ``num_lidar_pts``, ``num_radar_pts``, ``valid``) and
+    ``meta`` (``forward_axis="y"``, token, timestamps, ``cam_instances``). Files are looked up under
+    ``data_root/samples/<sensor>/`` (``data_root`` defaults to the JSON's folder)."""
     path = Path(path)
     root = Path(data_root) if data_root is not None else path.parent
     try:

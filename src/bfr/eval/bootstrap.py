@@ -62,8 +62,8 @@ def paired_bootstrap(gt_annos: Sequence[dict], dt_a: Sequence[dict], dt_b: Seque
     frame resamples (deterministic given ``seed``; ``bootstrap_delta``).
 
     ``metric`` is a KITTI key (``"Car_3d/moderate_R40"``, ``"Pedestrian_bev/hard_AP11"``, a named
-    threshold ``"Car_3d@0.5/moderate_R40"``: ``parse_metric``; fast path) or any ``fn(gt_annos, dt_annos) -> float`` (recomputed from scratch on
-    every resample, slow).
+    threshold ``"Car_3d@0.5/moderate_R40"``: ``parse_metric``; fast path) or any
+    ``fn(gt_annos, dt_annos) -> float`` (recomputed from scratch on every resample, slow).
     """
     if not (len(gt_annos) == len(dt_a) == len(dt_b)):
         raise ValueError(f"paired bootstrap needs the same frames: {len(gt_annos)} gt, {len(dt_a)} and "

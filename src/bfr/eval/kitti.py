@@ -24,6 +24,8 @@ from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
+# The difficulty filters (Easy, Moderate, Hard) of ``clean_data``, with the KITTI definitions.
+from bfr.data.kitti import DIFFICULTIES, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
 from bfr.eval.iou import bev_candidates, box3d_iou, image_box_overlap, rotated_intersection, rotated_iou
 
 log = logging.getLogger(__name__)
@@ -35,13 +37,8 @@ MIN_OVERLAPS = np.array([
     [[0.7, 0.5, 0.5, 0.7, 0.5, 0.7]] * 3,
     [[0.7, 0.5, 0.5, 0.7, 0.5, 0.5], [0.5, 0.25, 0.25, 0.5, 0.25, 0.5], [0.5, 0.25, 0.25, 0.5, 0.25, 0.5]],
 ])
-#: Difficulty filters (Easy, Moderate, Hard) of ``clean_data``.
-MIN_HEIGHT = (40, 25, 25)
-MAX_OCCLUSION = (0, 1, 2)
-MAX_TRUNCATION = (0.15, 0.3, 0.5)
 #: Ground-truth class that is ignored (not missed) when evaluating a class (``clean_data``).
 NEIGHBOUR_CLASS = {"car": "van", "pedestrian": "person_sitting"}
-DIFFICULTIES = ("easy", "moderate", "hard")
 METRICS = ("bbox", "bev", "3d")
 #: Name of each metric in the result-dict keys (OpenPCDet ``ret_dict``).
 KEY_METRICS = {"bbox": "image", "bev": "bev", "3d": "3d", "aos": "aos"}
@@ -550,7 +547,8 @@ def evaluate_full(gt_annos: Sequence[Mapping[str, np.ndarray]], dt_annos: Sequen
                   classes: Sequence[str | int] = ("Car",)) -> KittiResult:
     """All APs (``KittiResult``: AP11 and AP_R40 arrays, ``.ret_dict()``, ``.table()``)."""
     res = KittiEvaluator(gt_annos, dt_annos, classes).result()
-    log.debug("KITTI evaluation of %d frames, classes %s", len(gt_annos), ", ".join(CLASS_NAMES[c] for c in res.classes))
+    log.debug("KITTI evaluation of %d frames, classes %s", len(gt_annos),
+              ", ".join(CLASS_NAMES[c] for c in res.classes))
     return res
 
 
@@ -595,7 +593,8 @@ def parse_metric(key: str) -> MetricKey:
     except ValueError:
         raise ValueError(f"bad KITTI metric key {key!r}; expected e.g. 'Car_3d/moderate_R40' or "
                          "'Car_3d@0.5/moderate_R40' (metric image|bev|3d|aos, optional @IoU threshold of the "
-                         "class's strict or loose overlap set, difficulty easy|moderate|hard, suffix R40|AP11)") from None
+                         "class's strict or loose overlap set, difficulty easy|moderate|hard, suffix "
+                         "R40|AP11)") from None
 
 
 def parse_key(key: str) -> tuple[int, int, str, str]:

@@ -16,10 +16,10 @@ types read from its code (tests/test_recipes.py, docs/real-host-mome.md), since 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Protocol
 
 from bfr.config import CameraRepairConfig, LidarRepairConfig, RepairConfig
-from bfr.data.bev import BevGrid
+from bfr.geometry import BevGrid
 
 #: The selector of the raw points in the reference hosts' batch dict (the host's first input).
 REFERENCE_POINTS = ":input[0]['points']"
@@ -170,7 +170,19 @@ REAL_HOSTS: dict[str, HostRecipe] = {r.name: r for r in (MVXNET, FOCALSCONV, MOM
 POINTFUSION_LIDAR_BOUNDARIES = {"pillars": "pillar_stage", "points": "pillar_stage.pool:input[0]"}
 
 
-def reference_recipe(host_config: Any, bottleneck: int | None = None, lidar_boundary: str = "pillars") -> HostRecipe:
+class ReferenceHostConfig(Protocol):
+    """What :func:`reference_recipe` reads of a ``bfr.models`` host's ``HostConfig`` (``bfr.host`` imports no
+    model, so the type is stated here)."""
+
+    model: str
+    use_camera: bool
+    fpn_channels: int
+    pillar_channels: int
+    grid: BevGrid
+
+
+def reference_recipe(host_config: ReferenceHostConfig, bottleneck: int | None = None,
+                     lidar_boundary: str = "pillars") -> HostRecipe:
     """The recipe of a ``bfr.models`` host from its ``HostConfig``.
 
     PointFusionHost: BFR-C on the ``img_neck`` tuple (every FPN level, read by the calibrated point

@@ -145,7 +145,8 @@ class ToyFusionHost(nn.Module):
         in_point = 4 + sum(fpn_channels) + width
         self.point_mlp = nn.Sequential(nn.Linear(in_point, point_channels, bias=False),
                                        nn.BatchNorm1d(point_channels), nn.ReLU())
-        self.bev_backbone = nn.Sequential(conv_bn(point_channels, point_channels), conv_bn(point_channels, point_channels))
+        self.bev_backbone = nn.Sequential(conv_bn(point_channels, point_channels),
+                                          conv_bn(point_channels, point_channels))
         self.pts_bbox_head = Head(point_channels)
         self.pts_bbox_head.transformer = Transformer(point_channels, fpn_channels[0])
 

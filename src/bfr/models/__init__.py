@@ -7,11 +7,14 @@
   camera / LiDAR / joint experts mixed by a per-cell router, CenterPoint head with velocity.
 * ``save_host`` / ``load_host`` — safetensors + JSON checkpoints.
 """
+# Every host module, in the order ``HOSTS`` lists the hosts: each class registers itself
+# (``bfr.models.registry``), so the table is complete once this package is imported.
 from bfr.models.base import FusionHost, HostConfig
+from bfr.models.pointfusion import PointFusionHost  # noqa: I001
 from bfr.models.bevfusion import BEVFusionHost
-from bfr.models.checkpoint import HOSTS, build_host, load_host, save_host
 from bfr.models.mome import MoMEHost
-from bfr.models.pointfusion import PointFusionHost
+from bfr.models.checkpoint import build_host, load_host, save_host
+from bfr.models.registry import HOSTS
 
 __all__ = ["BEVFusionHost", "FusionHost", "HOSTS", "HostConfig", "MoMEHost", "PointFusionHost",
            "build_host", "load_host", "save_host"]

@@ -24,12 +24,13 @@ from torch import nn
 import torch.nn.functional as F
 
 from bfr.cli_fields import check_fields
-from bfr.data.bev import BevGrid
 from bfr.data.boxes import Boxes3D
 from bfr.data.kitti import boxes_to_annos, select_annos
+from bfr.geometry import BevGrid
 from bfr.models.heads import CenterHead, build_targets, decode, head_loss
 from bfr.models.layers import BEVBackbone
 from bfr.models.projection import in_view
+from bfr.models.registry import HOSTS
 
 
 #: ImageNet channel statistics (the usual normalization of torchvision / mmdet image backbones).
@@ -89,8 +90,6 @@ class HostConfig:
     def for_model(cls, model: str, /, **overrides: Any) -> "HostConfig":
         """The config of host ``model`` (``bfr.models.HOSTS``): its class's ``CONFIG_DEFAULTS``, then
         ``overrides`` (lists are accepted for tuple fields)."""
-        from bfr.models.checkpoint import HOSTS
-
         if model not in HOSTS:
             raise ValueError(f"unknown host model {model!r}; valid: {', '.join(HOSTS)}")
         if overrides.get("model", model) != model:
@@ -256,7 +255,8 @@ class FusionHost(nn.Module):
         return [self._to_annos(d, calib, tuple(shape.tolist()))
                 for d, calib, shape in zip(dets, batch["calibs"], batch["image_shape"])]
 
-    def _to_annos(self, det: dict[str, torch.Tensor], calib: Any, image_shape: tuple[int, int]) -> dict[str, np.ndarray]:
+    def _to_annos(self, det: dict[str, torch.Tensor], calib: Any,
+                  image_shape: tuple[int, int]) -> dict[str, np.ndarray]:
         boxes = Boxes3D(det["boxes"].numpy())
         names = np.array(self.config.classes, dtype=str)[det["labels"].numpy()]
         annos = boxes_to_annos(boxes, names, calib, image_shape=image_shape,

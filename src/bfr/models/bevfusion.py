@@ -15,11 +15,12 @@ from typing import Any
 import torch
 from torch import nn
 
-from bfr.data.bev import BevGrid
+from bfr.geometry import BevGrid
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.layers import FPN, ImageBackbone, conv_bn_relu
 from bfr.models.pillars import PillarStage
 from bfr.models.projection import MIN_DEPTH, project, sample_at, visible
+from bfr.models.registry import register_host
 
 
 class LidarBEV(nn.Module):
@@ -103,6 +104,7 @@ class CameraToBEV(nn.Module):
         return (total / count.clamp(min=1)[:, None]).T.reshape(channels, ny, nx)
 
 
+@register_host("bevfusion")
 class BEVFusionHost(FusionHost):
     """BEV-level camera-LiDAR fusion with a CenterPoint head (see module docstring)."""
 

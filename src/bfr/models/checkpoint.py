@@ -10,19 +10,13 @@ from pathlib import Path
 from typing import Any
 
 from safetensors.torch import load as load_safetensors
-from torch import nn
 
 from bfr.data._io import atomic_write_bytes, atomic_write_text, check_fits, read_json, state_dict_bytes
 from bfr.models.base import FusionHost, HostConfig
-from bfr.models.bevfusion import BEVFusionHost
-from bfr.models.mome import MoMEHost
-from bfr.models.pointfusion import PointFusionHost
+from bfr.models.registry import HOSTS
 from bfr.zoo import model_folder
 
 log = logging.getLogger(__name__)
-
-#: Model name (``HostConfig.model``) -> host class.
-HOSTS: dict[str, type[FusionHost]] = {"pointfusion": PointFusionHost, "bevfusion": BEVFusionHost, "mome": MoMEHost}
 
 WEIGHTS = "host.safetensors"
 CONFIG = "host.json"

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-from bfr.data.bev import BevGrid
+from bfr.geometry import BevGrid
 from bfr.models.layers import conv_bn_relu
 
 #: Regression channels: dx, dy (sub-cell offset), z, log l, log w, log h, sin yaw, cos yaw.
@@ -101,7 +101,8 @@ def build_targets(boxes: list[torch.Tensor], classes: list[torch.Tensor], num_cl
         cx = (bx[:, 0] - grid.x_range[0]) / sx
         cy = (bx[:, 1] - grid.y_range[0]) / sy
         inside = (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h) & (bx[:, 3] > 0) & (bx[:, 4] > 0)
-        bx, cls, cx, cy = bx[inside][:max_objects], cls[inside][:max_objects], cx[inside][:max_objects], cy[inside][:max_objects]
+        bx, cls = bx[inside][:max_objects], cls[inside][:max_objects]
+        cx, cy = cx[inside][:max_objects], cy[inside][:max_objects]
         m = bx.shape[0]
         if m == 0:
             continue

@@ -33,15 +33,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from bfr.data.bev import BevGrid
 from bfr.data.boxes import Boxes3D
 from bfr.data.nuscenes import CAMERAS
+from bfr.geometry import BevGrid
 from bfr.models.base import (
     FusionHost, HostConfig, camera_image, frame_class_names, lidar_augmentation, resize_image, resize_matrix,
 )
 from bfr.models.bevfusion import CameraToBEV, LidarBEV
 from bfr.models.heads import decode
 from bfr.models.layers import FPN, ImageBackbone, conv_bn_relu
+from bfr.models.registry import register_host
 
 #: nuScenes LIDAR_TOP intensities are 0-255; the host reads them divided by this (mmdet3d's nuScenes
 #: pipelines and CenterPoint feed intensity / 255).
@@ -83,6 +84,7 @@ class ExpertFusion(nn.Module):
         return (weights.unsqueeze(2) * experts).sum(dim=1), weights
 
 
+@register_host("mome")
 class MoMEHost(FusionHost):
     """Multi-view camera-LiDAR fusion with modality experts and a router (see the module docstring).
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from bfr.data.bev import BevGrid
+from bfr.geometry import BevGrid
 from bfr.models.projection import sample_levels
 from bfr.sparse import SparseTensor
 

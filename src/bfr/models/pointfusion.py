@@ -17,6 +17,7 @@ from torch import nn
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.layers import FPN, ImageBackbone
 from bfr.models.pillars import PillarStage
+from bfr.models.registry import register_host
 from bfr.sparse import SparseTensor
 
 
@@ -27,6 +28,7 @@ class BEVScatter(nn.Module):
         return pillars.dense()
 
 
+@register_host("pointfusion")
 class PointFusionHost(FusionHost):
     """Point-level camera-LiDAR fusion on pillars with a CenterPoint head (see module docstring)."""
 

@@ -13,7 +13,7 @@ Sparse boundary (the Focals Conv-F route), candidates on the anchor's own suppor
     for huge grids), then a feature MLP;
   - :class:`FeatureMLPCandidate`: a per-site MLP on the features.
 
-BEV convention (OpenPCDet / mmdet3d): a map is (B, C, ny, nx) on a :class:`bfr.data.bev.BevGrid`,
+BEV convention (OpenPCDet / mmdet3d): a map is (B, C, ny, nx) on a :class:`bfr.geometry.BevGrid`,
 rows along y, columns along x.
 All scatters are ``Tensor.scatter_reduce`` (pure PyTorch). Empty point clouds give all-zero maps.
 """
@@ -27,8 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from bfr.data.bev import BevGrid
-from bfr.data.range_image import RangeImageSpec, spherical_projection
+from bfr.geometry import BevGrid, RangeImageSpec, spherical_projection
 
 __all__ = [
     "AdapterCandidate",
@@ -67,7 +66,8 @@ def stack_points(points: Sequence[torch.Tensor], dtype: torch.dtype,
         rows.append(F.pad(p, (0, POINT_COLUMNS - p.shape[1])))
         batch.append(torch.full((p.shape[0],), b, dtype=torch.long, device=device))
     if not rows:
-        return torch.zeros(0, POINT_COLUMNS, dtype=dtype, device=device), torch.zeros(0, dtype=torch.long, device=device)
+        return (torch.zeros(0, POINT_COLUMNS, dtype=dtype, device=device),
+                torch.zeros(0, dtype=torch.long, device=device))
     return torch.cat(rows), torch.cat(batch)
 
 
@@ -113,7 +113,8 @@ class BoundaryAlign(nn.Module):
 def _conv_block(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
     """3x3 conv + GroupNorm + ReLU (repair-local normalization, paper §3.5)."""
     groups = math.gcd(8, cout)
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.GroupNorm(groups, cout), nn.ReLU(inplace=True))
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.GroupNorm(groups, cout),
+                         nn.ReLU(inplace=True))
 
 
 class AdapterCandidate(nn.Module):
@@ -132,7 +133,8 @@ class AdapterCandidate(nn.Module):
 
 def _point_mlp(cin: int, hidden: int) -> nn.Sequential:
     """Shared per-point MLP (N, cin) -> (N, hidden)."""
-    return nn.Sequential(nn.Linear(cin, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden), nn.ReLU(inplace=True))
+    return nn.Sequential(nn.Linear(cin, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, hidden),
+                         nn.ReLU(inplace=True))
 
 
 class PointCandidate(nn.Module):
@@ -299,7 +301,8 @@ class NeighbourCandidate(nn.Module):
                 agg.index_add_(0, site, self.weight[k] * features.index_select(0, other))
         return agg
 
-    def forward(self, features: torch.Tensor, indices: torch.Tensor, spatial_shape: Sequence[int] | None) -> torch.Tensor:
+    def forward(self, features: torch.Tensor, indices: torch.Tensor,
+                spatial_shape: Sequence[int] | None) -> torch.Tensor:
         nbr = sparse_neighbours(indices, spatial_shape)
         if nbr.shape[0] != self.weight.shape[0]:
             raise ValueError(f"NeighbourCandidate: built for {self.weight.shape[0]} offsets, the indices have "
@@ -314,5 +317,6 @@ class FeatureMLPCandidate(nn.Module):
         super().__init__()
         self.mlp = _site_mlp(channels, hidden)
 
-    def forward(self, features: torch.Tensor, indices: torch.Tensor, spatial_shape: Sequence[int] | None) -> torch.Tensor:
+    def forward(self, features: torch.Tensor, indices: torch.Tensor,
+                spatial_shape: Sequence[int] | None) -> torch.Tensor:
         return self.mlp(features)

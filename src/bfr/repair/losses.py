@@ -4,9 +4,9 @@ None of them is computed at inference: the trainer calls them only in training m
 """
 from __future__ import annotations
 
-from typing import Any
-
 import torch
+
+from bfr.config import LidarRepairConfig
 
 # --- BFR-C ------------------------------------------------------------------------------------
 
@@ -117,7 +117,7 @@ def lidar_clean_residual(mix: torch.Tensor, gamma: torch.Tensor, lidar_clean: to
     return (mask * per_sample).mean()
 
 
-def lidar_losses(module: torch.nn.Module, cfg: Any, lidar_clean: torch.Tensor) -> dict[str, torch.Tensor]:
+def lidar_losses(module: torch.nn.Module, cfg: LidarRepairConfig, lidar_clean: torch.Tensor) -> dict[str, torch.Tensor]:
     """The weighted BFR-L auxiliary terms of one :class:`~bfr.repair.lidar.LidarRepair` after a forward.
 
     Returns ``{"lidar_teacher", "lidar_balance", "lidar_layerscale", "lidar_residual"}`` (each already

@@ -3,10 +3,6 @@
 labels from instance masks (``labels``), the KITTI-layout writer (``generate``), the nuScenes rig and
 table writer (``nuscenes``), difficulty statistics (``stats``) and the docs pictures (``preview``)."""
 
-#: File at a generated dataset's root recording which world the frames come from (resume safety, and
-#: so that evaluation records can name the world their frames regenerate from).
-MANIFEST = "bfr_sim.json"
-
 #: nuScenes world defaults (``bfr.sim.nuscenes``): key frames per scene, and the rendered image size as
 #: a share of nuScenes' 1600 x 900 (0.22: 352 x 198).
 NUSCENES_SAMPLES_PER_SCENE = 4

@@ -10,7 +10,7 @@ from bfr.sim import NUSCENES_IMAGE_SCALE as IMAGE_SCALE
 from bfr.sim import NUSCENES_SAMPLES_PER_SCENE as SAMPLES_PER_SCENE
 from bfr.cli_fields import add_config_arguments, check_fields, config_field, config_from_args
 from bfr.data._io import check_output_folder, writer_lock
-from bfr.sim import MANIFEST
+from bfr.data.layout import FORMATS, MANIFEST
 
 log = logging.getLogger(__name__)
 
@@ -25,7 +25,7 @@ class SimConfig:
     dev: int = config_field(0, help="number of dev frames for model selection, in neither train nor val "
                             "(ids 100000 ..; nuscenes: scenes sim-100000 ..)", min=0)
     format: str = config_field("kitti", help="dataset layout: KITTI object layout or nuScenes tables",
-                               choices=("kitti", "nuscenes"))
+                               choices=FORMATS)
     samples_per_scene: int | None = config_field(
         None, help=f"nuscenes only: key frames per scene, 2 Hz (none: {SAMPLES_PER_SCENE})", min=1)
     image_scale: float | None = config_field(

@@ -26,7 +26,8 @@ from bfr.data._io import atomic_write_text, check_output_folder
 from bfr.data.errors import DataFormatError
 from bfr.data.frame import Frame
 from bfr.data.kitti import write_frame, write_imagesets
-from bfr.sim import MANIFEST, camera, labels, lidar
+from bfr.data.layout import MANIFEST
+from bfr.sim import camera, labels, lidar
 from bfr.sim.scene import Scene, build_scene
 
 log = logging.getLogger(__name__)

@@ -340,7 +340,8 @@ def clutter(kind: str, rng: np.random.Generator, l: float, w: float, h: float) -
     if kind == "dumpster":
         plastic = np.array([(0.1, 0.3, 0.15), (0.1, 0.2, 0.45), (0.3, 0.3, 0.32), (0.5, 0.35, 0.1)][rng.integers(4)])
         k = l / (l + 0.4 * h)  # the lid overhangs both ends; the whole stays within l
-        bin_ = loft(_rect(k * l / 2, -k * l / 2, w / 2, 0.15), _rect(k * (l / 2 + 0.2 * h), -k * (l / 2 + 0.2 * h), w / 2, h))
+        bin_ = loft(_rect(k * l / 2, -k * l / 2, w / 2, 0.15),
+                    _rect(k * (l / 2 + 0.2 * h), -k * (l / 2 + 0.2 * h), w / 2, h))
         legs = [part(box((s * l * 0.35, 0, 0.075), (0.15, w * 0.8, 0.15)), "metal", (0.15, 0.15, 0.15))
                 for s in (1, -1)]
         return [part(bin_, "plastic", plastic)] + legs

@@ -25,8 +25,8 @@ flow speed (0 for a fifth of the directions: stopped traffic), every vehicle in 
 +- 0.2 m/s along its heading, the ego drives straight down its lane with the flow of its direction,
 70 % of the pedestrians walk at 0.8-1.7 m/s along their heading and the others stand, cyclists ride
 at 2.5-6 m/s; parked vehicles and clutter stay. The ego slows for what is ahead in its lane and what
-follows slows for the ego (``CLEARANCE``), as the rig has no body that could be driven through. So ``NuScenes.box_velocity`` and the prev / next
-links are real.
+follows slows for the ego (``CLEARANCE``), as the rig has no body that could be driven through. So
+``NuScenes.box_velocity`` and the prev / next links are real.
 
 Annotations: every labelled object whose centre is within ``ANNOTATION_RANGE`` of the LiDAR, with
 ``CATEGORY`` (Car and Van -> vehicle.car, Truck -> vehicle.truck, Pedestrian ->
@@ -72,7 +72,7 @@ from bfr.data.nuscenes import (CAMERAS, SPLITS_FILE, matrix_to_quaternion, pose_
 from bfr.sim import NUSCENES_IMAGE_SCALE as IMAGE_SCALE
 from bfr.sim import NUSCENES_SAMPLES_PER_SCENE as SAMPLES_PER_SCENE
 from bfr.sim import camera, lidar
-from bfr.sim.generate import SPLIT_STREAMS, check_manifest, run_jobs, stream_frames, WORLD_VERSION
+from bfr.sim.generate import check_manifest, run_jobs, stream_frames, WORLD_VERSION
 from bfr.sim.scene import SENSOR_HEIGHT, SURROUND_LAYOUT, Scene, SimObject, build_scene, ray_arrays, ray_scene, rigid
 
 log = logging.getLogger(__name__)
@@ -342,7 +342,8 @@ def render_sample(scene0: Scene, motion: Motion, j: int, rng: np.random.Generato
     images, instance = {}, {}
     for channel, cam_rng in zip(CAMERAS, camera_rngs):
         global_from_cam = global_from_ego @ pose_matrix(sensor_pose(channel))
-        rays = (global_from_cam[:3, 3], (pixel_directions(channel, scale) @ global_from_cam[:3, :3].T).astype(np.float32))
+        rays = (global_from_cam[:3, 3],
+                (pixel_directions(channel, scale) @ global_from_cam[:3, :3].T).astype(np.float32))
         images[channel], instance[channel] = camera.render(scene, cam_rng, rays, image_shape(scale))
 
     first = np.where((tri >= 0) & (dist < HDL32E.max_range), scene.face_instance[np.maximum(tri, 0)], -1)
@@ -499,8 +500,8 @@ def assemble_tables(records: list[list[dict]], scale: float) -> dict[str, list[d
                 "last_annotation_token": rows[-1]["token"]})
             tables["sample_annotation"] += [{k: v for k, v in row.items() if k != "category"} for row in rows]
     channels = ("LIDAR_TOP", *CAMERAS)
-    tables["sensor"] = [{"token": token("sensor", c), "channel": c, "modality": "lidar" if c == "LIDAR_TOP" else "camera"}
-                        for c in channels]
+    tables["sensor"] = [{"token": token("sensor", c), "channel": c,
+                         "modality": "lidar" if c == "LIDAR_TOP" else "camera"} for c in channels]
     tables["calibrated_sensor"] = [{
         "token": _calibrated_token(c, scale), "sensor_token": token("sensor", c), **sensor_pose(c),
         "camera_intrinsic": [] if c == "LIDAR_TOP" else camera_intrinsic(c, scale).tolist()} for c in channels]

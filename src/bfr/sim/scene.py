@@ -37,9 +37,9 @@ X_RANGE = (-30.0, 95.0)
 class Layout:
     """Where along the road (road-frame x, metres) objects are placed and how many there are:
     ``x_range`` for parked rows and traffic, ``walk_x`` / ``ride_x`` for pedestrians / cyclists, the
-    Poisson means of pedestrian groups and cyclists per scene, and the class shares of the traffic. ``KITTI_LAYOUT`` (the default) puts
-    most of them ahead of the ego, where KITTI's front camera looks; ``SURROUND_LAYOUT`` spreads them
-    around it for a 360-degree rig."""
+    Poisson means of pedestrian groups and cyclists per scene, and the class shares of the traffic.
+    ``KITTI_LAYOUT`` (the default) puts most of them ahead of the ego, where KITTI's front camera looks;
+    ``SURROUND_LAYOUT`` spreads them around it for a 360-degree rig."""
 
     x_range: tuple[float, float] = X_RANGE
     walk_x: tuple[float, float] = (3.0, 60.0)
@@ -82,10 +82,10 @@ class SimObject:
 class Scene:
     """The world of one frame (LiDAR frame): one triangle mesh, ``vertices`` (V, 3) float64 and
     ``faces`` (F, 3) int64, with per-triangle attributes ``face_*``:
-    material id (F,) int16, LiDAR reflectivity at normal incidence (F,) float32, albedo (F, 3) float32, instance (F,) int32 (index into ``objects``,
-    -1 for static background). ``road_from_velo`` (4, 4) maps LiDAR to road coordinates;
-    ``markings`` (K, 3) are the painted lines (see ``materials.lane_marking``); ``sun`` (3,) points
-    towards the sun."""
+    material id (F,) int16, LiDAR reflectivity at normal incidence (F,) float32, albedo (F, 3) float32,
+    instance (F,) int32 (index into ``objects``, -1 for static background). ``road_from_velo`` (4, 4) maps
+    LiDAR to road coordinates; ``markings`` (K, 3) are the painted lines (see ``materials.lane_marking``);
+    ``sun`` (3,) points towards the sun."""
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -359,7 +359,8 @@ def build_scene(rng: np.random.Generator, layout: Layout = KITTI_LAYOUT) -> Scen
     ego_lane = int(rng.integers(n_right))
 
     markings = [(0.0, 0.06, float(rng.random() < 0.6))]
-    markings += [(-i * lane_w, 0.06, 1.0) for i in range(1, n_right)] + [(i * lane_w, 0.06, 1.0) for i in range(1, n_left)]
+    markings += ([(-i * lane_w, 0.06, 1.0) for i in range(1, n_right)]
+                 + [(i * lane_w, 0.06, 1.0) for i in range(1, n_left)])
     markings += [(-n_right * lane_w, 0.08, 0.0) for _ in range(park_r > 0)]
     markings += [(n_left * lane_w, 0.08, 0.0) for _ in range(park_l > 0)]
 

@@ -1,7 +1,8 @@
 """Statistics of generated labels: the KITTI difficulty split of one class.
 
-The difficulty rules are the official evaluator's (``bfr.eval.kitti``: 2D height > 40 / 25 / 25 px,
-occlusion <= 0 / 1 / 2, truncation <= 0.15 / 0.3 / 0.5; cumulative), applied unchanged.
+The difficulty rules are the benchmark's (``bfr.data.kitti.DIFFICULTIES``, as the official evaluator
+``bfr.eval.kitti`` applies them: 2D height > 40 / 25 / 25 px, occlusion <= 0 / 1 / 2, truncation <= 0.15 /
+0.3 / 0.5; cumulative), applied unchanged.
 """
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from typing import Any, Iterable, Mapping
 import numpy as np
 
 from bfr.data.boxes import points_in_boxes
-from bfr.eval.kitti import DIFFICULTIES, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
+from bfr.data.kitti import DIFFICULTIES, MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT
 
 #: Plausible shares of the Easy and Moderate sets within the Hard set (cumulative) for KITTI-like
 #: data, as (low, high) bounds. Chosen by hand: the exact per-difficulty counts of KITTI's Car labels

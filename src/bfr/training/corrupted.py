@@ -17,7 +17,7 @@ from bfr.cli_fields import check_fields, config_field
 from bfr.corrupt.registry import parse_severities
 from bfr.corrupt.sampler import CorruptionSampler, EpochCorruption, suite_lidar_names
 from bfr.data.dataset import FrameDataset
-from bfr.data.layout import nuscenes_version, open_split
+from bfr.data.layout import NUSCENES, detect, open_split
 
 #: Fields a resumed run may change: where it writes, how long it runs, how many cores it uses.
 RESUME_MAY_CHANGE = {"out", "epochs", "max_steps", "threads", "workers"}
@@ -55,9 +55,9 @@ class CorruptedTrainingConfig:
 
 def training_lidar_names(root: str) -> list[str]:
     """The LiDAR corruptions training draws from: the LiDAR entries of the benchmark suite of the
-    dataset at ``root``, ``nuscenes-c`` for a nuScenes release and ``kitti-c`` otherwise (paper §4.1,
-    as :meth:`CorruptionSampler.paper`)."""
-    return suite_lidar_names("nuscenes-c" if nuscenes_version(root) else "kitti-c")
+    dataset at ``root`` (:func:`bfr.data.layout.detect`), ``nuscenes-c`` for a nuScenes release and ``kitti-c``
+    otherwise (paper §4.1, as :meth:`CorruptionSampler.paper`)."""
+    return suite_lidar_names("nuscenes-c" if detect(root).format == NUSCENES else "kitti-c")
 
 
 def corrupted_batches(cfg: CorruptedTrainingConfig, rank: int = 0, world: int = 1

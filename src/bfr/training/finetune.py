@@ -14,7 +14,8 @@ so the two differ only in what they train. Choices, as standard fine-tuning does
   running statistics follow the corrupted training frames (momentum 0.1), as when the host was
   trained; the checkpoint saves the new statistics with the weights.
 
-One process on the CPU (the hosts' ``preprocess`` builds CPU tensors). Output folder, resumable like the other trainings::
+One process on the CPU (the hosts' ``preprocess`` builds CPU tensors). Output folder, resumable like the other
+trainings::
 
     OUT/epoch_002/host.safetensors, host.json      the fine-tuned host (``load_host``, ``bfr eval`` and
                                                    ``bfr grid --host`` / ``--baseline`` read it); host.json

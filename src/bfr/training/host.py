@@ -34,7 +34,8 @@ from bfr.data.layout import open_split
 from bfr.eval.hosts import evaluate_host
 from bfr.models.augment import GlobalAugment
 from bfr.models.base import FusionHost, HostConfig
-from bfr.models.checkpoint import HOSTS, build_host, load_host, save_host
+from bfr.models.checkpoint import build_host, load_host, save_host
+from bfr.models.registry import HOSTS
 from bfr.runs import (
     check_finite_loss, check_resumable, latest_checkpoint, open_run_folder, read_checkpoint, save_checkpoint,
 )
@@ -154,7 +155,8 @@ def _train_host(cfg: HostTrainConfig, out: Path, resume: bool, command: str | No
         train_set = open_split(cfg.data, cfg.train_split)
     n = len(train_set) if not cfg.max_frames else min(cfg.max_frames, len(train_set))
     if n < cfg.batch_size:
-        raise ValueError(f"{cfg.data}: split {cfg.train_split!r} has {n} frames, fewer than batch size {cfg.batch_size}")
+        raise ValueError(f"{cfg.data}: split {cfg.train_split!r} has {n} frames, fewer than batch size "
+                         f"{cfg.batch_size}")
     steps_per_epoch = n // cfg.batch_size
     total = steps_per_epoch * cfg.epochs
     command = command or " ".join(sys.argv)

@@ -61,8 +61,8 @@ class RepairTrainConfig(CorruptedTrainingConfig):
 
     ``lr_camera``, ``lr_lidar``, ``lidar_gate``, ``camera_residual_weight``, ``camera_residual_norm`` and
     ``bottleneck`` replace that field of the host's recipe (``CameraRepairConfig.lr`` / ``residual_weight`` /
-    ``residual_norm`` / ``bottleneck``, ``LidarRepairConfig.lr`` / ``gate``); None keeps the recipe's. The optimizer reads them from the repair's
-    config, which is what ``repair.json`` saves.
+    ``residual_norm`` / ``bottleneck``, ``LidarRepairConfig.lr`` / ``gate``); None keeps the recipe's. The
+    optimizer reads them from the repair's config, which is what ``repair.json`` saves.
     """
 
     out: str = config_field("runs/repair", help="checkpoint folder")

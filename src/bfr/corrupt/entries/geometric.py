@@ -130,7 +130,8 @@ def spatial_misalignment(frame: Frame, severity: int, rng: np.random.Generator) 
                             lidar2cam=perturb_pose(cam.lidar2cam, params["sigma_t"], params["sigma_r"], rng))
             for name, cam in sorted(calib.cameras.items())
         }
-        return frame.replace(calib=NuScenesCalib(lidar2ego=calib.lidar2ego, ego2global=calib.ego2global, cameras=cameras))
+        return frame.replace(calib=NuScenesCalib(lidar2ego=calib.lidar2ego, ego2global=calib.ego2global,
+                                                 cameras=cameras))
     raise ValueError(
         f"frame {frame.frame_id}: spatial_misalignment needs a KittiCalib or NuScenesCalib in frame.calib, "
         f"got {type(calib).__name__}"

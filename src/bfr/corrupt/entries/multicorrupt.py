@@ -65,7 +65,8 @@ def _nuscenes_axes(frame: Frame) -> np.ndarray:
 
 
 @register("mc_spatial_misalignment", modality="lidar", suites=SUITE,
-          severities={s: {"probability": p, "angle_deg": a, "shift_m": (2.0, 0.0, 0.0)} for s, (p, a) in MISALIGN.items()},
+          severities={s: {"probability": p, "angle_deg": a, "shift_m": (2.0, 0.0, 0.0)}
+                      for s, (p, a) in MISALIGN.items()},
           reference=f"{_REF}/lidar.py::transform_points")
 def mc_spatial_misalignment(frame: Frame, severity: int, rng: np.random.Generator) -> Frame:
     """With probability p = 0.2 / 0.4 / 0.6, rotate the points by theta = 1 / 2 / 3 deg about x, y and z

@@ -1,0 +1,34 @@
+"""What the input-ablation benchmarks share (``crosstalk_parts.py``, ``lisa_parts.py``): the first val frames of
+a KITTI-layout root, per-frame point edits with a seeded generator, and the table of a host's AP on each variant."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import numpy as np
+
+from bfr.data.kitti import KittiDataset
+from bfr.eval.hosts import evaluate_host
+
+METRIC = "Car_3d/moderate_R40"
+
+
+def val_frames(data: str, count: int) -> list[Any]:
+    """The first ``count`` frames of the val split of ``data``."""
+    val = KittiDataset(data, split="val")
+    return [val[i] for i in range(min(count, len(val)))]
+
+
+def with_points(frames: list[Any], edit: Callable[[Any, np.random.Generator], np.ndarray], seed: int = 0) -> list[Any]:
+    """Each frame with its points replaced by ``edit(frame, rng)`` (rng: ``default_rng([index, seed])``)."""
+    return [dataclasses.replace(f, points=edit(f, np.random.default_rng([i, seed]))) for i, f in enumerate(frames)]
+
+
+def print_table(host: Any, variants: dict[str, list[Any]], title: str) -> None:
+    """One row per variant (the first is the reference, e.g. clean): AP, drop and retention against it."""
+    print(f"| {title} | {METRIC} | drop | retention |\n|---|---|---|---|")
+    reference = None
+    for name, frames in variants.items():
+        value = evaluate_host(host, frames, progress=False)[METRIC]
+        reference = value if reference is None else reference
+        print(f"| {name} | {value:.2f} | {reference - value:.2f} | {value / reference:.2f} |", flush=True)

@@ -1,0 +1,78 @@
+"""Which part of LISA snow / rain costs a host its AP: the returns it loses, the attenuation of the ones it
+keeps, or the particle returns it adds; and how the host reads intensity.
+
+    .venv/bin/python benchmarks/lisa_parts.py --host pointfusion --data data/v4 [--frames 100] [--severity 2]
+
+LISA (``bfr.corrupt.lisa``, the engine of KITTI-C's ``snow_sim`` / ``rain_sim``) decides per return: lost (below
+the detection floor ``0.9 / 120^2``, which every zero-reflectance return is at any rate), kept as the object
+with its reflectance attenuated by ``exp(-2 alpha r)``, or replaced by a particle echo. This scores the host on
+the first ``--frames`` val frames, LiDAR only (the camera untouched), under one LISA draw per frame split into
+its parts: the full LiDAR corruption; only the lost returns removed (every other return as it was); only the
+attenuation (every return kept); the particle echoes dropped as well as the lost returns. Two probes of how the
+host reads intensity: every intensity halved (a global shift), and the intensities shuffled among the frame's
+returns (the same distribution, no longer tied to the surfaces). Prints Car 3D AP_R40 (moderate), the drop
+and the retention against clean.
+"""
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import numpy as np
+import torch
+
+from bfr.corrupt.lisa import LOST, OBJECT, MODELS, extinction_backscatter, lisa
+from bfr.corrupt.frames import intensity_max
+from bfr.corrupt.registry import info
+from bfr.models.checkpoint import load_host
+
+from _input_parts import print_table, val_frames, with_points
+#: Registry entry -> LISA particle model (``bfr.corrupt.lisa.MODELS``).
+WEATHER = {"snow": "snow", "rain": "rain"}
+
+
+def lisa_part(frame: Any, part: str, weather: str, rate: float, rng: np.random.Generator) -> np.ndarray:
+    """The frame's (N, C) points after one LISA draw applied in part: ``full``, ``lost only``, ``attenuation
+    only`` or ``no particles`` (lost and scattered returns both removed)."""
+    model, points = MODELS[WEATHER[weather]], frame.points
+    out, labels = lisa(points, rate, model, rng, intensity_scale=1.0 / intensity_max(frame))
+    if part == "full":
+        return out[labels != LOST]
+    if part == "lost only":
+        return points[labels != LOST]
+    if part == "no particles":
+        return out[labels == OBJECT]
+    alpha, _ = extinction_backscatter(model, rate)
+    attenuated = points.copy()
+    attenuated[:, 3] *= np.exp(-2.0 * alpha * np.linalg.norm(points[:, :3], axis=1))
+    return attenuated
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--host", required=True, help="host checkpoint folder or shipped host name")
+    ap.add_argument("--data", required=True, help="KITTI-layout root with a val split")
+    ap.add_argument("--frames", type=int, default=100, help="first N val frames (default 100)")
+    ap.add_argument("--severity", type=int, default=2, help="KITTI-C severity of the rates (default 2)")
+    ap.add_argument("--weather", default="snow,rain", help="comma-separated: snow, rain (default snow,rain)")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    host = load_host(args.host)
+    frames = val_frames(args.data, args.frames)
+    variants = {
+        "clean": frames,
+        "every intensity halved": with_points(frames, lambda f, g: np.c_[
+            f.points[:, :3], 0.5 * f.points[:, 3], f.points[:, 4:]].astype(f.points.dtype)),
+        "intensities shuffled in the frame": with_points(frames, lambda f, g: np.c_[
+            f.points[:, :3], g.permutation(f.points[:, 3]), f.points[:, 4:]].astype(f.points.dtype)),
+    }
+    for weather in args.weather.split(","):
+        rate = info(weather).severities[args.severity]["rate_mm_h"]
+        for part in ("full", "lost only", "attenuation only", "no particles"):
+            variants[f"{weather} {rate} mm/h: {part}"] = with_points(
+                frames, lambda f, g, part=part, weather=weather, rate=rate: lisa_part(f, part, weather, rate, g), 7)
+    print_table(host, variants, f"input ({len(frames)} val frames, LiDAR only, severity {args.severity})")
+
+
+if __name__ == "__main__":
+    main()
