@@ -217,6 +217,36 @@ def test_grid_scores_baselines_and_tent_beside_the_host(tiny_world, tmp_path):
     assert f"--tent --tent-lr {TENT_LR}" in command
 
 
+def test_grid_scores_a_repair_adapted_by_tent_beside_the_repair_and_tent(tmp_path, kitti_fixture_root):
+    """``--tent-with BFR-CL`` adds model BFR-CL+Tent: the repair as trained with Tent adapting the host's norms,
+    other detections than the repair alone and than Tent alone; its adapted parameters are the host's norm
+    affine ones; the bad names are refused."""
+    from bfr.baselines.tent import TENT_LR, norm_layers
+    from bfr.bench.grid import GridConfig, model_specs, run_grid
+    from bfr.bench.layout import TENT
+
+    from _world import fixture_dataset, identity_and_perturbed_repairs
+
+    data = fixture_dataset(kitti_fixture_root, tmp_path / "data")
+    host_dir = identity_and_perturbed_repairs(tmp_path)
+    specs = model_specs([f"BFR-CL={tmp_path / 'perturbed'}"], (), TENT_LR, ["BFR-CL"])
+    assert [(s.name, s.tent_lr is not None) for s in specs] == [
+        ("host", False), ("BFR-CL", False), (TENT, True), (f"BFR-CL+{TENT}", True)]
+    cfg = GridConfig(host=str(host_dir), models=specs, data=str(data), severities=(2,), out=str(tmp_path / "run"),
+                     corruptions=["fog"], batch_size=1)
+    run_grid(cfg, progress=False)
+    rows = {m: json.loads((tmp_path / "run" / "cells" / "fog_s2" / f"{m}.json").read_text())
+            for m in ("BFR-CL", TENT, f"BFR-CL+{TENT}")}
+    both = rows[f"BFR-CL+{TENT}"]
+    assert both["detections"] != rows["BFR-CL"]["detections"] and both["detections"] != rows[TENT]["detections"]
+    affine = sum(p.numel() for m in norm_layers(load_host(host_dir)) for p in (m.weight, m.bias))
+    assert both["parameters"]["trained"] == affine
+    with pytest.raises(ValueError, match="no repair of that name"):
+        model_specs([f"BFR-CL={tmp_path / 'perturbed'}"], (), TENT_LR, ["BFR-L"])
+    with pytest.raises(ValueError, match="give --tent as well"):
+        model_specs([f"BFR-CL={tmp_path / 'perturbed'}"], (), None, ["BFR-CL"])
+
+
 def test_tent_on_a_repaired_host_adapts_the_host_norms_only(tiny_world):
     """Tent on a repaired host: one step moves affine parameters of the frozen host's normalization layers
     (its copy), none of the repair's parameters, and none of the host's other weights."""

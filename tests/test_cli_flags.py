@@ -148,11 +148,11 @@ def test_the_reports_grid_command_parses_back_to_the_run_config():
              "kittic": "/k", "max_frames": 5, "holdout": 3, "batch_size": 2, "seed": 4, "classes": ["Car", "Cyclist"],
              "corruptions": ["fog", "snow"],
              "models": [{"name": "host"}, {"name": "BFR-C", "repair": "/r c"}, {"name": "ft", "host": "/f"},
-                        {"name": TENT, "tent_lr": 0.01}]}
+                        {"name": TENT, "tent_lr": 0.01}, {"name": f"BFR-C+{TENT}", "repair": "/r c", "tent_lr": 0.01}]}
     words = shlex.split(grid_command(saved))
     assert words[:2] == ["bfr", "grid"]
     args = build_parser().parse_args(words[1:])
-    models = model_specs(args.repair, args.baseline, args.tent_lr)
+    models = model_specs(args.repair, args.baseline, args.tent_lr, args.tent_with)
     assert config_from_args(GridConfig, args, models=models) == GridConfig.from_dict(saved)
 
 

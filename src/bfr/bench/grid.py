@@ -80,8 +80,9 @@ KITTI_CLASSES = ("Car",)
 @dataclasses.dataclass
 class ModelSpec:
     """One scored model: the grid's host (all defaults), the host with a saved repair (``repair``),
-    another host checkpoint (``host``, a baseline such as a fine-tuned host), or the grid's host
-    adapted by Tent at this Adam learning rate (``tent_lr``)."""
+    another host checkpoint (``host``, a baseline such as a fine-tuned host), the grid's host adapted by
+    Tent at this Adam learning rate (``tent_lr``), or a repair on the grid's host with Tent adapting that
+    host's normalization layers at test time (``repair`` and ``tent_lr``)."""
 
     name: str
     repair: str | None = None
@@ -95,8 +96,8 @@ class ModelSpec:
         if self.name.casefold() in RESERVED_NAMES and not (bare and self.name == HOST):
             raise ValueError(f"model name {self.name!r} is reserved ({', '.join(RESERVED_NAMES)} name a grid's "
                              "own files); choose another NAME")
-        if sum(x is not None for x in (self.repair, self.host, self.tent_lr)) > 1:
-            raise ValueError(f"model {self.name!r}: give one of a repair, a baseline host or Tent")
+        if self.host is not None and (self.repair is not None or self.tent_lr is not None):
+            raise ValueError(f"model {self.name!r}: a baseline host takes no repair and no Tent")
 
 
 @dataclasses.dataclass
@@ -244,12 +245,8 @@ def load_models(cfg: GridConfig) -> dict[str, Any]:
     models: dict[str, Any] = {}
     for spec in cfg.models:
         host = load_host(resolve_host_dir(spec.host) if spec.host else cfg.host).eval()
-        if spec.repair is not None:
-            models[spec.name] = bfr.load_repair(host, resolve_repair_dir(spec.repair)).eval()
-        elif spec.tent_lr is not None:
-            models[spec.name] = Tent(host, spec.tent_lr)
-        else:
-            models[spec.name] = host
+        model = host if spec.repair is None else bfr.load_repair(host, resolve_repair_dir(spec.repair)).eval()
+        models[spec.name] = model if spec.tent_lr is None else Tent(model, spec.tent_lr)
     reference = read_host_meta(cfg.host)["config"].get("classes", HostConfig.classes)
     for spec in cfg.models:
         if spec.host and tuple(models[spec.name].config.classes) != tuple(reference):
@@ -310,9 +307,11 @@ def cell_inputs(cfg: GridConfig, models: Mapping[str, Any], host_fp: str, data_f
     return inputs
 
 
-def model_specs(repairs: Sequence[str], baselines: Sequence[str] = (), tent_lr: float | None = None) -> list[ModelSpec]:
+def model_specs(repairs: Sequence[str], baselines: Sequence[str] = (), tent_lr: float | None = None,
+                tent_with: Sequence[str] = ()) -> list[ModelSpec]:
     """The bare host first, then ``repairs`` (``"NAME=DIR" | "DIR"``: unnamed repairs are named by
-    variant), ``baselines`` (``"NAME=HOST_DIR"``) and, when ``tent_lr`` is given, Tent."""
+    variant), ``baselines`` (``"NAME=HOST_DIR"``), Tent when ``tent_lr`` is given, and each repair named in
+    ``tent_with`` adapted by Tent as well (model ``NAME+Tent``, at ``tent_lr``)."""
     from bfr.runs import resolve_repair_dir
 
     specs = [ModelSpec(HOST)]
@@ -339,6 +338,14 @@ def model_specs(repairs: Sequence[str], baselines: Sequence[str] = (), tent_lr: 
         add(ModelSpec(name, host=path))
     if tent_lr is not None:
         add(ModelSpec(TENT, tent_lr=tent_lr))
+    repaired = {s.name: s.repair for s in specs if s.repair is not None}
+    for name in tent_with:
+        if name not in repaired:
+            raise ValueError(f"--tent-with {name!r}: no repair of that name (the repairs: "
+                             f"{', '.join(repaired) or 'none'})")
+        if tent_lr is None:
+            raise ValueError(f"--tent-with {name!r}: give --tent as well (Tent's learning rate is shared)")
+        add(ModelSpec(f"{name}+{TENT}", repair=repaired[name], tent_lr=tent_lr))
     return specs
 
 
@@ -740,6 +747,10 @@ def register(sub: Any) -> None:
                    "default: off)")
     p.add_argument("--tent-lr", type=bounded(float, above=0), default=None, metavar="LR",
                    help="Tent's Adam learning rate (default: 1e-3, the Tent paper's CIFAR setting)")
+    p.add_argument("--tent-with", type=parse_names, default=[], metavar="NAMES",
+                   help="comma-separated names of --repair models to score adapted by Tent as well (model "
+                   f"NAME+{TENT}: the repair as trained, Tent adapting its host's normalization layers at test "
+                   "time, reset in every cell; needs --tent; default: none)")
     p.add_argument("--shard", default=None, metavar="i/n", help="run only cells i, i+n, ... (default: torchrun rank)")
     p.add_argument("--threads", type=bounded(int, min=1), default=2, help="torch CPU threads (default: 2)")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
@@ -754,7 +765,7 @@ def run(args: Any) -> int:
     if args.tent_lr is not None and not args.tent:
         raise ValueError("--tent-lr: give --tent as well")
     tent_lr = (TENT_LR if args.tent_lr is None else args.tent_lr) if args.tent else None
-    cfg = config_from_args(GridConfig, args, models=model_specs(args.repair, args.baseline, tent_lr))
+    cfg = config_from_args(GridConfig, args, models=model_specs(args.repair, args.baseline, tent_lr, args.tent_with))
     run_grid(cfg, parse_shard(args.shard), progress=args.progress)
     if cfg.suite == "kitti-c" and 2 in cfg.severities and "Car" in cfg.classes:  # the profile is in Car AP
         print_profile(cfg.out)

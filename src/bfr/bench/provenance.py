@@ -12,6 +12,7 @@ from typing import Any
 
 import bfr
 from bfr.bench.figures import qualitative_caption
+from bfr.bench.layout import TENT
 from bfr.bench.load import Run
 from bfr.cli_fields import command_line
 
@@ -23,18 +24,24 @@ GRID_COMMAND_FIELDS = ("host", "data", "suite", "severities", "out", "split", "s
 def grid_command(config: dict[str, Any]) -> str:
     """A ``bfr grid`` command line that reproduces the run's configuration (``RUN/grid.json``'s ``config``):
     the :class:`~bfr.bench.grid.GridConfig` flags (:func:`bfr.cli_fields.command_line`), then one
-    ``--repair`` / ``--baseline`` / ``--tent`` per scored model."""
+    ``--repair`` / ``--baseline`` / ``--tent`` per scored model and one ``--tent-with`` for the repairs
+    adapted by Tent."""
     # bfr.bench.grid imports torch, which `import bfr.bench.report` does without; only this row needs it
     from bfr.bench.grid import KITTI_CLASSES, GridConfig
 
-    args = []
+    args, tent_with = [], []
     for m in config["models"]:
-        if m.get("repair"):
+        tent = m.get("tent_lr") is not None
+        if m.get("repair") and tent:  # NAME+Tent: a listed repair adapted by Tent
+            tent_with.append(m["name"].removesuffix(f"+{TENT}"))
+        elif m.get("repair"):
             args += ["--repair", f"{m['name']}={m['repair']}"]
         if m.get("host"):
             args += ["--baseline", f"{m['name']}={m['host']}"]
-        if m.get("tent_lr") is not None:
+        if tent and not m.get("repair"):
             args += ["--tent", "--tent-lr", str(m["tent_lr"])]
+    if tent_with:
+        args += ["--tent-with", ",".join(tent_with)]
     cfg, always = GridConfig.from_dict(config), GRID_COMMAND_FIELDS
     if not cfg.classes:  # a nuScenes grid's "classes with ground truth": what leaving out --classes gives
         cfg, always = dataclasses.replace(cfg, classes=KITTI_CLASSES), tuple(f for f in always if f != "classes")
