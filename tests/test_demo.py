@@ -58,7 +58,7 @@ def test_grid_workers_give_the_numbers_of_one_process(tiny_assets):
             assert mine.get(key) == theirs.get(key), (path, key)
 
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+DEMO_PAGE = Path(__file__).resolve().parents[1] / "docs" / "demo.md"
 BEGIN, END = "<!-- bfr demo output -->", "<!-- end of bfr demo output -->"
 
 
@@ -70,14 +70,14 @@ def printed_results(text: str) -> str:
     return "\n".join(lines[start:stop]).strip()
 
 
-def readme_results() -> str:
-    text = README.read_text()
+def printed_block() -> str:
+    text = DEMO_PAGE.read_text()
     return text[text.index(BEGIN) + len(BEGIN):text.index(END)].strip()
 
 
-def test_readme_demo_block_has_the_printed_layout():
-    """The README block holds what ``print_report`` prints: Table 1, the three metrics, the deltas."""
-    block = readme_results()
+def test_the_demo_pages_block_has_the_printed_layout():
+    """The block on docs/demo.md holds what ``print_report`` prints: Table 1, the three metrics, the deltas."""
+    block = printed_block()
     assert block.startswith("| Group | Corruption | host | BFR-C | BFR-L | BFR-CL |")
     assert "| model | 3D@0.7 AP_clean | 3D@0.7 AP_cor |" in block
     assert "| model | quantity | delta 3D@0.7 [95% CI] | delta BEV@0.7 [95% CI] | delta 3D@0.5 [95% CI] |" in block
@@ -85,12 +85,12 @@ def test_readme_demo_block_has_the_printed_layout():
 
 
 @pytest.mark.slow
-def test_demo_with_shipped_checkpoints_prints_the_readme_table(tmp_path, capsys):
-    """The real demo with its defaults prints exactly the README's tables (the numbers are reproducible)."""
+def test_demo_with_shipped_checkpoints_prints_the_documented_table(tmp_path, capsys):
+    """The real demo with its defaults prints exactly the tables on docs/demo.md (the numbers are reproducible)."""
     if demo.asset(demo.DEMO_HOST) is None:
         pytest.fail("no shipped host checkpoint: the demo would only run its first two steps")
     assert main(["demo", "--out", str(tmp_path)]) == 0
-    assert printed_results(capsys.readouterr().out) == readme_results()
+    assert printed_results(capsys.readouterr().out) == printed_block()
 
 
 def test_demo_full_runs_the_five_severity_grid(tiny_assets, monkeypatch):
