@@ -119,3 +119,29 @@ def test_spearman_of_a_constant_sample_is_nan_and_grid_scoring_does_not_import_s
     code = "import sys, bfr.bench.grid, bfr.bench.paper; print('scipy.stats' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"
+
+
+def test_a_shard_writes_no_profile_while_a_listed_cell_is_missing(tmp_path):
+    """With the run's grid.json listing snow and fog at severities 1-5, a missing fog s3 (another shard still
+    at work) means no severity 1-5 profile; the severity-2 one, complete, is written; the last cell adds it."""
+    import json
+    from functools import partial
+
+    from bfr.bench.grid import GridConfig, model_specs, print_profile
+
+    cfg = GridConfig(host="h", models=model_specs([]), data="d", severities=(1, 2, 3, 4, 5), out=str(tmp_path),
+                     corruptions=["snow", "fog"])
+    (tmp_path / "grid.json").write_text(json.dumps({"config": cfg.to_dict()}))
+    cell = partial(host_cell, tmp_path)
+    cell("clean", 0, 80.0)
+    for s in range(1, 6):
+        cell("snow", s, 20.0)
+        if s != 3:
+            cell("fog", s, 40.0)
+    print_profile(tmp_path)
+    assert (tmp_path / "difficulty_profile.json").is_file()
+    assert not (tmp_path / "difficulty_profile_s1-5.json").exists()
+    cell("fog", 3, 40.0)
+    print_profile(tmp_path)
+    rows = json.loads((tmp_path / "difficulty_profile_s1-5.json").read_text())["rows"]
+    assert [r["name"] for r in rows] == ["snow", "fog"]

@@ -57,7 +57,7 @@ from tqdm import tqdm
 
 import bfr
 from bfr.bench.layout import (
-    CLEAN, GT, GT_KEYS, HOST, RESERVED_NAMES, RESULT_KEYS, TENT, annos_to_json, cell_dir, read_cell_file,
+    CLEAN, GRID_FILE, GT, GT_KEYS, HOST, RESERVED_NAMES, RESULT_KEYS, TENT, annos_to_json, cell_dir, read_cell_file,
 )
 from bfr.bench.paper import (
     PAPER_SUITES, PRIMARY_METRIC, format_profile, format_targets, paper_cells, profile_of_run, profile_targets,
@@ -772,13 +772,23 @@ def run(args: Any) -> int:
     return 0
 
 
+def _host_cells_done(run: str | os.PathLike, severities: Sequence[int]) -> bool:
+    """Whether every clean and ``severities`` cell the run's ``grid.json`` lists has the host's result (True
+    for a folder without ``grid.json``: nothing says what it should hold)."""
+    spec = Path(run) / GRID_FILE
+    if not spec.is_file():
+        return True
+    cells = GridConfig.from_dict(read_json(spec, "grid run file")["config"]).cells()
+    return all((cell_dir(run, c, s) / f"{HOST}.json").is_file() for c, s in cells if c == CLEAN or s in severities)
+
+
 def print_profile(run: str | os.PathLike) -> None:
     """Print the host's drop per corruption beside the paper's hosts (``bench.paper``) at severity 2 and,
     once every severity 1-5 is there, as the mean over them with the targets a realistic host meets; write
-    them to ``RUN/difficulty_profile.{md,json}`` (``_s1-5`` for the mean). Silent while cells are missing
-    (other shards)."""
+    them to ``RUN/difficulty_profile.{md,json}`` (``_s1-5`` for the mean). Silent while a cell of the run's
+    ``grid.json`` at those severities has no host result yet (other shards still at work)."""
     for severities, suffix in (((2,), ""), ((1, 2, 3, 4, 5), "_s1-5")):
-        profile = profile_of_run(run, severities)
+        profile = profile_of_run(run, severities) if _host_cells_done(run, severities) else None
         if profile is None:
             continue
         targets = profile_targets(profile, profile["clean"])
