@@ -8,15 +8,17 @@ the detection floor ``0.9 / 120^2``, which every zero-reflectance return is at a
 with its reflectance attenuated by ``exp(-2 alpha r)``, or replaced by a particle echo. This scores the host on
 the first ``--frames`` val frames, LiDAR only (the camera untouched), under one LISA draw per frame split into
 its parts: the full LiDAR corruption; only the lost returns removed (every other return as it was); only the
-attenuation (every return kept); the particle echoes dropped as well as the lost returns. Two probes of how the
-host reads intensity: every intensity halved (a global shift), and the intensities shuffled among the frame's
-returns (the same distribution, no longer tied to the surfaces). Prints Car 3D AP_R40 (moderate), the drop
+attenuation (every return kept); the particle echoes dropped as well as the lost returns. Four probes of how the
+host reads intensity: every intensity halved (a global shift); the intensities shuffled among the frame's
+returns (the same distribution, no longer tied to the surfaces); every exact-zero return reading 0.3 instead
+(the returns LISA loses kept, at the level of bright rough surfaces); every intensity 0 (geometry only, at the
+reading of the returns LISA loses). Prints Car 3D AP_R40 (moderate), the drop
 and the retention against clean.
 """
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -48,6 +50,15 @@ def lisa_part(frame: Any, part: str, weather: str, rate: float, rng: np.random.G
     return attenuated
 
 
+def with_intensity(frames: list[Any], edit: Callable[[np.ndarray, np.random.Generator], np.ndarray]) -> list[Any]:
+    """Each frame with its intensity column (N,) replaced by ``edit(intensity, rng)``."""
+    def points(f: Any, g: np.random.Generator) -> np.ndarray:
+        out = f.points.copy()
+        out[:, 3] = edit(f.points[:, 3], g)
+        return out
+    return with_points(frames, points)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--host", required=True, help="host checkpoint folder or shipped host name")
@@ -61,10 +72,10 @@ def main() -> None:
     frames = val_frames(args.data, args.frames)
     variants = {
         "clean": frames,
-        "every intensity halved": with_points(frames, lambda f, g: np.c_[
-            f.points[:, :3], 0.5 * f.points[:, 3], f.points[:, 4:]].astype(f.points.dtype)),
-        "intensities shuffled in the frame": with_points(frames, lambda f, g: np.c_[
-            f.points[:, :3], g.permutation(f.points[:, 3]), f.points[:, 4:]].astype(f.points.dtype)),
+        "every intensity halved": with_intensity(frames, lambda i, g: 0.5 * i),
+        "intensities shuffled in the frame": with_intensity(frames, lambda i, g: g.permutation(i)),
+        "exact zeros read 0.3": with_intensity(frames, lambda i, g: np.where(i == 0, 0.3, i)),
+        "every intensity 0": with_intensity(frames, lambda i, g: np.zeros_like(i)),
     }
     for weather in args.weather.split(","):
         rate = info(weather).severities[args.severity]["rate_mm_h"]

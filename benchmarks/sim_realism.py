@@ -5,12 +5,17 @@
 Prints ``bfr.sim.stats.reflectance_profile`` of the real frame and of the first ``--frames``
 val-stream frames of world ``--seed`` (both cropped to the camera's view), then the share of Car-box
 returns that LISA rain and snow (severity 2, the official algorithm) leave, on the real frame and on
-``--lisa-frames`` world frames.
+``--lisa-frames`` world frames; then, per kind of object (labelled classes and the unlabelled clutter), the
+share of its returns that read exactly 0 on the same world frames, for objects within ``--near`` metres with at
+least 10 returns: what a LiDAR detector could use to tell a Car from clutter by intensity alone.
 """
 from __future__ import annotations
 
 import argparse
+from collections import defaultdict
 from pathlib import Path
+
+import numpy as np
 
 from bfr.data.kitti import KittiDataset
 from bfr.sim.generate import generate_frame, stream_frames
@@ -19,16 +24,29 @@ from bfr.sim.stats import car_returns_kept, in_view, reflectance_profile
 KITTI = Path(__file__).resolve().parents[1] / "tests" / "data" / "fixtures" / "kitti"
 
 
+def zero_share_by_kind(sim_frames: list, near: float) -> dict[str, list[float]]:
+    """Kind -> the exact-zero share of each object's returns (objects within ``near`` m, >= 10 returns) over
+    ``generate_frame`` results (``SimFrame``: points, per-point instance, scene)."""
+    shares: dict[str, list[float]] = defaultdict(list)
+    for sf in sim_frames:
+        intensity = sf.frame.points[:, 3]
+        for i, obj in enumerate(sf.scene.objects):
+            mask = sf.point_instance == i
+            if mask.sum() >= 10 and np.hypot(*obj.box[:2]) < near:
+                shares[obj.kind].append(float((intensity[mask] == 0).mean()))
+    return dict(shares)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=20, help="world frames for the profile (default 20)")
     ap.add_argument("--lisa-frames", type=int, default=5, help="world frames for LISA (default 5)")
     ap.add_argument("--seed", type=int, default=0, help="world seed (default 0)")
+    ap.add_argument("--near", type=float, default=35.0, help="range limit of the per-kind table, m (default 35)")
     args = ap.parse_args()
     real = [KittiDataset(KITTI, "val")["000008"]]
-    sim = []
-    for k in stream_frames("val", args.frames):
-        sim.append(in_view(generate_frame(args.seed, k).frame))
+    generated = [generate_frame(args.seed, k) for k in stream_frames("val", args.frames)]
+    sim = [in_view(g.frame) for g in generated]
     r, s = reflectance_profile(real), reflectance_profile(sim)
     rows = [("returns in view", "n", "{:,}"), ("zero share", "zero", "{:.1%}"), ("q10 / q50 / q90", None, None),
             ("zero share in Car boxes", "zero_in_car", "{:.1%}"),
@@ -48,6 +66,11 @@ def main() -> None:
     for name in ("rain", "snow"):
         print(f"| Car returns kept by LISA {name}, s2 | {car_returns_kept(real, name):.1%} "
               f"| {car_returns_kept(sim[:args.lisa_frames], name):.1%} ({args.lisa_frames} frames) |")
+    print(f"\n| object kind (world, {args.frames} val frames, < {args.near:g} m) | objects | exact-zero share "
+          "q10 / q50 / q90 |\n|---|---|---|")
+    for kind, shares in sorted(zero_share_by_kind(generated, args.near).items()):
+        q = np.quantile(shares, [0.1, 0.5, 0.9])
+        print(f"| {kind} | {len(shares)} | {q[0]:.2f} / {q[1]:.2f} / {q[2]:.2f} |")
 
 
 if __name__ == "__main__":
