@@ -33,6 +33,7 @@ COMMAND_MODULES = {
     "bfr.eval.cli": ("eval",),
     "bfr.models.cli": ("eval-host",),
     "bfr.training.cli": ("train-host", "repair", "finetune"),
+    "bfr.training.history": ("history",),
     "bfr.bench.grid": ("grid",),
     "bfr.bench.report": ("report",),
     "bfr.bench.profile": ("profile",),
