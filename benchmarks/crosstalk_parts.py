@@ -5,9 +5,10 @@
 
 Crosstalk (3D_Corruptions_AD ``lidar_crosstalk_noise``) adds N(0, 3^2) to x, y, z and intensity of a
 share r of the points. This scores the host on the first ``--frames`` val frames clean, under the
-registry's Crosstalk, and under the same draw split into its parts (positions only, intensity only,
-the rows dropped instead), plus two probes of the host's reliance on intensity (every intensity 0;
-every intensity the frame's mean). Prints Car 3D AP_R40 (moderate), the drop and the retention against clean.
+registry's Crosstalk, and under the same draw split into its parts (positions only, intensity only, the
+intensity offsets below zero only, those above zero only, the rows dropped instead), plus two probes of
+the host's reliance on intensity (every intensity 0; every intensity the frame's mean). Prints Car 3D
+AP_R40 (moderate), the drop and the retention against clean.
 """
 from __future__ import annotations
 
@@ -25,12 +26,15 @@ from _input_parts import print_table, val_frames, with_points
 
 
 def crosstalk_part(points: np.ndarray, part: str, severity: int, rng: np.random.Generator) -> np.ndarray:
-    """(N, 4) points with one Crosstalk draw applied to ``part``: xyz, intensity or drop (rows removed)."""
+    """(N, 4) points with one Crosstalk draw applied to ``part``: ``xyz``, ``intensity``, ``intensity-`` /
+    ``intensity+`` (only the draw's negative / positive intensity offsets) or ``drop`` (rows removed)."""
     out = points.copy()
     rows = random_rows(rng, len(out), int(CROSSTALK[severity] * len(out)))
     offsets = rng.normal(0.0, 3.0, size=(len(rows), 4))
     if part == "drop":
         return np.delete(out, rows, axis=0)
+    if part in ("intensity-", "intensity+"):
+        offsets[:, 3] = np.minimum(offsets[:, 3], 0) if part == "intensity-" else np.maximum(offsets[:, 3], 0)
     cols = slice(0, 3) if part == "xyz" else slice(3, 4)
     out[rows, cols] += offsets[:, cols]
     return out
@@ -47,12 +51,14 @@ def main() -> None:
     host = load_host(args.host)
     frames = val_frames(args.data, args.frames)
     part = {name: with_points(frames, lambda f, g, name=name: crosstalk_part(f.points, name, args.severity, g))
-            for name in ("xyz", "intensity", "drop")}
+            for name in ("xyz", "intensity", "intensity-", "intensity+", "drop")}
     variants = {
         "clean": frames,
         "crosstalk (registry)": [apply(f, "crosstalk", args.severity) for f in frames],
         "positions only": part["xyz"],
         "intensity only": part["intensity"],
+        "intensity only, offsets below 0": part["intensity-"],
+        "intensity only, offsets above 0": part["intensity+"],
         "rows dropped instead": part["drop"],
         "every intensity 0": with_points(frames, lambda f, g: np.concatenate(
             [f.points[:, :3], 0 * f.points[:, 3:4]], 1)),
