@@ -20,23 +20,24 @@ def _run_folder(tmp_path, history, command="bfr train-host --data d --val-split 
 
 def test_a_kitti_host_run_prints_wall_cpu_loss_and_dev_ap(tmp_path):
     history = [
-        {"epoch": 1, "seconds": 440.4, "cpu_seconds": 431.0, "loss": 1.5, "val": {"Car_3d/moderate_R40": 3.834,
-                                                                                   "Car_bev/moderate_R40": 15.3}},
+        {"epoch": 1, "seconds": 440.4, "cpu_seconds": 431.0, "peak_rss_mb": 1097.9, "loss": 1.5,
+         "val": {"Car_3d/moderate_R40": 3.834, "Car_bev/moderate_R40": 15.3}},
         {"epoch": 2, "seconds": 401.6, "loss": 0.7611, "val": {"Car_3d/moderate_R40": 27.2249}},
     ]
     records, record, source = find_history(_run_folder(tmp_path, history))
     assert source.name == "state.json" and source.parent.name == "epoch_002" and records == history
     header, rows = curve(records, validation_split(record))
-    assert header == ["epoch", "wall s", "CPU s", "train loss", "dev 3D moderate", "dev BEV moderate"]
-    assert rows == [["1", "440", "431", "1.500", "3.83", "15.30"], ["2", "402", "-", "0.761", "27.22", "-"]]
-    assert markdown(header, rows).splitlines()[2] == "| 1 | 440 | 431 | 1.500 | 3.83 | 15.30 |"
+    assert header == ["epoch", "wall s", "CPU s", "peak RSS MiB", "train loss", "dev 3D moderate", "dev BEV moderate"]
+    assert rows == [["1", "440", "431", "1098", "1.500", "3.83", "15.30"],
+                    ["2", "402", "-", "-", "0.761", "27.22", "-"]]
+    assert markdown(header, rows).splitlines()[2] == "| 1 | 440 | 431 | 1098 | 1.500 | 3.83 | 15.30 |"
 
 
 def test_a_nuscenes_run_prints_map_and_nds_in_percent():
     header, rows = curve([{"epoch": 4, "seconds": 1257.4, "loss": 1.034,
                            "val": {"loss": 1.0040, "mean_ap": 0.73214, "nd_score": 0.53049}}], "dev")
-    assert header[4:] == ["dev loss", "dev mAP", "dev NDS"]
-    assert rows == [["4", "1257", "-", "1.034", "1.004", "73.21", "53.05"]]
+    assert header[5:] == ["dev loss", "dev mAP", "dev NDS"]
+    assert rows == [["4", "1257", "-", "-", "1.034", "1.004", "73.21", "53.05"]]
 
 
 def test_the_split_comes_from_the_config_then_the_command():
@@ -49,7 +50,7 @@ def test_the_shipped_host_by_name_has_the_readme_curve():
     """The shipped PointFusionHost's README lists dev 3D moderate 5.48 ... 60.82 for epochs 1-6."""
     records, record, source = find_history("pointfusion")
     _, rows = curve(records, validation_split(record))
-    assert source.name == "host.json" and [r[4] for r in rows] == ["5.48", "10.15", "28.84", "45.05", "55.31",
+    assert source.name == "host.json" and [r[5] for r in rows] == ["5.48", "10.15", "28.84", "45.05", "55.31",
                                                                    "60.82"]
 
 

@@ -54,16 +54,18 @@ def find_history(path: str | Path) -> tuple[list[dict[str, Any]], dict[str, Any]
 
 
 def curve(history: list[dict[str, Any]], split: str = "dev") -> tuple[list[str], list[list[str]]]:
-    """(header, rows) of the per-epoch table: epoch, wall and CPU seconds, train loss and the validation
+    """(header, rows) of the per-epoch table: epoch, wall and CPU seconds, peak resident memory of the training
+    process, train loss and the validation
     metrics present in any record (``VAL_COLUMNS``, labelled with ``split``); a missing value prints as -."""
     val_keys = [k for k in VAL_COLUMNS if any(k in (r.get("val") or {}) for r in history)]
-    header = ["epoch", "wall s", "CPU s", "train loss"] + [f"{split} {VAL_COLUMNS[k][0]}" for k in val_keys]
+    header = ["epoch", "wall s", "CPU s", "peak RSS MiB", "train loss"] + [f"{split} {VAL_COLUMNS[k][0]}"
+                                                                        for k in val_keys]
     rows = []
     for r in history:
         val = r.get("val") or {}
         loss = r.get("loss", r.get("det"))
         cells = [str(r.get("epoch", "-")), _number(r.get("seconds"), 0), _number(r.get("cpu_seconds"), 0),
-                 _number(loss, 3)]
+                 _number(r.get("peak_rss_mb"), 0), _number(loss, 3)]
         cells += [_number(None if k not in val else val[k] * VAL_COLUMNS[k][1], 3 if k == "loss" else 2)
                   for k in val_keys]
         rows.append(cells)
@@ -84,10 +86,11 @@ def markdown(header: list[str], rows: list[list[str]]) -> str:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "history", help="print the per-epoch record of a training run (wall / CPU seconds, loss, dev metrics)",
+        "history", help="print the per-epoch record of a training run (wall / CPU seconds, memory, loss, dev metrics)",
         description="Print the per-epoch history of a training run as a Markdown table: a `bfr train-host`, "
         "`bfr repair` or `bfr finetune` output folder (its newest epoch), one epoch folder, or a shipped model's "
-        "name. Columns: epoch, wall and CPU seconds, train loss, and the validation metrics a host run recorded.")
+        "name. Columns: epoch, wall and CPU seconds, peak resident memory, train loss, and the validation metrics a "
+        "host run recorded.")
     p.add_argument("run", help="training output folder, epoch folder, or shipped model name")
     p.add_argument("--json", default=None, metavar="FILE",
                    help="also write the table as JSON (header, rows, source) to FILE, '-' for stdout only "
