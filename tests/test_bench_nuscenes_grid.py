@@ -270,3 +270,25 @@ def test_shards_give_the_same_cells_and_changed_data_is_refused(runs, world, tmp
 def test_report_refuses_the_kitti_figure_options(runs):
     with pytest.raises(ValueError, match="bird's-eye"):
         write_report(runs["nuscenes-r"].out, bootstrap=2, qualitative="ident", progress=False)
+
+
+def test_dev_selection_reads_mapcor_from_the_cell_files_and_refuses_nuscenes_r(runs):
+    from bfr.bench.load import Run
+    from bfr.bench.select import select
+
+    cfg = runs["nuscenes-c"]
+    run = Run.load(cfg.out)
+    run.config["split"] = "dev"
+    result = select(run, n=50)
+    rows = {r["name"]: r for r in result["rows"]}
+    corrupted = [cell for cell in cfg.cells() if cell[0] != CLEAN]
+    for name in ("ident", "moved"):
+        want = np.mean([100 * cell_files(cfg, *cell)[name]["metrics"]["mean_ap"] for cell in corrupted])
+        assert rows[name]["robust"] == pytest.approx(want)
+        assert rows[name]["clean"] == pytest.approx(100 * cell_files(cfg, CLEAN, 0)[name]["metrics"]["mean_ap"])
+    # the 1.2 m jitter costs every cell: the identity repair (the host's own boxes) wins outright
+    assert result["chosen"] == "ident" and not rows["moved"]["tie"] and rows["moved"]["hi"] < 0
+    r_run = Run.load(runs["nuscenes-r"].out)
+    r_run.config["split"] = "dev"
+    with pytest.raises(ValueError, match="nuscenes-r"):
+        select(r_run)

@@ -19,7 +19,9 @@ Writes into ``RUN/report/``:
   score >= 0.5, centre distance <= 1.5 m; frames drawn at random with a seed unless asked for the
   largest recoveries), and the paper's §4.4 diagnostics (BFR-C residual-to-feature amplitude per level,
   BFR-L routing weights and rho);
-* ``index.html`` — one static page with all of it, captions and the run's provenance.
+* ``index.html`` — one static page with all of it, captions and the run's provenance;
+* with ``--select`` (a dev grid only), ``selection.md`` / ``selection.json`` — the candidate the dev rule
+  chooses (``bfr.bench.select``).
 
 Classes or difficulties with fewer than 41 ground truths get a note: their AP_R40 is capped below
 100 (``bfr.eval.kitti.ap_r40_ceiling``).
@@ -52,6 +54,7 @@ from bfr.bench.nuscenes_report import write_nuscenes_report
 from bfr.bench.page import render_html
 from bfr.bench.paper import PRIMARY_METRIC
 from bfr.bench.provenance import provenance
+from bfr.bench.select import render_selection, select
 from bfr.bench.stats import deltas, summary
 from bfr.bench.tables import (
     average_label, render_delta_matrix, render_deltas, render_metrics, render_parameters, render_table, table_rows,
@@ -64,11 +67,12 @@ log = logging.getLogger(__name__)
 
 def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, qualitative: str | None = None,
                  qualitative_selection: str = "random", command: str | None = None,
-                 progress: bool = True) -> Path:
+                 progress: bool = True, choose: bool = False) -> Path:
     """Write every table, figure and the HTML page of the run in ``folder``; returns ``RUN/report``.
 
     ``qualitative``: model of the bird's-eye figure (default: the last); ``qualitative_selection``:
-    ``"random"`` (frames drawn with ``seed``) or ``"recovery"``; ``command``: shown as provenance.
+    ``"random"`` (frames drawn with ``seed``) or ``"recovery"``; ``command``: shown as provenance;
+    ``choose``: also apply the dev selection rule (``bfr.bench.select``; refused on a val grid).
 
     The report is written into a temporary folder that then replaces ``RUN/report`` as a whole (a
     killed report leaves the previous one), holding the report's lock of the run folder; ``RUN/report``
@@ -81,8 +85,12 @@ def write_report(folder: str | Path, bootstrap: int = 1000, seed: int = 0, quali
     nuscenes = run.config.get("format") == "nuscenes"
     if nuscenes and qualitative is not None:
         raise ValueError(f"--qualitative {qualitative}: a nuScenes report has no bird's-eye figure")
+    selection = select(run, bootstrap, seed) if choose else None
     out = run.folder / REPORT_DIR
     with writer_lock(run.folder, part="report"), folder_written_whole(out) as tmp:
+        if selection is not None:
+            atomic_write_text(tmp / "selection.md", render_selection(selection))
+            atomic_write_text(tmp / "selection.json", json.dumps(selection, indent=2))
         if nuscenes:
             write_nuscenes_report(run, tmp, bootstrap, seed, command, progress)
         else:
@@ -152,13 +160,17 @@ def register(sub: Any) -> None:
     p.add_argument("--qualitative-frames", default="random", choices=QUALITATIVE_SELECTIONS,
                    help="how the bird's-eye figure picks its frames: random (with --seed) or recovery (where the "
                    "repair recovers most host misses: a best case, said so in the caption); default random")
+    p.add_argument("--select", action="store_true",
+                   help="also choose among the run's candidates (every model but the host) by the dev rule: the "
+                   "highest AP_cor (nuScenes: mAP_cor), ties within the paired 95 %% interval broken by the clean "
+                   "score; writes report/selection.md (refused on a val grid; default off)")
     p.set_defaults(func=run)
 
 
 def run(args: Any) -> int:
     command = shlex.join(["bfr"] + sys.argv[1:]) if sys.argv and sys.argv[0].endswith("bfr") else None
     out = write_report(args.run, args.bootstrap, args.seed, args.qualitative, args.qualitative_frames,
-                       command=command)
+                       command=command, choose=args.select)
     print_report(out)
     return 0
 
@@ -166,7 +178,7 @@ def run(args: Any) -> int:
 def print_report(out: Path) -> None:
     """What ``bfr report`` and ``bfr demo`` print: Table 1, the three metrics, the deltas and the
     small-sample notes, as far as the report folder ``out`` holds them."""
-    for name in ("table.md", "metrics.md", "parameters.md", "deltas.md", "diagnose.md"):
+    for name in ("table.md", "metrics.md", "parameters.md", "deltas.md", "diagnose.md", "selection.md"):
         if (out / name).is_file():
             print((out / name).read_text())
     if (out / "report.json").is_file():
