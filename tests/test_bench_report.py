@@ -206,6 +206,31 @@ def grid_report(tmp_path_factory, kitti_fixture_root):
     return cfg, out
 
 
+def test_report_select_writes_the_choice_on_a_dev_grid_and_refuses_val(grid_report, tmp_path):
+    """``write_report(choose=True)``: refused on the fixture grid (val); on the same run relabelled dev it writes
+    selection.md / .json whose scores are the cell files' (AP_cor: the mean over the corrupted cells)."""
+    cfg, _ = grid_report
+    with pytest.raises(ValueError, match="never on"):
+        write_report(cfg.out, bootstrap=20, progress=False, choose=True)
+    dev, data = tmp_path / "dev-run", tmp_path / "data"
+    shutil.copytree(cfg.out, dev, ignore=shutil.ignore_patterns("report", "*.lock"))
+    shutil.copytree(cfg.data, data)
+    shutil.copy(data / "ImageSets" / "val.txt", data / "ImageSets" / "dev.txt")  # the same frames, named dev
+    spec = json.loads((dev / "grid.json").read_text())
+    spec["config"].update(split="dev", data=str(data))
+    (dev / "grid.json").write_text(json.dumps(spec))
+    out = write_report(dev, bootstrap=20, progress=False, choose=True)
+    chosen = json.loads((out / "selection.json").read_text())
+    rows = {r["name"]: r for r in chosen["rows"]}
+    assert set(rows) == {"ident", "moved"} and chosen["split"] == "dev" and rows[chosen["chosen"]]["chosen"]
+    metric = "Car_3d/moderate_R40"
+    for name, row in rows.items():
+        cells = [json.loads((cell_dir(dev, "fog", s) / f"{name}.json").read_text()) for s in (1, 2)]
+        assert row["robust"] == pytest.approx(np.mean([c["metrics"][metric] for c in cells]))
+        assert row["clean"] == json.loads((cell_dir(dev, CLEAN, 0) / f"{name}.json").read_text())["metrics"][metric]
+    assert f"**{chosen['chosen']}**" in (out / "selection.md").read_text()
+
+
 class _Page(html.parser.HTMLParser):
     """Tags of the page in order, with the open-tag stack at each one."""
 

@@ -42,8 +42,16 @@ def test_a_nuscenes_run_prints_map_and_nds_in_percent():
 
 def test_the_split_comes_from_the_config_then_the_command():
     assert validation_split({"train_config": {"val_split": "dev"}}) == "dev"
-    assert validation_split({"command": "bfr train-host --val-split dev --epochs 6"}) == "dev"
+    assert validation_split({"train_config": None, "command": "bfr train-host --val-split dev --epochs 6"}) == "dev"
+    assert validation_split({"command": "bfr train-host --val-split=dev"}) == "dev"
     assert validation_split({"command": "bfr train-host --epochs 6"}) == "val"
+
+
+def test_a_repair_run_shows_its_detection_loss_and_a_missing_metric_prints_as_a_dash():
+    header, rows = curve([{"epoch": 1, "seconds": 1232.2, "det": 0.41495, "lidar_residual": 6.7e-05},
+                          {"epoch": 2, "seconds": 1200.0, "det": 0.40, "val": {"Car_3d/moderate_R40": None}}])
+    assert header == ["epoch", "wall s", "CPU s", "peak RSS MiB", "train det loss", "dev 3D moderate"]
+    assert rows[0][4] == "0.415" and rows[1][-1] == "-"
 
 
 def test_the_shipped_host_by_name_has_the_readme_curve():
@@ -54,9 +62,17 @@ def test_the_shipped_host_by_name_has_the_readme_curve():
                                                                    "60.82"]
 
 
+def _write(path, text):
+    path.write_text(text)
+    return path.parent
+
+
 @pytest.mark.parametrize("make, message", [
     (lambda p: p / "missing", "no such folder"),
     (lambda p: p, "no training history"),
+    (lambda p: _write(p / "latest.json", "{}"), "newest epoch folder under 'dir'"),
+    (lambda p: _write(p / "state.json", "[1, 2]"), "no training history"),
+    (lambda p: _write(p / "state.json", '{"history": [3]}'), "no training history"),
 ])
 def test_a_folder_without_a_history_is_a_one_line_error(tmp_path, make, message):
     proc = subprocess.run([sys.executable, "-m", "bfr.cli", "history", str(make(tmp_path))],

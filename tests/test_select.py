@@ -7,6 +7,7 @@ import json
 import pytest
 
 from bfr.bench import select as selection
+from bfr.bench.layout import cell_dir
 from bfr.bench.load import Run
 from bfr.bench.select import choose, render_selection, select
 
@@ -57,10 +58,26 @@ def test_selection_on_a_kitti_dev_grid_compares_every_corrupted_cell(tmp_path, m
     json.dumps(result)  # selection.json holds it
 
 
-@pytest.mark.parametrize("split", ["val", "test"])
-def test_selection_refuses_a_held_out_split(tmp_path, split):
-    run = Run(tmp_path, {"split": split, "models": []}, ["host", "BFR-C"], {})
-    with pytest.raises(ValueError, match="chosen on dev, never on"):
+@pytest.mark.parametrize("config, message", [
+    ({"split": "val"}, "chosen on dev, never on"),
+    ({"split": "test"}, "chosen on dev, never on"),
+    ({}, "selection reads the dev split"),
+    ({"split": "train", "holdout": 0}, "selection reads the dev split"),
+])
+def test_selection_refuses_a_split_it_may_not_read(tmp_path, config, message):
+    run = Run(tmp_path, {**config, "models": [{"name": "host"}, {"name": "BFR-C"}]}, ["host", "BFR-C"], {})
+    with pytest.raises(ValueError, match=message):
+        select(run)
+
+
+def test_selection_refuses_a_run_whose_host_or_candidate_is_unfinished(tmp_path):
+    """Run.load leaves a model with missing cells out; the host left out must not make BFR-C the baseline."""
+    hand_made_run(tmp_path / "run", models=("host", "BFR-C", "BFR-L"))
+    (cell_dir(tmp_path / "run", "snow", 2) / "host.json").unlink()
+    run = Run.load(tmp_path / "run")
+    run.config["split"] = "dev"
+    assert run.models == ["BFR-C", "BFR-L"]
+    with pytest.raises(ValueError, match="host lack cells"):
         select(run)
 
 

@@ -4,8 +4,8 @@ The rule (BENCHMARKS.md, "Every attempt on the dev split"): the candidate with t
 (KITTI: AP_cor, Car 3D AP_R40 moderate at IoU 0.7, the mean over every corrupted cell; nuScenes-C: mAP_cor);
 a candidate whose paired 95 % bootstrap interval of (its score - the best's) reaches 0 is a tie with the best
 (the same resample of frames in every cell for both), and among the tied candidates the higher clean score
-decides. Every model of the run except the first (the host) is a candidate. Selection reads a dev split, never
-val: a run on val is refused.
+decides. Every model of the run except the first (the host) is a candidate, and every one must have all its
+cells. Selection reads the dev split (or train frames a ``--holdout`` kept out of training), never val or test.
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ from bfr.bench.paper import PRIMARY_METRIC
 from bfr.bench.stats import grid_bootstrap, summary
 from bfr.eval.bootstrap import bootstrap_delta
 
-#: Splits selection refuses to read.
+#: Splits that results are reported on: selection never reads them.
 HELD_OUT = ("val", "test")
 
 
@@ -47,6 +47,14 @@ def select(run: Run, n: int = 1000, seed: int = 0) -> dict[str, Any]:
     if split in HELD_OUT:
         raise ValueError(f"{run.folder}: a grid on the {split!r} split; candidates are chosen on dev, never on "
                          f"{split} (run the grid with --split dev)")
+    if split != "dev" and not (split == "train" and run.config.get("holdout", 0)):
+        raise ValueError(f"{run.folder}: a grid on split {split or '(none recorded)'!r}; selection reads the dev "
+                         "split (or train frames kept out with --holdout)")
+    listed = [m["name"] for m in run.config.get("models", [])]
+    left_out = [m for m in listed if m not in run.models]
+    if left_out:
+        raise ValueError(f"{run.folder}: {', '.join(left_out)} lack cells; run `bfr grid` again to finish before "
+                         "choosing")
     candidates = run.models[1:]
     if run.config.get("format") == "nuscenes":
         if is_table3(run):

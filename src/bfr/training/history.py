@@ -43,13 +43,17 @@ def find_history(path: str | Path) -> tuple[list[dict[str, Any]], dict[str, Any]
         raise ValueError(f"{folder}: no such folder (a training run, an epoch folder or a shipped model's name)")
     latest = folder / "latest.json"
     if latest.is_file():
-        folder = folder / read_json(latest)["dir"]
+        pointer = read_json(latest)
+        if not isinstance(pointer, dict) or not isinstance(pointer.get("dir"), str):
+            raise ValueError(f"{latest}: expected an object with the newest epoch folder under 'dir'")
+        folder = folder / pointer["dir"]
     for name in HISTORY_FILES:
         file = folder / name
         if file.is_file():
             record = read_json(file)
-            if isinstance(record.get("history"), list) and record["history"]:
-                return record["history"], record, file
+            history = record.get("history") if isinstance(record, dict) else None
+            if isinstance(history, list) and history and all(isinstance(r, dict) for r in history):
+                return history, record, file
     raise ValueError(f"{folder}: no training history in {', '.join(HISTORY_FILES)}")
 
 
@@ -57,25 +61,25 @@ def curve(history: list[dict[str, Any]], split: str = "dev") -> tuple[list[str],
     """(header, rows) of the per-epoch table: epoch, wall and CPU seconds, peak resident memory of the training
     process, train loss and the validation
     metrics present in any record (``VAL_COLUMNS``, labelled with ``split``); a missing value prints as -."""
-    val_keys = [k for k in VAL_COLUMNS if any(k in (r.get("val") or {}) for r in history)]
-    header = ["epoch", "wall s", "CPU s", "peak RSS MiB", "train loss"] + [f"{split} {VAL_COLUMNS[k][0]}"
-                                                                        for k in val_keys]
+    vals = [r.get("val") if isinstance(r.get("val"), dict) else {} for r in history]
+    val_keys = [k for k in VAL_COLUMNS if any(k in v for v in vals)]
+    # a host run logs its total loss; a repair run its detection loss ("det") beside its own terms
+    loss_key = "loss" if any("loss" in r for r in history) else "det"
+    header = ["epoch", "wall s", "CPU s", "peak RSS MiB", "train loss" if loss_key == "loss" else "train det loss"]
+    header += [f"{split} {VAL_COLUMNS[k][0]}" for k in val_keys]
     rows = []
-    for r in history:
-        val = r.get("val") or {}
-        loss = r.get("loss", r.get("det"))
+    for r, val in zip(history, vals):
         cells = [str(r.get("epoch", "-")), _number(r.get("seconds"), 0), _number(r.get("cpu_seconds"), 0),
-                 _number(r.get("peak_rss_mb"), 0), _number(loss, 3)]
-        cells += [_number(None if k not in val else val[k] * VAL_COLUMNS[k][1], 3 if k == "loss" else 2)
-                  for k in val_keys]
+                 _number(r.get("peak_rss_mb"), 0), _number(r.get(loss_key), 3)]
+        cells += [_number(val.get(k), 3 if k == "loss" else 2, VAL_COLUMNS[k][1]) for k in val_keys]
         rows.append(cells)
     return header, rows
 
 
-def _number(value: Any, decimals: int) -> str:
-    if value is None or not isinstance(value, (int, float)) or not math.isfinite(value):
+def _number(value: Any, decimals: int, factor: float = 1.0) -> str:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         return "-"
-    return f"{value:.{decimals}f}"
+    return f"{value * factor:.{decimals}f}"
 
 
 def markdown(header: list[str], rows: list[list[str]]) -> str:
@@ -101,10 +105,16 @@ def register(sub: argparse._SubParsersAction) -> None:
 def validation_split(record: dict[str, Any]) -> str:
     """The split a run validated on: its training config's ``val_split``, else the ``--val-split`` of its
     recorded command, else ``HostTrainConfig``'s default (``val``)."""
-    if record.get("train_config", {}).get("val_split"):
-        return str(record["train_config"]["val_split"])
-    words = shlex.split(str(record.get("command", "")))
-    return words[words.index("--val-split") + 1] if "--val-split" in words[:-1] else "val"
+    config = record.get("train_config")
+    if isinstance(config, dict) and config.get("val_split"):
+        return str(config["val_split"])
+    words = shlex.split(str(record.get("command") or ""))
+    for i, word in enumerate(words):
+        if word.startswith("--val-split="):
+            return word.split("=", 1)[1]
+        if word == "--val-split" and i + 1 < len(words):
+            return words[i + 1]
+    return "val"
 
 
 def run(args: argparse.Namespace) -> int:
