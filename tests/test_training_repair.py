@@ -126,3 +126,15 @@ def test_lidar_gate_override_builds_that_kernel(tiny_world):
     routers = [m for m in repaired.modules() if isinstance(m, InnovationRouter)]
     assert routers and all(r.kernel is laplace_kernel for r in routers)
     assert bfr.RepairConfig.from_dict(repaired.config.to_dict()).lidar[0].gate == "laplace"
+
+
+def test_keep_epochs_zero_keeps_every_epoch_folder_and_the_default_the_newest_two(tiny_world, tmp_path):
+    """Every epoch of a run scored on dev needs its folder: ``--keep-epochs 0`` keeps them all; a resumed run may
+    change how many it keeps."""
+    train_repair(config(tiny_world, tmp_path / "all", variant="c", epochs=3, max_frames=2, keep_epochs=0),
+                 resume=False)
+    assert sorted(p.name for p in (tmp_path / "all").glob("epoch_*")) == ["epoch_001", "epoch_002", "epoch_003"]
+    train_repair(config(tiny_world, tmp_path / "two", variant="c", epochs=2, max_frames=2), resume=False)
+    train_repair(config(tiny_world, tmp_path / "two", variant="c", epochs=3, max_frames=2, keep_epochs=1),
+                 resume=True)
+    assert sorted(p.name for p in (tmp_path / "two").glob("epoch_*")) == ["epoch_003"]

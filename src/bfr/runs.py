@@ -161,12 +161,16 @@ def read_checkpoint(folder: Path, opt: torch.optim.Optimizer) -> dict[str, Any]:
     return state
 
 
+#: Help of every training's ``--keep-epochs`` (``save_checkpoint``'s ``keep``).
+KEEP_EPOCHS_HELP = "epoch folders kept in --out, the newest (0: every epoch, e.g. to score each one on dev)"
+
+
 def save_checkpoint(out: Path, state: dict[str, Any], write_model: Callable[[Path], Any],
                     opt: torch.optim.Optimizer, keep: int = 2) -> Path:
     """Write ``epoch_XXX/`` (``write_model(folder)``, optimizer, ``state``), then point ``latest.json`` at it.
 
     ``state["epoch"]`` names the folder; of the run's epoch folders (``epoch_NNN`` with a
-    ``state.json``) up to this one, the ``keep`` newest are kept; later ones are never touched.
+    ``state.json``) up to this one, the ``keep`` newest are kept (0: all); later ones are never touched.
     """
     name = f"epoch_{state['epoch']:03d}"
     final = out / name

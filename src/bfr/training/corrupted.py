@@ -18,9 +18,11 @@ from bfr.corrupt.registry import parse_severities
 from bfr.corrupt.sampler import CorruptionSampler, EpochCorruption, suite_lidar_names
 from bfr.data.dataset import FrameDataset
 from bfr.data.layout import NUSCENES, detect, open_split
+from bfr.runs import KEEP_EPOCHS_HELP
 
-#: Fields a resumed run may change: where it writes, how long it runs, how many cores it uses.
-RESUME_MAY_CHANGE = {"out", "epochs", "max_steps", "threads", "workers"}
+#: Fields a resumed run may change: where it writes, how long it runs, how many cores it uses, how many epoch
+#: folders it keeps.
+RESUME_MAY_CHANGE = {"out", "epochs", "max_steps", "threads", "workers", "keep_epochs"}
 
 
 @dataclasses.dataclass
@@ -48,6 +50,7 @@ class CorruptedTrainingConfig:
     threads: int = config_field(2, help="torch CPU threads per process", min=1)
     workers: int = config_field(0, help="DataLoader worker processes", min=0)
     grad_clip: float = config_field(10.0, help="gradient norm clip of the trained parameters (0: off)", min=0)
+    keep_epochs: int = config_field(2, help=KEEP_EPOCHS_HELP, min=0)
 
     def __post_init__(self) -> None:
         check_fields(self)

@@ -37,7 +37,8 @@ from bfr.models.base import FusionHost, HostConfig
 from bfr.models.checkpoint import build_host, load_host, save_host
 from bfr.models.registry import HOSTS
 from bfr.runs import (
-    check_finite_loss, check_resumable, latest_checkpoint, open_run_folder, read_checkpoint, save_checkpoint,
+    KEEP_EPOCHS_HELP, check_finite_loss, check_resumable, latest_checkpoint, open_run_folder, read_checkpoint,
+    save_checkpoint,
 )
 from bfr.training.loop import FitState, fit
 
@@ -71,6 +72,7 @@ class HostTrainConfig:
                                   min=0)
     threads: int = config_field(2, help="torch CPU threads", min=1)
     augment: bool = config_field(True, help="flip / rotation / scaling augmentation")
+    keep_epochs: int = config_field(2, help=KEEP_EPOCHS_HELP, min=0)
     host: dict[str, Any] = config_field(
         help='JSON object of HostConfig overrides, e.g. \'{"image_size": [96, 320]}\'', flag="--host-config",
         default_factory=dict, parse=parse_json_object, format=lambda d: json.dumps(d, sort_keys=True))
@@ -170,7 +172,8 @@ def _train_host(cfg: HostTrainConfig, out: Path, resume: bool, command: str | No
     ckpt = Path(resume_from) if resume_from else latest_checkpoint(out) if resume else None
     if ckpt is not None:
         # a resumed run may change where it writes, what it reports and how many cores it uses
-        check_resumable(ckpt, "train_config", cfg, {"out", "val_frames", "threads"}, renamed=cfg.RENAMED)
+        check_resumable(ckpt, "train_config", cfg, {"out", "val_frames", "threads", "keep_epochs"},
+                        renamed=cfg.RENAMED)
         host.load_state_dict(load_host(ckpt).state_dict())
         saved = read_checkpoint(ckpt, opt)
         state = FitState(saved["epoch"], saved["step"], saved["history"])
@@ -203,7 +206,7 @@ def _train_host(cfg: HostTrainConfig, out: Path, resume: bool, command: str | No
         log.info("epoch %d: %s", state.epoch, json.dumps(record))
         saved = {**dataclasses.asdict(state), "train_config": dataclasses.asdict(cfg)}
         provenance = {"seed": cfg.seed, "command": command, "epoch": state.epoch, "history": state.history}
-        save_checkpoint(out, saved, lambda d: save_host(host, d, **provenance), opt)
+        save_checkpoint(out, saved, lambda d: save_host(host, d, **provenance), opt, keep=cfg.keep_epochs)
 
     last = cfg.epochs if stop_after_epoch is None else min(cfg.epochs, stop_after_epoch)
     fit(state, last, batches, step, opt, list(host.parameters()), end_epoch, grad_clip=cfg.grad_clip,

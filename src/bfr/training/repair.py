@@ -210,7 +210,7 @@ def _train_repair(cfg: RepairTrainConfig, out: Path, resume: bool, command: str 
                 f"{k} {v:.4f}" for k, v in sorted(record.items()) if k not in RECORD_FIELDS), memory_line(record))
             saved = {**dataclasses.asdict(state), "config": dataclasses.asdict(cfg),
                      "command": command or " ".join(sys.argv)}
-            final = save_checkpoint(out, saved, repaired.save_repair, opt)
+            final = save_checkpoint(out, saved, repaired.save_repair, opt, keep=cfg.keep_epochs)
             log.info("saved BFR-%s epoch %d to %s", cfg.variant, state.epoch, final)
         if world > 1:
             dist.barrier()
