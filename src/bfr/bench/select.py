@@ -42,7 +42,8 @@ def choose(robust: Mapping[str, float], clean: Mapping[str, float],
 
 def select(run: Run, n: int = 1000, seed: int = 0) -> dict[str, Any]:
     """The rule applied to a grid run: ``{"chosen", "rows", "robust", "clean", "split", "bootstrap"}``.
-    Raises ``ValueError`` for a run on a held-out split or a nuScenes-R run."""
+    Raises ``ValueError`` for a run on any split but dev (or a train holdout), a run whose host or a candidate
+    lacks cells, and a nuScenes-R run."""
     split = str(run.config.get("split", ""))
     if split in HELD_OUT:
         raise ValueError(f"{run.folder}: a grid on the {split!r} split; candidates are chosen on dev, never on "
