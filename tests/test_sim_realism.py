@@ -9,7 +9,7 @@ import pytest
 from bfr.data.kitti import KittiDataset
 from bfr.sim import materials, meshes
 from bfr.sim.generate import generate_frame
-from bfr.sim.stats import car_returns_kept, in_view, reflectance_profile
+from bfr.sim.stats import car_returns_kept, car_zero_structure, in_view, reflectance_profile
 
 
 @pytest.fixture(scope="module")
@@ -88,3 +88,18 @@ def test_cars_and_decoys_share_the_paint_reflectivity_law():
         assert m.reflectivity * materials.incidence_factor(np.array([materials.MATERIAL_ID[name]]),
                                                            np.array([0.7]))[0] < 0.05
     assert np.isnan(meshes.car(np.random.default_rng(0), 3.9, 1.6, 1.5, (0.5, 0.5, 0.5))[0].paint_reflectivity)
+
+
+def test_a_cars_zero_returns_lie_in_patches_above_its_body_like_on_real_kitti(real, sim_frames):
+    """LISA removes a Car's zero returns; where they lie decides what is left. On 000008 (5 Cars within 25 m)
+    they form patches (a zero's 6 nearest returns are 81 % zero, a non-zero's 12 %) about 0.5 m above the rest
+    (glass, roof): the world's must be laid out alike, or weather carves its Cars unlike real ones."""
+    r, s = car_zero_structure([real]), car_zero_structure(sim_frames)
+    print("real", r, "\nsim ", s)
+    assert r["cars"] == 5 and r["zero_next_to_zero"] == pytest.approx(0.81, abs=0.01)
+    assert r["zero_next_to_return"] == pytest.approx(0.12, abs=0.01)
+    assert r["zero_height"] == pytest.approx(0.49, abs=0.01)
+    assert s["cars"] >= 5
+    assert abs(s["zero_next_to_zero"] - r["zero_next_to_zero"]) <= 0.1
+    assert abs(s["zero_next_to_return"] - r["zero_next_to_return"]) <= 0.1
+    assert abs(s["zero_height"] - r["zero_height"]) <= 0.25

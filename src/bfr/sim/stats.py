@@ -89,3 +89,37 @@ def reflectance_profile(frames: Iterable[Any]) -> dict[str, Any]:
         "zero_by_range": {f"{lo:.0f}-{hi:.0f}": share((d >= lo) & (d < hi)) for lo, hi in RANGE_BINS},
         "zero_per_car": per_car,
     }
+
+
+def car_zero_structure(frames: Iterable[Any], min_points: int = 80, max_range: float = 25.0,
+                       neighbours: int = 6) -> dict[str, float]:
+    """Where on a Car its exact-zero returns lie, over the Cars of ``frames`` within ``max_range`` m with
+    >= ``min_points`` returns and a zero share in [0.1, 0.9] (LISA rain / snow remove those returns, so their
+    layout decides which part of a Car is left):
+
+    ``cars``; ``zero_next_to_zero`` / ``zero_next_to_return``: the mean share of exact zeros among the
+    ``neighbours`` nearest returns of a zero / of a non-zero return (per Car, then averaged: zeros in patches
+    give a high first and a low second); ``zero_height``: the mean of (median height of the zero returns -
+    median height of the others) in metres (the glass and the roof above the body, or the tyres below)."""
+    from scipy.spatial import cKDTree
+
+    rows = []
+    for f in frames:
+        boxes = np.asarray(f.boxes)[np.asarray(f.labels["name"]) == "Car"]
+        if not len(boxes):
+            continue
+        inside = np.asarray(points_in_boxes(f.points[:, :3], boxes)).reshape(len(f.points), -1)
+        for j, box in enumerate(boxes):
+            p = f.points[inside[:, j].astype(bool)]
+            zero = p[:, 3] == 0
+            if len(p) < min_points or np.hypot(*box[:2]) > max_range or not 0.1 <= zero.mean() <= 0.9:
+                continue
+            _, nearest = cKDTree(p[:, :3]).query(p[:, :3], k=neighbours + 1)
+            around = zero[nearest[:, 1:]].mean(axis=1)
+            rows.append((around[zero].mean(), around[~zero].mean(), np.median(p[zero, 2]) - np.median(p[~zero, 2])))
+    if not rows:
+        return {"cars": 0, "zero_next_to_zero": float("nan"), "zero_next_to_return": float("nan"),
+                "zero_height": float("nan")}
+    a = np.array(rows)
+    return {"cars": len(rows), "zero_next_to_zero": float(a[:, 0].mean()), "zero_next_to_return": float(a[:, 1].mean()),
+            "zero_height": float(a[:, 2].mean())}
