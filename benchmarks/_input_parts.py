@@ -1,5 +1,6 @@
-"""What the input-ablation benchmarks share (``crosstalk_parts.py``, ``lisa_parts.py``): the first val frames of
-a KITTI-layout root, per-frame point edits with a seeded generator, and the table of a host's AP on each variant."""
+"""What the input-ablation benchmarks share (``crosstalk_parts.py``, ``lisa_parts.py``, ``car_recall.py``): the first
+val frames of a KITTI-layout root, per-frame point and intensity edits with a seeded generator, the intensity probes,
+and the table of a host's AP on each variant."""
 from __future__ import annotations
 
 import dataclasses
@@ -22,6 +23,24 @@ def val_frames(data: str, count: int) -> list[Any]:
 def with_points(frames: list[Any], edit: Callable[[Any, np.random.Generator], np.ndarray], seed: int = 0) -> list[Any]:
     """Each frame with its points replaced by ``edit(frame, rng)`` (rng: ``default_rng([index, seed])``)."""
     return [dataclasses.replace(f, points=edit(f, np.random.default_rng([i, seed]))) for i, f in enumerate(frames)]
+
+
+def with_intensity(frames: list[Any], edit: Callable[[np.ndarray, np.random.Generator], np.ndarray],
+                   seed: int = 0) -> list[Any]:
+    """Each frame with its intensity column (N,) replaced by ``edit(intensity, rng)`` (as :func:`with_points`)."""
+    def points(f: Any, g: np.random.Generator) -> np.ndarray:
+        out = f.points.copy()
+        out[:, 3] = edit(f.points[:, 3], g)
+        return out
+    return with_points(frames, points, seed)
+
+
+#: Intensity probes (name -> ``edit(intensity, rng)``): every return kept, the exact zeros at the level of bright
+#: rough surfaces; and every intensity 0, geometry only at the reading of the returns LISA loses.
+INTENSITY_PROBES: dict[str, Callable[[np.ndarray, np.random.Generator], np.ndarray]] = {
+    "exact zeros read 0.3": lambda i, g: np.where(i == 0, 0.3, i),
+    "every intensity 0": lambda i, g: np.zeros_like(i),
+}
 
 
 def print_table(host: Any, variants: dict[str, list[Any]], title: str) -> None:

@@ -19,14 +19,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from bfr.corrupt.frames import intensity_max
-from bfr.corrupt.lisa import LOST, MODELS, lisa
 from bfr.corrupt.registry import info
 from bfr.data.boxes import points_in_boxes
 from bfr.eval.hosts import predict_frames
 from bfr.models.checkpoint import load_host
 
-from _input_parts import val_frames, with_points
+from _input_parts import INTENSITY_PROBES, val_frames, with_intensity, with_points
+from lisa_parts import lisa_part
 
 #: Upper edges of the zero-share bins (the last holds 1.0).
 BINS = (0.2, 0.4, 0.6, 0.8, 0.9, 1.01)
@@ -75,29 +74,17 @@ def main() -> None:
     frames = val_frames(args.data, args.frames)
     rate = info("snow").severities[args.severity]["rate_mm_h"]
 
-    def intensity(fn):
-        def edit(f, g):
-            out = f.points.copy()
-            out[:, 3] = fn(f.points[:, 3])
-            return out
-        return edit
-
-    def snow_lost(f, g):
-        _, labels = lisa(f.points, rate, MODELS["snow"], g, intensity_scale=1.0 / intensity_max(f))
-        return f.points[labels != LOST]
-
-    edits = {
-        "exact zeros read 0.3": intensity(lambda i: np.where(i == 0, 0.3, i)),
-        "every intensity 0": intensity(np.zeros_like),
-        f"snow {rate} mm/h: lost returns removed": snow_lost,
-        "exact-zero returns removed": lambda f, g: f.points[f.points[:, 3] > 0],
+    variants = {
+        "clean": frames,
+        **{name: with_intensity(frames, edit, 7) for name, edit in INTENSITY_PROBES.items()},
+        f"snow {rate} mm/h: lost returns removed": with_points(
+            frames, lambda f, g: lisa_part(f, "lost only", "snow", rate, g), 7),
+        "exact-zero returns removed": with_points(frames, lambda f, g: f.points[f.points[:, 3] > 0], 7),
     }
     cars = car_zero_shares(frames, args.min_points)
     zero = np.array([c[2] for c in cars])
-    recall = {"clean": found(predict_frames(host, frames, progress=False), cars, args.score, args.radius)}
-    for name, edit in edits.items():
-        edited = with_points(frames, edit, 7)
-        recall[name] = found(predict_frames(host, edited, progress=False), cars, args.score, args.radius)
+    recall = {name: found(predict_frames(host, edited, progress=False), cars, args.score, args.radius)
+              for name, edited in variants.items()}
     print(f"{len(cars)} Cars with >= {args.min_points} returns in {len(frames)} val frames; found = score > "
           f"{args.score} within {args.radius} m\n")
     print("| Cars' exact-zero share | Cars | " + " | ".join(recall) + " |\n|" + "---|" * (len(recall) + 2))

@@ -18,7 +18,7 @@ and the retention against clean.
 from __future__ import annotations
 
 import argparse
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -28,7 +28,7 @@ from bfr.corrupt.frames import intensity_max
 from bfr.corrupt.registry import info
 from bfr.models.checkpoint import load_host
 
-from _input_parts import print_table, val_frames, with_points
+from _input_parts import INTENSITY_PROBES, print_table, val_frames, with_intensity, with_points
 #: Registry entry -> LISA particle model (``bfr.corrupt.lisa.MODELS``).
 WEATHER = {"snow": "snow", "rain": "rain"}
 
@@ -50,15 +50,6 @@ def lisa_part(frame: Any, part: str, weather: str, rate: float, rng: np.random.G
     return attenuated
 
 
-def with_intensity(frames: list[Any], edit: Callable[[np.ndarray, np.random.Generator], np.ndarray]) -> list[Any]:
-    """Each frame with its intensity column (N,) replaced by ``edit(intensity, rng)``."""
-    def points(f: Any, g: np.random.Generator) -> np.ndarray:
-        out = f.points.copy()
-        out[:, 3] = edit(f.points[:, 3], g)
-        return out
-    return with_points(frames, points)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--host", required=True, help="host checkpoint folder or shipped host name")
@@ -74,8 +65,7 @@ def main() -> None:
         "clean": frames,
         "every intensity halved": with_intensity(frames, lambda i, g: 0.5 * i),
         "intensities shuffled in the frame": with_intensity(frames, lambda i, g: g.permutation(i)),
-        "exact zeros read 0.3": with_intensity(frames, lambda i, g: np.where(i == 0, 0.3, i)),
-        "every intensity 0": with_intensity(frames, lambda i, g: np.zeros_like(i)),
+        **{name: with_intensity(frames, edit) for name, edit in INTENSITY_PROBES.items()},
     }
     for weather in args.weather.split(","):
         rate = info(weather).severities[args.severity]["rate_mm_h"]

@@ -30,11 +30,13 @@ def zero_share_by_kind(sim_frames: list, near: float) -> dict[str, list[float]]:
     ``generate_frame`` results (``SimFrame``: points, per-point instance, scene)."""
     shares: dict[str, list[float]] = defaultdict(list)
     for sf in sim_frames:
-        intensity = sf.frame.points[:, 3]
+        objects = sf.point_instance >= 0
+        n = len(sf.scene.objects)
+        returns = np.bincount(sf.point_instance[objects], minlength=n)
+        zeros = np.bincount(sf.point_instance[objects & (sf.frame.points[:, 3] == 0)], minlength=n)
         for i, obj in enumerate(sf.scene.objects):
-            mask = sf.point_instance == i
-            if mask.sum() >= 10 and np.hypot(*obj.box[:2]) < near:
-                shares[obj.kind].append(float((intensity[mask] == 0).mean()))
+            if returns[i] >= 10 and np.hypot(*obj.box[:2]) < near:
+                shares[obj.kind].append(float(zeros[i] / returns[i]))
     return dict(shares)
 
 

@@ -107,8 +107,7 @@ def _finetune_host(cfg: FinetuneConfig, out: Path, resume: bool, command: str | 
         provenance = {"finetuned_from": source, "finetune_config": config, "command": command,
                       "seed": cfg.seed, "epoch": state.epoch, "history": state.history,
                       "trainable_parameters": trainable}
-        final = save_checkpoint(out, saved, lambda d: save_host(host, d, **provenance), opt,
-                                    keep=cfg.keep_epochs)
+        final = save_checkpoint(out, saved, lambda d: save_host(host, d, **provenance), opt, keep=cfg.keep_epochs)
         log.info("saved the fine-tuned host of epoch %d to %s", state.epoch, final)
 
     fit(state, cfg.epochs, batches, step, opt, list(host.parameters()), end_epoch, grad_clip=cfg.grad_clip,

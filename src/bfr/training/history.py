@@ -13,7 +13,6 @@ import argparse
 import json
 import math
 import shlex
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -59,8 +58,8 @@ def find_history(path: str | Path) -> tuple[list[dict[str, Any]], dict[str, Any]
 
 def curve(history: list[dict[str, Any]], split: str = "dev") -> tuple[list[str], list[list[str]]]:
     """(header, rows) of the per-epoch table: epoch, wall and CPU seconds, peak resident memory of the training
-    process, train loss and the validation
-    metrics present in any record (``VAL_COLUMNS``, labelled with ``split``); a missing value prints as -."""
+    process, train loss and the validation metrics present in any record (``VAL_COLUMNS``, labelled with
+    ``split``); a missing value prints as -."""
     vals = [r.get("val") if isinstance(r.get("val"), dict) else {} for r in history]
     val_keys = [k for k in VAL_COLUMNS if any(k in v for v in vals)]
     # a host run logs its total loss; a repair run its detection loss ("det") beside its own terms
@@ -120,12 +119,12 @@ def validation_split(record: dict[str, Any]) -> str:
 def run(args: argparse.Namespace) -> int:
     history, record, source = find_history(args.run)
     header, rows = curve(history, validation_split(record))
+    table = json.dumps({"header": header, "rows": rows, "source": str(source)}, indent=2)
     if args.json == "-":
-        json.dump({"header": header, "rows": rows, "source": str(source)}, sys.stdout, indent=2)
-        print()
+        print(table)
         return 0
     print(f"{source} ({len(rows)} epochs)\n")
     print(markdown(header, rows), end="")
     if args.json:
-        atomic_write_text(args.json, json.dumps({"header": header, "rows": rows, "source": str(source)}, indent=2))
+        atomic_write_text(args.json, table)
     return 0
