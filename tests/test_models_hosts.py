@@ -7,11 +7,12 @@ import math
 import numpy as np
 import pytest
 import torch
+from matplotlib.colors import hsv_to_rgb, rgb_to_hsv
 
 from bfr.data.kitti import KittiDataset, read_label
 from bfr.geometry import BevGrid
 from bfr.models import BEVFusionHost, HostConfig, PointFusionHost, load_host, save_host
-from bfr.models.augment import transform_frame
+from bfr.models.augment import PhotometricDistortion, transform_frame
 from bfr.models.heads import build_targets, circle_nms, decode, focal_loss, gaussian_radius
 from bfr.models.projection import project, sample_at
 from bfr.sparse import SparseTensor
@@ -117,6 +118,35 @@ def test_augmentation_keeps_points_boxes_and_projection_consistent(frames):
     b = f.boxes.tensor[0, 6]
     assert math.isclose(math.remainder(g.boxes.tensor[0, 6] - (-b + 0.3), 2 * math.pi), 0, abs_tol=1e-5)
     np.testing.assert_allclose(g.boxes.tensor[:, 3:6], f.boxes.tensor[:, 3:6] * 1.04, rtol=1e-5)
+
+
+def test_photometric_distortion_hand_cases(frames):
+    """Each step alone against its formula on a real KITTI image; grey pixels keep their grey under the colour
+    steps; points and labels are untouched; p = 0 is the identity."""
+    f = frames[0]
+    image = f.images["image_2"]
+    rng = lambda: np.random.default_rng(0)  # noqa: E731
+    none = dict(brightness=0.0, contrast=(1.0, 1.0), saturation=(1.0, 1.0), hue=0.0)
+    assert np.array_equal(PhotometricDistortion(p=0.0)(f, rng()).images["image_2"], image)
+    doubled = PhotometricDistortion(**{**none, "contrast": (2.0, 2.0)}, p=1.0).distort(image, rng())
+    np.testing.assert_array_equal(doubled, np.minimum(2 * image.astype(np.int32), 255))
+    brighter = PhotometricDistortion(**{**none, "brightness": 20.0}, p=1.0).distort(image, rng())
+    shift = brighter.astype(np.int32) - image
+    inside = (image > 20) & (image < 235)
+    assert np.unique(shift[inside]).size == 1 and abs(int(shift[inside][0])) <= 20  # one offset, unclipped
+    grey = np.full((4, 6, 3), 97, np.uint8)
+    colour = PhotometricDistortion(**{**none, "saturation": (0.5, 1.5), "hue": 18.0}, p=1.0)
+    np.testing.assert_array_equal(colour.distort(grey, rng()), grey)
+    desaturate = PhotometricDistortion(**{**none, "saturation": (0.6, 0.6)}, p=1.0).distort(image, rng())
+    hsv = rgb_to_hsv(image / 255.0)
+    hsv[..., 1] *= 0.6  # the HSV definition: saturation scaled, hue and value kept
+    np.testing.assert_allclose(desaturate, np.rint(hsv_to_rgb(hsv) * 255), atol=1)
+    red = np.zeros((1, 1, 3), np.uint8)
+    red[..., 0] = 200
+    hue_only = PhotometricDistortion(**{**none, "hue": 18.0}, p=1.0).distort(red, rng())[0, 0]
+    assert hue_only.max() == 200 and hue_only.min() == 0 and (hue_only[1] > 0) != (hue_only[2] > 0)
+    g = PhotometricDistortion(p=1.0)(f, rng())
+    assert g.points is f.points and g.boxes is f.boxes and g.images["image_2"].dtype == np.uint8
 
 
 def test_gaussian_radius_hand_value():

@@ -12,6 +12,7 @@ import torch
 
 from bfr.cli import main
 from bfr.models import load_host
+from bfr.models.augment import PhotometricDistortion
 from bfr.training.host import HostTrainConfig, latest_checkpoint, learning_rate, train_host
 from _world import KITTI_FIXTURES as KITTI
 
@@ -69,6 +70,38 @@ def test_a_run_saved_with_the_old_frame_count_name_resumes(tmp_path):
     assert json.loads((tmp_path / "latest.json").read_text())["epoch"] == 2
     with pytest.raises(ValueError, match="config differs.*max_frames"):
         train_host(tiny(tmp_path, max_frames=2), resume=True)
+
+
+def test_a_run_saved_before_a_config_field_existed_resumes_with_its_default(tmp_path):
+    """A field added to the config after the run started (here ``photometric``) reads as its default: the run
+    resumes with the default and refuses another value."""
+    cfg = tiny(tmp_path, max_frames=1)
+    train_host(cfg, stop_after_epoch=1)
+    state_file = latest_checkpoint(tmp_path) / "state.json"
+    state = json.loads(state_file.read_text())
+    del state["train_config"]["photometric"]
+    state_file.write_text(json.dumps(state))
+    train_host(cfg, resume=True, stop_after_epoch=2)
+    assert json.loads((tmp_path / "latest.json").read_text())["epoch"] == 2
+    with pytest.raises(ValueError, match="config differs.*photometric"):
+        train_host(tiny(tmp_path, max_frames=1, photometric=True), resume=True)
+
+
+def test_photometric_training_distorts_the_images_it_reads(tmp_path, monkeypatch):
+    """With ``photometric`` the host is trained on distorted copies of the images; without, on the stored ones."""
+    seen = []
+    original = PhotometricDistortion.distort
+
+    def spy(self, image, rng):
+        out = original(self, image, rng)
+        seen.append((image.copy(), out))
+        return out
+
+    monkeypatch.setattr(PhotometricDistortion, "distort", spy)
+    train_host(tiny(tmp_path / "off", max_frames=1, epochs=1))
+    assert seen == []
+    train_host(tiny(tmp_path / "on", max_frames=1, epochs=2, photometric=True))
+    assert len(seen) == 2 and any(not np.array_equal(a, b) for a, b in seen)
 
 
 def test_cli_trains_lidar_only_bevfusion(tmp_path):

@@ -142,16 +142,33 @@ def check_resumable(folder: Path, key: str, config: DataclassInstance, may_chang
                     renamed: Mapping[str, str] | None = None) -> None:
     """Refuse to resume from ``folder`` when its ``state.json[key]`` differs from the dataclass ``config``
     in any field outside ``may_change`` (where the run writes, how long it runs, how many cores);
-    ``renamed`` maps older saved field names to the config's."""
+    ``renamed`` maps older saved field names to the config's. A field the saved config lacks (added to the
+    config after the run started) counts as its default."""
     state = read_json(folder / STATE, "epoch state")
     if not isinstance(state, dict) or not isinstance(state.get(key), dict):
         raise ValueError(f"{folder / STATE}: no key {key!r} (the config the run was started with)")
-    saved = {(renamed or {}).get(k, k): v for k, v in state[key].items()}
+    saved = {**_defaults(config), **{(renamed or {}).get(k, k): v for k, v in state[key].items()}}
     diff = {k: (saved.get(k), v) for k, v in dataclasses.asdict(config).items()
-            if k not in may_change and saved.get(k) != (list(v) if isinstance(v, tuple) else v)}
+            if k not in may_change and saved.get(k) != _jsonable(v)}
     if diff:
         raise ValueError(f"{folder}/{STATE}: cannot resume, the run's config differs "
                          f"(saved, now): {diff}; use another --out or start over")
+
+
+def _jsonable(value: Any) -> Any:
+    """A config value as ``state.json`` stores it (tuples become lists)."""
+    return list(value) if isinstance(value, tuple) else value
+
+
+def _defaults(config: DataclassInstance) -> dict[str, Any]:
+    """The dataclass ``config``'s field defaults, as ``state.json`` stores them."""
+    out = {}
+    for f in dataclasses.fields(config):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = _jsonable(f.default)
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = _jsonable(f.default_factory())
+    return out
 
 
 def read_checkpoint(folder: Path, opt: torch.optim.Optimizer) -> dict[str, Any]:

@@ -1,5 +1,6 @@
-"""Global 3D augmentations for host training (flip, rotation around z, scaling; SECOND, Yan et
-al. 2018; PointPillars §3.3), applied consistently to points and boxes.
+"""Augmentations for host training: global 3D ones (flip, rotation around z, scaling; SECOND, Yan et
+al. 2018; PointPillars §3.3), applied consistently to points and boxes, and a photometric distortion
+of the camera images (:class:`PhotometricDistortion`).
 
 The camera image and calibration are left untouched: the applied 4x4 LiDAR-frame transform ``A``
 is recorded (composed) in ``frame.meta["lidar_aug"]`` and the host projects an augmented point p
@@ -12,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+from matplotlib.colors import hsv_to_rgb, rgb_to_hsv
 
 from bfr.data.boxes import Boxes3D, wrap_angle
 from bfr.data.frame import Frame
@@ -32,6 +34,54 @@ class GlobalAugment:
         angle = rng.uniform(-self.rotation, self.rotation)
         s = rng.uniform(*self.scale)
         return transform_frame(frame, flip, angle, s)
+
+
+@dataclasses.dataclass(frozen=True)
+class PhotometricDistortion:
+    """Random brightness, contrast, saturation and hue of every camera image, the photometric distortion camera
+    detectors train with (mmdet's ``PhotoMetricDistortion``, ``mmdet/datasets/transforms/transforms.py``; the
+    multi-view form in PETR and BEVFormer, ``PhotoMetricDistortionMultiViewImage``), with mmdet's default ranges.
+    Each step happens with probability ``p``: add U(-brightness, brightness) to every value; multiply by
+    U(contrast), either before or after the colour steps (a fair coin); multiply the HSV saturation by
+    U(saturation) and shift the hue by U(-hue, hue) degrees. Values are clipped to [0, 255] before the colour steps
+    and at the end; mmdet's last step, a random channel swap, is left out. Points and labels are untouched.
+    Scaling the saturation by s at a fixed value V = max(r, g, b) moves each channel c to V - s (V - c), which is
+    how it is computed (no HSV round trip; a channel pushed below 0 is clipped)."""
+
+    brightness: float = 32.0
+    contrast: tuple[float, float] = (0.5, 1.5)
+    saturation: tuple[float, float] = (0.5, 1.5)
+    hue: float = 18.0
+    p: float = 0.5
+
+    def __call__(self, frame: Frame, rng: np.random.Generator) -> Frame:
+        images = {name: self.distort(image, rng) for name, image in frame.images.items()}
+        return dataclasses.replace(frame, images=images)
+
+    def distort(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """(H, W, 3) uint8 RGB -> the distorted (H, W, 3) uint8; draws the same numbers whatever the flags."""
+        flags = rng.random(4) < self.p  # brightness, contrast, saturation, hue
+        contrast_first = rng.random() < 0.5
+        delta = rng.uniform(-self.brightness, self.brightness)
+        alpha, sat = rng.uniform(*self.contrast), rng.uniform(*self.saturation)
+        hue = rng.uniform(-self.hue, self.hue)
+        x = image.astype(np.float32)
+        if flags[0]:
+            x += np.float32(delta)
+        if flags[1] and contrast_first:
+            x *= np.float32(alpha)
+        if flags[2] or flags[3]:
+            np.clip(x, 0, 255, out=x)
+        if flags[2]:
+            value = x.max(axis=2, keepdims=True)
+            x = np.maximum(value - np.float32(sat) * (value - x), 0)
+        if flags[3]:
+            hsv = rgb_to_hsv(x / 255)
+            hsv[..., 0] = (hsv[..., 0] + hue / 360) % 1
+            x = hsv_to_rgb(hsv).astype(np.float32) * 255
+        if flags[1] and not contrast_first:
+            x *= np.float32(alpha)
+        return np.clip(np.rint(x), 0, 255).astype(np.uint8)
 
 
 def transform_matrix(flip: bool, angle: float, scale: float) -> np.ndarray:

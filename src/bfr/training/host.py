@@ -33,7 +33,7 @@ from bfr.cli_fields import check_fields, config_field, parse_json_object
 from bfr.data.frame import Frame
 from bfr.data.layout import open_split
 from bfr.eval.hosts import evaluate_host
-from bfr.models.augment import GlobalAugment
+from bfr.models.augment import GlobalAugment, PhotometricDistortion
 from bfr.models.base import FusionHost, HostConfig
 from bfr.models.checkpoint import build_host, load_host, save_host
 from bfr.models.registry import HOSTS
@@ -74,6 +74,8 @@ class HostTrainConfig:
                                   min=0)
     threads: int = config_field(2, help="torch CPU threads", min=1)
     augment: bool = config_field(True, help="flip / rotation / scaling augmentation")
+    photometric: bool = config_field(False, help="random brightness, contrast, saturation and hue of the camera "
+                                                 "images (mmdet's PhotoMetricDistortion)")
     gt_sampling: int = config_field(0, help="GT-sampling with image copy-paste: draw N training Cars per frame and "
                                             "paste those that collide with nothing (their returns and image "
                                             "crops; Focals Conv-F's KITTI recipe: 15; KITTI layout only; 0: off)",
@@ -200,6 +202,8 @@ def _train_host(cfg: HostTrainConfig, out: Path, resume: bool, command: str | No
         transforms.append(GtSampling(database, draws=cfg.gt_sampling))
     if cfg.augment:
         transforms.append(GlobalAugment())
+    if cfg.photometric:
+        transforms.append(PhotometricDistortion())
     if val_set is None and cfg.val_frames:
         val_set = open_split(cfg.data, cfg.val_split)
 
