@@ -179,7 +179,8 @@ def field_flag(f: dataclasses.Field) -> str:
     return f.metadata.get("flag", "--" + f.name.replace("_", "-"))
 
 
-def _default(f: dataclasses.Field) -> Any:
+def field_default(f: dataclasses.Field) -> Any:
+    """A dataclass field's default (its ``default_factory()`` called), or ``dataclasses.MISSING``."""
     if f.default is not dataclasses.MISSING:
         return f.default
     if f.default_factory is not dataclasses.MISSING:
@@ -205,7 +206,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, cls: type, skip: Itera
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
-        default = _default(f)
+        default = field_default(f)
         text = f.metadata.get("help", "")
         kw: dict[str, Any] = {"dest": f.name, "help": text}
         if "flag" in f.metadata:
@@ -255,7 +256,7 @@ def command_line(command: str, config: DataclassInstance, always: Iterable[str] 
     values, switches = [], []
     for name in always + [n for n in fields if n not in always]:
         f, value = fields[name], getattr(config, name)
-        if name not in always and value == _default(f):
+        if name not in always and value == field_default(f):
             continue
         if isinstance(value, bool):
             switches.append(field_flag(f) if value else "--no-" + field_flag(f)[2:])

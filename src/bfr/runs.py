@@ -26,7 +26,7 @@ from typing import Any, Callable, Iterator, Mapping
 import torch
 from safetensors.torch import load as load_safetensors, save as save_safetensors
 
-from bfr.cli_fields import DataclassInstance
+from bfr.cli_fields import DataclassInstance, field_default
 from bfr.data._io import (
     OutputFolderError, atomic_write_bytes, atomic_write_text, check_output_folder, folder_written_whole, read_json,
     writer_lock,
@@ -162,13 +162,8 @@ def _jsonable(value: Any) -> Any:
 
 def _defaults(config: DataclassInstance) -> dict[str, Any]:
     """The dataclass ``config``'s field defaults, as ``state.json`` stores them."""
-    out = {}
-    for f in dataclasses.fields(config):
-        if f.default is not dataclasses.MISSING:
-            out[f.name] = _jsonable(f.default)
-        elif f.default_factory is not dataclasses.MISSING:
-            out[f.name] = _jsonable(f.default_factory())
-    return out
+    return {f.name: _jsonable(default) for f in dataclasses.fields(config)
+            if (default := field_default(f)) is not dataclasses.MISSING}
 
 
 def read_checkpoint(folder: Path, opt: torch.optim.Optimizer) -> dict[str, Any]:

@@ -2,7 +2,7 @@
 al. 2018; PointPillars §3.3), applied consistently to points and boxes, and a photometric distortion
 of the camera images (:class:`PhotometricDistortion`).
 
-The camera image and calibration are left untouched: the applied 4x4 LiDAR-frame transform ``A``
+The global augmentations leave the camera image and calibration untouched: the applied 4x4 LiDAR-frame transform ``A``
 is recorded (composed) in ``frame.meta["lidar_aug"]`` and the host projects an augmented point p
 with ``lidar2img @ A^-1``, so every point still samples the image where it really was (mmdet3d's
 ``point_sample`` undoes flip / rotation / scale the same way). Flipping therefore needs no image

@@ -1,7 +1,7 @@
 """Training of the reference hosts (``bfr train-host``): AdamW with linear warm-up and a cosine
 schedule, optional GT-sampling with image copy-paste (``bfr.training.gt_sampling``), global flip /
-rotation / scaling augmentation, a tqdm progress bar with ETA, and an atomic checkpoint every epoch
-that a killed run resumes from.
+rotation / scaling augmentation, an optional photometric distortion of the images, a tqdm progress
+bar with ETA, and an atomic checkpoint every epoch that a killed run resumes from.
 
 Determinism: the frame order of epoch e is ``default_rng([seed, e]).permutation``, the
 GT-sampling and augmentation of batch k in epoch e draw from ``default_rng([seed, e, k])``, and the learning rate
